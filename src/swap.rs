@@ -7,7 +7,9 @@
 //! 2. the handover point F is that frame's seq (or, if no frame arrives, the old process's
 //!    last seq + 1): the old process is told `Drain(F)` - it finishes every frame before F in
 //!    its queue, skips the rest and exits;
-//! 3. once the old one is gone the replacement gets `Resume` and works from F on.
+//! 3. as soon as the old one has handled its last frame (not when it has exited) the
+//!    replacement gets `Resume(first)` and works from `first` on: F, or the old process's
+//!    last + 1 if it had already gone past F (the replacement skips what it held before).
 //!
 //! Every frame before F reached the old process (the replacement was not subscribed yet, or
 //! the old one got it too) and every frame from F on reaches the replacement (it subscribed
@@ -15,6 +17,16 @@
 //! they have already seen, so nothing is duplicated. If the replacement fails to start or is
 //! not ready in time it is stopped and the old process keeps running; the error says why.
 //! Capture is swapped break-before-make (a camera cannot be opened twice).
+//!
+//! Actuate ([`handover`]): the replacement starts in standby - subscribed to the control
+//! vectors, the robot link and the state file left alone (the old actuator holds both locks).
+//! The old actuator is told `Handover`: at its next tick boundary it stops ticking (no stop
+//! sequence: the robot stays where it is), its last command already in the state file,
+//! closes the link and exits. The replacement gets `Resume(first seq it owns)`, opens the
+//! state file and the link and continues from that command through its own envelope (easing
+//! into its profile's limits if they are narrower), so the command stream has no step beyond
+//! the velocity limit. The robot sees no frames for the few ticks of the handover; the robot-
+//! side watchdog (docs/protocol.md) holds it.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -23,8 +35,8 @@ use anyhow::{bail, Context, Result};
 use x2c_shared::bus::Bus;
 use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::{
-    fixed_str, read_fixed_str, ControlKind, ControlRequest, Stage, SwapKind, SwapRequest,
-    SwapResponse,
+    fixed_str, read_fixed_str, ControlKind, ControlRequest, Stage, StageState, SwapKind,
+    SwapRequest, SwapResponse,
 };
 
 use crate::cleanup;
@@ -128,9 +140,7 @@ fn swap(sup: &mut Supervisor, req: &SwapRequest) -> Result<SwapResponse> {
     match stage {
         Stage::Warp | Stage::Regress => make_before_break(sup, stage, &config, generation, old_pid),
         Stage::Capture => break_before_make(sup, stage, &config, generation, old_pid),
-        Stage::Actuate => bail!(
-            "swapping actuate is not supported yet: it needs the actuator's standby link handover"
-        ),
+        Stage::Actuate => handover(sup, config.as_path(), generation, old_pid),
     }
 }
 
@@ -179,24 +189,63 @@ fn make_before_break(
         }
         std::thread::sleep(Duration::from_millis(5));
     };
-    if !control(sup, stage, ControlKind::Drain, old_pid, handover)? {
-        eprintln!(
-            "x2c up: {} pid {old_pid} did not answer Drain; stopping it",
+    let drain = sup.bus().control_request(
+        stage,
+        ControlRequest::new(ControlKind::Drain, old_pid, handover),
+        Duration::from_secs(2),
+    )?;
+    // Where the replacement starts: if the old process was already at or past F it handles
+    // nothing more (it answered between frames and stops), so the replacement can start at
+    // once after its last frame; otherwise wait until it has finished F - 1 (it publishes
+    // telemetry the moment it does), not until it has exited - its teardown is not on the
+    // control stream's critical path.
+    let handled_any = sup
+        .telemetry_of_pid(old_pid)
+        .is_some_and(|t| t.first_seq != u64::MAX);
+    let first = match drain.filter(|r| r.ok == 1) {
+        Some(_) if handover == 0 => 0,
+        Some(r) if handled_any && r.last_seq + 1 >= handover => r.last_seq + 1,
+        Some(_) => {
+            let start = Instant::now();
+            loop {
+                sup.poll_telemetry();
+                let done = sup
+                    .telemetry_of_pid(old_pid)
+                    .is_some_and(|t| t.first_seq != u64::MAX && t.last_seq + 1 >= handover);
+                if done || sup.wait_exit(old_pid, Duration::from_millis(1)) {
+                    break handover;
+                }
+                if start.elapsed() > DRAIN_TIMEOUT {
+                    eprintln!(
+                        "x2c up: {} pid {old_pid} did not finish within {DRAIN_TIMEOUT:?}; stopping it",
+                        stage.as_str()
+                    );
+                    sup.kill_pid(old_pid);
+                    break handover;
+                }
+            }
+        }
+        None => {
+            eprintln!(
+                "x2c up: {} pid {old_pid} did not answer Drain; stopping it",
+                stage.as_str()
+            );
+            sup.kill_pid(old_pid);
+            handover
+        }
+    };
+    if !control(sup, stage, ControlKind::Resume, new_pid, first)? {
+        bail!(
+            "replacement {} (pid {new_pid}) did not answer Resume",
             stage.as_str()
         );
     }
     if !sup.wait_exit(old_pid, DRAIN_TIMEOUT) {
         eprintln!(
-            "x2c up: {} pid {old_pid} did not finish within {DRAIN_TIMEOUT:?}; stopping it",
+            "x2c up: {} pid {old_pid} did not exit within {DRAIN_TIMEOUT:?}; stopping it",
             stage.as_str()
         );
         sup.kill_pid(old_pid);
-    }
-    if !control(sup, stage, ControlKind::Resume, new_pid, 0)? {
-        bail!(
-            "replacement {} (pid {new_pid}) did not answer Resume",
-            stage.as_str()
-        );
     }
     sup.stage_configs[stage.index()] = config.to_path_buf();
     sup.generations[stage.index()] = generation;
@@ -211,6 +260,101 @@ fn make_before_break(
         new_pid,
         generation,
         handover_seq: handover,
+        message: fixed_str(&msg),
+    })
+}
+
+/// How long the replacement actuator may take to open the state file and the link after
+/// `Resume` before the swap counts as failed.
+pub const TAKEOVER_TIMEOUT: Duration = Duration::from_secs(5);
+
+fn handover(
+    sup: &mut Supervisor,
+    config: &Path,
+    generation: u32,
+    old_pid: u32,
+) -> Result<SwapResponse> {
+    let stage = Stage::Actuate;
+    let new_pid = sup.spawn_standby(stage, config, generation)?;
+    if let Err(e) = sup.wait_ready(new_pid, ready_timeout(&sup.config)) {
+        sup.kill_pid(new_pid);
+        cleanup::reap_dead_nodes(&sup.config.pipeline.name);
+        bail!("replacement actuate (pid {new_pid}) failed: {e:#}; pid {old_pid} keeps driving the robot");
+    }
+    let answer = sup.bus().control_request(
+        stage,
+        ControlRequest::new(ControlKind::Handover, old_pid, 0),
+        Duration::from_secs(2),
+    )?;
+    let Some(answer) = answer.filter(|r| r.ok == 1) else {
+        sup.kill_pid(new_pid);
+        cleanup::reap_dead_nodes(&sup.config.pipeline.name);
+        bail!("actuate pid {old_pid} did not accept the handover; it keeps driving the robot");
+    };
+    if !sup.wait_exit(old_pid, DRAIN_TIMEOUT) {
+        // It still holds the link: stop it (its state file is written every tick, so the
+        // replacement still continues from its last command).
+        eprintln!(
+            "x2c up: actuate pid {old_pid} did not hand over within {DRAIN_TIMEOUT:?}; stopping it"
+        );
+        sup.kill_pid(old_pid);
+    }
+    // The first vector the replacement owns: after the old one's last (its final telemetry,
+    // else what it said when it accepted).
+    sup.poll_telemetry();
+    let first = match sup.telemetry_of_pid(old_pid) {
+        Some(t) if t.frames_in > 0 => t.last_seq + 1,
+        _ if answer.last_seq > 0 => answer.last_seq + 1,
+        _ => 0,
+    };
+    let took_over = control(sup, stage, ControlKind::Resume, new_pid, first).and_then(|ok| {
+        if !ok {
+            bail!("it did not answer Resume");
+        }
+        // It says Running once the state file and the link are open.
+        let start = Instant::now();
+        loop {
+            sup.poll_telemetry();
+            if sup
+                .telemetry_of_pid(new_pid)
+                .is_some_and(|t| t.state == StageState::Running as u32)
+            {
+                return Ok(());
+            }
+            if sup.wait_exit(new_pid, Duration::from_millis(5)) {
+                bail!("it exited while taking over");
+            }
+            if start.elapsed() > TAKEOVER_TIMEOUT {
+                bail!("it did not take over within {TAKEOVER_TIMEOUT:?}");
+            }
+        }
+    });
+    if let Err(e) = took_over {
+        // The old actuator is gone: bring it back (from the same state file) so the robot is
+        // driven again, and report.
+        sup.kill_pid(new_pid);
+        cleanup::reap_dead_nodes(&sup.config.pipeline.name);
+        let back = sup
+            .spawn(stage)
+            .and_then(|pid| sup.wait_ready(pid, ready_timeout(&sup.config)));
+        bail!(
+            "replacement actuate (pid {new_pid}) failed to take over: {e:#}; the previous \
+             configuration was restarted ({})",
+            if back.is_ok() { "ok" } else { "failed too" }
+        );
+    }
+    sup.stage_configs[stage.index()] = config.to_path_buf();
+    sup.generations[stage.index()] = generation;
+    let msg = format!(
+        "swapped actuate: pid {old_pid} -> pid {new_pid} at control vector {first} (generation {generation})"
+    );
+    sup.event(msg.clone());
+    Ok(SwapResponse {
+        ok: 1,
+        old_pid,
+        new_pid,
+        generation,
+        handover_seq: first,
         message: fixed_str(&msg),
     })
 }

@@ -267,3 +267,151 @@ fn swapping_to_a_broken_model_is_refused_and_the_old_one_keeps_serving() {
         .collect();
     assert_eq!(seqs, (0..n).collect::<Vec<_>>(), "nothing lost");
 }
+
+/// Every tick the actuator sent, as written by a `jsonl:` link: (t_ms, command in canonical
+/// order).
+fn ticks(path: &std::path::Path) -> Vec<(f64, Vec<f64>)> {
+    let controls = x2c_shared::schema::controls();
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|v| {
+            let cmd = controls
+                .iter()
+                .map(|c| v["controls"][c.name].as_f64().unwrap())
+                .collect();
+            (v["t_ms"].as_f64().unwrap(), cmd)
+        })
+        .collect()
+}
+
+#[test]
+fn swapping_actuate_mid_stream_continues_the_commands_within_the_velocity_limit() {
+    let pipeline = &unique_pipeline("swap-act");
+    let dir = scratch("swapact");
+    let model = repo().join("models/x2c-untrained-tiny.onnx");
+    let link = |name: &str| format!("link = \"jsonl:{}\"\n", dir.join(name).display());
+    let cfg_a = write_config_with(
+        &dir,
+        pipeline,
+        &model,
+        0,
+        60.0,
+        "lossless",
+        &link("ticks-a.jsonl"),
+    );
+    let dir_b = dir.join("b");
+    std::fs::create_dir_all(&dir_b).unwrap();
+    let cfg_b = write_config_with(
+        &dir_b,
+        pipeline,
+        &model,
+        0,
+        60.0,
+        "lossless",
+        &link("ticks-b.jsonl"),
+    );
+    let (ticks_a, ticks_b) = (dir.join("ticks-a.jsonl"), dir.join("ticks-b.jsonl"));
+    let mut up = x2c()
+        .arg("up")
+        .arg("--config")
+        .arg(&cfg_a)
+        .stderr(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .map(KillOnDrop)
+        .unwrap();
+    assert!(
+        wait_until(Duration::from_secs(60), || ticks(&ticks_a).len() > 60
+            && log_lines(&dir.join("actuate.jsonl")).len() > 30),
+        "never ran"
+    );
+    let out = x2c()
+        .args(["swap", "actuate", "--pipeline", pipeline, "--config"])
+        .arg(&cfg_b)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "swap failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let msg = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(msg.contains("swapped actuate"), "{msg}");
+    assert!(
+        wait_until(Duration::from_secs(60), || ticks(&ticks_b).len() > 60),
+        "the replacement never ticked"
+    );
+    let st = status_json(pipeline);
+    assert_eq!(st["stages"]["actuate"]["generation"], 1, "{st}");
+    down(pipeline, &mut up);
+
+    // One command stream: the old actuator's ticks, then the replacement's.
+    let (a, b) = (ticks(&ticks_a), ticks(&ticks_b));
+    let profile: serde_json::Value = serde_json::from_slice(
+        &std::process::Command::new(
+            std::path::Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
+        )
+        .arg("--print-profile")
+        .output()
+        .unwrap()
+        .stdout,
+    )
+    .unwrap();
+    let controls = x2c_shared::schema::controls();
+    let dt_s = 1.0 / 50.0; // the default actuate.rate_hz; every tick moves by the nominal dt
+    let vmax: Vec<f64> = controls
+        .iter()
+        .map(|c| profile[c.name]["max_velocity"].as_f64().unwrap())
+        .collect();
+    let neutral: Vec<f64> = controls
+        .iter()
+        .map(|c| profile[c.name]["neutral"].as_f64().unwrap())
+        .collect();
+    let all: Vec<&(f64, Vec<f64>)> = a.iter().chain(b.iter()).collect();
+    for (k, w) in all.windows(2).enumerate() {
+        for (i, c) in controls.iter().enumerate() {
+            let step = (w[1].1[i] - w[0].1[i]).abs();
+            assert!(
+                step <= vmax[i] * dt_s * (1.0 + 1e-6) + 1e-9,
+                "tick {k}{}: {} steps {step} > {} x {dt_s}",
+                if k + 1 == a.len() {
+                    " (the handover)"
+                } else {
+                    ""
+                },
+                c.name,
+                vmax[i]
+            );
+        }
+    }
+    // The handover was not at neutral, so a replacement that cold-started from neutral (or
+    // from anything but the old command) would have failed the check above.
+    let last_a = &a.last().unwrap().1;
+    let off_neutral = (0..controls.len())
+        .map(|i| (last_a[i] - neutral[i]).abs() / (vmax[i] * dt_s))
+        .fold(0.0, f64::max);
+    assert!(
+        off_neutral > 2.0,
+        "handed over {off_neutral:.2} steps from neutral: the check would not see a jump"
+    );
+    let gap_ms = b[0].0 - a.last().unwrap().0;
+    eprintln!(
+        "handover: {} ticks old, {} new, {gap_ms:.1} ms without frames, {off_neutral:.1} max steps from neutral",
+        a.len(),
+        b.len()
+    );
+    // The replacement continued the set's log and the control stream has no hole.
+    let log = std::fs::read_to_string(dir_b.join("actuate.jsonl")).unwrap();
+    assert!(log.contains("\"start\":\"handover\""), "{log:.300}");
+    let mut seqs: Vec<u64> = log_lines(&dir.join("actuate.jsonl"))
+        .iter()
+        .chain(log_lines(&dir_b.join("actuate.jsonl")).iter())
+        .map(|l| l["seq"].as_u64().unwrap())
+        .collect();
+    seqs.sort_unstable();
+    seqs.dedup();
+    let max = *seqs.last().unwrap();
+    assert_eq!(seqs.len() as u64, max + 1, "a control vector went missing");
+}

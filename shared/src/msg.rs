@@ -333,8 +333,13 @@ pub enum ControlKind {
     /// stream, skip the rest (the replacement has them), then exit cleanly.
     Drain = 10,
     /// Handover (`x2c swap`): a replacement started with `--standby` begins work (its held
-    /// first frame first).
+    /// first frame first). For the actuator, `arg` is the first control-vector seq it owns
+    /// (the old actuator's last + 1); what it held before that is dropped.
     Resume = 11,
+    /// Actuator handover (`x2c swap actuate`): at the next tick boundary write the final
+    /// state, close the link and the state file (releasing both locks) and exit without the
+    /// stop sequence: the replacement continues from that command.
+    Handover = 12,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]

@@ -102,7 +102,14 @@ pub enum SeqVerdict {
     New { gap: u64 },
     /// Already seen (e.g. sent twice during a handover): skip it.
     Duplicate,
+    /// Not seen before but older than the newest: during a handover two processes publish
+    /// to one service and a consumer may read the replacement's first frame before the old
+    /// process's last. It was counted in an earlier `gap`; the caller takes it back.
+    Late,
 }
+
+/// How far back (frames) [`SeqTracker`] remembers which seqs it has seen.
+pub const REORDER_WINDOW: u64 = 64;
 
 /// Tracks `(stream_id, seq)` of one input. For frame inputs it also keeps the frame a
 /// standby replacement holds (unprocessed) until it is told to resume.
@@ -110,24 +117,47 @@ pub enum SeqVerdict {
 pub struct SeqTracker {
     stream_id: u64,
     last: Option<u64>,
+    /// Bit k: seq `last - k` was seen (k < [`REORDER_WINDOW`]).
+    seen: u64,
     held: Option<crate::bus::FrameSample>,
+    resumed: bool,
 }
 
 impl SeqTracker {
     pub fn observe(&mut self, stream_id: u64, seq: u64) -> SeqVerdict {
-        if stream_id != self.stream_id || self.last.is_none() {
+        let Some(last) = self.last.filter(|_| stream_id == self.stream_id) else {
             self.stream_id = stream_id;
             self.last = Some(seq);
+            self.seen = 1;
             return SeqVerdict::New { gap: seq };
+        };
+        if seq > last {
+            let d = seq - last;
+            self.seen = if d >= REORDER_WINDOW {
+                0
+            } else {
+                self.seen << d
+            } | 1;
+            self.last = Some(seq);
+            return SeqVerdict::New { gap: d - 1 };
         }
-        let last = self.last.unwrap_or(0);
-        if seq <= last {
+        let k = last - seq;
+        if k >= REORDER_WINDOW || self.seen & (1 << k) != 0 {
             return SeqVerdict::Duplicate;
         }
-        self.last = Some(seq);
-        SeqVerdict::New {
-            gap: seq - last - 1,
+        self.seen |= 1 << k;
+        SeqVerdict::Late
+    }
+
+    /// Marks every seq of `stream_id` before `first` as seen (a swap replacement: the old
+    /// process handled those), without counting them as dropped.
+    pub fn skip_before(&mut self, stream_id: u64, first: u64) {
+        if first == 0 || (stream_id == self.stream_id && self.last >= Some(first - 1)) {
+            return;
         }
+        self.stream_id = stream_id;
+        self.last = Some(first - 1);
+        self.seen = u64::MAX;
     }
 }
 
@@ -153,6 +183,7 @@ pub struct StageRuntime {
     last_publish_ns: u64,
     drain_before: Option<u64>,
     standby: bool,
+    resume_arg: u64,
     rate_in: RateMeter,
     rate_out: RateMeter,
 }
@@ -182,6 +213,7 @@ impl StageRuntime {
             last_publish_ns: 0,
             drain_before: None,
             standby: args.standby,
+            resume_arg: 0,
             rate_in: RateMeter::default(),
             rate_out: RateMeter::default(),
         };
@@ -238,7 +270,7 @@ impl StageRuntime {
         let handled_any = self.telemetry.first_seq != u64::MAX;
         let me = std::process::id();
         let mut drain = None;
-        let mut resume = false;
+        let mut resume = None;
         let _ = self.server.serve(|req| {
             if req.target_pid != 0 && req.target_pid != me {
                 // Addressed to the other process of this stage (during a swap).
@@ -268,7 +300,7 @@ impl StageRuntime {
                     true
                 }
                 k if k == ControlKind::Resume as u32 => {
-                    resume = true;
+                    resume = Some(req.arg);
                     true
                 }
                 _ => extra(req),
@@ -281,8 +313,9 @@ impl StageRuntime {
                 last_seq,
             }
         });
-        if resume {
+        if let Some(arg) = resume {
             self.standby = false;
+            self.resume_arg = arg;
         }
         if let Some(before) = drain {
             self.drain_before = Some(before);
@@ -299,6 +332,11 @@ impl StageRuntime {
         self.standby
     }
 
+    /// The argument of the `Resume` that ended standby (the actuator: its first seq).
+    pub fn resume_arg(&self) -> u64 {
+        self.resume_arg
+    }
+
     /// The handover point set by a `Drain` request: frames from this seq on belong to the
     /// replacement.
     pub fn drain_before(&self) -> Option<u64> {
@@ -313,6 +351,8 @@ impl StageRuntime {
         self.telemetry.stream_id = stream_id;
         self.telemetry.last_seq = seq;
         if self.drain_before.is_some_and(|f| seq + 1 >= f) {
+            // Tell the supervisor at once: it resumes the replacement on this.
+            let _ = self.publish();
             request_stop();
         }
     }
@@ -342,7 +382,13 @@ mod tests {
         assert_eq!(t.observe(7, 1), SeqVerdict::New { gap: 0 });
         assert_eq!(t.observe(7, 4), SeqVerdict::New { gap: 2 });
         assert_eq!(t.observe(7, 4), SeqVerdict::Duplicate);
+        // Out of order (a handover): new once, then a duplicate.
+        assert_eq!(t.observe(7, 2), SeqVerdict::Late);
         assert_eq!(t.observe(7, 2), SeqVerdict::Duplicate);
+        assert_eq!(t.observe(7, 1), SeqVerdict::Duplicate);
+        // Beyond the window nothing is known: treated as seen.
+        assert_eq!(t.observe(7, 100), SeqVerdict::New { gap: 95 });
+        assert_eq!(t.observe(7, 3), SeqVerdict::Duplicate);
         // A new stream (capture restarted) starts over; frames before its first are gaps.
         assert_eq!(t.observe(8, 3), SeqVerdict::New { gap: 3 });
     }
@@ -408,6 +454,13 @@ pub fn drain_frames<E: From<BusError>>(
         }
         return Ok(false);
     }
+    if !seq.resumed {
+        seq.resumed = true;
+        // A replacement told where the old process stopped: frames before that are done.
+        if let Some(h) = seq.held.as_ref().map(|s| *s.user_header()) {
+            seq.skip_before(h.stream_id, rt.resume_arg());
+        }
+    }
     if let Some(sample) = seq.held.take() {
         saw_last |= handle_one(rt, seq, &sample, monotonic_ns(), &mut handle)?;
     }
@@ -449,6 +502,7 @@ fn handle_one<E>(
     match seq.observe(h.stream_id, h.seq) {
         SeqVerdict::Duplicate => return Ok(false),
         SeqVerdict::New { gap } => rt.telemetry.dropped += gap,
+        SeqVerdict::Late => rt.telemetry.dropped = rt.telemetry.dropped.saturating_sub(1),
     }
     handle(rt, sample, recv_ns)?;
     rt.note_handled(h.stream_id, h.seq);

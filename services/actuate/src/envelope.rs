@@ -105,6 +105,11 @@ pub struct Envelope {
     feasible_target: [f64; NUM_CONTROLS],
     estop: bool,
     stopping: bool,
+    /// Taking over from another actuator (`x2c swap actuate`): per control, the range it may
+    /// still occupy while easing into this profile's safety range, `(lo, hi)` in units. It
+    /// starts at the handed-over command where that lies outside and only ever shrinks
+    /// towards the safety range; `None` once every control is inside.
+    ease: Option<[(f64, f64); NUM_CONTROLS]>,
 }
 
 impl Envelope {
@@ -139,7 +144,42 @@ impl Envelope {
             smoothed: None,
             estop: start.estop,
             stopping: false,
+            ease: None,
         }
+    }
+
+    /// An envelope that continues from another actuator's last command (a live swap): unlike
+    /// [`Envelope::new`], a command outside this profile's safety range (the old profile was
+    /// wider) is not clamped - that would be a jump - but moved into it within this profile's
+    /// velocity and acceleration limits. Velocities above this profile's limit are cut to it.
+    pub fn taking_over(profile: Profile, cfg: EnvelopeConfig, start: StartState) -> Envelope {
+        let mut band = [(0.0, 0.0); NUM_CONTROLS];
+        let mut outside = false;
+        for ((b, a), l) in band.iter_mut().zip(&start.axes).zip(&profile.limits) {
+            let pos = if a.pos.is_finite() {
+                // Never beyond the legal range, whatever the old profile allowed.
+                a.pos.clamp(l.legal_min, l.legal_max)
+            } else {
+                l.neutral
+            };
+            *b = (pos.min(l.safe_min), pos.max(l.safe_max));
+            outside |= pos < l.safe_min || pos > l.safe_max;
+        }
+        let mut env = Envelope::new(profile, cfg, start);
+        if outside {
+            for ((a, b), s) in env.axes.iter_mut().zip(&band).zip(&start.axes) {
+                if s.pos.is_finite() {
+                    a.pos = s.pos.clamp(b.0, b.1);
+                }
+            }
+            env.ease = Some(band);
+        }
+        env
+    }
+
+    /// True while a taken-over command is still easing into this profile's safety range.
+    pub fn easing_in(&self) -> bool {
+        self.ease.is_some()
     }
 
     pub fn profile(&self) -> &Profile {
@@ -210,8 +250,39 @@ impl Envelope {
             let target = self.smooth(raw);
             let target = self.constrain_target(target);
             let prev = self.axes;
-            for (i, a) in self.axes.iter_mut().enumerate() {
-                *a = limiter::step(*a, target[i], &self.profile.limits[i], self.dt_s);
+            match &mut self.ease {
+                None => {
+                    for (i, a) in self.axes.iter_mut().enumerate() {
+                        *a = limiter::step(*a, target[i], &self.profile.limits[i], self.dt_s);
+                    }
+                }
+                Some(band) => {
+                    let mut inside = true;
+                    for (i, a) in self.axes.iter_mut().enumerate() {
+                        let l = &self.profile.limits[i];
+                        // The limiter, with the safety range widened to where the axis still
+                        // is; the target stays inside the real range, so the axis moves in.
+                        let widened = crate::profile::Limits {
+                            safe_min: band[i].0,
+                            safe_max: band[i].1,
+                            ..l.clone()
+                        };
+                        *a = limiter::step(
+                            *a,
+                            target[i].clamp(l.safe_min, l.safe_max),
+                            &widened,
+                            self.dt_s,
+                        );
+                        band[i] = (
+                            band[i].0.max(a.pos.min(l.safe_min)),
+                            band[i].1.min(a.pos.max(l.safe_max)),
+                        );
+                        inside &= band[i] == (l.safe_min, l.safe_max);
+                    }
+                    if inside {
+                        self.ease = None;
+                    }
+                }
             }
             self.constrain_step(&prev);
         }
@@ -399,5 +470,39 @@ mod tests {
                 out.command
             );
         }
+    }
+    #[test]
+    fn taking_over_outside_the_range_eases_in_without_a_jump() {
+        let p = Profile::default_profile();
+        let hy = index_of("Head Yaw").unwrap();
+        let l = p.limits[hy].clone();
+        let mut start = StartState::neutral(&p);
+        // The old profile allowed more: the handed-over command is past this profile's edge.
+        let outside = (l.safe_max + 0.2).min(l.legal_max);
+        assert!(outside > l.safe_max);
+        start.axes[hy].pos = outside;
+        let mut e = Envelope::taking_over(p.clone(), EnvelopeConfig::default(), start);
+        assert!(e.easing_in());
+        let dt = e.dt_s();
+        let mut prev = outside;
+        let mut v = p.neutral();
+        v[hy] = l.safe_max;
+        for k in 0..400 {
+            e.handle(&fresh(v, k * 20));
+            let out = e.tick(k, k * 20 * MS);
+            let x = out.command[hy];
+            assert!(
+                (x - prev).abs() <= l.max_velocity * dt + 1e-9,
+                "tick {k}: step {}",
+                x - prev
+            );
+            assert!(x <= prev + 1e-12, "tick {k}: moved outwards");
+            prev = x;
+        }
+        assert!(!e.easing_in(), "inside after the ease");
+        assert!(prev <= l.safe_max && prev >= l.safe_max - 1e-6, "{prev}");
+        // `new` clamps instead (a restart, not a handover): that is the jump the above avoids.
+        let e2 = Envelope::new(p.clone(), EnvelopeConfig::default(), start);
+        assert!(!e2.easing_in());
     }
 }

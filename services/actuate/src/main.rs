@@ -183,7 +183,7 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
     }
     let (mut state, start) = match &cli.state {
         Some(p) => {
-            let (sf, start, _) = service::open_state(p, &profile)?;
+            let (sf, start, _) = service::open_state(p, &profile, false)?;
             (Some(sf), start)
         }
         None => (None, StartState::neutral(&profile)),

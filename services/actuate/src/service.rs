@@ -99,13 +99,35 @@ impl Settings {
 }
 
 /// Opens the state file and decides where the envelope starts; says which on stderr.
+///
+/// `taking_over`: a swap replacement, started after the old actuator wrote its final command
+/// and released the file: that command is where the robot is, so it is taken even when it was
+/// written under another profile (the envelope then eases into this profile's limits).
 pub fn open_state(
     path: &std::path::Path,
     profile: &Profile,
+    taking_over: bool,
 ) -> Result<(StateFile, StartState, &'static str)> {
     let fp = profile.fingerprint();
     let (sf, persisted) = StateFile::open(path, fp)?;
     let (start, how) = match persisted {
+        Some(p) if taking_over => {
+            eprintln!(
+                "x2c-actuate: taking over from the previous actuator's last command ({} ms old{}){}",
+                (p.age_s * 1000.0).round(),
+                if p.profile_fingerprint == fp {
+                    ""
+                } else {
+                    ", another profile: easing into this one's limits"
+                },
+                if p.start.estop {
+                    "; E-STOP LATCHED: holding until reset"
+                } else {
+                    ""
+                }
+            );
+            (p.start, "handover")
+        }
         Some(p) if p.profile_fingerprint == fp => {
             eprintln!(
                 "x2c-actuate: resuming from {} (written {:.1} s ago){}",
@@ -164,6 +186,8 @@ struct LiveIo<'a> {
     pending: Vec<(Event, Option<Meta>)>,
     batch: Vec<Option<Meta>>,
     stop: bool,
+    /// A `Handover` request: end at this tick boundary without the stop sequence.
+    handover: bool,
     error: Option<anyhow::Error>,
     status: StatusPublisher,
     /// Ground truth for the log (closed-loop error); never read by the safety path.
@@ -187,31 +211,25 @@ impl LiveIo<'_> {
             match self.seq.observe(msg.stream_id, msg.seq) {
                 SeqVerdict::Duplicate => continue,
                 SeqVerdict::New { gap } => self.rt.telemetry.dropped += gap,
+                // Logged like any vector; the gate refuses its older stamp as a command.
+                SeqVerdict::Late => {
+                    self.rt.telemetry.dropped = self.rt.telemetry.dropped.saturating_sub(1)
+                }
             }
-            let sample = Sample {
-                arrival_ns: recv_ns,
-                capture_ns: msg.capture_ns,
-                values: std::array::from_fn(|i| msg.values[i] as f64),
-                valid_mask: msg.valid_mask,
-            };
-            let meta = Meta {
-                stream_id: msg.stream_id,
-                seq: msg.seq,
-                capture_ns: msg.capture_ns,
-                recv_ns,
-                stages: msg.stages,
-                model_id: read_fixed_str(&msg.model_id),
-                last: msg.is_last(),
-                values: msg.values,
-            };
-            self.pending.push((Event::Sample(sample), Some(meta)));
+            let (event, meta) = meta_of(&msg, recv_ns);
+            self.pending.push((event, Some(meta)));
         }
     }
 
     /// Telemetry and the control channel; e-stop and reset become events of the next tick.
     fn serve(&mut self) {
         let mut requests = Vec::new();
+        let mut handover = false;
         let stop = self.rt.housekeeping_with(|req| match req.kind {
+            k if k == ControlKind::Handover as u32 => {
+                handover = true;
+                true
+            }
             k if k == ControlKind::EStop as u32 => {
                 requests.push(Event::EStop);
                 true
@@ -232,6 +250,12 @@ impl LiveIo<'_> {
                 }
             );
             self.pending.push((e, None));
+        }
+        if handover && !self.handover {
+            eprintln!(
+                "x2c-actuate: handing over: final state at this tick, then the link is released"
+            );
+            self.handover = true;
         }
         self.stop |= stop;
     }
@@ -306,7 +330,7 @@ impl Io for LiveIo<'_> {
     fn idle(&mut self, until_ns: u64) {
         loop {
             let now = monotonic_ns();
-            if now >= until_ns || self.stop {
+            if now >= until_ns || self.stop || self.handover {
                 return;
             }
             let wait = Duration::from_nanos((until_ns - now).min(50_000_000));
@@ -340,12 +364,82 @@ impl Io for LiveIo<'_> {
         }
         self.status.update(out, consumed);
         self.serve();
-        if self.stop || stop_requested() {
+        if self.handover {
+            // This tick's command is already in the state file (the loop records it before
+            // asking): the replacement continues from exactly this frame.
+            Flow::Finish
+        } else if self.stop || stop_requested() {
             Flow::Stop
         } else {
             Flow::Continue
         }
     }
+}
+
+/// Most control vectors a standby replacement holds for its start (the newest win).
+const STANDBY_HOLD: usize = 256;
+
+/// What a swap replacement saw while it waited in standby.
+struct Standby {
+    /// Control vectors that arrived, with their receipt time, oldest first.
+    held: std::collections::VecDeque<(ControlMsg, u64)>,
+    /// An e-stop asked for while waiting: latched at the start.
+    estop: bool,
+}
+
+/// A swap replacement (`--standby`): subscribed to the control vectors, the link and the state
+/// file untouched (the running actuator holds both) until `Resume`. Returns `None` if asked to
+/// stop first.
+fn wait_in_standby(rt: &mut StageRuntime, rx: &Receiver<ControlMsg>) -> Result<Option<Standby>> {
+    rt.set_state(StageState::Ready);
+    let mut sb = Standby {
+        held: Default::default(),
+        estop: false,
+    };
+    while rt.in_standby() {
+        let mut estop = false;
+        if rt.housekeeping_with(|req| {
+            estop |= req.kind == ControlKind::EStop as u32;
+            estop
+        }) {
+            return Ok(None);
+        }
+        if estop && !sb.estop {
+            eprintln!("x2c-actuate: E-STOP asked for in standby: latched at the start");
+            sb.estop = true;
+        }
+        rx.wait(Duration::from_millis(5));
+        while let Some(m) = rx.try_recv()? {
+            sb.held.push_back((m, monotonic_ns()));
+            if sb.held.len() > STANDBY_HOLD {
+                sb.held.pop_front();
+            }
+        }
+    }
+    // Vectors before the old actuator's last + 1 were its to command.
+    let first = rt.resume_arg();
+    sb.held.retain(|(m, _)| m.seq >= first);
+    Ok(Some(sb))
+}
+
+fn meta_of(msg: &ControlMsg, recv_ns: u64) -> (Event, Meta) {
+    let sample = Sample {
+        arrival_ns: recv_ns,
+        capture_ns: msg.capture_ns,
+        values: std::array::from_fn(|i| msg.values[i] as f64),
+        valid_mask: msg.valid_mask,
+    };
+    let meta = Meta {
+        stream_id: msg.stream_id,
+        seq: msg.seq,
+        capture_ns: msg.capture_ns,
+        recv_ns,
+        stages: msg.stages,
+        model_id: read_fixed_str(&msg.model_id),
+        last: msg.is_last(),
+        values: msg.values,
+    };
+    (Event::Sample(sample), meta)
 }
 
 /// Runs the actuate stage until stopped; ends with the stop sequence (ease to neutral within
@@ -354,7 +448,23 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let s = Settings::from_config(&rt.config)?;
     s.link.check_rate(s.envelope.rate_hz)?;
     let profile = Arc::new(s.profile.clone());
-    let (mut state, start, how) = open_state(&s.state_file, &profile)?;
+    // Subscribed before anything else: a swap replacement must see every vector from the
+    // moment it reports ready.
+    let names_svc = rt.bus.names().clone();
+    let rx = rt.bus.receiver::<ControlMsg>(&names_svc.controls())?;
+    let truth = crate::truth::Truth::open(rt);
+    let standby = if rt.in_standby() {
+        match wait_in_standby(rt, &rx)? {
+            Some(sb) => Some(sb),
+            None => return Ok(()), // stopped before it took over: the robot was never its
+        }
+    } else {
+        None
+    };
+    let (mut state, mut start, how) = open_state(&s.state_file, &profile, standby.is_some())?;
+    if standby.as_ref().is_some_and(|sb| sb.estop) {
+        start.estop = true;
+    }
     let mut realtime = false;
     if let Some(prio) = s.rt_priority {
         // Before the link thread starts, so it inherits the policy. Not fatal: without it
@@ -380,7 +490,14 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     if let Some(dir) = s.log.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let file = std::fs::File::create(&s.log)
+    // A swap replacement or a restart continues the set's log; a fresh start begins a new one.
+    let append = standby.is_some() || rt.telemetry.generation > 0;
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(append)
+        .truncate(!append)
+        .open(&s.log)
         .with_context(|| format!("actuate log {}", s.log.display()))?;
     let mut log = std::io::BufWriter::new(file);
     write_line(
@@ -393,14 +510,31 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
             "profile": profile.name,
             "link": s.link.describe(),
             "rate_hz": s.envelope.rate_hz,
+            "generation": rt.telemetry.generation,
         }),
     )?;
     log.flush()?;
-    let names_svc = rt.bus.names().clone();
-    let rx = rt.bus.receiver::<ControlMsg>(&names_svc.controls())?;
-    let truth = crate::truth::Truth::open(rt);
-    rt.set_state(StageState::Ready);
-    let mut env = Envelope::new((*profile).clone(), s.envelope, start);
+    // A replacement says Running once it holds the state file and the link: the supervisor
+    // waits for that to call the swap done.
+    rt.set_state(if standby.is_some() {
+        StageState::Running
+    } else {
+        StageState::Ready
+    });
+    let mut env = if standby.is_some() {
+        Envelope::taking_over((*profile).clone(), s.envelope, start)
+    } else {
+        Envelope::new((*profile).clone(), s.envelope, start)
+    };
+    // What the replacement received in standby and the old actuator did not command.
+    let mut pending = Vec::new();
+    let mut seq = SeqTracker::default();
+    for (m, recv_ns) in standby.map(|sb| sb.held).unwrap_or_default() {
+        if seq.observe(m.stream_id, m.seq) != SeqVerdict::Duplicate {
+            let (event, meta) = meta_of(&m, recv_ns);
+            pending.push((event, Some(meta)));
+        }
+    }
     let status = StatusPublisher::new(
         rt,
         &profile,
@@ -420,10 +554,11 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         rt,
         rx,
         log,
-        seq: SeqTracker::default(),
-        pending: Vec::new(),
+        seq,
+        pending,
         batch: Vec::new(),
         stop: false,
+        handover: false,
         error: None,
         status,
         truth,
@@ -436,9 +571,36 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         Some(&mut state),
         cfg,
     );
-    let LiveIo { rt, mut log, .. } = io;
-    rt.set_state(StageState::Stopping);
+    let LiveIo {
+        rt,
+        mut log,
+        handover,
+        ..
+    } = io;
     let last = report.last.map(|t| t.command.to_vec()).unwrap_or_default();
+    if handover {
+        // The final state is on disk (recorded with the last tick); release the link (its
+        // frames flushed, its exclusive lock dropped) and the state file, then tell.
+        for sink in sinks {
+            sink.close(Duration::from_secs(1));
+        }
+        drop(state);
+        write_line(
+            &mut log,
+            &serde_json::json!({
+                "event": "handover",
+                "command": last,
+                "estop": env.estopped(),
+                "ticks": report.ticks,
+                "missed_ticks": report.missed,
+            }),
+        )?;
+        log.flush()?;
+        rt.set_state(StageState::Finished);
+        eprintln!("x2c-actuate: handed over after {} ticks", report.ticks);
+        return Ok(());
+    }
+    rt.set_state(StageState::Stopping);
     write_line(
         &mut log,
         &serde_json::json!({
