@@ -415,3 +415,95 @@ fn swapping_actuate_mid_stream_continues_the_commands_within_the_velocity_limit(
     let max = *seqs.last().unwrap();
     assert_eq!(seqs.len() as u64, max + 1, "a control vector went missing");
 }
+
+#[test]
+fn repeated_crashes_stop_the_set_after_the_limit_with_the_robot_at_neutral() {
+    let pipeline = &unique_pipeline("crashes");
+    let dir = scratch("crashes");
+    let cfg = write_config_with(
+        &dir,
+        pipeline,
+        &repo().join("models/x2c-untrained-tiny.onnx"),
+        0,
+        60.0,
+        "lossless",
+        &format!(
+            "link = \"jsonl:{}\"\n\n[supervisor]\nmax_restarts = 1\n",
+            dir.join("ticks.jsonl").display()
+        ),
+    );
+    let mut up = x2c()
+        .arg("up")
+        .arg("--config")
+        .arg(&cfg)
+        .stderr(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .map(KillOnDrop)
+        .unwrap();
+    let log = dir.join("actuate.jsonl");
+    let mut st = serde_json::Value::Null;
+    for generation in 0..2u64 {
+        assert!(
+            wait_until(Duration::from_secs(60), || {
+                st = status_json(pipeline);
+                st["stages"]["regress"]["generation"] == generation
+                    && st["stages"]["regress"]["alive"] == true
+                    && st["stages"]["regress"]["state"] == "running"
+            }),
+            "regress generation {generation} never ran: {st}"
+        );
+        let before = log_lines(&log).len();
+        assert!(
+            wait_until(Duration::from_secs(60), || log_lines(&log).len()
+                > before + 20),
+            "no control vectors"
+        );
+        let pid = st["stages"]["regress"]["pid"].as_u64().unwrap();
+        unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+    }
+    // The second crash is past the limit: the set stops, the actuator easing to neutral first.
+    assert!(
+        wait_until(Duration::from_secs(60), || up
+            .0
+            .try_wait()
+            .unwrap()
+            .is_some()),
+        "x2c up did not stop after the second crash"
+    );
+    let stop = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v["event"] == "stop")
+        .expect("the actuator ran its stop sequence");
+    assert_eq!(stop["reached_neutral"], true, "{stop}");
+    let profile: serde_json::Value = serde_json::from_slice(
+        &std::process::Command::new(
+            std::path::Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
+        )
+        .arg("--print-profile")
+        .output()
+        .unwrap()
+        .stdout,
+    )
+    .unwrap();
+    let t = ticks(&dir.join("ticks.jsonl"));
+    let controls = x2c_shared::schema::controls();
+    let neutral: Vec<f64> = controls
+        .iter()
+        .map(|c| profile[c.name]["neutral"].as_f64().unwrap())
+        .collect();
+    let off = |cmd: &Vec<f64>| {
+        cmd.iter()
+            .zip(&neutral)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max)
+    };
+    assert!(
+        t.iter().any(|(_, c)| off(c) > 0.01),
+        "the robot was away from neutral before the stop"
+    );
+    assert!(off(&t.last().unwrap().1) < 1e-6, "last frame is neutral");
+    assert!(stale_shm(pipeline).is_empty(), "{:?}", stale_shm(pipeline));
+}
