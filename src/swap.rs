@@ -247,21 +247,19 @@ fn make_before_break(
         );
         sup.kill_pid(old_pid);
     }
-    sup.stage_configs[stage.index()] = config.to_path_buf();
-    sup.generations[stage.index()] = generation;
     let msg = format!(
         "swapped {}: pid {old_pid} -> pid {new_pid} at frame {handover} (generation {generation})",
         stage.as_str()
     );
-    sup.event(msg.clone());
-    Ok(SwapResponse {
-        ok: 1,
-        old_pid,
-        new_pid,
+    Ok(record_swap(
+        sup,
+        stage,
+        config,
         generation,
-        handover_seq: handover,
-        message: fixed_str(&msg),
-    })
+        (old_pid, new_pid),
+        handover,
+        msg,
+    ))
 }
 
 /// How long the replacement actuator may take to open the state file and the link after
@@ -343,20 +341,42 @@ fn handover(
             if back.is_ok() { "ok" } else { "failed too" }
         );
     }
-    sup.stage_configs[stage.index()] = config.to_path_buf();
-    sup.generations[stage.index()] = generation;
     let msg = format!(
         "swapped actuate: pid {old_pid} -> pid {new_pid} at control vector {first} (generation {generation})"
     );
+    Ok(record_swap(
+        sup,
+        stage,
+        config,
+        generation,
+        (old_pid, new_pid),
+        first,
+        msg,
+    ))
+}
+
+/// A swap that succeeded: the supervisor records the new configuration (a later restart
+/// brings back the new stage), logs the event and answers.
+fn record_swap(
+    sup: &mut Supervisor,
+    stage: Stage,
+    config: &Path,
+    generation: u32,
+    (old_pid, new_pid): (u32, u32),
+    handover_seq: u64,
+    msg: String,
+) -> SwapResponse {
+    sup.stage_configs[stage.index()] = config.to_path_buf();
+    sup.generations[stage.index()] = generation;
     sup.event(msg.clone());
-    Ok(SwapResponse {
+    SwapResponse {
         ok: 1,
         old_pid,
         new_pid,
         generation,
-        handover_seq: first,
+        handover_seq,
         message: fixed_str(&msg),
-    })
+    }
 }
 
 fn break_before_make(

@@ -3,7 +3,6 @@
 mod common;
 
 use std::collections::HashMap;
-use std::process::Stdio;
 use std::time::Duration;
 
 use common::*;
@@ -72,15 +71,7 @@ fn sigkilled_regress_is_restarted_and_the_pipeline_resumes() {
         60.0,
         "lossless",
     );
-    let mut up = x2c()
-        .arg("up")
-        .arg("--config")
-        .arg(&cfg)
-        .stderr(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .map(KillOnDrop)
-        .unwrap();
+    let mut up = spawn_up(&cfg);
     let mut st = serde_json::Value::Null;
     assert!(
         wait_until(Duration::from_secs(60), || {
@@ -138,15 +129,7 @@ fn swapping_regress_mid_stream_loses_and_duplicates_nothing() {
         "lossless",
     );
     let log = dir.join("actuate.jsonl");
-    let mut up = x2c()
-        .arg("up")
-        .arg("--config")
-        .arg(&cfg)
-        .stderr(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .map(KillOnDrop)
-        .unwrap();
+    let mut up = spawn_up(&cfg);
     assert!(
         wait_until(Duration::from_secs(60), || log_lines(&log).len() > 40),
         "never ran"
@@ -222,15 +205,7 @@ fn swapping_to_a_broken_model_is_refused_and_the_old_one_keeps_serving() {
         "lossless",
     );
     let log = dir.join("actuate.jsonl");
-    let mut up = x2c()
-        .arg("up")
-        .arg("--config")
-        .arg(&cfg)
-        .stderr(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .map(KillOnDrop)
-        .unwrap();
+    let mut up = spawn_up(&cfg);
     assert!(
         wait_until(Duration::from_secs(60), || log_lines(&log).len() > 20),
         "never ran"
@@ -266,6 +241,20 @@ fn swapping_to_a_broken_model_is_refused_and_the_old_one_keeps_serving() {
         .map(|l| l["seq"].as_u64().unwrap())
         .collect();
     assert_eq!(seqs, (0..n).collect::<Vec<_>>(), "nothing lost");
+}
+
+/// The built-in robot profile as `x2c-actuate --print-profile` prints it.
+fn profile_json() -> serde_json::Value {
+    serde_json::from_slice(
+        &std::process::Command::new(
+            std::path::Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
+        )
+        .arg("--print-profile")
+        .output()
+        .unwrap()
+        .stdout,
+    )
+    .unwrap()
 }
 
 /// Every tick the actuator sent, as written by a `jsonl:` link: (t_ms, command in canonical
@@ -313,15 +302,7 @@ fn swapping_actuate_mid_stream_continues_the_commands_within_the_velocity_limit(
         &link("ticks-b.jsonl"),
     );
     let (ticks_a, ticks_b) = (dir.join("ticks-a.jsonl"), dir.join("ticks-b.jsonl"));
-    let mut up = x2c()
-        .arg("up")
-        .arg("--config")
-        .arg(&cfg_a)
-        .stderr(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .map(KillOnDrop)
-        .unwrap();
+    let mut up = spawn_up(&cfg_a);
     assert!(
         wait_until(Duration::from_secs(60), || ticks(&ticks_a).len() > 60
             && log_lines(&dir.join("actuate.jsonl")).len() > 30),
@@ -349,16 +330,7 @@ fn swapping_actuate_mid_stream_continues_the_commands_within_the_velocity_limit(
 
     // One command stream: the old actuator's ticks, then the replacement's.
     let (a, b) = (ticks(&ticks_a), ticks(&ticks_b));
-    let profile: serde_json::Value = serde_json::from_slice(
-        &std::process::Command::new(
-            std::path::Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
-        )
-        .arg("--print-profile")
-        .output()
-        .unwrap()
-        .stdout,
-    )
-    .unwrap();
+    let profile = profile_json();
     let controls = x2c_shared::schema::controls();
     let dt_s = 1.0 / 50.0; // the default actuate.rate_hz; every tick moves by the nominal dt
     let vmax: Vec<f64> = controls
@@ -432,15 +404,7 @@ fn repeated_crashes_stop_the_set_after_the_limit_with_the_robot_at_neutral() {
             dir.join("ticks.jsonl").display()
         ),
     );
-    let mut up = x2c()
-        .arg("up")
-        .arg("--config")
-        .arg(&cfg)
-        .stderr(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .map(KillOnDrop)
-        .unwrap();
+    let mut up = spawn_up(&cfg);
     let log = dir.join("actuate.jsonl");
     let mut st = serde_json::Value::Null;
     for generation in 0..2u64 {
@@ -478,16 +442,7 @@ fn repeated_crashes_stop_the_set_after_the_limit_with_the_robot_at_neutral() {
         .find(|v| v["event"] == "stop")
         .expect("the actuator ran its stop sequence");
     assert_eq!(stop["reached_neutral"], true, "{stop}");
-    let profile: serde_json::Value = serde_json::from_slice(
-        &std::process::Command::new(
-            std::path::Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
-        )
-        .arg("--print-profile")
-        .output()
-        .unwrap()
-        .stdout,
-    )
-    .unwrap();
+    let profile = profile_json();
     let t = ticks(&dir.join("ticks.jsonl"));
     let controls = x2c_shared::schema::controls();
     let neutral: Vec<f64> = controls

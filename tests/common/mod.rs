@@ -202,3 +202,17 @@ pub fn last_json_line(out: &Output) -> serde_json::Value {
     });
     serde_json::from_str(line).unwrap_or_else(|e| panic!("last line is not JSON ({e}): {line}"))
 }
+
+/// Starts `x2c up --config cfg` (output discarded), killed when dropped.
+pub fn spawn_up(cfg: &Path) -> KillOnDrop {
+    use std::process::Stdio;
+    x2c()
+        .arg("up")
+        .arg("--config")
+        .arg(cfg)
+        .stderr(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .map(KillOnDrop)
+        .unwrap()
+}
