@@ -4,7 +4,9 @@
 //! supervisor's events), all on history-1 / safe-overflow services that no pipeline stage ever
 //! waits on, so attaching, pausing or detaching cannot slow or drop anything in the pipeline.
 //! Its keys send requests on the stages' control channels (calibrate, e-stop, reset) and to the
-//! supervisor (swap).
+//! supervisor (swap). The image view shows the regress stage's input as a 64 x 64 thumbnail the
+//! stage publishes five times a second on its own safe-overflow service (`msg::PreviewMsg`):
+//! the monitor never subscribes to a frame service.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::Write;
@@ -20,8 +22,8 @@ use serde::Serialize;
 use x2c_shared::bus::{Bus, Receiver};
 use x2c_shared::config::DeliveryMode;
 use x2c_shared::msg::{
-    read_fixed_str, ActuatorTelemetry, ControlKind, ControlRequest, EventMsg, Stage, SwapKind,
-    Telemetry, ACT_ESTOP, ACT_LINK_UP, ACT_STALE,
+    read_fixed_str, ActuatorTelemetry, ControlKind, ControlRequest, EventMsg, PreviewMsg, Stage,
+    SwapKind, Telemetry, ACT_ESTOP, ACT_LINK_UP, ACT_STALE,
 };
 use x2c_shared::schema::{controls, NUM_CONTROLS};
 use x2c_shared::time::monotonic_ns;
@@ -39,6 +41,8 @@ pub struct MonitorState {
     pub view: View,
     /// Text typed after `s` (the swap prompt), if the prompt is open.
     pub prompt: Option<String>,
+    /// The newest thumbnail of the regress stage's input.
+    pub preview: Option<Box<PreviewMsg>>,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -46,6 +50,19 @@ pub enum View {
     #[default]
     Overview,
     Events,
+    /// The regress stage's input (the warped robot face) as a thumbnail.
+    Image,
+}
+
+impl View {
+    /// The next view (Tab).
+    pub fn next(self) -> View {
+        match self {
+            View::Overview => View::Events,
+            View::Events => View::Image,
+            View::Image => View::Overview,
+        }
+    }
 }
 
 const MAX_EVENTS: usize = 200;
@@ -56,6 +73,7 @@ pub struct Feeds {
     stages: Vec<(Stage, Receiver<Telemetry>)>,
     actuator: Receiver<ActuatorTelemetry>,
     events: Receiver<EventMsg>,
+    preview: Receiver<PreviewMsg>,
 }
 
 impl Feeds {
@@ -72,11 +90,13 @@ impl Feeds {
             .collect::<Result<_, _>>()?;
         let actuator = bus.actuator_telemetry_receiver()?;
         let events = bus.event_receiver()?;
+        let preview = bus.preview_receiver()?;
         Ok(Feeds {
             bus,
             stages,
             actuator,
             events,
+            preview,
         })
     }
 
@@ -100,6 +120,9 @@ impl Feeds {
         if let Ok(Some(a)) = self.actuator.latest() {
             st.actuator = Some(a);
         }
+        if let Ok(Some(p)) = self.preview.latest() {
+            st.preview = Some(Box::new(p));
+        }
         while let Ok(Some(e)) = self.events.try_recv() {
             st.events.push_back(read_fixed_str(&e.text));
             if st.events.len() > MAX_EVENTS {
@@ -119,6 +142,16 @@ pub struct Snapshot {
     pub latency_us: Option<x2c_shared::msg::LatencyUs>,
     pub actuator: Option<ActuatorSnapshot>,
     pub events: Vec<String>,
+    /// The newest preview thumbnail's frame id and size (the pixels are the TUI's).
+    pub preview: Option<PreviewSnapshot>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct PreviewSnapshot {
+    pub stream_id: u64,
+    pub seq: u64,
+    pub width: u32,
+    pub height: u32,
 }
 
 #[derive(Debug, Serialize)]
@@ -157,6 +190,12 @@ pub fn snapshot(st: &MonitorState) -> Snapshot {
         latency_us: st.stages.get(&Stage::Actuate).map(|t| t.since_capture),
         actuator,
         events: st.events.iter().cloned().collect(),
+        preview: st.preview.as_ref().map(|p| PreviewSnapshot {
+            stream_id: p.stream_id,
+            seq: p.seq,
+            width: p.width,
+            height: p.height,
+        }),
     }
 }
 
@@ -290,6 +329,7 @@ pub fn draw(f: &mut Frame, st: &MonitorState) {
     match st.view {
         View::Overview => draw_bars(f, st, rows[2]),
         View::Events => draw_events(f, st, rows[2]),
+        View::Image => draw_image(f, st, rows[2]),
     }
     let help = match &st.prompt {
         Some(p) => format!("swap regress to model: {p}_   (Enter: swap, Esc: cancel)"),
@@ -384,6 +424,50 @@ fn draw_bars(f: &mut Frame, st: &MonitorState, area: Rect) {
             })
             .collect();
         f.render_widget(Paragraph::new(lines), cols[col]);
+    }
+}
+
+/// The preview in half blocks: each cell shows two pixels (upper = foreground of `▀`, lower =
+/// background), scaled (nearest) to fit the area.
+fn draw_image(f: &mut Frame, st: &MonitorState, area: Rect) {
+    let title = match &st.preview {
+        Some(p) => format!(
+            " regress input, frame {} ({}x{} preview) ",
+            p.seq, p.width, p.height
+        ),
+        None => " regress input: no preview yet ".to_string(),
+    };
+    let block = Block::default().borders(Borders::ALL).title(title);
+    let inner = block.inner(area);
+    f.render_widget(block, area);
+    let Some(p) = st.preview.as_ref().filter(|p| p.width > 0 && p.height > 0) else {
+        return;
+    };
+    let (cols, rows) = (inner.width as usize, inner.height as usize);
+    if cols == 0 || rows == 0 {
+        return;
+    }
+    let (pw, ph) = (p.width as usize, p.height as usize);
+    // Pixels per cell column / per half-row, the same both ways so the face keeps its shape.
+    let step = (pw as f64 / cols as f64)
+        .max(ph as f64 / (2 * rows) as f64)
+        .max(1.0);
+    let (w, h) = (
+        ((pw as f64 / step) as usize).min(cols),
+        ((ph as f64 / step / 2.0).ceil() as usize).min(rows),
+    );
+    let color = |x: usize, y: usize| {
+        let [r, g, b] = p.pixel((x as f64 * step) as usize, (y as f64 * step) as usize);
+        Color::Rgb(r, g, b)
+    };
+    let buf = f.buffer_mut();
+    for cy in 0..h {
+        for cx in 0..w {
+            let cell = &mut buf[(inner.x + cx as u16, inner.y + cy as u16)];
+            cell.set_symbol("▀");
+            cell.set_fg(color(cx, 2 * cy));
+            cell.set_bg(color(cx, 2 * cy + 1));
+        }
     }
 }
 
@@ -482,13 +566,10 @@ pub fn run_tui(pipeline: &str) -> Result<()> {
             match k.code {
                 KeyCode::Char('q') | KeyCode::Esc => return Ok(()),
                 KeyCode::Char('p') => st.paused = !st.paused,
-                KeyCode::Tab | KeyCode::Char('1') | KeyCode::Char('2') => {
-                    st.view = if st.view == View::Overview {
-                        View::Events
-                    } else {
-                        View::Overview
-                    }
-                }
+                KeyCode::Tab => st.view = st.view.next(),
+                KeyCode::Char('1') => st.view = View::Overview,
+                KeyCode::Char('2') => st.view = View::Events,
+                KeyCode::Char('3') | KeyCode::Char('i') => st.view = View::Image,
                 KeyCode::Char('c') => send(
                     &feeds,
                     &mut st,
@@ -601,5 +682,55 @@ mod tests {
         st.events
             .push_back("swapped regress: pid 1 -> pid 2 at frame 40".into());
         assert!(screen(&st).contains("swapped regress"));
+    }
+
+    #[test]
+    fn image_view_draws_the_preview_in_half_blocks() {
+        // 64 x 64: top half red, bottom half blue, left column green.
+        let (w, h) = (64usize, 64usize);
+        let mut rgb = vec![0u8; w * h * 3];
+        for y in 0..h {
+            for x in 0..w {
+                let px: [u8; 3] = if x == 0 {
+                    [0, 255, 0]
+                } else if y < h / 2 {
+                    [255, 0, 0]
+                } else {
+                    [0, 0, 255]
+                };
+                rgb[(y * w + x) * 3..][..3].copy_from_slice(&px);
+            }
+        }
+        let hdr = x2c_shared::msg::FrameHeader {
+            seq: 77,
+            width: w as u32,
+            height: h as u32,
+            stride: (w * 3) as u32,
+            ..Default::default()
+        };
+        let mut st = MonitorState {
+            view: View::Image,
+            preview: Some(Box::new(PreviewMsg::from_rgb(&hdr, &rgb))),
+            ..Default::default()
+        };
+        let mut term = Terminal::new(TestBackend::new(140, 44)).unwrap();
+        term.draw(|f| draw(f, &st)).unwrap();
+        let buf = term.backend().buffer().clone();
+        let text = screen(&st);
+        assert!(
+            text.contains("regress input, frame 77 (64x64 preview)"),
+            "{text}"
+        );
+        // The image area starts inside the border below the stage table and the status box.
+        let (x0, y0) = (1u16, 11u16);
+        let cell = |x: u16, y: u16| buf[(x0 + x, y0 + y)].clone();
+        assert_eq!(cell(5, 0).symbol(), "▀");
+        assert_eq!(cell(5, 0).fg, Color::Rgb(255, 0, 0));
+        assert_eq!(cell(0, 0).fg, Color::Rgb(0, 255, 0), "left column");
+        let bottom = (1..31).rev().find(|&y| cell(5, y).symbol() == "▀").unwrap();
+        assert_eq!(cell(5, bottom).bg, Color::Rgb(0, 0, 255));
+        // Without a preview the view says so.
+        st.preview = None;
+        assert!(screen(&st).contains("no preview yet"));
     }
 }

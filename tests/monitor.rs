@@ -44,6 +44,7 @@ fn twenty_monitor_attach_detach_cycles_drop_nothing() {
         wait_until(Duration::from_secs(60), || !seqs(&log).is_empty()),
         "never ran"
     );
+    let mut previews = Vec::new();
     for i in 0..20 {
         let out = run_with_timeout(
             {
@@ -65,7 +66,23 @@ fn twenty_monitor_attach_detach_cycles_drop_nothing() {
                 "cycle {i}: {s} missing: {v}"
             );
         }
+        // The image view's thumbnail of the regress input (128 x 128 frames -> 64 x 64).
+        if let Some(seq) = v["preview"]["seq"].as_u64() {
+            assert_eq!(
+                (
+                    v["preview"]["width"].as_u64(),
+                    v["preview"]["height"].as_u64()
+                ),
+                (Some(64), Some(64)),
+                "{v}"
+            );
+            previews.push(seq);
+        }
     }
+    assert!(
+        previews.len() >= 10 && previews.windows(2).all(|w| w[0] <= w[1]),
+        "previews seen: {previews:?}"
+    );
     assert!(
         wait_until(Duration::from_secs(60), || seqs(&log).last()
             == Some(&(n - 1))),

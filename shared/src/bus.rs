@@ -26,8 +26,8 @@ use iceoryx2::sample::Sample;
 
 use crate::config::DeliveryMode;
 use crate::msg::{
-    ActuatorTelemetry, ControlRequest, ControlResponse, EventMsg, FrameHeader, Stage, SwapRequest,
-    SwapResponse, Telemetry,
+    ActuatorTelemetry, ControlRequest, ControlResponse, EventMsg, FrameHeader, PreviewMsg, Stage,
+    SwapRequest, SwapResponse, Telemetry,
 };
 
 pub type Ipc = ipc::Service;
@@ -122,6 +122,10 @@ impl ServiceNames {
     /// What the actuator actually sends (for the monitor).
     pub fn actuator_telemetry(&self) -> String {
         self.topic("telemetry/commands")
+    }
+    /// Thumbnails for the monitor's image view (`msg::PreviewMsg`).
+    pub fn preview(&self) -> String {
+        self.topic("preview")
     }
     /// The supervisor's event log.
     pub fn events(&self) -> String {
@@ -414,6 +418,22 @@ impl Bus {
             1,
             limits::TELEMETRY_SUBSCRIBERS,
         )?;
+        self.make_receiver(svc, &name, 1)
+    }
+
+    /// Preview thumbnails: history 1, safe overflow - a reader that stops reading (a paused
+    /// or stopped monitor) never holds the publishing stage up.
+    pub fn preview_sender(&self) -> Result<Sender<PreviewMsg>, BusError> {
+        let name = self.names.preview();
+        let svc =
+            self.small_service::<PreviewMsg>(&name, true, 1, 1, limits::TELEMETRY_SUBSCRIBERS)?;
+        self.make_sender(svc, &name, false)
+    }
+
+    pub fn preview_receiver(&self) -> Result<Receiver<PreviewMsg>, BusError> {
+        let name = self.names.preview();
+        let svc =
+            self.small_service::<PreviewMsg>(&name, true, 1, 1, limits::TELEMETRY_SUBSCRIBERS)?;
         self.make_receiver(svc, &name, 1)
     }
 

@@ -466,9 +466,129 @@ pub struct EventMsg {
     pub text: [u8; EVENT_TEXT_LEN],
 }
 
+/// Longest side of the monitor's preview thumbnail, pixels.
+pub const PREVIEW_MAX_SIDE: usize = 64;
+
+/// A thumbnail of the frame the regress stage works on (the warped robot face), on
+/// `x2c/<pipeline>/preview` (history 1, safe overflow: no reader can hold a stage up) for the
+/// monitor's image view. This is a copy, on purpose and off the frame path: at most
+/// 64 x 64 RGB (12 KB), a few times a second (`PREVIEW_PERIOD_NS`), never the frame itself.
+#[derive(Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("x2c::PreviewMsg/v1")]
+pub struct PreviewMsg {
+    pub stream_id: u64,
+    pub seq: u64,
+    pub capture_ns: u64,
+    pub width: u32,
+    pub height: u32,
+    /// Row-major RGB, `width * height * 3` bytes used.
+    pub rgb: [u8; PREVIEW_MAX_SIDE * PREVIEW_MAX_SIDE * 3],
+}
+
+/// How often a stage publishes a preview.
+pub const PREVIEW_PERIOD_NS: u64 = 200_000_000;
+
+impl std::fmt::Debug for PreviewMsg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PreviewMsg")
+            .field("stream_id", &self.stream_id)
+            .field("seq", &self.seq)
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .finish_non_exhaustive()
+    }
+}
+
+impl PreviewMsg {
+    /// Box-filters an RGB frame (`stride` bytes a row) down so that its longer side is at most
+    /// [`PREVIEW_MAX_SIDE`], keeping the aspect ratio. A frame too short for its size gives an
+    /// empty (0 x 0) preview rather than a panic.
+    pub fn from_rgb(h: &FrameHeader, rgb: &[u8]) -> PreviewMsg {
+        let (w, ht, stride) = (h.width as usize, h.height as usize, h.stride as usize);
+        let mut p = PreviewMsg {
+            stream_id: h.stream_id,
+            seq: h.seq,
+            capture_ns: h.capture_ns,
+            width: 0,
+            height: 0,
+            rgb: [0; PREVIEW_MAX_SIDE * PREVIEW_MAX_SIDE * 3],
+        };
+        if w == 0 || ht == 0 || stride < w * 3 || rgb.len() < stride * (ht - 1) + w * 3 {
+            return p;
+        }
+        let scale = w.max(ht).div_ceil(PREVIEW_MAX_SIDE).max(1);
+        let (pw, ph) = (w.div_ceil(scale), ht.div_ceil(scale));
+        for py in 0..ph {
+            for px in 0..pw {
+                let mut sum = [0u32; 3];
+                let mut n = 0u32;
+                for y in py * scale..((py + 1) * scale).min(ht) {
+                    for x in px * scale..((px + 1) * scale).min(w) {
+                        let o = y * stride + x * 3;
+                        for c in 0..3 {
+                            sum[c] += rgb[o + c] as u32;
+                        }
+                        n += 1;
+                    }
+                }
+                let o = (py * pw + px) * 3;
+                for c in 0..3 {
+                    p.rgb[o + c] = (sum[c] / n.max(1)) as u8;
+                }
+            }
+        }
+        p.width = pw as u32;
+        p.height = ph as u32;
+        p
+    }
+
+    /// The pixel at (x, y); black outside the image.
+    pub fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
+        if x >= self.width as usize || y >= self.height as usize {
+            return [0; 3];
+        }
+        let o = (y * self.width as usize + x) * 3;
+        [self.rgb[o], self.rgb[o + 1], self.rgb[o + 2]]
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn preview_box_filters_and_keeps_the_aspect() {
+        let (w, h) = (200usize, 100usize);
+        let stride = w * 3 + 4;
+        let mut rgb = vec![0u8; stride * h];
+        for y in 0..h {
+            for x in 0..w {
+                // Left half red, right half blue.
+                let o = y * stride + x * 3;
+                rgb[o..o + 3].copy_from_slice(if x < w / 2 {
+                    &[255, 0, 0]
+                } else {
+                    &[0, 0, 255]
+                });
+            }
+        }
+        let hdr = FrameHeader {
+            width: w as u32,
+            height: h as u32,
+            stride: stride as u32,
+            ..FrameHeader::default()
+        };
+        let p = PreviewMsg::from_rgb(&hdr, &rgb);
+        // scale = ceil(200 / 64) = 4: 50 x 25.
+        assert_eq!((p.width, p.height), (50, 25));
+        assert_eq!(p.pixel(0, 0), [255, 0, 0]);
+        assert_eq!(p.pixel(49, 24), [0, 0, 255]);
+        assert_eq!(p.pixel(50, 0), [0, 0, 0]);
+        // A payload shorter than its header says: empty, no panic.
+        let short = PreviewMsg::from_rgb(&hdr, &rgb[..100]);
+        assert_eq!((short.width, short.height), (0, 0));
+    }
 
     #[test]
     fn fixed_strings_round_trip_and_truncate() {

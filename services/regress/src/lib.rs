@@ -11,7 +11,10 @@ pub mod preprocess;
 use std::time::Duration;
 
 use anyhow::Result;
-use x2c_shared::msg::{fixed_str, ControlMsg, Stage, StageState, StageTimes, ALL_VALID, FLAG_LAST};
+use x2c_shared::msg::{
+    fixed_str, ControlMsg, PreviewMsg, Stage, StageState, StageTimes, ALL_VALID, FLAG_LAST,
+    PREVIEW_PERIOD_NS,
+};
 use x2c_shared::runtime::{drain_frames, wait_for_consumer, SeqTracker, StageRuntime, IDLE_WAIT};
 use x2c_shared::time::monotonic_ns;
 
@@ -50,6 +53,13 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let names = rt.bus.names().clone();
     let rx = rt.bus.frame_receiver(&names.warped())?;
     let tx = rt.bus.sender::<ControlMsg>(&names.controls())?;
+    // The monitor's image view; a failure here costs the preview, never the stage.
+    let preview = rt
+        .bus
+        .preview_sender()
+        .map_err(|e| eprintln!("x2c-regress: preview unavailable: {e}"))
+        .ok();
+    let mut last_preview_ns = 0u64;
     rt.set_state(StageState::Ready);
     if !wait_for_consumer(rt, || tx.wait_for_consumers(1, Duration::ZERO).is_ok()) {
         return Ok(());
@@ -84,6 +94,14 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
             })?;
             rt.telemetry.frames_out += 1;
             rt.telemetry.undelivered = tx.undelivered();
+            if let Some(p) = preview.as_ref() {
+                let now = monotonic_ns();
+                if now.saturating_sub(last_preview_ns) >= PREVIEW_PERIOD_NS {
+                    last_preview_ns = now;
+                    // A 64 x 64 thumbnail, after the control vector is out (docs: the copy).
+                    let _ = p.send(PreviewMsg::from_rgb(&h, sample.payload()));
+                }
+            }
             Ok(())
         })?;
         if finished {
