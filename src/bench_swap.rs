@@ -15,6 +15,9 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use x2c_shared::msg::{Stage, SwapKind};
+
+/// models/x2c-untrained-tiny.onnx (2 conv layers, random weights).
+const TINY_MODEL: &[u8] = include_bytes!("../models/x2c-untrained-tiny.onnx");
 use x2c_shared::stats::percentile_sorted;
 use x2c_shared::time::monotonic_ns;
 
@@ -76,8 +79,9 @@ pub fn run(swaps: usize, kills: usize, fps: f64) -> Result<SwapBench> {
     let pipeline = format!("bench-swap-{}", std::process::id());
     let dir = x2c_shared::config::runtime_dir(&pipeline);
     std::fs::create_dir_all(&dir)?;
-    let model = dir.join(crate::demo::DEFAULT_MODEL_NAME);
-    std::fs::write(&model, crate::demo::DEFAULT_MODEL)?;
+    // The tiny untrained model: the swap mechanics are measured, not a model's load time.
+    let model = dir.join("x2c-untrained-tiny.onnx");
+    std::fs::write(&model, TINY_MODEL)?;
     let log = dir.join("actuate.jsonl");
     let cfg = dir.join("bench.toml");
     std::fs::write(

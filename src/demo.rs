@@ -17,8 +17,8 @@ use crate::cleanup::{shm_usage, ShmUsage};
 use crate::supervisor::{install_signal_handlers, Outcome, Supervisor};
 
 /// The shipped default mapping model (see models/README.md).
-pub const DEFAULT_MODEL: &[u8] = include_bytes!("../models/x2c-untrained-tiny.onnx");
-pub const DEFAULT_MODEL_NAME: &str = "x2c-untrained-tiny.onnx";
+pub const DEFAULT_MODEL: &[u8] = x2c_shared::default_model::BYTES;
+pub const DEFAULT_MODEL_NAME: &str = x2c_shared::default_model::NAME;
 
 #[derive(Debug, Clone)]
 pub struct DemoOptions {

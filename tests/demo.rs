@@ -48,8 +48,11 @@ fn lossless_demo_delivers_every_frame_once_in_order() {
     for k in ["p50", "p99", "max"] {
         assert!(r["latency_ms"][k].as_f64().unwrap() > 0.0);
     }
-    assert_eq!(r["model_trained"], false);
-    assert!(r["note"].as_str().unwrap().contains("UNTRAINED"));
+    // The shipped default is trained (models/README.md); the performer's ground truth gives the
+    // closed-loop error of every frame.
+    assert_eq!(r["model_trained"], true);
+    assert_eq!(r["closed_loop"]["frames_with_truth"], 120);
+    assert!(r["closed_loop"]["predicted"]["mae"].as_f64().unwrap() > 0.0);
 
     let log = read_log(std::path::Path::new(r["actuate_log"].as_str().unwrap()));
     let seqs: Vec<u64> = log.iter().map(|l| l.1).collect();

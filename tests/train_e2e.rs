@@ -76,7 +76,7 @@ fn trained() -> &'static Trained {
     T.get_or_init(|| {
         let dir = scratch("train-e2e");
         let (train, held_out) = (dir.join("train"), dir.join("held-out"));
-        for (d, n, seed) in [(&train, "900", "11"), (&held_out, "300", "12")] {
+        for (d, n, seed) in [(&train, "1500", "11"), (&held_out, "900", "12")] {
             x2c_ok(&[
                 "dataset",
                 "render",
@@ -181,6 +181,7 @@ fn trained_model_loads_in_regress_and_beats_mean_on_a_held_out_render() {
     let rc = r["baselines"]["rc"]["mae"].as_f64().unwrap();
     assert_eq!(r["model"]["per_control"].as_array().unwrap().len(), 30);
     assert_eq!(r["model"]["per_group"].as_object().unwrap().len(), 7);
+    eprintln!("tiny model on the held-out render: MAE {mae:.4} vs MEAN {mean:.4}, RC {rc:.4}");
     assert!(
         mae < mean,
         "a trained model must beat the training mean: model {mae} vs MEAN {mean}"

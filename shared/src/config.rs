@@ -181,7 +181,9 @@ fn default_crop_smoothing() -> f32 {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RegressSection {
-    /// Mapping-network ONNX file carrying an `x2c.contract` (docs/model-contract.md).
+    /// Mapping-network ONNX file carrying an `x2c.contract` (docs/model-contract.md). Absent:
+    /// the shipped default (`default_model`), installed into the runtime directory on load.
+    #[serde(default)]
     pub model: PathBuf,
     /// ONNX Runtime intra-op threads.
     #[serde(default = "one")]
@@ -355,6 +357,17 @@ impl PipelineConfig {
         })?;
         let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
         let mut cfg = PipelineConfig::parse(&text, &abs)?;
+        if cfg.regress.model.as_os_str().is_empty() {
+            let dir = cfg.runtime_dir();
+            cfg.regress.model =
+                crate::default_model::install(&dir).map_err(|e| ConfigError::Invalid {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "key `regress.model` is not set and the shipped default model could not be written to {}: {e}",
+                        dir.display()
+                    ),
+                })?;
+        }
         cfg.source_path = Some(abs);
         Ok(cfg)
     }
@@ -373,7 +386,9 @@ impl PipelineConfig {
                 *p = base.join(&*p);
             }
         };
-        resolve(&mut cfg.regress.model);
+        if !cfg.regress.model.as_os_str().is_empty() {
+            resolve(&mut cfg.regress.model);
+        }
         if let Some(f) = cfg.capture.folder.as_mut() {
             resolve(f);
         }

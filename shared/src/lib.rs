@@ -5,6 +5,7 @@
 pub mod bus;
 pub mod config;
 pub mod contract;
+pub mod default_model;
 pub mod msg;
 pub mod runtime;
 pub mod schema;

@@ -526,15 +526,15 @@ impl PreviewMsg {
                 for y in py * scale..((py + 1) * scale).min(ht) {
                     for x in px * scale..((px + 1) * scale).min(w) {
                         let o = y * stride + x * 3;
-                        for c in 0..3 {
-                            sum[c] += rgb[o + c] as u32;
+                        for (acc, &v) in sum.iter_mut().zip(&rgb[o..o + 3]) {
+                            *acc += v as u32;
                         }
                         n += 1;
                     }
                 }
                 let o = (py * pw + px) * 3;
-                for c in 0..3 {
-                    p.rgb[o + c] = (sum[c] / n.max(1)) as u8;
+                for (dst, acc) in p.rgb[o..o + 3].iter_mut().zip(sum) {
+                    *dst = (acc / n.max(1)) as u8;
                 }
             }
         }
