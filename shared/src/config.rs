@@ -755,4 +755,24 @@ sink = "jsonl"
             .to_string();
         assert!(e.contains("capture.look") && e.contains("alien"), "{e}");
     }
+    #[test]
+    fn a_config_without_a_model_gets_the_shipped_default() {
+        let name = format!("cfg-default-{}", std::process::id());
+        let text = GOOD
+            .replace("name = \"t1\"", &format!("name = \"{name}\""))
+            .replace("model = \"m.onnx\"\n", "");
+        let dir = std::env::temp_dir().join(&name);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("p.toml");
+        std::fs::write(&path, text).unwrap();
+        let cfg = PipelineConfig::load(&path).unwrap();
+        assert!(cfg.regress.model.ends_with(crate::default_model::NAME));
+        assert_eq!(
+            std::fs::read(&cfg.regress.model).unwrap(),
+            crate::default_model::BYTES,
+            "the embedded default, byte for byte"
+        );
+        let _ = std::fs::remove_dir_all(cfg.runtime_dir());
+        let _ = std::fs::remove_dir_all(dir);
+    }
 }
