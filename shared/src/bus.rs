@@ -381,75 +381,64 @@ impl Bus {
         self.make_receiver(svc, service, 0)
     }
 
+    /// An advisory service of the last `history` messages: safe overflow, so no reader (a
+    /// stopped monitor, a late `x2c status`) can ever hold its publisher up, and a late reader
+    /// gets the newest at once.
+    fn latest_sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        name: &str,
+        history: usize,
+    ) -> Result<Sender<T>, BusError> {
+        let svc =
+            self.small_service::<T>(name, true, history, history, limits::TELEMETRY_SUBSCRIBERS)?;
+        self.make_sender(svc, name, false)
+    }
+
+    fn latest_receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        name: &str,
+        history: usize,
+    ) -> Result<Receiver<T>, BusError> {
+        let svc =
+            self.small_service::<T>(name, true, history, history, limits::TELEMETRY_SUBSCRIBERS)?;
+        self.make_receiver(svc, name, history)
+    }
+
     /// Telemetry of a stage: history 1, so a late reader (`x2c status`) gets the latest at once.
     pub fn telemetry_sender(&self, stage: Stage) -> Result<Sender<Telemetry>, BusError> {
-        let name = self.names.telemetry(stage);
-        let svc =
-            self.small_service::<Telemetry>(&name, true, 1, 1, limits::TELEMETRY_SUBSCRIBERS)?;
-        self.make_sender(svc, &name, false)
+        self.latest_sender(&self.names.telemetry(stage), 1)
     }
 
     pub fn telemetry_receiver(&self, stage: Stage) -> Result<Receiver<Telemetry>, BusError> {
-        let name = self.names.telemetry(stage);
-        let svc =
-            self.small_service::<Telemetry>(&name, true, 1, 1, limits::TELEMETRY_SUBSCRIBERS)?;
-        self.make_receiver(svc, &name, 1)
+        self.latest_receiver(&self.names.telemetry(stage), 1)
     }
 
     /// Actuator telemetry: history 1, never blocks the actuator.
     pub fn actuator_telemetry_sender(&self) -> Result<Sender<ActuatorTelemetry>, BusError> {
-        let name = self.names.actuator_telemetry();
-        let svc = self.small_service::<ActuatorTelemetry>(
-            &name,
-            true,
-            1,
-            1,
-            limits::TELEMETRY_SUBSCRIBERS,
-        )?;
-        self.make_sender(svc, &name, false)
+        self.latest_sender(&self.names.actuator_telemetry(), 1)
     }
 
     pub fn actuator_telemetry_receiver(&self) -> Result<Receiver<ActuatorTelemetry>, BusError> {
-        let name = self.names.actuator_telemetry();
-        let svc = self.small_service::<ActuatorTelemetry>(
-            &name,
-            true,
-            1,
-            1,
-            limits::TELEMETRY_SUBSCRIBERS,
-        )?;
-        self.make_receiver(svc, &name, 1)
+        self.latest_receiver(&self.names.actuator_telemetry(), 1)
     }
 
-    /// Preview thumbnails: history 1, safe overflow - a reader that stops reading (a paused
-    /// or stopped monitor) never holds the publishing stage up.
+    /// Preview thumbnails: history 1; a reader that stops reading (a paused or stopped
+    /// monitor) never holds the publishing stage up.
     pub fn preview_sender(&self) -> Result<Sender<PreviewMsg>, BusError> {
-        let name = self.names.preview();
-        let svc =
-            self.small_service::<PreviewMsg>(&name, true, 1, 1, limits::TELEMETRY_SUBSCRIBERS)?;
-        self.make_sender(svc, &name, false)
+        self.latest_sender(&self.names.preview(), 1)
     }
 
     pub fn preview_receiver(&self) -> Result<Receiver<PreviewMsg>, BusError> {
-        let name = self.names.preview();
-        let svc =
-            self.small_service::<PreviewMsg>(&name, true, 1, 1, limits::TELEMETRY_SUBSCRIBERS)?;
-        self.make_receiver(svc, &name, 1)
+        self.latest_receiver(&self.names.preview(), 1)
     }
 
     /// The supervisor's event log: the last 16 events reach a late reader.
     pub fn event_sender(&self) -> Result<Sender<EventMsg>, BusError> {
-        let name = self.names.events();
-        let svc =
-            self.small_service::<EventMsg>(&name, true, 16, 16, limits::TELEMETRY_SUBSCRIBERS)?;
-        self.make_sender(svc, &name, false)
+        self.latest_sender(&self.names.events(), 16)
     }
 
     pub fn event_receiver(&self) -> Result<Receiver<EventMsg>, BusError> {
-        let name = self.names.events();
-        let svc =
-            self.small_service::<EventMsg>(&name, true, 16, 16, limits::TELEMETRY_SUBSCRIBERS)?;
-        self.make_receiver(svc, &name, 16)
+        self.latest_receiver(&self.names.events(), 16)
     }
 
     fn make_sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
