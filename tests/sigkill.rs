@@ -8,19 +8,6 @@ use std::time::Duration;
 
 use common::*;
 
-fn status_json(pipeline: &str) -> serde_json::Value {
-    let out = x2c()
-        .args(["status", "--pipeline", pipeline, "--json"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
-
 #[test]
 fn sigkilled_stage_stops_the_set_cleanly_and_restart_is_clean() {
     let pipeline = &unique_pipeline("sigkill");

@@ -7,19 +7,6 @@ use std::time::Duration;
 
 use common::*;
 
-fn status_json(pipeline: &str) -> serde_json::Value {
-    let out = x2c()
-        .args(["status", "--pipeline", pipeline, "--json"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
-
 fn log_lines(path: &std::path::Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
         .unwrap_or_default()

@@ -216,3 +216,17 @@ pub fn spawn_up(cfg: &Path) -> KillOnDrop {
         .map(KillOnDrop)
         .unwrap()
 }
+
+/// `x2c status --pipeline P --json`, parsed (panics if the command fails).
+pub fn status_json(pipeline: &str) -> serde_json::Value {
+    let out = x2c()
+        .args(["status", "--pipeline", pipeline, "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}

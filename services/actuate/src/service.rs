@@ -399,8 +399,10 @@ fn wait_in_standby(rt: &mut StageRuntime, rx: &Receiver<ControlMsg>) -> Result<O
     while rt.in_standby() {
         let mut estop = false;
         if rt.housekeeping_with(|req| {
-            estop |= req.kind == ControlKind::EStop as u32;
-            estop
+            // Accept (answer ok to) e-stop requests only, whatever else arrives with them.
+            let is_estop = req.kind == ControlKind::EStop as u32;
+            estop |= is_estop;
+            is_estop
         }) {
             return Ok(None);
         }
