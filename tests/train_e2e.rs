@@ -4,8 +4,9 @@
 //!
 //! * the regress stage's loader accepts it and `x2c eval` (the regress stage's own
 //!   preprocessing and inference) measures it below the MEAN baseline on a held-out render,
-//! * Python's preprocessing of a PNG equals the Rust `Resampler`'s, and the exported model in
-//!   onnxruntime-python equals `MappingModel::infer` on that PNG, within 1e-4,
+//! * Python's preprocessing of a PNG equals the Rust `Resampler`'s (bilinear and area), and
+//!   the exported model in onnxruntime-python equals `MappingModel::infer` on that PNG, within
+//!   1e-4,
 //! * `x2c demo` runs the pipeline on it and reports the closed-loop error against the
 //!   performer's ground truth,
 //! * Python's split and source identity equal Rust's,
@@ -193,37 +194,84 @@ fn trained_model_loads_in_regress_and_beats_mean_on_a_held_out_render() {
     assert!(png.is_file());
 }
 
+/// A copy of `model` whose contract names another `input.resize` (the weights stay: only the
+/// preprocessing is compared with it).
+fn with_resize(model: &Path, resize: &str, out: &Path) {
+    let script = r#"
+import json, sys, onnx
+m = onnx.load(sys.argv[1])
+for p in m.metadata_props:
+    if p.key == "x2c.contract":
+        c = json.loads(p.value)
+        c["input"]["resize"] = sys.argv[2]
+        p.value = json.dumps(c)
+onnx.save(m, sys.argv[3])
+"#;
+    let st = Command::new(python())
+        .arg("-c")
+        .arg(script)
+        .arg(model)
+        .arg(resize)
+        .arg(out)
+        .status()
+        .unwrap();
+    assert!(
+        st.success(),
+        "rewriting the contract of {}",
+        model.display()
+    );
+}
+
 #[test]
 fn python_and_rust_preprocess_and_infer_alike_on_one_png() {
     let t = trained();
     let img = t.held_out.join("images0/000003.png");
-    let raw = t.dir.join("input.f32");
-    x2c_train(&[
-        "preprocess",
-        "--model",
-        t.model.to_str().unwrap(),
-        "--image",
-        img.to_str().unwrap(),
-        "--out",
-        raw.to_str().unwrap(),
-    ]);
-    let py: Vec<f32> = std::fs::read(&raw)
-        .unwrap()
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect();
     let rgb = image::open(&img).unwrap().into_rgb8();
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-    let mut m = x2c_regress::MappingModel::load(&t.model, 1).unwrap();
-    m.prepare(rgb.as_raw(), w, h, 3 * w);
-    let rust = m.prepared_input();
-    assert_eq!(py.len(), rust.len());
-    let d = py
+    // 128 -> 64 would be a factor of 2, where bilinear with half-pixel centres is the 2 x 2 box
+    // mean, i.e. area: compare the two modes on a 120 x 104 crop (factors 1.875 and 1.625).
+    let crop = image::imageops::crop_imm(&rgb, 4, 12, 120, 104).to_image();
+    let crop_png = t.dir.join("crop.png");
+    crop.save(&crop_png).unwrap();
+    let area = t.dir.join("tiny-area.onnx");
+    with_resize(&t.model, "area", &area);
+    let mut inputs = Vec::new();
+    for (resize, model) in [("bilinear", t.model.clone()), ("area", area)] {
+        let raw = t.dir.join(format!("input-{resize}.f32"));
+        x2c_train(&[
+            "preprocess",
+            "--model",
+            model.to_str().unwrap(),
+            "--image",
+            crop_png.to_str().unwrap(),
+            "--out",
+            raw.to_str().unwrap(),
+        ]);
+        let py: Vec<f32> = std::fs::read(&raw)
+            .unwrap()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        let mut m = x2c_regress::MappingModel::load(&model, 1).unwrap();
+        m.prepare(crop.as_raw(), 120, 104, 3 * 120);
+        let rust = m.prepared_input();
+        assert_eq!(py.len(), rust.len());
+        let d = py
+            .iter()
+            .zip(rust)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(d <= 1e-4, "{resize} preprocessing differs by {d}");
+        inputs.push(py);
+    }
+    // The two modes are different preprocessing (the comparison above could tell them apart).
+    let d = inputs[0]
         .iter()
-        .zip(rust)
+        .zip(&inputs[1])
         .map(|(a, b)| (a - b).abs())
         .fold(0f32, f32::max);
-    assert!(d <= 1e-4, "preprocessing differs by {d}");
+    assert!(d > 1e-2, "bilinear and area inputs differ by only {d}");
+    let mut m = x2c_regress::MappingModel::load(&t.model, 1).unwrap();
 
     let out = x2c_train(&[
         "predict",

@@ -37,13 +37,45 @@ pub struct InputSpec {
     /// Then `(x - mean[c]) / std[c]` per channel, in `channel_order`.
     pub mean: [f32; 3],
     pub std: [f32; 3],
-    /// How the frame is resized to `height x width`: "bilinear" (version 1 defines only this).
+    /// How the frame is resized to `height x width`: "bilinear" (the default) or "area"
+    /// ([`Resize`]).
     #[serde(default = "bilinear")]
     pub resize: String,
 }
 
 fn bilinear() -> String {
     "bilinear".into()
+}
+
+/// The contract's resize modes (docs/model-contract.md, "Preprocessing").
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Resize {
+    /// Bilinear with half-pixel centres, edge-clamped, no antialiasing (torch `interpolate`,
+    /// `align_corners=False`): what the paper's code does.
+    Bilinear,
+    /// Each output pixel is the mean of the source pixels its box covers, weighted by overlap
+    /// (cv2 `INTER_AREA` when shrinking). Shrinking 512 -> 64 bilinearly samples 2 of every 8
+    /// pixels, so a feature that moves a few source pixels mostly moves between the samples;
+    /// the box mean keeps such a shift visible as a proportional change.
+    Area,
+}
+
+impl Resize {
+    pub fn parse(s: &str) -> Option<Resize> {
+        match s {
+            "bilinear" => Some(Resize::Bilinear),
+            "area" => Some(Resize::Area),
+            _ => None,
+        }
+    }
+}
+
+impl InputSpec {
+    /// The resize mode; `validate` has refused any other spelling, so an unknown one here is a
+    /// contract that skipped validation, and is treated as the default.
+    pub fn resize_mode(&self) -> Resize {
+        Resize::parse(&self.resize).unwrap_or(Resize::Bilinear)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -125,10 +157,10 @@ impl ModelContract {
                 format!("{:?}", self.input.layout),
             ));
         }
-        if self.input.resize != "bilinear" {
+        if Resize::parse(&self.input.resize).is_none() {
             return Err(field(
                 "input.resize",
-                "\"bilinear\"",
+                "\"bilinear\" or \"area\"",
                 format!("{:?}", self.input.resize),
             ));
         }
@@ -287,6 +319,23 @@ mod tests {
             .to_string();
         assert!(
             e.contains("output.units") && e.contains("rad") && e.contains("deg"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn resize_is_bilinear_by_default_area_on_request_and_nothing_else() {
+        let mut c = ModelContract::canonical("m", false, "x", 64, 64);
+        assert_eq!(c.input.resize_mode(), Resize::Bilinear);
+        c.input.resize = "area".into();
+        let back = ModelContract::from_json(&c.to_json()).unwrap();
+        assert_eq!(back.input.resize_mode(), Resize::Area);
+        c.input.resize = "cubic".into();
+        let e = ModelContract::from_json(&c.to_json())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("input.resize") && e.contains("area") && e.contains("cubic"),
             "{e}"
         );
     }

@@ -50,6 +50,37 @@ class PreprocessTest(unittest.TestCase):
             np.testing.assert_allclose(ours, ref, atol=0.02, err_msg=f"{h}x{w} -> {dh}x{dw}")
             self.assertGreater(np.abs(ours - np.roll(ref, 1, axis=2)).max(), 1.0, "the test can fail")
 
+    def test_area_averages_boxes_like_the_rust_tests(self):
+        s = spec(1, 2, mean=[0, 0, 0], std=[1, 1, 1], scale=1.0, resize="area")
+        row = np.array([0, 100, 200, 250, 10, 20], dtype=np.uint8)
+        img = np.repeat(row[None, :, None], 3, axis=2)
+        np.testing.assert_allclose(preprocess.Preprocessor(6, 1, s)(img)[0, 0], [100.0, 280 / 3], rtol=1e-6)
+        s4 = dict(s, width=4)
+        np.testing.assert_allclose(preprocess.Preprocessor(6, 1, s4)(img)[0, 0],
+                                   np.array([50, 250, 255, 25]) / 1.5, rtol=1e-6)
+
+    def test_area_whole_boxes_equal_the_general_matrices(self):
+        rng = np.random.default_rng(5)
+        img = rng.integers(0, 256, size=(128, 96, 3), dtype=np.uint8)
+        s = spec(32, 24, resize="area")
+        fast = preprocess.Preprocessor(96, 128, s)(img)
+        m_y, m_x = preprocess.area_matrix(128, 32), preprocess.area_matrix(96, 24)
+        self.assertTrue(np.allclose(m_y.sum(1), 1) and np.allclose(m_x.sum(1), 1))
+        ref = np.einsum("hk,kwc,xw->chx", m_y.astype(np.float64), img.astype(np.float64),
+                        m_x.astype(np.float64))
+        a = np.float32(s["scale"]) / np.asarray(s["std"], dtype=np.float32)
+        b = -np.asarray(s["mean"], dtype=np.float32) / np.asarray(s["std"], dtype=np.float32)
+        np.testing.assert_allclose(fast, ref * a[:, None, None] + b[:, None, None], atol=1e-5)
+
+    def test_area_sees_a_one_pixel_shift_that_bilinear_misses(self):
+        a = np.zeros((2, 6, 3), dtype=np.uint8)
+        a[0, 3:], a[1, 2:] = 255, 255
+        kw = dict(mean=[0, 0, 0], std=[1, 1, 1], scale=1.0)
+        area = preprocess.Preprocessor(6, 2, spec(2, 2, resize="area", **kw))(a)
+        bil = preprocess.Preprocessor(6, 2, spec(2, 2, **kw))(a)
+        self.assertAlmostEqual(float(area[0, 1, 0] - area[0, 0, 0]), 85.0, places=3)
+        self.assertEqual(float(bil[0, 1, 0]), float(bil[0, 0, 0]))
+
     def test_rejects_other_sizes_and_types(self):
         p = preprocess.Preprocessor(4, 4, spec(2, 2))
         with self.assertRaises(ValueError):

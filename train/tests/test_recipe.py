@@ -83,6 +83,11 @@ class ContractTest(unittest.TestCase):
         c["epochs"] = 3
         with self.assertRaises(schema.SchemaError):
             schema.validate_contract(c)
+        self.assertEqual(schema.validate_contract(schema.contract("m", True, "x", 64, 64, resize="area"))
+                         ["input"]["resize"], "area")
+        c = schema.contract("m", True, "x", 64, 64, resize="cubic")
+        with self.assertRaises(schema.SchemaError):
+            schema.validate_contract(c)
 
 
 class SplitAndIdentityTest(unittest.TestCase):

@@ -35,6 +35,9 @@ def main(argv=None):
     t.add_argument("--backbone", default="resnet18", choices=models.BACKBONES)
     t.add_argument("--weights", default=None, help="local torchvision state dict for the backbone")
     t.add_argument("--size", type=int, default=224, help="input height = width, pixels")
+    t.add_argument("--resize", choices=("bilinear", "area"), default="bilinear",
+                   help="how frames are shrunk to --size (the contract's input.resize): bilinear "
+                        "(the paper's code) or area (box mean: keeps small shifts visible)")
     t.add_argument("--epochs", type=int, default=100)
     t.add_argument("--batch", type=int, default=128)
     t.add_argument("--warmup", type=float, default=0.02, help="warm-up fraction of all steps")

@@ -2,8 +2,10 @@
 implements it (services/regress/src/preprocess.rs, `Resampler`):
 
 1. RGB8 rows in;
-2. bilinear resize with half-pixel centres, edge-clamped, no antialiasing (torch's
-   `interpolate(mode="bilinear", align_corners=False, antialias=False)`);
+2. resize: `bilinear` with half-pixel centres, edge-clamped, no antialiasing (torch's
+   `interpolate(mode="bilinear", align_corners=False, antialias=False)`), or `area`: each
+   output pixel the mean of the source pixels its box covers, weighted by overlap (cv2's
+   INTER_AREA when shrinking);
 3. reverse the channels if the contract says BGR;
 4. x * scale; 5. (x - mean[c]) / std[c]; 6. NCHW float32.
 
@@ -28,6 +30,22 @@ def axis_table(src, dst):
     return i0, i1, w
 
 
+def area_matrix(src, dst):
+    """[dst, src] float32: row i holds the overlap of source pixel k ([k, k + 1)) with output
+    box i ([i * src / dst, (i + 1) * src / dst)), divided by the box width, so each row sums
+    to 1. Why `area` exists: shrinking 512 -> 64 without antialiasing samples 2 of every 8
+    pixels, and an iris that moves 1-4 pixels mostly moves between the samples - the model
+    cannot see it. The box mean turns such a shift into a proportional change of the pixels."""
+    m = np.zeros((dst, src), dtype=np.float64)
+    scale = src / dst
+    for i in range(dst):
+        a, b = i * scale, (i + 1) * scale
+        k0, k1 = int(np.floor(a)), min(int(np.ceil(b)), src)
+        for k in range(k0, k1):
+            m[i, k] = (min(b, k + 1) - max(a, k)) / scale
+    return m.astype(np.float32)
+
+
 class Preprocessor:
     """Precomputed tables for one (source size -> contract input) pair; call with uint8
     [H, W, 3] RGB, get float32 [3, height, width]."""
@@ -35,6 +53,12 @@ class Preprocessor:
     def __init__(self, src_w, src_h, spec):
         self.src_w, self.src_h = src_w, src_h
         self.dst_w, self.dst_h = int(spec["width"]), int(spec["height"])
+        self.resize = spec.get("resize", "bilinear")
+        if self.resize not in ("bilinear", "area"):
+            raise ValueError(f"resize {self.resize!r} is not bilinear or area")
+        if self.resize == "area":
+            self.ay = area_matrix(src_h, self.dst_h)
+            self.axt = np.ascontiguousarray(area_matrix(src_w, self.dst_w).T)
         self.x0, self.x1, wx = axis_table(src_w, self.dst_w)
         self.y0, self.y1, wy = axis_table(src_h, self.dst_h)
         self.wx = wx[None, :, None]
@@ -57,17 +81,32 @@ class Preprocessor:
             raise ValueError(f"expected uint8 [H, W, 3], got {rgb.dtype} {list(rgb.shape)}")
         if not self.matches(rgb):
             raise ValueError(f"image is {rgb.shape[1]}x{rgb.shape[0]}, tables are for {self.src_w}x{self.src_h}")
-        r0 = rgb[self.y0].astype(np.float32)
-        r1 = rgb[self.y1].astype(np.float32)
-        p00, p01 = r0[:, self.x0], r0[:, self.x1]
-        p10, p11 = r1[:, self.x0], r1[:, self.x1]
-        top = p00 + (p01 - p00) * self.wx
-        bot = p10 + (p11 - p10) * self.wx
-        v = top + (bot - top) * self.wy            # [h, w, 3] in source channel order
+        if self.resize == "area":
+            v = self._area(rgb)
+        else:
+            r0 = rgb[self.y0].astype(np.float32)
+            r1 = rgb[self.y1].astype(np.float32)
+            p00, p01 = r0[:, self.x0], r0[:, self.x1]
+            p10, p11 = r1[:, self.x0], r1[:, self.x1]
+            top = p00 + (p01 - p00) * self.wx
+            bot = p10 + (p11 - p10) * self.wx
+            v = top + (bot - top) * self.wy        # [h, w, 3] in source channel order
         out = np.empty((3, self.dst_h, self.dst_w), dtype=np.float32)
         for c in range(3):
             out[c] = v[:, :, self.src_ch[c]] * self.a[c] + self.b[c]
         return out
+
+
+    def _area(self, rgb):
+        """Rows, then columns, per channel -> float32 [h, w, 3]."""
+        if self.src_h % self.dst_h == 0 and self.src_w % self.dst_w == 0:
+            # Whole-pixel boxes: the same means, without the matrix products (8x faster).
+            ky, kx = self.src_h // self.dst_h, self.src_w // self.dst_w
+            box = rgb.reshape(self.dst_h, ky, self.dst_w, kx, 3).astype(np.float32)
+            return box.sum(axis=(1, 3), dtype=np.float32) * np.float32(1.0 / (ky * kx))
+        f = rgb.astype(np.float32).reshape(self.src_h, -1)
+        rows = (self.ay @ f).reshape(self.dst_h, self.src_w, 3).transpose(0, 2, 1)  # [h, 3, src_w]
+        return (rows @ self.axt).transpose(0, 2, 1)                                 # [h, w, 3]
 
 
 class Cache:

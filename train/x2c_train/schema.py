@@ -20,6 +20,10 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(os.path.dirname(_HERE))
 
 
+#: The contract's resize modes (docs/model-contract.md, preprocess.py).
+RESIZES = ("bilinear", "area")
+
+
 class SchemaError(Exception):
     pass
 
@@ -80,7 +84,7 @@ def angle_mask():
 
 def contract(model_id, trained, backbone, height, width, training_data_hash=None,
              source_image=None, channel_order="RGB", scale=1.0 / 255.0, mean=X2C_MEAN,
-             std=X2C_STD, input_name="image", output_name="controls"):
+             std=X2C_STD, input_name="image", output_name="controls", resize="bilinear"):
     """The contract dict, fields in the order of shared/src/contract.rs."""
     return {
         "contract_version": CONTRACT_VERSION,
@@ -98,7 +102,7 @@ def contract(model_id, trained, backbone, height, width, training_data_hash=None
             "scale": float(scale),
             "mean": [float(v) for v in mean],
             "std": [float(v) for v in std],
-            "resize": "bilinear",
+            "resize": resize,
         },
         "output": {
             "name": output_name,
@@ -123,8 +127,8 @@ def validate_contract(c):
     i = c["input"]
     if i["layout"] != "NCHW":
         bad("input.layout", '"NCHW"', i["layout"])
-    if i.get("resize", "bilinear") != "bilinear":
-        bad("input.resize", '"bilinear"', i["resize"])
+    if i.get("resize", "bilinear") not in RESIZES:
+        bad("input.resize", '"bilinear" or "area"', i["resize"])
     for k in ("height", "width"):
         if not 8 <= i[k] <= 1024:
             bad(f"input.{k}", "8..=1024", i[k])

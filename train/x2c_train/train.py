@@ -185,7 +185,8 @@ def train(a):
     model_id = a.model_id or f"x2c-{a.backbone}-{a.size}px-{ds.metadata_sha256[:8]}"
     contract = schema.contract(model_id, trained=a.epochs > 0, backbone=a.backbone,
                                height=a.size, width=a.size, training_data_hash=ds.hash,
-                               source_image=source_image, channel_order="RGB")
+                               source_image=source_image, channel_order="RGB",
+                               resize=a.resize)
     spec = contract["input"]
     log(f"{a.data}: {len(ds)} records, training on {len(train_idx)}, validating on {len(val_idx)}; "
         f"{a.backbone} at {a.size}x{a.size}, {a.epochs} epochs of batch {a.batch} on {device} "
@@ -266,7 +267,7 @@ def train(a):
         "training_data_hash": ds.hash,
         "split": {"source": "split.json" if os.path.exists(os.path.join(a.data, data.SPLIT)) else f"seed {a.split_seed}",
                   "train": len(train_idx), "val": len(val_idx)},
-        "backbone": a.backbone, "image_size": a.size, "epochs": a.epochs, "batch": a.batch,
+        "backbone": a.backbone, "image_size": a.size, "resize": a.resize, "epochs": a.epochs, "batch": a.batch,
         "lr": a.lr, "weight_decay": a.weight_decay, "warmup_fraction": a.warmup,
         "warmup_steps": warm, "steps": total, "grad_clip": a.clip, "huber_delta": a.huber_delta,
         "seed": a.seed, "weights": os.path.basename(a.weights) if a.weights else None,

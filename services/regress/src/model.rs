@@ -199,9 +199,9 @@ impl MappingModel {
         if !self
             .resampler
             .as_ref()
-            .is_some_and(|r| r.matches(width, height))
+            .is_some_and(|r| r.matches(width, height, spec.resize_mode()))
         {
-            self.resampler = Some(Resampler::new(width, height, mw, mh));
+            self.resampler = Some(Resampler::new(width, height, mw, mh, spec.resize_mode()));
         }
         let resampler = self.resampler.as_ref().expect("set above");
         let (_, buf) = self.input.extract_tensor_mut();

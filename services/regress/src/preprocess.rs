@@ -1,20 +1,35 @@
-//! Frame -> model input, exactly as `docs/model-contract.md` specifies: bilinear resize with
-//! half-pixel centres (torch `align_corners=False`, no antialiasing), channel reorder, scale,
-//! per-channel mean/std, NCHW float32. The frame is read in place (from shared memory); the
-//! only write is into the model's input tensor. Training (`train/`) implements the same steps.
+//! Frame -> model input, exactly as `docs/model-contract.md` specifies: a bilinear resize with
+//! half-pixel centres (torch `align_corners=False`, no antialiasing) or an area resize (box
+//! mean), channel reorder, scale, per-channel mean/std, NCHW float32. The frame is read in
+//! place (from shared memory); the only writes are into the model's input tensor and, for the
+//! area resize, one row buffer of `dst_h x src_w x 3` floats. Training (`train/`) implements
+//! the same steps.
 
-use x2c_shared::contract::{ChannelOrder, InputSpec};
+use x2c_shared::contract::{ChannelOrder, InputSpec, Resize};
 
-/// Precomputed sampling tables for one (source size -> model size) pair.
+/// Precomputed sampling tables for one (source size -> model size, resize mode) triple.
 #[derive(Debug, Clone)]
 pub struct Resampler {
     src_w: usize,
     src_h: usize,
     dst_w: usize,
     dst_h: usize,
-    /// Per output column: left source column, right source column, weight of the right one.
-    xs: Vec<(usize, usize, f32)>,
-    ys: Vec<(usize, usize, f32)>,
+    kind: Tables,
+}
+
+#[derive(Debug, Clone)]
+enum Tables {
+    /// Per output column/row: left source index, right source index, weight of the right one.
+    Bilinear {
+        xs: Vec<(usize, usize, f32)>,
+        ys: Vec<(usize, usize, f32)>,
+    },
+    /// Per output column/row: first source index and the weights of the source pixels from
+    /// there on (overlap with the output box / box width; they sum to 1).
+    Area {
+        xs: Vec<(usize, Vec<f32>)>,
+        ys: Vec<(usize, Vec<f32>)>,
+    },
 }
 
 fn axis(src: usize, dst: usize) -> Vec<(usize, usize, f32)> {
@@ -29,20 +44,58 @@ fn axis(src: usize, dst: usize) -> Vec<(usize, usize, f32)> {
         .collect()
 }
 
+/// Output box `i` covers source `[i * src / dst, (i + 1) * src / dst)`; source pixel `k`
+/// covers `[k, k + 1)`. Computed in f64 (as train/x2c_train/preprocess.py `area_matrix`), kept
+/// as f32.
+fn area_axis(src: usize, dst: usize) -> Vec<(usize, Vec<f32>)> {
+    let scale = src as f64 / dst as f64;
+    (0..dst)
+        .map(|i| {
+            let (a, b) = (i as f64 * scale, (i + 1) as f64 * scale);
+            let k0 = a.floor() as usize;
+            let k1 = (b.ceil() as usize).min(src);
+            let w = (k0..k1)
+                .map(|k| ((b.min(k as f64 + 1.0) - a.max(k as f64)) / scale) as f32)
+                .collect();
+            (k0, w)
+        })
+        .collect()
+}
+
 impl Resampler {
-    pub fn new(src_w: usize, src_h: usize, dst_w: usize, dst_h: usize) -> Resampler {
+    pub fn new(
+        src_w: usize,
+        src_h: usize,
+        dst_w: usize,
+        dst_h: usize,
+        resize: Resize,
+    ) -> Resampler {
+        let kind = match resize {
+            Resize::Bilinear => Tables::Bilinear {
+                xs: axis(src_w, dst_w),
+                ys: axis(src_h, dst_h),
+            },
+            Resize::Area => Tables::Area {
+                xs: area_axis(src_w, dst_w),
+                ys: area_axis(src_h, dst_h),
+            },
+        };
         Resampler {
             src_w,
             src_h,
             dst_w,
             dst_h,
-            xs: axis(src_w, dst_w),
-            ys: axis(src_h, dst_h),
+            kind,
         }
     }
 
-    pub fn matches(&self, src_w: usize, src_h: usize) -> bool {
-        self.src_w == src_w && self.src_h == src_h
+    /// Whether these tables are for a frame of this size and this resize mode.
+    pub fn matches(&self, src_w: usize, src_h: usize, resize: Resize) -> bool {
+        let kind = match self.kind {
+            Tables::Bilinear { .. } => Resize::Bilinear,
+            Tables::Area { .. } => Resize::Area,
+        };
+        self.src_w == src_w && self.src_h == src_h && kind == resize
     }
 
     /// Writes the normalised NCHW tensor of one RGB8 frame into `out` (3 * dst_h * dst_w).
@@ -61,10 +114,16 @@ impl Resampler {
             a[c] = spec.scale / spec.std[c];
             b[c] = -spec.mean[c] / spec.std[c];
         }
-        for (oy, &(y0, y1, wy)) in self.ys.iter().enumerate() {
+        let (xs, ys) = match &self.kind {
+            Tables::Bilinear { xs, ys } => (xs, ys),
+            Tables::Area { xs, ys } => {
+                return self.run_area(frame, stride, xs, ys, src_ch, a, b, out)
+            }
+        };
+        for (oy, &(y0, y1, wy)) in ys.iter().enumerate() {
             let r0 = &frame[y0 * stride..];
             let r1 = &frame[y1 * stride..];
-            for (ox, &(x0, x1, wx)) in self.xs.iter().enumerate() {
+            for (ox, &(x0, x1, wx)) in xs.iter().enumerate() {
                 let o = oy * self.dst_w + ox;
                 for c in 0..3 {
                     let s = src_ch[c];
@@ -75,6 +134,45 @@ impl Resampler {
                     let top = p00 + (p01 - p00) * wx;
                     let bot = p10 + (p11 - p10) * wx;
                     let v = top + (bot - top) * wy;
+                    out[c * plane + o] = v * a[c] + b[c];
+                }
+            }
+        }
+    }
+
+    /// Separable box means: the weighted rows of each output row into a `src_w x 3` float row
+    /// (one allocation per frame, 6 KB at 512 wide), then the weighted columns of that row.
+    #[allow(clippy::too_many_arguments)]
+    fn run_area(
+        &self,
+        frame: &[u8],
+        stride: usize,
+        xs: &[(usize, Vec<f32>)],
+        ys: &[(usize, Vec<f32>)],
+        src_ch: [usize; 3],
+        a: [f32; 3],
+        b: [f32; 3],
+        out: &mut [f32],
+    ) {
+        let plane = self.dst_w * self.dst_h;
+        let mut row = vec![0f32; self.src_w * 3];
+        for (oy, (y0, wy)) in ys.iter().enumerate() {
+            row.iter_mut().for_each(|v| *v = 0.0);
+            for (k, &w) in wy.iter().enumerate() {
+                let src = &frame[(y0 + k) * stride..(y0 + k) * stride + self.src_w * 3];
+                for (r, &p) in row.iter_mut().zip(src) {
+                    *r += w * p as f32;
+                }
+            }
+            for (ox, (x0, wx)) in xs.iter().enumerate() {
+                let o = oy * self.dst_w + ox;
+                for c in 0..3 {
+                    let s = src_ch[c];
+                    let v: f32 = wx
+                        .iter()
+                        .enumerate()
+                        .map(|(k, &w)| w * row[(x0 + k) * 3 + s])
+                        .sum();
                     out[c * plane + o] = v * a[c] + b[c];
                 }
             }
@@ -99,7 +197,7 @@ mod tests {
             ..spec()
         };
         let frame: Vec<u8> = vec![255, 0, 0, 0, 255, 0, 0, 0, 255, 51, 102, 153];
-        let r = Resampler::new(2, 2, 2, 2);
+        let r = Resampler::new(2, 2, 2, 2, Resize::Bilinear);
         let mut out = vec![0f32; 12];
         r.run(&frame, 6, &s, &mut out);
         // R plane, G plane, B plane
@@ -119,7 +217,7 @@ mod tests {
         };
         let frame: Vec<u8> = vec![255, 0, 0, 255, 0, 0, 255, 0, 0, 255, 0, 0];
         let mut out = vec![0f32; 12];
-        Resampler::new(2, 2, 2, 2).run(&frame, 6, &s, &mut out);
+        Resampler::new(2, 2, 2, 2, Resize::Bilinear).run(&frame, 6, &s, &mut out);
         assert!(out[..8].iter().all(|&v| v == 0.0) && out[8..].iter().all(|&v| v == 1.0));
     }
 
@@ -137,7 +235,57 @@ mod tests {
             frame.extend_from_slice(&[v, v, v]);
         }
         let mut out = vec![0f32; 6];
-        Resampler::new(4, 1, 2, 1).run(&frame, 12, &s, &mut out);
+        Resampler::new(4, 1, 2, 1, Resize::Bilinear).run(&frame, 12, &s, &mut out);
         assert_eq!(&out[..2], &[50.0, 225.0]);
+    }
+
+    #[test]
+    fn area_averages_whole_boxes_and_splits_partial_pixels() {
+        let s = InputSpec {
+            mean: [0.0; 3],
+            std: [1.0; 3],
+            scale: 1.0,
+            ..spec()
+        };
+        let mut frame = Vec::new();
+        for v in [0u8, 100, 200, 250, 10, 20] {
+            frame.extend_from_slice(&[v, v, v]);
+        }
+        // 6 -> 2: boxes of three pixels.
+        let mut out = vec![0f32; 6];
+        Resampler::new(6, 1, 2, 1, Resize::Area).run(&frame, 18, &s, &mut out);
+        assert!(
+            (out[0] - 100.0).abs() < 1e-4 && (out[1] - 280.0 / 3.0).abs() < 1e-4,
+            "{out:?}"
+        );
+        // 6 -> 4: boxes of 1.5 pixels; the second takes half of pixel 1 and all of pixel 2.
+        let mut out = vec![0f32; 12];
+        Resampler::new(6, 1, 4, 1, Resize::Area).run(&frame, 18, &s, &mut out);
+        let expect = [
+            (0.0 + 50.0) / 1.5,
+            (50.0 + 200.0) / 1.5,
+            (250.0 + 5.0) / 1.5,
+            (5.0 + 20.0) / 1.5,
+        ];
+        for (o, e) in out[..4].iter().zip(expect) {
+            assert!((o - e).abs() < 1e-3, "{out:?}");
+        }
+        // A one-pixel shift of an edge changes the box it falls in by 1/3 of the step; the
+        // bilinear tables sample one pixel of each three here (1 and 4) and see nothing of it.
+        let shifted: Vec<u8> = [0u8, 0, 0, 255, 255, 255]
+            .iter()
+            .chain(&[0u8, 0, 255, 255, 255, 255])
+            .flat_map(|&v| [v, v, v])
+            .collect();
+        let (mut area, mut bil) = (vec![0f32; 12], vec![0f32; 12]);
+        Resampler::new(6, 2, 2, 2, Resize::Area).run(&shifted, 18, &s, &mut area);
+        Resampler::new(6, 2, 2, 2, Resize::Bilinear).run(&shifted, 18, &s, &mut bil);
+        // Rows 0 and 1 of the area output differ; bilinear gives the same for both rows
+        // (it samples pixels 1 and 4 of each row, which the shift does not touch).
+        assert!(
+            (area[0] - 0.0).abs() < 1e-4 && (area[2] - 85.0).abs() < 1e-3,
+            "{area:?}"
+        );
+        assert_eq!(bil[0], bil[2]);
     }
 }
