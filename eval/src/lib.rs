@@ -317,8 +317,8 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
         let (rgb, w, h) = x2c_dataset::make::read_rgb(&path)?;
         if input_desc.is_empty() {
             input_desc = format!(
-                "{w}x{h} -> {}x{} {:?}",
-                ct.input.width, ct.input.height, ct.input.channel_order
+                "{w}x{h} -> {}x{} {:?}, {} resize",
+                ct.input.width, ct.input.height, ct.input.channel_order, ct.input.resize
             );
         }
         let truth = &d.controls[i];
