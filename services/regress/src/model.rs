@@ -203,7 +203,7 @@ impl MappingModel {
         {
             self.resampler = Some(Resampler::new(width, height, mw, mh, spec.resize_mode()));
         }
-        let resampler = self.resampler.as_ref().expect("set above");
+        let resampler = self.resampler.as_mut().expect("set above");
         let (_, buf) = self.input.extract_tensor_mut();
         resampler.run(frame, stride, spec, buf);
     }

@@ -2,7 +2,7 @@
 //! half-pixel centres (torch `align_corners=False`, no antialiasing) or an area resize (box
 //! mean), channel reorder, scale, per-channel mean/std, NCHW float32. The frame is read in
 //! place (from shared memory); the only writes are into the model's input tensor and, for the
-//! area resize, one row buffer of `dst_h x src_w x 3` floats. Training (`train/`) implements
+//! area resize, one reused row buffer of `src_w x 3` floats. Training (`train/`) implements
 //! the same steps.
 
 use x2c_shared::contract::{ChannelOrder, InputSpec, Resize};
@@ -24,12 +24,56 @@ enum Tables {
         xs: Vec<(usize, usize, f32)>,
         ys: Vec<(usize, usize, f32)>,
     },
+    Area(AreaTables),
+}
+
+#[derive(Debug, Clone)]
+struct AreaTables {
     /// Per output column/row: first source index and the weights of the source pixels from
     /// there on (overlap with the output box / box width; they sum to 1).
-    Area {
-        xs: Vec<(usize, Vec<f32>)>,
-        ys: Vec<(usize, Vec<f32>)>,
-    },
+    xs: Vec<(usize, Vec<f32>)>,
+    ys: Vec<(usize, Vec<f32>)>,
+    /// One output row's weighted sum of source rows, `src_w x 3`; kept so that a frame costs
+    /// no allocation.
+    row: Vec<f32>,
+}
+
+/// The channel order and `(x * scale - mean) / std`, folded into `x * a + b` per output
+/// channel `c`, which reads source channel `src_ch[c]`.
+struct Norm {
+    src_ch: [usize; 3],
+    a: [f32; 3],
+    b: [f32; 3],
+}
+
+impl AreaTables {
+    /// Separable box means: the weighted source rows of each output row into `row`, then the
+    /// weighted columns of `row`.
+    fn run(&mut self, frame: &[u8], stride: usize, n: &Norm, out: &mut [f32]) {
+        let (dst_w, width) = (self.xs.len(), self.row.len());
+        let plane = dst_w * self.ys.len();
+        for (oy, (y0, wy)) in self.ys.iter().enumerate() {
+            self.row.iter_mut().for_each(|v| *v = 0.0);
+            for (k, &w) in wy.iter().enumerate() {
+                let src = &frame[(y0 + k) * stride..(y0 + k) * stride + width];
+                for (r, &p) in self.row.iter_mut().zip(src) {
+                    *r += w * p as f32;
+                }
+            }
+            for (ox, (x0, wx)) in self.xs.iter().enumerate() {
+                let o = oy * dst_w + ox;
+                for c in 0..3 {
+                    let s = n.src_ch[c];
+                    let v: f32 = wx
+                        .iter()
+                        .enumerate()
+                        .map(|(k, &w)| w * self.row[(x0 + k) * 3 + s])
+                        .sum();
+                    out[c * plane + o] = v * n.a[c] + n.b[c];
+                }
+            }
+        }
+    }
 }
 
 fn axis(src: usize, dst: usize) -> Vec<(usize, usize, f32)> {
@@ -75,10 +119,11 @@ impl Resampler {
                 xs: axis(src_w, dst_w),
                 ys: axis(src_h, dst_h),
             },
-            Resize::Area => Tables::Area {
+            Resize::Area => Tables::Area(AreaTables {
                 xs: area_axis(src_w, dst_w),
                 ys: area_axis(src_h, dst_h),
-            },
+                row: vec![0.0; src_w * 3],
+            }),
         };
         Resampler {
             src_w,
@@ -93,32 +138,31 @@ impl Resampler {
     pub fn matches(&self, src_w: usize, src_h: usize, resize: Resize) -> bool {
         let kind = match self.kind {
             Tables::Bilinear { .. } => Resize::Bilinear,
-            Tables::Area { .. } => Resize::Area,
+            Tables::Area(_) => Resize::Area,
         };
         self.src_w == src_w && self.src_h == src_h && kind == resize
     }
 
     /// Writes the normalised NCHW tensor of one RGB8 frame into `out` (3 * dst_h * dst_w).
-    pub fn run(&self, frame: &[u8], stride: usize, spec: &InputSpec, out: &mut [f32]) {
+    pub fn run(&mut self, frame: &[u8], stride: usize, spec: &InputSpec, out: &mut [f32]) {
         let plane = self.dst_w * self.dst_h;
         debug_assert_eq!(out.len(), 3 * plane);
-        // Output channel c reads source channel src_ch[c].
         let src_ch = match spec.channel_order {
             ChannelOrder::Rgb => [0usize, 1, 2],
             ChannelOrder::Bgr => [2usize, 1, 0],
         };
-        // x*scale then (x - mean)/std  ==  x * a + b
-        let mut a = [0f32; 3];
-        let mut b = [0f32; 3];
+        let mut n = Norm {
+            src_ch,
+            a: [0.0; 3],
+            b: [0.0; 3],
+        };
         for c in 0..3 {
-            a[c] = spec.scale / spec.std[c];
-            b[c] = -spec.mean[c] / spec.std[c];
+            n.a[c] = spec.scale / spec.std[c];
+            n.b[c] = -spec.mean[c] / spec.std[c];
         }
-        let (xs, ys) = match &self.kind {
+        let (xs, ys) = match &mut self.kind {
             Tables::Bilinear { xs, ys } => (xs, ys),
-            Tables::Area { xs, ys } => {
-                return self.run_area(frame, stride, xs, ys, src_ch, a, b, out)
-            }
+            Tables::Area(t) => return t.run(frame, stride, &n, out),
         };
         for (oy, &(y0, y1, wy)) in ys.iter().enumerate() {
             let r0 = &frame[y0 * stride..];
@@ -126,7 +170,7 @@ impl Resampler {
             for (ox, &(x0, x1, wx)) in xs.iter().enumerate() {
                 let o = oy * self.dst_w + ox;
                 for c in 0..3 {
-                    let s = src_ch[c];
+                    let s = n.src_ch[c];
                     let p00 = r0[x0 * 3 + s] as f32;
                     let p01 = r0[x1 * 3 + s] as f32;
                     let p10 = r1[x0 * 3 + s] as f32;
@@ -134,46 +178,7 @@ impl Resampler {
                     let top = p00 + (p01 - p00) * wx;
                     let bot = p10 + (p11 - p10) * wx;
                     let v = top + (bot - top) * wy;
-                    out[c * plane + o] = v * a[c] + b[c];
-                }
-            }
-        }
-    }
-
-    /// Separable box means: the weighted rows of each output row into a `src_w x 3` float row
-    /// (one allocation per frame, 6 KB at 512 wide), then the weighted columns of that row.
-    #[allow(clippy::too_many_arguments)]
-    fn run_area(
-        &self,
-        frame: &[u8],
-        stride: usize,
-        xs: &[(usize, Vec<f32>)],
-        ys: &[(usize, Vec<f32>)],
-        src_ch: [usize; 3],
-        a: [f32; 3],
-        b: [f32; 3],
-        out: &mut [f32],
-    ) {
-        let plane = self.dst_w * self.dst_h;
-        let mut row = vec![0f32; self.src_w * 3];
-        for (oy, (y0, wy)) in ys.iter().enumerate() {
-            row.iter_mut().for_each(|v| *v = 0.0);
-            for (k, &w) in wy.iter().enumerate() {
-                let src = &frame[(y0 + k) * stride..(y0 + k) * stride + self.src_w * 3];
-                for (r, &p) in row.iter_mut().zip(src) {
-                    *r += w * p as f32;
-                }
-            }
-            for (ox, (x0, wx)) in xs.iter().enumerate() {
-                let o = oy * self.dst_w + ox;
-                for c in 0..3 {
-                    let s = src_ch[c];
-                    let v: f32 = wx
-                        .iter()
-                        .enumerate()
-                        .map(|(k, &w)| w * row[(x0 + k) * 3 + s])
-                        .sum();
-                    out[c * plane + o] = v * a[c] + b[c];
+                    out[c * plane + o] = v * n.a[c] + n.b[c];
                 }
             }
         }
@@ -197,7 +202,7 @@ mod tests {
             ..spec()
         };
         let frame: Vec<u8> = vec![255, 0, 0, 0, 255, 0, 0, 0, 255, 51, 102, 153];
-        let r = Resampler::new(2, 2, 2, 2, Resize::Bilinear);
+        let mut r = Resampler::new(2, 2, 2, 2, Resize::Bilinear);
         let mut out = vec![0f32; 12];
         r.run(&frame, 6, &s, &mut out);
         // R plane, G plane, B plane
