@@ -4,7 +4,7 @@ import argparse
 import json
 import sys
 
-from . import models
+from . import models, schema
 
 
 def train_args(p, lmkc=False):
@@ -35,7 +35,7 @@ def main(argv=None):
     t.add_argument("--backbone", default="resnet18", choices=models.BACKBONES)
     t.add_argument("--weights", default=None, help="local torchvision state dict for the backbone")
     t.add_argument("--size", type=int, default=224, help="input height = width, pixels")
-    t.add_argument("--resize", choices=("bilinear", "area"), default="bilinear",
+    t.add_argument("--resize", choices=schema.RESIZES, default="bilinear",
                    help="how frames are shrunk to --size (the contract's input.resize): bilinear "
                         "(the paper's code) or area (box mean: keeps small shifts visible)")
     t.add_argument("--epochs", type=int, default=100)
@@ -85,7 +85,7 @@ def main(argv=None):
     try:
         return run(a)
     except Exception as e:  # one line for a user, not a traceback
-        from . import data, infer, schema, train
+        from . import data, infer, train
         known = (train.TrainError, data.DatasetError, schema.SchemaError, models.BackboneError,
                  infer.ModelError)
         if isinstance(e, known):

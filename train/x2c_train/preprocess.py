@@ -17,6 +17,8 @@ rounding; tests/train_e2e.rs checks it against the Rust `Resampler` on a PNG.
 
 import numpy as np
 
+from . import schema
+
 
 def axis_table(src, dst):
     """Per output index: (left source index, right source index, weight of the right one),
@@ -54,8 +56,8 @@ class Preprocessor:
         self.src_w, self.src_h = src_w, src_h
         self.dst_w, self.dst_h = int(spec["width"]), int(spec["height"])
         self.resize = spec.get("resize", "bilinear")
-        if self.resize not in ("bilinear", "area"):
-            raise ValueError(f"resize {self.resize!r} is not bilinear or area")
+        if self.resize not in schema.RESIZES:
+            raise ValueError(f"resize {self.resize!r} is not one of {', '.join(schema.RESIZES)}")
         if self.resize == "area":
             self.ay = area_matrix(src_h, self.dst_h)
             self.axt = np.ascontiguousarray(area_matrix(src_w, self.dst_w).T)
@@ -95,7 +97,6 @@ class Preprocessor:
         for c in range(3):
             out[c] = v[:, :, self.src_ch[c]] * self.a[c] + self.b[c]
         return out
-
 
     def _area(self, rgb):
         """Rows, then columns, per channel -> float32 [h, w, 3]."""
