@@ -227,7 +227,6 @@ fn python_and_rust_preprocess_and_infer_alike_on_one_png() {
     let t = trained();
     let img = t.held_out.join("images0/000003.png");
     let rgb = image::open(&img).unwrap().into_rgb8();
-    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
     // 128 -> 64 would be a factor of 2, where bilinear with half-pixel centres is the 2 x 2 box
     // mean, i.e. area: compare the two modes on a 120 x 104 crop (factors 1.875 and 1.625).
     let crop = image::imageops::crop_imm(&rgb, 4, 12, 120, 104).to_image();
@@ -271,12 +270,20 @@ fn python_and_rust_preprocess_and_infer_alike_on_one_png() {
         .map(|(a, b)| (a - b).abs())
         .fold(0f32, f32::max);
     assert!(d > 1e-2, "bilinear and area inputs differ by only {d}");
-    let mut m = x2c_regress::MappingModel::load(&t.model, 1).unwrap();
+    python_and_rust_infer_alike(&t.model, t);
+}
 
+/// onnxruntime-python on `model` equals `MappingModel::infer` within 1e-4 on one held-out PNG,
+/// and another PNG gives other controls (so the comparison can fail).
+fn python_and_rust_infer_alike(model: &Path, t: &Trained) {
+    let img = t.held_out.join("images0/000003.png");
+    let rgb = image::open(&img).unwrap().into_rgb8();
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    let mut m = x2c_regress::MappingModel::load(model, 1).unwrap();
     let out = x2c_train(&[
         "predict",
         "--model",
-        t.model.to_str().unwrap(),
+        model.to_str().unwrap(),
         img.to_str().unwrap(),
     ]);
     let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
@@ -293,12 +300,55 @@ fn python_and_rust_preprocess_and_infer_alike_on_one_png() {
         .map(|(a, b)| (a - b as f64).abs())
         .fold(0f64, f64::max);
     assert!(d <= 1e-4, "outputs differ by {d}: {py_out:?} vs {rs_out:?}");
-    // The check can fail: another image gives other controls.
     let other = image::open(t.held_out.join("images0/000040.png"))
         .unwrap()
         .into_rgb8();
     let o = m.infer(other.as_raw(), w, h, 3 * w).unwrap();
     assert!(o.iter().zip(rs_out).any(|(a, b)| (a - b).abs() > 1e-3));
+}
+
+/// The shipped default's departures from the paper's recipe put constants into the graph (the
+/// mean image before the backbone, the SDs after the head): a model trained with them deploys
+/// to the regress stage as exactly as one without. (4 epochs of 400 images, ~2 s: after one
+/// epoch of 200 the model still answers every image alike to 1e-5, too alike for the check to
+/// tell one image's controls from another's.)
+#[test]
+fn short_budget_options_export_and_deploy_alike() {
+    let t = trained();
+    let model = t.dir.join("tiny-short-budget.onnx");
+    x2c_train(&[
+        "train",
+        "--data",
+        t.train.to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+        "--backbone",
+        "shufflenet_v2_x0_5",
+        "--size",
+        "64",
+        "--epochs",
+        "4",
+        "--batch",
+        "16",
+        "--max-images",
+        "400",
+        "--threads",
+        "1",
+        "--no-lmkc",
+        "--mean-image",
+        "--standardize",
+        "--loss",
+        "mse",
+    ]);
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(t.dir.join("tiny-short-budget.train.json")).unwrap(),
+    )
+    .unwrap();
+    let training = &report["training"];
+    assert_eq!(training["mean_image"], true);
+    assert_eq!(training["standardize"], true);
+    assert_eq!(training["loss"], "mse");
+    python_and_rust_infer_alike(&model, t);
 }
 
 #[test]

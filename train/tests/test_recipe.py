@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from x2c_train import data, models, schema
-from x2c_train.train import cosine_with_warmup
+from x2c_train.train import TrainError, cosine_with_warmup, loss_function, target_scale
 
 
 class ScheduleTest(unittest.TestCase):
@@ -57,6 +57,38 @@ class ModelTest(unittest.TestCase):
         y = models.Deployed(Wild(), lo, hi)(torch.zeros(1, 3, 8, 8))[0].numpy()
         for k, x in enumerate(c):
             self.assertEqual(y[k], np.float32(x["max"] if k % 2 == 0 else x["min"]), x["name"])
+
+    def test_mean_image_is_subtracted_before_the_backbone(self):
+        torch.manual_seed(0)
+        net = models.MappingNet("resnet10", 32).eval()
+        x = torch.rand(2, 3, 32, 32)
+        m = torch.rand(3, 32, 32)
+        plain = net(x - m)
+        net.set_mean_image(m)
+        torch.testing.assert_close(net(x), plain)
+        self.assertFalse(torch.allclose(net(x), plain + 0.01), "the comparison can fail")
+
+    def test_output_scale_keeps_the_mean_start_in_raw_units(self):
+        net = models.MappingNet("shufflenet_v2_x0_5", 64)
+        mean = np.linspace(0, 1, 30).astype(np.float32)
+        scale = np.linspace(0.1, 2, 30).astype(np.float32)
+        net.init_output(mean, scale)
+        np.testing.assert_allclose((net.head[-1].bias * net.out_scale).detach().numpy(), mean, rtol=1e-6)
+        np.testing.assert_allclose(net.out_scale.numpy(), scale)
+
+    def test_target_scale_is_the_sd_floored_at_a_percent_of_range(self):
+        y = torch.tensor([[0.0, 5.0], [2.0, 5.0]])
+        np.testing.assert_allclose(target_scale(y, np.array([1.0, 3.0], dtype=np.float32)),
+                                   [np.sqrt(2.0), 0.03], rtol=1e-6)
+
+    def test_losses(self):
+        err = torch.tensor([[0.005, -0.5]])
+        self.assertAlmostEqual(float(loss_function("mse", 0.01)(err)), 0.5 * (0.005 ** 2 + 0.25) / 2, places=7)
+        # Huber delta 0.01: quadratic inside delta, linear (delta * (|e| - delta / 2)) outside.
+        self.assertAlmostEqual(float(loss_function("huber", 0.01)(err)),
+                               (0.5 * 0.005 ** 2 + 0.01 * (0.5 - 0.005)) / 2, places=7)
+        with self.assertRaises(TrainError):
+            loss_function("cauchy", 0.01)
 
     def test_unknown_backbone_is_refused(self):
         with self.assertRaises(models.BackboneError):

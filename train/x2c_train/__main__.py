@@ -38,6 +38,12 @@ def main(argv=None):
     t.add_argument("--resize", choices=schema.RESIZES, default="bilinear",
                    help="how frames are shrunk to --size (the contract's input.resize): bilinear "
                         "(the paper's code) or area (box mean: keeps small shifts visible)")
+    t.add_argument("--loss", choices=("huber", "mse"), default="huber",
+                   help="huber (the paper's, --huber-delta) or mse (half the squared error)")
+    t.add_argument("--standardize", action="store_true",
+                   help="measure the loss in each control's training SD instead of raw units")
+    t.add_argument("--mean-image", action="store_true",
+                   help="subtract the training set's per-pixel mean image inside the network")
     t.add_argument("--epochs", type=int, default=100)
     t.add_argument("--batch", type=int, default=128)
     t.add_argument("--warmup", type=float, default=0.02, help="warm-up fraction of all steps")
@@ -54,6 +60,9 @@ def main(argv=None):
                    help="also train the LMKC baseline to OUT's stem + .lmkc.onnx (default)")
     t.add_argument("--no-lmkc", dest="lmkc", action="store_false")
     t.add_argument("--lmkc-epochs", type=int, default=200)
+    t.add_argument("--lmkc-lr", type=float, default=1e-3,
+                   help="the LMKC's learning rate (it keeps the paper's Huber 0.01 and weight "
+                        "decay 0.05 whatever --lr, --loss, --huber-delta, --weight-decay say)")
     t.add_argument("--report", default=None, help="JSON report (default OUT's stem + .train.json)")
 
     lm = sub.add_parser("lmkc", help="train the LMKC landmark baseline and export it")
@@ -106,6 +115,9 @@ def run(a):
             if os.path.exists(os.path.join(a.data, "landmarks.jsonl")):
                 la = argparse.Namespace(**vars(a))
                 la.out, la.epochs, la.batch, la.hidden = stem + ".lmkc.onnx", a.lmkc_epochs, 256, 128
+                # The baseline keeps its own recipe: the mapping network's options must not
+                # weaken (or strengthen) what it is compared against.
+                la.lr, la.huber_delta, la.weight_decay = a.lmkc_lr, 0.01, 0.05
                 la.model_id = None
                 rep["lmkc"] = train_lmkc(la)
             else:

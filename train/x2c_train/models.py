@@ -87,19 +87,37 @@ class MappingNet(nn.Module):
             nn.Linear(256, num_controls),
         )
         self.feature_width = width
+        # Both stay neutral (zeros, ones) unless training asks for them; they are constants of
+        # the exported graph, so the contract's preprocessing does not change.
+        self.register_buffer("mean_image", torch.zeros(1, 3, image_size, image_size))
+        self.register_buffer("out_scale", torch.ones(num_controls))
 
-    def init_output(self, mean):
+    def init_output(self, mean, scale=None):
         """Starts the last layer's bias at the training mean, so training spends its steps on
         the deviations instead of on finding the offsets of 30 differently-ranged controls.
         The weights keep their default init: shrinking them would shrink every gradient that
         reaches the backbone, and with the Huber delta of 0.01 those are already near Adam's
-        epsilon (the backbone then barely learns)."""
+        epsilon (the backbone then barely learns).
+
+        `scale` (per control, e.g. the training SD) makes the head work in those units: the
+        output is head(features) * scale, so a head output of 1 is one SD of every control,
+        instead of 4.6 rad of gaze range and 0.04 rad of head pitch."""
         last = self.head[-1]
         with torch.no_grad():
-            last.bias.copy_(torch.as_tensor(mean, dtype=last.bias.dtype))
+            if scale is not None:
+                self.out_scale.copy_(torch.as_tensor(scale, dtype=last.bias.dtype))
+            last.bias.copy_(torch.as_tensor(mean, dtype=last.bias.dtype) / self.out_scale)
+
+    def set_mean_image(self, image):
+        """Subtracts `image` ([3, H, W] or [1, 3, H, W], preprocessed units) from every input
+        before the backbone: AlexNet's per-pixel mean image. The robot's face and the
+        background are the same in every frame; without it the first layers must learn to
+        cancel that template before the few pixels an expression moves can show."""
+        with torch.no_grad():
+            self.mean_image.copy_(torch.as_tensor(image, dtype=torch.float32).reshape(self.mean_image.shape))
 
     def forward(self, x):
-        return self.head(self.features(x))
+        return self.head(self.features(x - self.mean_image)) * self.out_scale
 
 
 class Deployed(nn.Module):

@@ -2,6 +2,11 @@
 schedule with 2 % linear warm-up, gradient clipping at norm 1.0, Huber loss (delta 0.01) on the
 raw control values, batch 128, 100 epochs - every number a flag, those the defaults.
 
+Two departures, off by default, for short CPU budgets (`--standardize`, `--mean-image`): the
+loss measured in each control's training SD (the head then works in SDs), and the training
+set's per-pixel mean image subtracted inside the network. Both are constants of the exported
+graph; the contract's preprocessing is the same either way.
+
 Images go through `preprocess.Preprocessor` (the contract's steps, the Rust regress stage's
 code path) once each: held in memory when they fit (`--cache`), else decoded per step by
 DataLoader workers. The run is seeded (model init, shuffling, subsampling).
@@ -163,6 +168,38 @@ def mae_report(pred, truth, width):
     return {"mae": float(err.mean()), "mae_normalized": float((err / width).mean())}
 
 
+def target_scale(y, width):
+    """Each control's training SD, floored at 1 % of its range width (a control that never
+    moves in the training data would otherwise divide by zero)."""
+    sd = y.std(0) if len(y) > 1 else torch.zeros(y.shape[1])
+    return torch.maximum(sd, torch.as_tensor(width) * 0.01).numpy()
+
+
+def mean_image(ds, indices, spec, seed, n=2000):
+    """The per-pixel mean of (at most n of) the preprocessed training images, for
+    `--mean-image` when they are not held in memory."""
+    images = ImageSet(ds, subsample(indices, n, seed), spec)
+    total = None
+    bar = Progress(len(images), "mean image")
+    for k in range(len(images)):
+        x = images[k][0].double()
+        total = x if total is None else total + x
+        bar.update(1)
+    bar.close()
+    return (total / max(len(images), 1)).float()
+
+
+def loss_function(kind, huber_delta):
+    """err -> scalar. huber: the paper's (delta in the units err is in: raw control values, or
+    SDs with --standardize); mse: half the squared error (Huber without its linear part)."""
+    if kind == "huber":
+        huber = nn.HuberLoss(delta=huber_delta)
+        return lambda err: huber(err, torch.zeros_like(err))
+    if kind == "mse":
+        return lambda err: 0.5 * err.pow(2).mean()
+    raise TrainError(f"unknown loss {kind!r}; choose huber or mse")
+
+
 def train(a):
     """Runs one training; `a` holds the CLI's options (see __main__). Returns the report."""
     started = time.time()
@@ -212,14 +249,17 @@ def train(a):
                                                  num_workers=a.workers) if val_idx else None
 
     net = models.MappingNet(a.backbone, a.size, weights_file=a.weights)
-    net.init_output(y_train.mean(0).numpy())
+    net.init_output(y_train.mean(0).numpy(),
+                    target_scale(y_train, width) if a.standardize else None)
+    if a.mean_image:
+        net.set_mean_image(x_train.mean(0) if cache else mean_image(ds, train_idx, spec, a.seed))
     net.to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=a.weight_decay)
     steps_per_epoch = math.ceil(len(train_idx) / a.batch)
     total = steps_per_epoch * a.epochs
     factor, warm = cosine_with_warmup(max(total, 1), a.warmup)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-    loss_fn = nn.HuberLoss(delta=a.huber_delta)
+    loss_fn = loss_function(a.loss, a.huber_delta)
     history = []
     n = len(train_idx)
     for epoch in range(1, a.epochs + 1):
@@ -236,7 +276,8 @@ def train(a):
         for xb, yb in batches:
             xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
             opt.zero_grad(set_to_none=True)
-            loss = loss_fn(net(xb), yb)
+            err = net(xb) - yb
+            loss = loss_fn(err / net.out_scale if a.standardize else err)
             loss.backward()
             nn.utils.clip_grad_norm_(net.parameters(), a.clip)
             opt.step()
@@ -269,7 +310,8 @@ def train(a):
                   "train": len(train_idx), "val": len(val_idx)},
         "backbone": a.backbone, "image_size": a.size, "resize": a.resize, "epochs": a.epochs, "batch": a.batch,
         "lr": a.lr, "weight_decay": a.weight_decay, "warmup_fraction": a.warmup,
-        "warmup_steps": warm, "steps": total, "grad_clip": a.clip, "huber_delta": a.huber_delta,
+        "warmup_steps": warm, "steps": total, "grad_clip": a.clip, "loss": a.loss, "huber_delta": a.huber_delta,
+        "standardize": a.standardize, "mean_image": a.mean_image,
         "seed": a.seed, "weights": os.path.basename(a.weights) if a.weights else None,
         "device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__,
         "python": platform.python_version(), "seconds": round(train_s, 1),
