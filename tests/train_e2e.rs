@@ -92,25 +92,7 @@ fn trained() -> &'static Trained {
             ]);
         }
         let model = dir.join("tiny.onnx");
-        x2c_train(&[
-            "train",
-            "--data",
-            train.to_str().unwrap(),
-            "--out",
-            model.to_str().unwrap(),
-            "--backbone",
-            "shufflenet_v2_x0_5",
-            "--size",
-            "64",
-            "--epochs",
-            "4",
-            "--batch",
-            "16",
-            "--threads",
-            "1",
-            "--lmkc-epochs",
-            "60",
-        ]);
+        train_tiny(&train, &model, &["--lmkc-epochs", "60"]);
         Trained {
             dir,
             train,
@@ -118,6 +100,30 @@ fn trained() -> &'static Trained {
             model,
         }
     })
+}
+
+/// `x2c_train train` of the tests' tiny model: ShuffleNet v2 x0.5 at 64 px, 4 epochs of batch
+/// 16 on one thread, plus `extra`.
+fn train_tiny(data: &Path, out: &Path, extra: &[&str]) -> String {
+    let mut args = vec![
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--backbone",
+        "shufflenet_v2_x0_5",
+        "--size",
+        "64",
+        "--epochs",
+        "4",
+        "--batch",
+        "16",
+        "--threads",
+        "1",
+    ];
+    args.extend_from_slice(extra);
+    x2c_train(&args)
 }
 
 fn eval_json(args: &[&str]) -> serde_json::Value {
@@ -316,30 +322,19 @@ fn python_and_rust_infer_alike(model: &Path, t: &Trained) {
 fn short_budget_options_export_and_deploy_alike() {
     let t = trained();
     let model = t.dir.join("tiny-short-budget.onnx");
-    x2c_train(&[
-        "train",
-        "--data",
-        t.train.to_str().unwrap(),
-        "--out",
-        model.to_str().unwrap(),
-        "--backbone",
-        "shufflenet_v2_x0_5",
-        "--size",
-        "64",
-        "--epochs",
-        "4",
-        "--batch",
-        "16",
-        "--max-images",
-        "400",
-        "--threads",
-        "1",
-        "--no-lmkc",
-        "--mean-image",
-        "--standardize",
-        "--loss",
-        "mse",
-    ]);
+    train_tiny(
+        &t.train,
+        &model,
+        &[
+            "--max-images",
+            "400",
+            "--no-lmkc",
+            "--mean-image",
+            "--standardize",
+            "--loss",
+            "mse",
+        ],
+    );
     let report: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(t.dir.join("tiny-short-budget.train.json")).unwrap(),
     )

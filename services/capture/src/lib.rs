@@ -23,6 +23,9 @@ use x2c_shared::time::{monotonic_ns, sleep_until_ns};
 use x2c_shared::NUM_CONTROLS;
 
 /// A producer of RGB8 frames.
+// `len` is a frame count that may be unknown (`None` = endless), not a container size: an
+// `is_empty` would have nothing to say about an endless camera.
+#[allow(clippy::len_without_is_empty)]
 pub trait FrameSource {
     /// Frame size in pixels.
     fn size(&self) -> (u32, u32);
