@@ -194,6 +194,16 @@ mod tests {
         ModelContract::canonical("t", false, "x", 2, 2).input
     }
 
+    /// No normalisation and no 1/255 scaling: outputs are the resampled byte values.
+    fn raw_spec() -> InputSpec {
+        InputSpec {
+            mean: [0.0; 3],
+            std: [1.0; 3],
+            scale: 1.0,
+            ..spec()
+        }
+    }
+
     #[test]
     fn identity_size_is_exact_normalisation() {
         let s = InputSpec {
@@ -229,12 +239,7 @@ mod tests {
     #[test]
     fn downscale_by_two_averages_pairs() {
         // 4x1 -> 2x1 with half-pixel centres samples at 0.5 and 2.5: the mean of each pair.
-        let s = InputSpec {
-            mean: [0.0; 3],
-            std: [1.0; 3],
-            scale: 1.0,
-            ..spec()
-        };
+        let s = raw_spec();
         let mut frame = Vec::new();
         for v in [0u8, 100, 200, 250] {
             frame.extend_from_slice(&[v, v, v]);
@@ -246,12 +251,7 @@ mod tests {
 
     #[test]
     fn area_averages_whole_boxes_and_splits_partial_pixels() {
-        let s = InputSpec {
-            mean: [0.0; 3],
-            std: [1.0; 3],
-            scale: 1.0,
-            ..spec()
-        };
+        let s = raw_spec();
         let mut frame = Vec::new();
         for v in [0u8, 100, 200, 250, 10, 20] {
             frame.extend_from_slice(&[v, v, v]);
