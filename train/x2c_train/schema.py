@@ -128,7 +128,7 @@ def validate_contract(c):
     if i["layout"] != "NCHW":
         bad("input.layout", '"NCHW"', i["layout"])
     if i.get("resize", "bilinear") not in RESIZES:
-        bad("input.resize", '"bilinear" or "area"', i["resize"])
+        bad("input.resize", " or ".join(f'"{r}"' for r in RESIZES), i["resize"])
     for k in ("height", "width"):
         if not 8 <= i[k] <= 1024:
             bad(f"input.{k}", "8..=1024", i[k])
