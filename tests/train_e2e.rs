@@ -198,6 +198,36 @@ fn trained_model_loads_in_regress_and_beats_mean_on_a_held_out_render() {
     let n = r["n"].as_f64().unwrap();
     assert!((sem - r["model"]["sd"].as_f64().unwrap() / n.sqrt()).abs() < 1e-12);
     assert!(png.is_file());
+
+    // `--split train` scores the images it was trained on (the overfitting gap's other side).
+    let split: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t.train.join("split.json")).unwrap())
+            .unwrap();
+    let tr = eval_json(&[
+        "eval",
+        "--model",
+        t.model.to_str().unwrap(),
+        "--data",
+        t.train.to_str().unwrap(),
+        "--split",
+        "train",
+        "--png",
+        t.dir.join("eval-train.png").to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(
+        tr["n"].as_u64(),
+        Some(split["train"].as_array().unwrap().len() as u64)
+    );
+    assert!(
+        tr["notes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|s| s.as_str().unwrap().contains("trained on these images")),
+        "{}",
+        tr["notes"]
+    );
 }
 
 /// A copy of `model` whose contract names another `input.resize` (the weights stay: only the

@@ -40,6 +40,9 @@ pub enum SplitArg {
     Test,
     /// Every record (e.g. a set rendered with a seed the model never saw).
     All,
+    /// The training 80 %: on the model's own training data, its gap to `test` is how much it
+    /// memorised instead of learned.
+    Train,
 }
 
 #[derive(Debug, Clone, clap::Args)]
@@ -225,6 +228,7 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
     let mut idx: Vec<usize> = match a.split {
         SplitArg::Test => split.test.clone(),
         SplitArg::All => (0..d.len()).collect(),
+        SplitArg::Train => split.train.clone(),
     };
     if let Some(n) = a.limit {
         idx.truncate(n);
@@ -232,11 +236,18 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
     if idx.is_empty() {
         bail!("{}: the {:?} split is empty", a.data.display(), a.split);
     }
-    if ct.training_data_hash.as_deref() == Some(data_hash.as_str()) && a.split == SplitArg::All {
-        notes.push(
-            "the model was trained on this dataset: --split all includes its training images"
-                .into(),
-        );
+    if ct.training_data_hash.as_deref() == Some(data_hash.as_str()) {
+        match a.split {
+            SplitArg::All => notes.push(
+                "the model was trained on this dataset: --split all includes its training images"
+                    .into(),
+            ),
+            SplitArg::Train => notes.push(
+                "the model was trained on these images: compare with --split test for the gap"
+                    .into(),
+            ),
+            SplitArg::Test => {}
+        }
     }
     let (pool, pool_name) = match &a.train_data {
         Some(t) => {
@@ -250,8 +261,8 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
         }
         None => {
             let pool: Vec<_> = split.train.iter().map(|&i| d.controls[i]).collect();
-            if a.split == SplitArg::All {
-                notes.push("RT/MEAN draw from DATA's own train split, which --split all also evaluates; give --train-data".into());
+            if a.split != SplitArg::Test {
+                notes.push("RT/MEAN draw from DATA's own train split, which this split also evaluates; give --train-data".into());
             }
             (
                 pool,
@@ -347,10 +358,10 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
     let png = a.png.clone().unwrap_or_else(|| {
         a.data.join(format!(
             "eval_{}.png",
-            if a.split == SplitArg::Test {
-                "test"
-            } else {
-                "all"
+            match a.split {
+                SplitArg::Test => "test",
+                SplitArg::All => "all",
+                SplitArg::Train => "train",
             }
         ))
     });

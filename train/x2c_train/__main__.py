@@ -53,7 +53,8 @@ def main(argv=None):
     t.add_argument("--cache", choices=("auto", "yes", "no"), default="auto",
                    help="hold the preprocessed images in memory (auto: if under --cache-gb)")
     t.add_argument("--cache-gb", type=float, default=8.0)
-    t.add_argument("--workers", type=int, default=2, help="DataLoader workers without the cache")
+    t.add_argument("--workers", type=int, default=2,
+                   help="decoding processes: preprocessing into the cache, or DataLoader workers without it")
     t.add_argument("--source-image", default="auto",
                    help="auto | none | x2c-robot | IMAGE | sha256:... (the contract's source_image)")
     t.add_argument("--lmkc", dest="lmkc", action="store_true", default=True,

@@ -9,10 +9,12 @@ graph; the contract's preprocessing is the same either way.
 
 Images go through `preprocess.Preprocessor` (the contract's steps, the Rust regress stage's
 code path) once each: held in memory when they fit (`--cache`), else decoded per step by
-DataLoader workers. The run is seeded (model init, shuffling, subsampling).
+DataLoader workers; `--workers` processes decode either way. The run is seeded (model init,
+shuffling, subsampling).
 """
 
 import math
+import multiprocessing as mp
 import os
 import platform
 import random
@@ -82,15 +84,38 @@ class ImageSet(torch.utils.data.Dataset):
         return torch.from_numpy(x), torch.from_numpy(self.ds.controls[i])
 
 
-def load_all(ds, indices, spec, desc):
-    """All images of `indices`, preprocessed, as one float32 tensor [N, 3, h, w]."""
+_worker_prep = None
+
+
+def _prep_init(spec):
+    global _worker_prep
+    _worker_prep = preprocess.Cache(spec)
+
+
+def _prep_one(path):
+    return _worker_prep(data.read_rgb(path))
+
+
+def load_all(ds, indices, spec, desc, workers=1):
+    """All images of `indices`, preprocessed, as one float32 tensor [N, 3, h, w].
+
+    Decoding a 512 px PNG and shrinking it costs ~10 ms of one core, minutes for a dataset, so
+    `workers` > 1 spreads it over forked processes (each with its own `preprocess.Cache`);
+    results come back in order, so the tensor is the same whatever the count."""
     h, w = int(spec["height"]), int(spec["width"])
     out = torch.empty((len(indices), 3, h, w), dtype=torch.float32)
-    prep = preprocess.Cache(spec)
+    paths = [ds.path(i) for i in indices]
     bar = Progress(len(indices), desc)
-    for k, i in enumerate(indices):
-        out[k] = torch.from_numpy(prep(data.read_rgb(ds.path(i))))
-        bar.update(1)
+    if workers > 1 and len(paths) >= 64 and "fork" in mp.get_all_start_methods():
+        with mp.get_context("fork").Pool(workers, initializer=_prep_init, initargs=(spec,)) as pool:
+            for k, x in enumerate(pool.imap(_prep_one, paths, chunksize=16)):
+                out[k] = torch.from_numpy(x)
+                bar.update(1)
+    else:
+        prep = preprocess.Cache(spec)
+        for k, p in enumerate(paths):
+            out[k] = torch.from_numpy(prep(data.read_rgb(p)))
+            bar.update(1)
     bar.close()
     return out
 
@@ -237,8 +262,8 @@ def train(a):
     gen = torch.Generator().manual_seed(a.seed)
     if cache:
         log(f"preprocessing once into memory ({est_gb:.2f} GB)")
-        x_train = load_all(ds, train_idx, spec, "preprocess train")
-        x_val = load_all(ds, val_idx, spec, "preprocess val  ") if val_idx else None
+        x_train = load_all(ds, train_idx, spec, "preprocess train", a.workers)
+        x_val = load_all(ds, val_idx, spec, "preprocess val  ", a.workers) if val_idx else None
         loader = None
     else:
         log(f"decoding per step ({est_gb:.1f} GB would not fit --cache-gb {a.cache_gb}); {a.workers} workers")
