@@ -477,3 +477,55 @@ fn eval_refuses_models_without_contract_or_with_other_controls() {
         &["expected [N, 30], actual [N, 29]"],
     );
 }
+
+/// An LMKC trained on landmarks snapped to a grid (`--quantize-px`) is fed the same snapped
+/// landmarks by `x2c eval`: on the same records, Rust's LMKC MAE is Python's validation MAE.
+#[test]
+fn quantized_lmkc_is_evaluated_on_the_same_grid() {
+    let t = trained();
+    let out = t.dir.join("lmkc-q16.onnx");
+    let py: serde_json::Value = serde_json::from_str(
+        x2c_train(&[
+            "lmkc",
+            "--data",
+            t.train.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--quantize-px",
+            "16",
+            "--epochs",
+            "60",
+        ])
+        .lines()
+        .last()
+        .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(py["input"]["quantize_px"].as_u64(), Some(16));
+    let r = eval_json(&[
+        "eval",
+        "--model",
+        t.model.to_str().unwrap(),
+        "--data",
+        t.train.to_str().unwrap(),
+        "--split",
+        "test",
+        "--lmkc",
+        out.to_str().unwrap(),
+        "--png",
+        t.dir.join("eval-q16.png").to_str().unwrap(),
+        "--json",
+    ]);
+    let rust = r["baselines"]["lmkc"]["mae"].as_f64().unwrap();
+    let python = py["val_mae"].as_f64().unwrap();
+    eprintln!("LMKC on a 16 px grid (128 px renders): Rust {rust:.6}, Python {python:.6}");
+    assert!(
+        (rust - python).abs() < 1e-5,
+        "Rust {rust} vs Python {python}: the two sides snap differently"
+    );
+    assert!(r["notes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|s| s.as_str().unwrap().contains("16 x 16 px cell")));
+}

@@ -293,6 +293,13 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
     let mut lmkc = match (&lmkc_path, &marks) {
         (Some(p), Some(_)) => {
             let m = LmkcModel::load(p)?;
+            if m.quantize_px() > 0 {
+                notes.push(format!(
+                    "LMKC {} reads each landmark snapped to the centre of its {q} x {q} px cell (input.quantize_px)",
+                    m.meta.model_id,
+                    q = m.quantize_px()
+                ));
+            }
             if m.meta.training_data_hash != ct.training_data_hash {
                 notes.push(format!(
                     "LMKC {} was trained on other data ({:?}) than the model ({:?})",

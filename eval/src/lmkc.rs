@@ -6,7 +6,9 @@
 //! `input.landmarks` must be the renderer's landmark names in order (`x2c_sim::LANDMARK_NAMES`),
 //! `input.normalization` `"xy_over_image_size"` (x / image width, y / image height, flattened
 //! `[x0, y0, x1, y1, ...]`), `output.controls` all 30 controls once each, `output.units` their
-//! units.
+//! units. `input.quantize_px` (absent or 0: exact) snaps each landmark to the centre of its
+//! Q x Q pixel cell first ([`snap`]): the renderer's landmarks are exact, a detector's are not,
+//! and Q = 8 on a 512 px image is the 64 px grid the shipped model sees.
 
 use std::path::{Path, PathBuf};
 
@@ -44,6 +46,8 @@ struct InputMeta {
     name: String,
     landmarks: Vec<String>,
     normalization: String,
+    #[serde(default)]
+    quantize_px: u32,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -62,6 +66,16 @@ pub struct LmkcMeta {
     pub training_data_hash: Option<String>,
     input: InputMeta,
     output: OutputMeta,
+}
+
+/// A landmark coordinate (pixels) moved to the centre of its `q`-pixel cell; `q` = 0: as is.
+/// f32 in the order `x2c_train.lmkc.snap` computes it, so training and evaluation agree exactly.
+pub fn snap(v: f32, q: u32) -> f32 {
+    if q == 0 {
+        return v;
+    }
+    let q = q as f32;
+    ((v / q).floor() + 0.5) * q
 }
 
 pub struct LmkcModel {
@@ -190,6 +204,11 @@ impl LmkcModel {
         })
     }
 
+    /// The cell size the landmarks are snapped to before they are fed (0: exact).
+    pub fn quantize_px(&self) -> u32 {
+        self.meta.input.quantize_px
+    }
+
     /// Controls (canonical order) from one image's landmarks (pixels) and its size.
     pub fn infer(
         &mut self,
@@ -208,9 +227,10 @@ impl LmkcModel {
         }
         {
             let (_, buf) = self.input.extract_tensor_mut();
+            let q = self.meta.input.quantize_px;
             for (k, m) in marks.iter().enumerate() {
-                buf[2 * k] = m.x / width as f32;
-                buf[2 * k + 1] = m.y / height as f32;
+                buf[2 * k] = snap(m.x, q) / width as f32;
+                buf[2 * k + 1] = snap(m.y, q) / height as f32;
             }
         }
         let rt = |msg: String| LmkcError::Runtime {
@@ -232,5 +252,20 @@ impl LmkcModel {
             out[self.out_to_canon[j]] = v;
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::snap;
+
+    #[test]
+    fn snap_moves_to_the_cell_centre() {
+        assert_eq!(snap(13.7, 0), 13.7);
+        assert_eq!(snap(13.7, 8), 12.0);
+        assert_eq!(snap(16.0, 8), 20.0);
+        assert_eq!(snap(15.999, 8), 12.0);
+        assert_eq!(snap(0.0, 8), 4.0);
+        assert_eq!(snap(511.9, 8), 508.0);
     }
 }

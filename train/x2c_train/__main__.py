@@ -71,6 +71,9 @@ def main(argv=None):
     lm.add_argument("--epochs", type=int, default=200)
     lm.add_argument("--batch", type=int, default=256)
     lm.add_argument("--hidden", type=int, default=128)
+    lm.add_argument("--quantize-px", type=int, default=0, metavar="Q",
+                    help="snap each landmark to the centre of its Q x Q pixel cell (a detector's "
+                         "resolution; 8 = the 64 px grid of a 512 px image); 0: exact")
 
     pr = sub.add_parser("predict", help="controls of images through an exported model (onnxruntime)")
     pr.add_argument("--model", required=True)

@@ -6,6 +6,10 @@ and height (y), flattened [x0, y0, x1, y1, ...] -> float32 [N, 2K]. The graph st
 with the training mean/std, runs Linear(2K,H)-ReLU-Linear(H,H)-ReLU-Linear(H,30) and clamps each
 control into its legal range. Exported as ONNX with an `x2c.lmkc` metadata JSON that `x2c eval`
 checks (landmark names, normalisation, output controls and units) before it runs it.
+
+`--quantize-px Q` (`input.quantize_px`, 0 = exact) snaps every landmark to the centre of its Q x Q
+pixel cell before normalising, in training and in `x2c eval` alike: the renderer's landmarks are
+exact, a detector's are not, and Q = 8 on a 512 px image is the 64 px grid the shipped model sees.
 """
 
 import json
@@ -53,9 +57,19 @@ def image_size(ds):
     return rgb.shape[1], rgb.shape[0]
 
 
-def features(marks, size):
-    w, h = size
+def snap(marks, q):
+    """Each coordinate (pixels, float32) moved to the centre of its q-pixel cell; q = 0: as is.
+    float32 throughout, in the order `x2c_eval::lmkc::snap` computes it."""
     x = marks.astype(np.float32).copy()
+    if q:
+        qf = np.float32(q)
+        x = (np.floor(x / qf) + np.float32(0.5)) * qf
+    return x
+
+
+def features(marks, size, quantize_px=0):
+    w, h = size
+    x = snap(marks, quantize_px)
     x[:, :, 0] /= w
     x[:, :, 1] /= h
     return x.reshape(len(x), -1)
@@ -74,7 +88,10 @@ def train_lmkc(a):
     split = data.load_split(ds, a.split_seed)
     tr = subsample(split["train"], a.max_images, a.seed)
     va = subsample(split["test"], a.val_max, a.seed + 1)
-    x_all = features(marks, image_size(ds))
+    q = int(getattr(a, "quantize_px", 0) or 0)
+    if q < 0:
+        raise TrainError(f"--quantize-px {q}: expected 0 (exact) or a cell size in pixels")
+    x_all = features(marks, image_size(ds), q)
     x, y = torch.from_numpy(x_all[tr]), torch.from_numpy(ds.controls[tr])
     ctrl = schema.controls()
     lo = np.array([c["min"] for c in ctrl], dtype=np.float32)
@@ -113,7 +130,8 @@ def train_lmkc(a):
         "lmkc_version": LMKC_VERSION,
         "model_id": a.model_id or f"x2c-lmkc-{ds.metadata_sha256[:8]}",
         "training_data_hash": ds.hash,
-        "input": {"name": "landmarks", "landmarks": list(names), "normalization": NORMALIZATION},
+        "input": {"name": "landmarks", "landmarks": list(names), "normalization": NORMALIZATION,
+                  "quantize_px": q},
         "output": {"name": "controls", "controls": schema.names(), "units": schema.units()},
         "hidden": a.hidden, "epochs": a.epochs, "train": len(tr), "seed": a.seed, **val,
     }
