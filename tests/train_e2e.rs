@@ -131,6 +131,39 @@ fn eval_json(args: &[&str]) -> serde_json::Value {
     serde_json::from_str(out.lines().last().unwrap()).unwrap()
 }
 
+/// `x2c eval --json` of `model` on `data`'s `split`, its chart to `png`, plus `extra`.
+fn eval_model(
+    model: &Path,
+    data: &Path,
+    split: &str,
+    png: &Path,
+    extra: &[&str],
+) -> serde_json::Value {
+    let mut args = vec![
+        "eval",
+        "--model",
+        model.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--split",
+        split,
+        "--png",
+        png.to_str().unwrap(),
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    eval_json(&args)
+}
+
+/// Whether one of an eval report's notes contains `text`.
+fn has_note(r: &serde_json::Value, text: &str) -> bool {
+    r["notes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|s| s.as_str().unwrap().contains(text))
+}
+
 #[test]
 fn trained_model_loads_in_regress_and_beats_mean_on_a_held_out_render() {
     let t = trained();
@@ -159,20 +192,13 @@ fn trained_model_loads_in_regress_and_beats_mean_on_a_held_out_render() {
     );
 
     let png = t.dir.join("eval.png");
-    let r = eval_json(&[
-        "eval",
-        "--model",
-        t.model.to_str().unwrap(),
-        "--data",
-        t.held_out.to_str().unwrap(),
-        "--split",
+    let r = eval_model(
+        &t.model,
+        &t.held_out,
         "all",
-        "--train-data",
-        t.train.to_str().unwrap(),
-        "--png",
-        png.to_str().unwrap(),
-        "--json",
-    ]);
+        &png,
+        &["--train-data", t.train.to_str().unwrap()],
+    );
     for k in ["rc", "rt", "mean", "lmkc"] {
         for f in ["mae", "sd", "sem", "mae_normalized"] {
             assert!(
@@ -203,31 +229,18 @@ fn trained_model_loads_in_regress_and_beats_mean_on_a_held_out_render() {
     let split: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(t.train.join("split.json")).unwrap())
             .unwrap();
-    let tr = eval_json(&[
-        "eval",
-        "--model",
-        t.model.to_str().unwrap(),
-        "--data",
-        t.train.to_str().unwrap(),
-        "--split",
+    let tr = eval_model(
+        &t.model,
+        &t.train,
         "train",
-        "--png",
-        t.dir.join("eval-train.png").to_str().unwrap(),
-        "--json",
-    ]);
+        &t.dir.join("eval-train.png"),
+        &[],
+    );
     assert_eq!(
         tr["n"].as_u64(),
         Some(split["train"].as_array().unwrap().len() as u64)
     );
-    assert!(
-        tr["notes"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .any(|s| s.as_str().unwrap().contains("trained on these images")),
-        "{}",
-        tr["notes"]
-    );
+    assert!(has_note(&tr, "trained on these images"), "{}", tr["notes"]);
 }
 
 /// A copy of `model` whose contract names another `input.resize` (the weights stay: only the
@@ -502,20 +515,13 @@ fn quantized_lmkc_is_evaluated_on_the_same_grid() {
     )
     .unwrap();
     assert_eq!(py["input"]["quantize_px"].as_u64(), Some(16));
-    let r = eval_json(&[
-        "eval",
-        "--model",
-        t.model.to_str().unwrap(),
-        "--data",
-        t.train.to_str().unwrap(),
-        "--split",
+    let r = eval_model(
+        &t.model,
+        &t.train,
         "test",
-        "--lmkc",
-        out.to_str().unwrap(),
-        "--png",
-        t.dir.join("eval-q16.png").to_str().unwrap(),
-        "--json",
-    ]);
+        &t.dir.join("eval-q16.png"),
+        &["--lmkc", out.to_str().unwrap()],
+    );
     let rust = r["baselines"]["lmkc"]["mae"].as_f64().unwrap();
     let python = py["val_mae"].as_f64().unwrap();
     eprintln!("LMKC on a 16 px grid (128 px renders): Rust {rust:.6}, Python {python:.6}");
@@ -523,9 +529,5 @@ fn quantized_lmkc_is_evaluated_on_the_same_grid() {
         (rust - python).abs() < 1e-5,
         "Rust {rust} vs Python {python}: the two sides snap differently"
     );
-    assert!(r["notes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .any(|s| s.as_str().unwrap().contains("16 x 16 px cell")));
+    assert!(has_note(&r, "16 x 16 px cell"), "{}", r["notes"]);
 }
