@@ -122,7 +122,7 @@ def run(a):
                 # The baseline keeps its own recipe: the mapping network's options must not
                 # weaken (or strengthen) what it is compared against.
                 la.lr, la.huber_delta, la.weight_decay = a.lmkc_lr, 0.01, 0.05
-                la.model_id = None
+                la.model_id, la.quantize_px = None, 0
                 rep["lmkc"] = train_lmkc(la)
             else:
                 print("x2c-train: no landmarks.jsonl: LMKC not trained", file=sys.stderr)

@@ -88,7 +88,7 @@ def train_lmkc(a):
     split = data.load_split(ds, a.split_seed)
     tr = subsample(split["train"], a.max_images, a.seed)
     va = subsample(split["test"], a.val_max, a.seed + 1)
-    q = int(getattr(a, "quantize_px", 0) or 0)
+    q = a.quantize_px
     if q < 0:
         raise TrainError(f"--quantize-px {q}: expected 0 (exact) or a cell size in pixels")
     x_all = features(marks, image_size(ds), q)

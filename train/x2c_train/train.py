@@ -99,23 +99,25 @@ def _prep_one(path):
 def load_all(ds, indices, spec, desc, workers=1):
     """All images of `indices`, preprocessed, as one float32 tensor [N, 3, h, w].
 
-    Decoding a 512 px PNG and shrinking it costs ~10 ms of one core, minutes for a dataset, so
+    Decoding a 512 px PNG and shrinking it costs ~7.5 ms of one core, minutes for a dataset, so
     `workers` > 1 spreads it over forked processes (each with its own `preprocess.Cache`);
     results come back in order, so the tensor is the same whatever the count."""
     h, w = int(spec["height"]), int(spec["width"])
     out = torch.empty((len(indices), 3, h, w), dtype=torch.float32)
     paths = [ds.path(i) for i in indices]
     bar = Progress(len(indices), desc)
+
+    def fill(tensors):
+        for k, x in enumerate(tensors):
+            out[k] = torch.from_numpy(x)
+            bar.update(1)
+
     if workers > 1 and len(paths) >= 64 and "fork" in mp.get_all_start_methods():
         with mp.get_context("fork").Pool(workers, initializer=_prep_init, initargs=(spec,)) as pool:
-            for k, x in enumerate(pool.imap(_prep_one, paths, chunksize=16)):
-                out[k] = torch.from_numpy(x)
-                bar.update(1)
+            fill(pool.imap(_prep_one, paths, chunksize=16))
     else:
-        prep = preprocess.Cache(spec)
-        for k, p in enumerate(paths):
-            out[k] = torch.from_numpy(prep(data.read_rgb(p)))
-            bar.update(1)
+        _prep_init(spec)
+        fill(map(_prep_one, paths))
     bar.close()
     return out
 
