@@ -357,10 +357,12 @@ fn python_and_rust_infer_alike(model: &Path, t: &Trained) {
 }
 
 /// The shipped default's departures from the paper's recipe put constants into the graph (the
-/// mean image before the backbone, the SDs after the head): a model trained with them deploys
-/// to the regress stage as exactly as one without. (4 epochs of 400 images, ~2 s: after one
-/// epoch of 200 the model still answers every image alike to 1e-5, too alike for the check to
-/// tell one image's controls from another's.)
+/// mean image before the backbone, the SDs after the head) and train in bf16 on NHWC batches
+/// with a flattened, truncated backbone: a model trained with them all (a narrow
+/// `resnet10_w16_flat3`) deploys to the regress stage as exactly as one without - the export is
+/// float32 and plain NCHW. (4 epochs of 400 images, a few seconds: after one epoch of 200 a
+/// model still answers every image alike to 1e-5, too alike for the check to tell one image's
+/// controls from another's.)
 #[test]
 fn short_budget_options_export_and_deploy_alike() {
     let t = trained();
@@ -376,6 +378,10 @@ fn short_budget_options_export_and_deploy_alike() {
             "--standardize",
             "--loss",
             "mse",
+            "--backbone",
+            "resnet10_w16_flat3",
+            "--bf16",
+            "--channels-last",
         ],
     );
     let report: serde_json::Value = serde_json::from_str(
@@ -386,6 +392,9 @@ fn short_budget_options_export_and_deploy_alike() {
     assert_eq!(training["mean_image"], true);
     assert_eq!(training["standardize"], true);
     assert_eq!(training["loss"], "mse");
+    assert_eq!(training["bf16"], true);
+    assert_eq!(training["channels_last"], true);
+    assert_eq!(report["contract"]["backbone"], "resnet10_w16_flat3");
     python_and_rust_infer_alike(&model, t);
 }
 

@@ -90,6 +90,37 @@ class ModelTest(unittest.TestCase):
         with self.assertRaises(TrainError):
             loss_function("cauchy", 0.01)
 
+    def test_resnet10_family_widths_and_flattened_stages(self):
+        # (name, feature width F at 64 px): the first stage's channels double per stage and
+        # the 64 px input halves four times before layer1 (16 x 16) and once per later stage.
+        for name, f in [("resnet10", 512), ("resnet10_w32", 256), ("resnet10_flat4", 512 * 2 * 2),
+                        ("resnet10_w48_flat3", 192 * 4 * 4), ("resnet10_w16_flat1", 16 * 16 * 16)]:
+            m, width = models.backbone(name, 64)
+            self.assertEqual(width, f, name)
+            self.assertTrue(models.is_backbone(name), name)
+        convs = [x for x in models.backbone("resnet10_w48_flat3", 64)[0].modules()
+                 if isinstance(x, torch.nn.Conv2d)]
+        self.assertEqual(convs[0].out_channels, 48)
+        self.assertEqual(max(c.out_channels for c in convs), 192, "layer4 is gone")
+        for bad in ("resnet10_flat5", "resnet10_flat3_w48", "resnet10_w"):
+            self.assertFalse(models.is_backbone(bad), bad)
+        for bad in ("resnet10_flat5", "resnet10_w2", "resnet10_flat3_w48"):
+            with self.assertRaises(models.BackboneError, msg=bad):
+                models.backbone(bad, 64)
+
+    def test_bf16_forward_hands_back_float32(self):
+        from argparse import Namespace
+        from x2c_train.train import forward
+        torch.manual_seed(0)
+        net = models.MappingNet("resnet10_w16_flat3", 32).eval()
+        x = torch.rand(2, 3, 32, 32)
+        plain = forward(net, x, Namespace(bf16=False, channels_last=False))
+        fast = forward(net.to(memory_format=torch.channels_last), x, Namespace(bf16=True, channels_last=True))
+        self.assertEqual(fast.dtype, torch.float32)
+        # bf16 keeps 8 bits of mantissa: close to the float32 pass, not equal to it.
+        torch.testing.assert_close(fast, plain, atol=0.05, rtol=0.05)
+        self.assertFalse(torch.equal(fast, plain), "the bf16 path ran in float32")
+
     def test_unknown_backbone_is_refused(self):
         with self.assertRaises(models.BackboneError):
             models.backbone("alexnet9000", 64)

@@ -26,13 +26,28 @@ def train_args(p, lmkc=False):
     p.add_argument("--lr", type=float, default=1e-3)
 
 
+def backbone_name(name):
+    if not models.is_backbone(name):
+        raise argparse.ArgumentTypeError(
+            f"unknown backbone {name!r}; choose one of {', '.join(models.BACKBONES)} or resnet10_wW_flatK")
+    return name
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m x2c_train", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     t = sub.add_parser("train", help="train the mapping network and export it (and LMKC)")
     train_args(t)
-    t.add_argument("--backbone", default="resnet18", choices=models.BACKBONES)
+    t.add_argument("--backbone", default="resnet18", type=backbone_name,
+                   help=f"{', '.join(models.BACKBONES)}, or resnet10_wW_flatK (W channels in the "
+                        "first stage, only the first K stages, flattened)")
+    t.add_argument("--bf16", action="store_true",
+                   help="run the forward pass under bfloat16 autocast (weights, loss and optimiser "
+                        "stay float32; the export is float32); 1.5x the images/s at batch 64 on this "
+                        "project's CPU (AMX); slow on a CPU without AMX or AVX-512 BF16")
+    t.add_argument("--channels-last", action="store_true",
+                   help="NHWC memory layout for the network and its batches (faster with --bf16)")
     t.add_argument("--weights", default=None, help="local torchvision state dict for the backbone")
     t.add_argument("--size", type=int, default=224, help="input height = width, pixels")
     t.add_argument("--resize", choices=schema.RESIZES, default="bilinear",

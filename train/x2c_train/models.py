@@ -7,6 +7,8 @@ torchvision APIs are used (the `weights=` builder argument, torchvision >= 0.13)
 code runs on Debian's torch 1.13 and on a current CUDA PyTorch.
 """
 
+import re
+
 import torch
 import torch.nn as nn
 import torchvision
@@ -17,18 +19,48 @@ SMALL_BACKBONES = ("shufflenet_v2_x0_5", "shufflenet_v2_x1_0", "mobilenet_v3_sma
                    "mobilenet_v2", "mnasnet0_5", "regnet_x_400mf", "resnet10", "resnet34")
 BACKBONES = PAPER_BACKBONES + SMALL_BACKBONES
 
+#: The resnet10 family: `resnet10[_wW][_flatK]` - W channels in the first stage (64 default;
+#: each later stage doubles it), and with `_flatK` only the first K stages, their last feature
+#: map flattened instead of averaged (see `_resnet10`). E.g. resnet10_w48_flat3 (the default
+#: model's).
+RESNET10 = re.compile(r"^resnet10(?:_w(\d+))?(?:_flat([1-4]))?$")
+
 
 class BackboneError(Exception):
     pass
 
 
-def _resnet10(weights=None):
+def is_backbone(name):
+    return name in BACKBONES or RESNET10.match(name) is not None
+
+
+def _resnet10(width=64, stages=None):
     """torchvision's ResNet with one BasicBlock per stage (ResNet18 has two): the ResNet18
-    design at about half its compute and 4.9 M parameters (ONNX ~20 MB instead of ~45 MB)."""
-    if weights is not None:
-        raise BackboneError("resnet10 has no published weights; use --weights FILE")
+    design at about half its compute and 4.9 M parameters (ONNX ~20 MB instead of ~45 MB).
+
+    `width` (first-stage channels, torchvision's 64 by default) trades capacity for steps: on
+    this project's 2-core CPU a 30-minute budget is short of steps, and resnet10_w48_flat3 runs
+    ~2.7x the images per second of resnet10, both in bf16 (BENCHMARKS.md, fourth round of
+    pilots), for a 22 % lower MAE in the same time. `stages` (1-4) keeps only the first stages and
+    flattens their last feature map instead of averaging it: the camera and the robot's face
+    are fixed, so *where* an edge is (the eyelid's row, a lip corner's column) is the signal,
+    and the head reads it per position; layer4's 2 x 2 map at 64 px adds compute that CPUs run
+    poorly. Built from torchvision's own ResNet and BasicBlock."""
     from torchvision.models.resnet import BasicBlock, ResNet
-    return ResNet(BasicBlock, [1, 1, 1, 1])
+    m = ResNet(BasicBlock, [1, 1, 1, 1])
+    if width != 64:
+        m.inplanes = width
+        m.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
+        m.bn1 = nn.BatchNorm2d(width)
+        m.layer1 = m._make_layer(BasicBlock, width, 1)
+        m.layer2 = m._make_layer(BasicBlock, 2 * width, 1, stride=2)
+        m.layer3 = m._make_layer(BasicBlock, 4 * width, 1, stride=2)
+        m.layer4 = m._make_layer(BasicBlock, 8 * width, 1, stride=2)
+    if stages is not None:
+        for k in range(stages + 1, 5):
+            setattr(m, f"layer{k}", nn.Identity())
+        m.avgpool = nn.Identity()       # ResNet.forward flattens what is left: C x H x W
+    return m
 
 
 def _strip_classifier(name, m):
@@ -46,17 +78,25 @@ def _strip_classifier(name, m):
 
 def backbone(name, image_size, weights_file=None):
     """(feature module, feature width F) for a torchvision model name."""
-    if name not in BACKBONES:
-        raise BackboneError(f"unknown backbone {name!r}; choose one of {', '.join(BACKBONES)}")
-    builder = _resnet10 if name == "resnet10" else getattr(torchvision.models, name, None)
-    if builder is None:
-        raise BackboneError(f"this torchvision ({torchvision.__version__}) has no {name}")
-    kwargs = {"weights": None}
-    if name.startswith("vit"):
-        if image_size % 16:
-            raise BackboneError(f"{name} needs an image size divisible by 16, got {image_size}")
-        kwargs["image_size"] = image_size
-    m = builder(**kwargs)
+    r10 = RESNET10.match(name)
+    if name not in BACKBONES and r10 is None:
+        raise BackboneError(f"unknown backbone {name!r}; choose one of {', '.join(BACKBONES)} "
+                            "or resnet10_wW_flatK")
+    if r10 is not None:
+        width = int(r10.group(1) or 64)
+        if not 4 <= width <= 256:
+            raise BackboneError(f"{name}: width {width} is outside 4..256")
+        m = _resnet10(width, int(r10.group(2)) if r10.group(2) else None)
+    else:
+        builder = getattr(torchvision.models, name, None)
+        if builder is None:
+            raise BackboneError(f"this torchvision ({torchvision.__version__}) has no {name}")
+        kwargs = {"weights": None}
+        if name.startswith("vit"):
+            if image_size % 16:
+                raise BackboneError(f"{name} needs an image size divisible by 16, got {image_size}")
+            kwargs["image_size"] = image_size
+        m = builder(**kwargs)
     if weights_file:
         state = torch.load(weights_file, map_location="cpu")
         if isinstance(state, dict) and "state_dict" in state:

@@ -227,6 +227,20 @@ def loss_function(kind, huber_delta):
     raise TrainError(f"unknown loss {kind!r}; choose huber or mse")
 
 
+def forward(net, xb, a):
+    """The training forward pass; `--bf16` runs it under bfloat16 autocast (convolutions and
+    matrix products in bf16, on AMX where the CPU has it) and hands float32 back, so the loss,
+    the gradients' accumulation and AdamW's state stay float32. The exported graph is float32:
+    deployment runs the same weights at higher precision than training did."""
+    if a.channels_last:
+        xb = xb.contiguous(memory_format=torch.channels_last)
+    if not a.bf16:
+        return net(xb)
+    with torch.autocast(xb.device.type, dtype=torch.bfloat16):
+        out = net(xb)
+    return out.float()
+
+
 def train(a):
     """Runs one training; `a` holds the CLI's options (see __main__). Returns the report."""
     started = time.time()
@@ -281,6 +295,8 @@ def train(a):
     if a.mean_image:
         net.set_mean_image(x_train.mean(0) if cache else mean_image(ds, train_idx, spec, a.seed))
     net.to(device)
+    if a.channels_last:
+        net.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=a.weight_decay)
     steps_per_epoch = math.ceil(len(train_idx) / a.batch)
     total = steps_per_epoch * a.epochs
@@ -303,7 +319,7 @@ def train(a):
         for xb, yb in batches:
             xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
             opt.zero_grad(set_to_none=True)
-            err = net(xb) - yb
+            err = forward(net, xb, a) - yb
             loss = loss_fn(err / net.out_scale if a.standardize else err)
             loss.backward()
             nn.utils.clip_grad_norm_(net.parameters(), a.clip)
@@ -339,6 +355,7 @@ def train(a):
         "lr": a.lr, "weight_decay": a.weight_decay, "warmup_fraction": a.warmup,
         "warmup_steps": warm, "steps": total, "grad_clip": a.clip, "loss": a.loss, "huber_delta": a.huber_delta,
         "standardize": a.standardize, "mean_image": a.mean_image,
+        "bf16": a.bf16, "channels_last": a.channels_last,
         "seed": a.seed, "weights": os.path.basename(a.weights) if a.weights else None,
         "device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__,
         "python": platform.python_version(), "seconds": round(train_s, 1),
