@@ -28,8 +28,7 @@ def train_args(p, lmkc=False):
 
 def backbone_name(name):
     if not models.is_backbone(name):
-        raise argparse.ArgumentTypeError(
-            f"unknown backbone {name!r}; choose one of {', '.join(models.BACKBONES)} or resnet10_wW_flatK")
+        raise argparse.ArgumentTypeError(models.unknown_backbone(name))
     return name
 
 

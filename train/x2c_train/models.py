@@ -34,6 +34,11 @@ def is_backbone(name):
     return name in BACKBONES or RESNET10.match(name) is not None
 
 
+def unknown_backbone(name):
+    """The one wording of the refusal, for the command line and for `backbone`."""
+    return f"unknown backbone {name!r}; choose one of {', '.join(BACKBONES)} or resnet10_wW_flatK"
+
+
 def _resnet10(width=64, stages=None):
     """torchvision's ResNet with one BasicBlock per stage (ResNet18 has two): the ResNet18
     design at about half its compute and 4.9 M parameters (ONNX ~20 MB instead of ~45 MB).
@@ -80,8 +85,7 @@ def backbone(name, image_size, weights_file=None):
     """(feature module, feature width F) for a torchvision model name."""
     r10 = RESNET10.match(name)
     if name not in BACKBONES and r10 is None:
-        raise BackboneError(f"unknown backbone {name!r}; choose one of {', '.join(BACKBONES)} "
-                            "or resnet10_wW_flatK")
+        raise BackboneError(unknown_backbone(name))
     if r10 is not None:
         width = int(r10.group(1) or 64)
         if not 4 <= width <= 256:
