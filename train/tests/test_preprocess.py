@@ -72,6 +72,16 @@ class PreprocessTest(unittest.TestCase):
         b = -np.asarray(s["mean"], dtype=np.float32) / np.asarray(s["std"], dtype=np.float32)
         np.testing.assert_allclose(fast, ref * a[:, None, None] + b[:, None, None], atol=1e-5)
 
+    def test_area_integer_box_sums_equal_float32_sums_bit_for_bit(self):
+        rng = np.random.default_rng(6)
+        img = rng.integers(0, 256, size=(512, 512, 3), dtype=np.uint8)
+        img[:8, :8] = 255  # a box at the largest sum
+        s = spec(64, 64, mean=[0, 0, 0], std=[1, 1, 1], scale=1.0, resize="area")
+        fast = preprocess.Preprocessor(512, 512, s)(img)
+        ref = img.reshape(64, 8, 64, 8, 3).astype(np.float32).sum(axis=(1, 3), dtype=np.float32)
+        np.testing.assert_array_equal(fast, (ref * np.float32(1 / 64)).transpose(2, 0, 1))
+        self.assertEqual(float(fast[0, 0, 0]), 255.0)
+
     def test_area_sees_a_one_pixel_shift_that_bilinear_misses(self):
         a = np.zeros((2, 6, 3), dtype=np.uint8)
         a[0, 3:], a[1, 2:] = 255, 255

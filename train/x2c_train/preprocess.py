@@ -101,10 +101,19 @@ class Preprocessor:
     def _area(self, rgb):
         """Rows, then columns, per channel -> float32 [h, w, 3]."""
         if self.src_h % self.dst_h == 0 and self.src_w % self.dst_w == 0:
-            # Whole-pixel boxes: the same means, without the matrix products (8x faster).
+            # Whole-pixel boxes: the same means without the matrix products. The box sums are
+            # taken in integers (rows into uint16, then columns into uint32): they are exact, and
+            # so is a float32 sum of bytes below 2**24, so the result is bit for bit the float32
+            # sum's - 9x faster than summing floats, which made preprocessing cost more than
+            # decoding the PNG.
             ky, kx = self.src_h // self.dst_h, self.src_w // self.dst_w
+            inv = np.float32(1.0 / (ky * kx))
+            if ky <= 257 and ky * kx * 255 < 2 ** 24:
+                rows = rgb.reshape(self.dst_h, ky, -1).sum(axis=1, dtype=np.uint16)
+                box = rows.reshape(self.dst_h, self.dst_w, kx, 3).sum(axis=2, dtype=np.uint32)
+                return box.astype(np.float32) * inv
             box = rgb.reshape(self.dst_h, ky, self.dst_w, kx, 3).astype(np.float32)
-            return box.sum(axis=(1, 3), dtype=np.float32) * np.float32(1.0 / (ky * kx))
+            return box.sum(axis=(1, 3), dtype=np.float32) * inv
         f = rgb.astype(np.float32).reshape(self.src_h, -1)
         rows = (self.ay @ f).reshape(self.dst_h, self.src_w, 3).transpose(0, 2, 1)  # [h, 3, src_w]
         return (rows @ self.axt).transpose(0, 2, 1)                                 # [h, w, 3]
