@@ -380,7 +380,9 @@ fn short_budget_options_export_and_deploy_alike() {
             "mse",
             "--backbone",
             "resnet10_w16_flat3",
+            // `on`, not `auto`: the bf16 path must run whether or not this CPU has AMX.
             "--bf16",
+            "on",
             "--channels-last",
         ],
     );
@@ -393,6 +395,7 @@ fn short_budget_options_export_and_deploy_alike() {
     assert_eq!(training["standardize"], true);
     assert_eq!(training["loss"], "mse");
     assert_eq!(training["bf16"], true);
+    assert_eq!(training["bf16_mode"], "on");
     assert_eq!(training["channels_last"], true);
     assert_eq!(report["contract"]["backbone"], "resnet10_w16_flat3");
     python_and_rust_infer_alike(&model, t);

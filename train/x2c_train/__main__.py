@@ -1,10 +1,11 @@
-"""x2c-train command line: `python -m x2c_train {train,lmkc,predict,preprocess,split,bench}`."""
+"""x2c-train command line: `python -m x2c_train {train,lmkc,predict,preprocess,split,bench,bench-train}`."""
 
 import argparse
 import json
 import sys
 
 from . import models, schema
+from .hardware import BF16_MODES
 
 
 def train_args(p, lmkc=False):
@@ -41,10 +42,12 @@ def main(argv=None):
     t.add_argument("--backbone", default="resnet18", type=backbone_name,
                    help=f"{', '.join(models.BACKBONES)}, or resnet10_wW_flatK (W channels in the "
                         "first stage, only the first K stages, flattened)")
-    t.add_argument("--bf16", action="store_true",
+    t.add_argument("--bf16", nargs="?", const="auto", default="off", choices=BF16_MODES,
                    help="run the forward pass under bfloat16 autocast (weights, loss and optimiser "
-                        "stay float32; the export is float32); 1.5x the images/s at batch 64 on this "
-                        "project's CPU (AMX); slow on a CPU without AMX or AVX-512 BF16")
+                        "stay float32; the export is float32). `--bf16` alone is `auto`: bfloat16 "
+                        "where the device computes it natively (AMX, AVX-512 BF16, a CUDA GPU "
+                        "that has it; 1.5x the images/s on this project's AMX CPU), float32 with "
+                        "a warning elsewhere (emulated it ran 8.9x slower). `on` forces it")
     t.add_argument("--channels-last", action="store_true",
                    help="NHWC memory layout for the network and its batches (faster with --bf16)")
     t.add_argument("--weights", default=None, help="local torchvision state dict for the backbone")
@@ -108,6 +111,14 @@ def main(argv=None):
     b.add_argument("--repeats", type=int, default=1)
     b.add_argument("--threads", type=int, default=1)
 
+    bt = sub.add_parser("bench-train", help="training images/s of a backbone on this machine: "
+                                            "float32, float32 NHWC, bfloat16 NHWC")
+    bt.add_argument("--backbone", default="resnet10_w48_flat3", type=backbone_name)
+    bt.add_argument("--size", type=int, default=64)
+    bt.add_argument("--batch", type=int, default=64)
+    bt.add_argument("--threads", type=int, default=2)
+    bt.add_argument("--seconds", type=float, default=8.0, help="measuring time per mode")
+
     a = ap.parse_args(argv)
     try:
         return run(a)
@@ -168,6 +179,9 @@ def run(a):
         with open(a.list) as f:
             images = [l.strip() for l in f if l.strip()]
         print(json.dumps(bench(a.model, images, a.repeats, a.threads)))
+    elif a.cmd == "bench-train":
+        from .hardware import bench_steps
+        print(json.dumps(bench_steps(a.backbone, a.size, a.batch, a.threads, a.seconds)))
     return 0
 
 

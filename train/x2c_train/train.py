@@ -13,6 +13,7 @@ DataLoader workers; `--workers` processes decode either way. The run is seeded (
 shuffling, subsampling).
 """
 
+import argparse
 import math
 import multiprocessing as mp
 import os
@@ -27,7 +28,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from . import data, export, models, preprocess, schema
+from . import data, export, hardware, models, preprocess, schema
 from .progress import Progress, fmt_s
 
 
@@ -228,8 +229,9 @@ def loss_function(kind, huber_delta):
 
 
 def forward(net, xb, a):
-    """The training forward pass; `--bf16` runs it under bfloat16 autocast (convolutions and
-    matrix products in bf16, on AMX where the CPU has it) and hands float32 back, so the loss,
+    """The training forward pass; `a.bf16` (True once `--bf16` is resolved against the hardware:
+    `hardware.resolve_bf16`) runs it under bfloat16 autocast (convolutions and matrix products
+    in bf16, on AMX where the CPU has it) and hands float32 back, so the loss,
     the gradients' accumulation and AdamW's state stay float32. The exported graph is float32:
     deployment runs the same weights at higher precision than training did."""
     if a.channels_last:
@@ -247,6 +249,14 @@ def train(a):
     torch.set_num_threads(a.threads)
     seed_everything(a.seed)
     device = pick_device(a.device)
+    bf16_mode, bf16_native = hardware.bf16_mode(a.bf16), hardware.bf16_native(device)
+    try:
+        use_bf16, note = hardware.resolve_bf16(bf16_mode, bf16_native)
+    except ValueError as e:
+        raise TrainError(str(e)) from None
+    if note:
+        log(note)
+    a = argparse.Namespace(**{**vars(a), "bf16": use_bf16})  # forward() reads a bool
     ds = data.open_dataset(a.data, a.angles)
     if len(ds) == 0:
         raise TrainError(f"{a.data}: the dataset holds no records")
@@ -268,7 +278,8 @@ def train(a):
     spec = contract["input"]
     log(f"{a.data}: {len(ds)} records, training on {len(train_idx)}, validating on {len(val_idx)}; "
         f"{a.backbone} at {a.size}x{a.size}, {a.epochs} epochs of batch {a.batch} on {device} "
-        f"({torch.get_num_threads()} threads), torch {torch.__version__}")
+        f"({torch.get_num_threads()} threads, {'bfloat16 autocast' if a.bf16 else 'float32'}), "
+        f"torch {torch.__version__}")
 
     y_train = torch.from_numpy(ds.controls[train_idx])
     y_val = ds.controls[val_idx]
@@ -355,7 +366,7 @@ def train(a):
         "lr": a.lr, "weight_decay": a.weight_decay, "warmup_fraction": a.warmup,
         "warmup_steps": warm, "steps": total, "grad_clip": a.clip, "loss": a.loss, "huber_delta": a.huber_delta,
         "standardize": a.standardize, "mean_image": a.mean_image,
-        "bf16": a.bf16, "channels_last": a.channels_last,
+        "bf16": a.bf16, "bf16_mode": bf16_mode, "bf16_native": bf16_native, "channels_last": a.channels_last,
         "seed": a.seed, "weights": os.path.basename(a.weights) if a.weights else None,
         "device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__,
         "python": platform.python_version(), "seconds": round(train_s, 1),
