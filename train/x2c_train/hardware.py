@@ -124,5 +124,5 @@ def bench_steps(backbone, size=64, batch=64, threads=2, seconds=8.0, seed=0):
         rows.append({"mode": name, "steps": n, "seconds": round(dt, 2),
                      "images_per_s": round(n * batch / dt, 1)})
     return {"backbone": backbone, "size": size, "batch": batch, "threads": threads,
-            "cpu": cpu_model(text), "bf16_native": bool(cpu_flags(text) & NATIVE_BF16_FLAGS),
+            "cpu": cpu_model(text), "bf16_native": bf16_native(torch.device("cpu"), text),
             "torch": torch.__version__, "modes": rows}

@@ -101,8 +101,9 @@ def load_all(ds, indices, spec, desc, workers=1):
     """All images of `indices`, preprocessed, as one float32 tensor [N, 3, h, w].
 
     Decoding a 512 px PNG and shrinking it costs ~4 ms of one core (3.2 ms of it PIL's PNG
-    decoder), minutes for a dataset, so `workers` > 1 spreads it over forked processes (each with its own `preprocess.Cache`);
-    results come back in order, so the tensor is the same whatever the count."""
+    decoder), minutes for a dataset, so `workers` > 1 spreads it over forked processes (each
+    with its own `preprocess.Cache`); results come back in order, so the tensor is the same
+    whatever the count."""
     h, w = int(spec["height"]), int(spec["width"])
     out = torch.empty((len(indices), 3, h, w), dtype=torch.float32)
     paths = [ds.path(i) for i in indices]
