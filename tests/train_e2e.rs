@@ -426,12 +426,23 @@ fn demo_on_the_trained_model_reports_the_closed_loop_error() {
         let mae = cl[k]["mae"].as_f64().unwrap();
         assert!(mae.is_finite() && mae > 0.0, "{k} {mae}");
     }
-    // The log carries what the error was computed from.
+    // The log carries what the error was computed from: truth beside the vector received, or,
+    // when a frame's truth reached the actuator after the frame (a busy machine), on its own
+    // `event: truth` line keyed by that frame's id (`services/actuate/src/truth.rs`).
     let log = std::fs::read_to_string(r["actuate_log"].as_str().unwrap()).unwrap();
-    let line = log.lines().find(|l| l.contains("\"truth\"")).unwrap();
-    let v: serde_json::Value = serde_json::from_str(line).unwrap();
-    assert_eq!(v["truth"].as_array().unwrap().len(), 30);
-    assert_eq!(v["received"].as_array().unwrap().len(), 30);
+    let (mut inline, mut late) = (0, 0);
+    for line in log.lines().filter(|l| l.contains("\"truth\"")) {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(v["truth"].as_array().map(Vec::len), Some(30), "{line}");
+        if v["event"] == "truth" {
+            assert!(v["truth_of"]["seq"].is_u64(), "{line}");
+            late += 1;
+        } else {
+            assert_eq!(v["received"].as_array().map(Vec::len), Some(30), "{line}");
+            inline += 1;
+        }
+    }
+    assert_eq!(inline + late, 60, "inline {inline}, late {late}");
 }
 
 #[test]
