@@ -26,7 +26,7 @@ test: setup
 
 bench: build
 	./target/release/x2c bench bus
-	./target/release/x2c demo --frames 300 --fps 30 --pipeline bench-overhead
+	./target/release/x2c bench overhead --runs 3 --frames 3000 --fps 30
 
 fmt:
 	$(CARGO) fmt --all

@@ -127,8 +127,8 @@ pub fn run_pair(
             let bus = bus.expect("bus");
             let tx = bus.frame_sender(&format!("x2c/{tag}/frames"), bytes)?;
             let ack = bus.receiver::<u64>(&format!("x2c/{tag}/ack"))?;
+            // Answers the peer's handshake on `ack` while it waits (see `bus::handshake`).
             tx.wait_for_consumers(1, Duration::from_secs(20))?;
-            std::thread::sleep(Duration::from_millis(100));
             let start = monotonic_ns();
             for i in 0..total {
                 if period_ns > 0 {
@@ -171,24 +171,33 @@ pub fn run_pair(
             }
         }
     }
-    let mut out = String::new();
-    child
-        .stdout
-        .take()
-        .context("peer stdout")?
-        .read_to_string(&mut out)?;
-    let status = child.wait()?;
+    let lat = peer_output::<Vec<u64>>(&mut child, "bench peer");
     let _ = std::fs::remove_file(&sock);
-    if !status.success() {
-        bail!("bench peer failed: {status}");
-    }
-    let lat: Vec<u64> = serde_json::from_str(out.trim()).context("peer output")?;
+    let lat = lat?;
     Ok(summarize(
         transport,
         rate_hz,
         bytes,
         lat.into_iter().skip(WARMUP).collect(),
     ))
+}
+
+/// Waits for a benchmark's peer process and parses the JSON array it printed on stdout.
+pub(crate) fn peer_output<T: serde::de::DeserializeOwned>(
+    child: &mut std::process::Child,
+    what: &str,
+) -> Result<T> {
+    let mut out = String::new();
+    child
+        .stdout
+        .take()
+        .with_context(|| format!("{what} stdout"))?
+        .read_to_string(&mut out)?;
+    let status = child.wait()?;
+    if !status.success() {
+        bail!("{what} failed: {status}");
+    }
+    serde_json::from_str(out.trim()).with_context(|| format!("{what} output"))
 }
 
 fn set_buffers(s: &UnixStream, bytes: usize) {
@@ -260,7 +269,7 @@ pub fn peer(
             }
         }
     }
-    eprintln!("bench-peer: {} frames, checksum {checksum}", lat.len());
+    tracing::info!("{} frames, checksum {checksum}", lat.len());
     println!("{}", serde_json::to_string(&lat)?);
     Ok(())
 }

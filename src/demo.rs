@@ -83,6 +83,14 @@ impl Percentiles {
     }
 }
 
+/// One percentile set per hop of the pipeline.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Hops {
+    pub capture_warp: Percentiles,
+    pub warp_regress: Percentiles,
+    pub regress_actuate: Percentiles,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct DemoReport {
     pub pipeline: String,
@@ -101,6 +109,10 @@ pub struct DemoReport {
     pub latency_ms: Percentiles,
     /// `latency_ms` minus the stages' own compute: transport and waiting.
     pub overhead_ms: Percentiles,
+    /// The overhead hop by hop (the next stage's receipt minus the previous stage's done).
+    pub overhead_hops_ms: Hops,
+    /// How late the actuator's ticks woke after their deadlines (one sample per vector).
+    pub tick_late_ms: Percentiles,
     pub shm: ShmUsage,
     pub actuate_log: PathBuf,
     pub wall_s: f64,
@@ -141,6 +153,9 @@ pub struct LogSummary {
     pub streams: Vec<u64>,
     pub latency_us: Vec<u64>,
     pub overhead_us: Vec<u64>,
+    /// Per hop (capture->warp, warp->regress, regress->actuate), one entry per vector.
+    pub hops_us: [Vec<u64>; 3],
+    pub tick_late_us: Vec<u64>,
     pub model_ids: Vec<String>,
 }
 
@@ -170,6 +185,12 @@ pub fn read_actuate_log(path: &Path) -> Result<LogSummary> {
         s.streams.push(stream);
         s.latency_us.push(v["latency_us"].as_u64().unwrap_or(0));
         s.overhead_us.push(v["overhead_us"].as_u64().unwrap_or(0));
+        s.tick_late_us.push(v["tick_late_us"].as_u64().unwrap_or(0));
+        if let Some(h) = v["hops_us"].as_array() {
+            for (k, x) in h.iter().take(3).enumerate() {
+                s.hops_us[k].push(x.as_u64().unwrap_or(0));
+            }
+        }
         if let Some(m) = v["model_id"].as_str() {
             if s.model_ids.last().map(String::as_str) != Some(m) {
                 s.model_ids.push(m.to_string());
@@ -241,7 +262,7 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
     let log = read_actuate_log(&log_path)?;
     let frames_captured = stages["capture"].frames_out;
     let controls_actuated = stages["actuate"].frames_in;
-    let contract = x2c_regress::MappingModel::load(&model_path, 1)?.contract;
+    let contract = x2c_model::read_contract(&model_path)?;
     let (model_id, trained) = (contract.model_id, contract.trained);
     Ok(DemoReport {
         pipeline: o.pipeline.clone(),
@@ -261,6 +282,15 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
         in_order: log.in_order,
         latency_ms: Percentiles::of_us(log.latency_us),
         overhead_ms: Percentiles::of_us(log.overhead_us),
+        tick_late_ms: Percentiles::of_us(log.tick_late_us),
+        overhead_hops_ms: {
+            let [a, b, c] = log.hops_us;
+            Hops {
+                capture_warp: Percentiles::of_us(a),
+                warp_regress: Percentiles::of_us(b),
+                regress_actuate: Percentiles::of_us(c),
+            }
+        },
         shm,
         closed_loop: x2c_eval::closed_loop::from_actuate_log(&log_path)?,
         actuate_log: log_path,
@@ -308,6 +338,20 @@ pub fn print_human(r: &DemoReport) {
     println!(
         "pipeline overhead ms (latency minus stage compute): p50 {:.3} p99 {:.3} max {:.3}",
         r.overhead_ms.p50, r.overhead_ms.p99, r.overhead_ms.max
+    );
+    for (name, h) in [
+        ("capture->warp", &r.overhead_hops_ms.capture_warp),
+        ("warp->regress", &r.overhead_hops_ms.warp_regress),
+        ("regress->actuate", &r.overhead_hops_ms.regress_actuate),
+    ] {
+        println!(
+            "  hop {name:<17} ms: p50 {:.3} p99 {:.3} max {:.3}",
+            h.p50, h.p99, h.max
+        );
+    }
+    println!(
+        "actuator tick lateness ms: p50 {:.3} p99 {:.3} max {:.3}",
+        r.tick_late_ms.p50, r.tick_late_ms.p99, r.tick_late_ms.max
     );
     println!(
         "shared memory: {} objects, {:.1} MB mapped; actuator log {}",

@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod bench_swap;
+pub mod bench_wake;
 pub mod cleanup;
 pub mod demo;
 pub mod monitor;

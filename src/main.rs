@@ -4,9 +4,11 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
 use x2c::bench::{self, Transport};
+use x2c::bench_wake;
 use x2c::demo::{self, DemoOptions};
 use x2c::{status, supervisor};
-use x2c_shared::config::{runtime_dir, validate_pipeline_name, PipelineConfig};
+use x2c_shared::config::{runtime_dir, validate_pipeline_name, DeliveryMode, PipelineConfig};
+use x2c_shared::msg::Stage;
 
 #[derive(Parser)]
 #[command(
@@ -15,6 +17,10 @@ use x2c_shared::config::{runtime_dir, validate_pipeline_name, PipelineConfig};
     about = "Real-time humanoid facial expression imitation (X2CNet) as four processes over iceoryx2"
 )]
 struct Cli {
+    /// stderr as text lines or one JSON object per line (also `X2C_LOG_FORMAT`; a pipeline's
+    /// stages follow `x2c up`'s choice). Levels: `RUST_LOG` (default info).
+    #[arg(long, global = true, value_enum)]
+    log_format: Option<x2c_shared::log::LogFormat>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -30,36 +36,45 @@ enum Cmd {
     Eval(x2c_eval::EvalArgs),
     /// Start the service set of a pipeline config and supervise it until Ctrl-C / `x2c down`.
     Up {
+        /// Pipeline config file (TOML).
         #[arg(long)]
         config: PathBuf,
     },
     /// Stop a running pipeline (its `x2c up` stops the stages in order).
     Down {
+        /// The pipeline of this config file.
         #[arg(long, conflicts_with = "pipeline")]
         config: Option<PathBuf>,
+        /// The pipeline of this name (default `demo`).
         #[arg(long)]
         pipeline: Option<String>,
     },
     /// Show a pipeline's processes, counters, memory and shared memory.
     Status {
+        /// The pipeline of this config file.
         #[arg(long, conflicts_with = "pipeline")]
         config: Option<PathBuf>,
+        /// The pipeline of this name (default `demo`).
         #[arg(long)]
         pipeline: Option<String>,
+        /// Print one JSON object instead of the table.
         #[arg(long)]
         json: bool,
     },
     /// Run the embedded default: synthetic source -> passthrough warp -> shipped model -> log sink.
     Demo {
+        /// Frames the synthetic performer plays.
         #[arg(long, default_value_t = 150)]
         frames: u64,
         /// Capture rate; 0 = as fast as the pipeline takes frames.
         #[arg(long, default_value_t = 30.0)]
         fps: f64,
+        /// Pipeline name (its services are x2c/<name>/...).
         #[arg(long, default_value = "demo")]
         pipeline: String,
-        #[arg(long, default_value = "lossless")]
-        mode: String,
+        /// Delivery mode: lossless (back-pressure) or realtime (newest frame wins).
+        #[arg(long, value_enum, default_value = "lossless")]
+        mode: DeliveryMode,
         /// A mapping model to use instead of the shipped default.
         #[arg(long)]
         model: Option<PathBuf>,
@@ -69,6 +84,7 @@ enum Cmd {
     },
     /// Watch a running pipeline (terminal UI; `--json` for scripts).
     Monitor {
+        /// The pipeline to watch.
         #[arg(long, default_value = "demo")]
         pipeline: String,
         /// Print one JSON object per second instead of the UI.
@@ -80,14 +96,16 @@ enum Cmd {
     },
     /// Replace a running stage without stopping the robot (make before break).
     Swap {
-        /// capture, warp or regress
-        stage: String,
+        /// The stage to replace.
+        #[arg(value_enum)]
+        stage: Stage,
         /// A new mapping model for regress.
         #[arg(long, conflicts_with = "new_config")]
         model: Option<PathBuf>,
         /// A new pipeline config for the stage (same pipeline name and mode).
         #[arg(long = "config", id = "new_config")]
         new_config: Option<PathBuf>,
+        /// The running pipeline (default: the new config's, else `demo`).
         #[arg(long)]
         pipeline: Option<String>,
     },
@@ -99,12 +117,25 @@ enum Cmd {
     /// Face detection (BlazeFace) and the warp stage's neutral reference.
     Face {
         #[command(subcommand)]
-        cmd: x2c_warp::cli::FaceCmd,
+        cmd: x2c_face::cli::FaceCmd,
     },
     /// LivePortrait bundles: check, benchmark, source-image identity.
     Models {
         #[command(subcommand)]
-        cmd: x2c_warp::cli::ModelsCmd,
+        cmd: x2c_face::cli::ModelsCmd,
+    },
+    #[command(hide = true)]
+    WakePeer {
+        #[arg(long, value_enum)]
+        kind: bench_wake::WakeKind,
+        #[arg(long)]
+        tag: String,
+        #[arg(long)]
+        wakes: usize,
+        #[arg(long)]
+        ping_fd: Option<i32>,
+        #[arg(long)]
+        pong_fd: Option<i32>,
     },
     #[command(hide = true)]
     BenchPeer {
@@ -123,28 +154,66 @@ enum Cmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// The wake-up floor: one process waking another at a fixed rate (iceoryx2 event, eventfd).
+    Wake {
+        /// Wake-ups per row.
+        #[arg(long, default_value_t = 600)]
+        wakes: usize,
+        /// Rate of the wake-ups.
+        #[arg(long, default_value_t = 30.0)]
+        hz: f64,
+        /// Print the rows as one JSON array as the last line.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Pipeline overhead (x2c demo) next to the wake-up floor, in the same run.
+    Overhead {
+        /// Floor + demo runs.
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+        /// Frames per demo run.
+        #[arg(long, default_value_t = 3000)]
+        frames: u64,
+        /// Capture rate (and the floor's wake-up rate).
+        #[arg(long, default_value_t = 30.0)]
+        fps: f64,
+        /// Wake-ups per floor row.
+        #[arg(long, default_value_t = 600)]
+        wakes: usize,
+        /// Print the runs as one JSON array as the last line.
+        #[arg(long)]
+        json: bool,
+    },
     /// Control-stream gaps over live swaps of regress, and restart time after SIGKILL.
     Swap {
+        /// Live swaps of regress to measure.
         #[arg(long, default_value_t = 20)]
         swaps: usize,
+        /// SIGKILLs of regress to measure the restart time of.
         #[arg(long, default_value_t = 5)]
         kills: usize,
+        /// Capture rate of the pipeline under test.
         #[arg(long, default_value_t = 30.0)]
         fps: f64,
     },
     /// One-way frame latency between two processes: x2c's bus vs a Unix domain socket.
     Bus {
+        /// Frames of the flat-out runs.
         #[arg(long, default_value_t = 2000)]
         frames: usize,
         /// Frames at the fixed rate (30 Hz) run.
         #[arg(long, default_value_t = 300)]
         rate_frames: usize,
+        /// Rate of the fixed-rate runs.
         #[arg(long, default_value_t = 30.0)]
         hz: f64,
+        /// Frame width (RGB8).
         #[arg(long, default_value_t = 512)]
         width: u32,
+        /// Frame height.
         #[arg(long, default_value_t = 512)]
         height: u32,
+        /// Print the four rows (flat bus, flat uds, rate bus, rate uds) as one JSON array last.
         #[arg(long)]
         json: bool,
     },
@@ -162,9 +231,21 @@ fn pipeline_of(config: Option<PathBuf>, pipeline: Option<String>) -> Result<Stri
 }
 
 fn main() {
-    if let Err(e) = run(Cli::parse()) {
-        eprintln!("x2c: error: {e:#}");
-        std::process::exit(2);
+    x2c_shared::exit::quiet_broken_pipe();
+    let cli = Cli::parse();
+    x2c_shared::log::init(cli.log_format);
+    let role = match cli.cmd {
+        Cmd::Up { .. } | Cmd::Demo { .. } => "supervisor",
+        _ => "x2c",
+    };
+    let span = x2c_shared::log::process_span(role, 0);
+    let _in_span = span.enter();
+    if let Err(e) = run(cli) {
+        let code = x2c_shared::exit::code_of(e.chain(), x2c_face::is_permanent);
+        if code != x2c_shared::exit::OK {
+            tracing::error!("{e:#}");
+        }
+        std::process::exit(code);
     }
 }
 
@@ -217,7 +298,11 @@ fn run(cli: Cli) -> Result<()> {
                 pipeline,
                 frames,
                 fps,
-                mode,
+                mode: match mode {
+                    DeliveryMode::Lossless => "lossless",
+                    DeliveryMode::Realtime => "realtime",
+                }
+                .into(),
                 model,
                 ..DemoOptions::default()
             };
@@ -275,9 +360,7 @@ fn run(cli: Cli) -> Result<()> {
             new_config,
             pipeline,
         } => {
-            let st = x2c_shared::msg::Stage::parse(&stage).ok_or_else(|| {
-                anyhow::anyhow!("unknown stage `{stage}` (capture, warp, regress, actuate)")
-            })?;
+            let st = stage;
             let p = match (&pipeline, &new_config) {
                 (Some(p), _) => p.clone(),
                 (None, Some(c)) => PipelineConfig::load(c)?.pipeline.name,
@@ -292,8 +375,8 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", x2c_shared::msg::read_fixed_str(&r.message));
             Ok(())
         }
-        Cmd::Face { cmd } => x2c_warp::cli::run_face(cmd),
-        Cmd::Models { cmd } => x2c_warp::cli::run_models(cmd),
+        Cmd::Face { cmd } => x2c_face::cli::run_face(cmd),
+        Cmd::Models { cmd } => x2c_face::cli::run_models(cmd),
         Cmd::Monitor {
             pipeline,
             json,
@@ -306,6 +389,43 @@ fn run(cli: Cli) -> Result<()> {
                 x2c::monitor::run_tui(&pipeline)
             }
         }
+        Cmd::Bench {
+            what: BenchCmd::Wake { wakes, hz, json },
+        } => {
+            let rows = vec![
+                bench_wake::run(bench_wake::WakeKind::Event, wakes, hz)?,
+                bench_wake::run(bench_wake::WakeKind::Eventfd, wakes, hz)?,
+            ];
+            bench_wake::print_table(&rows);
+            if json {
+                println!("{}", serde_json::to_string(&rows)?);
+            }
+            Ok(())
+        }
+        Cmd::Bench {
+            what:
+                BenchCmd::Overhead {
+                    runs,
+                    frames,
+                    fps,
+                    wakes,
+                    json,
+                },
+        } => {
+            let r = bench_wake::overhead(runs, frames, fps, wakes)?;
+            bench_wake::print_overhead(&r);
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            }
+            Ok(())
+        }
+        Cmd::WakePeer {
+            kind,
+            tag,
+            wakes,
+            ping_fd,
+            pong_fd,
+        } => bench_wake::peer(kind, &tag, wakes, ping_fd, pong_fd),
         Cmd::BenchPeer {
             transport,
             tag,

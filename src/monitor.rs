@@ -159,9 +159,17 @@ pub struct ActuatorSnapshot {
     pub estop: bool,
     pub stale: bool,
     pub link_up: bool,
+    /// What the robot gets: `up`, `stalled` (the device opens, writes fail) or `down`.
+    pub link_state: &'static str,
+    /// Frames actually written to the link per second.
+    pub link_frames_hz: f32,
+    pub link_sent: u64,
     pub link: String,
     pub ticks: u64,
     pub link_errors: u64,
+    /// The JSONL log of received vectors: `ok` or `failed` (the robot is driven either way).
+    pub log: &'static str,
+    pub log_errors: u64,
     pub command: BTreeMap<String, f32>,
 }
 
@@ -175,9 +183,18 @@ pub fn snapshot(st: &MonitorState) -> Snapshot {
         estop: a.flags & ACT_ESTOP != 0,
         stale: a.flags & ACT_STALE != 0,
         link_up: a.flags & ACT_LINK_UP != 0,
+        link_state: x2c_shared::msg::link_state_name(a.link_state),
+        link_frames_hz: a.link_frames_hz,
+        link_sent: a.link_sent,
         link: read_fixed_str(&a.link),
         ticks: a.ticks,
         link_errors: a.link_errors,
+        log: if a.flags & x2c_shared::msg::ACT_LOG_FAILED != 0 {
+            "failed"
+        } else {
+            "ok"
+        },
+        log_errors: a.log_errors,
         command: controls()
             .iter()
             .map(|c| (c.name.to_string(), a.command[c.index]))
@@ -373,16 +390,18 @@ fn status_line(st: &MonitorState) -> Line<'static> {
             Color::Yellow,
         ));
         spans.push(Span::raw(format!(
-            "  link {} ({})  ticks {}  link errors {}",
+            "  link {} ({}, {:.0} frames/s)  ticks {}  link errors {}",
             read_fixed_str(&a.link),
-            if a.flags & ACT_LINK_UP != 0 {
-                "up"
-            } else {
-                "down"
-            },
+            x2c_shared::msg::link_state_name(a.link_state),
+            a.link_frames_hz,
             a.ticks,
             a.link_errors
         )));
+        spans.push(flag(
+            a.flags & x2c_shared::msg::ACT_LOG_FAILED != 0,
+            "  LOG FAILED",
+            Color::Yellow,
+        ));
     }
     Line::from(spans)
 }
@@ -650,6 +669,10 @@ mod tests {
             published_ns: 0,
             ticks: 99,
             link_errors: 0,
+            link_state: x2c_shared::msg::LINK_UP,
+            link_frames_hz: 50.0,
+            link_sent: 99,
+            log_errors: 0,
             clamped_mask: 0,
             held_mask: 0,
             command: x2c_shared::schema::neutral(),

@@ -20,6 +20,7 @@ use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::{fixed_str, EventMsg, Stage, StageState, Telemetry};
 
 use crate::cleanup;
+use x2c_shared::exit;
 
 /// Stop order: the source first, the actuator last so it can finish its stop sequence.
 pub const STOP_ORDER: [Stage; 4] = [Stage::Capture, Stage::Warp, Stage::Regress, Stage::Actuate];
@@ -29,6 +30,8 @@ pub const START_ORDER: [Stage; 4] = [Stage::Actuate, Stage::Regress, Stage::Warp
 /// Grace period after SIGTERM before SIGKILL; the actuator gets more for its stop sequence.
 pub const STOP_GRACE: Duration = Duration::from_secs(3);
 pub const ACTUATE_STOP_GRACE: Duration = Duration::from_secs(6);
+/// Longest wait for an exited stage's stderr to reach end of file.
+const STDERR_EOF_WAIT: Duration = Duration::from_millis(500);
 
 static SIGNALLED: AtomicBool = AtomicBool::new(false);
 
@@ -71,6 +74,8 @@ pub struct StageProc {
     pub pid: u32,
     /// Last line the stage wrote to stderr (its error, if it failed).
     pub last_err: Arc<Mutex<String>>,
+    /// Closed by the stderr reader at end of file: the last line is then final.
+    stderr_eof: std::sync::mpsc::Receiver<()>,
 }
 
 /// Why supervision ended.
@@ -86,6 +91,8 @@ pub enum Outcome {
         pid: u32,
         how: String,
         last_err: String,
+        /// It (or its restart) exited 78: a permanent configuration error.
+        permanent: bool,
         why_not_restarted: String,
     },
 }
@@ -135,6 +142,7 @@ impl Supervisor {
     pub fn start(config_path: &Path, echo_stderr: bool) -> Result<Supervisor> {
         let config = PipelineConfig::load(config_path)?;
         let pipeline = config.pipeline.name.clone();
+        x2c_shared::log::record_pipeline(&pipeline);
         let pidf = pid_file(&config);
         if let Some(pid) = read_pid(&pidf) {
             if process_alive(pid) {
@@ -251,19 +259,38 @@ impl Supervisor {
             .with_context(|| format!("starting {}", bin.display()))?;
         let pid = child.id();
         let last_err = Arc::new(Mutex::new(String::new()));
+        let (eof_tx, stderr_eof) = std::sync::mpsc::channel::<()>();
         if let Some(err) = child.stderr.take() {
             let last = last_err.clone();
             let echo = self.echo_stderr;
             let name = stage.as_str();
+            let json = x2c_shared::log::format() == x2c_shared::log::LogFormat::Json;
+            // A line the stage did not write through its log (a panic, a library's own
+            // output) is logged here inside a span naming the stage, so a JSON log stays
+            // one object per line.
+            let span = tracing::info_span!(
+                "process",
+                pipeline = %self.config.pipeline.name,
+                stage = name,
+                pid,
+                generation = self.generations[stage.index()]
+            );
             std::thread::spawn(move || {
                 for line in BufReader::new(err).lines().map_while(Result::ok) {
                     if echo {
-                        eprintln!("[{name}] {line}");
+                        if !json {
+                            eprintln!("[{name}] {line}");
+                        } else if line.starts_with('{') {
+                            eprintln!("{line}");
+                        } else {
+                            span.in_scope(|| tracing::warn!("{line}"));
+                        }
                     }
                     if let Ok(mut l) = last.lock() {
-                        *l = line;
+                        *l = x2c_shared::log::message_of(&line);
                     }
                 }
+                drop(eof_tx); // end of file: the stage's last line is in `last`
             });
         }
         self.procs.push(StageProc {
@@ -271,13 +298,15 @@ impl Supervisor {
             child,
             pid,
             last_err,
+            stderr_eof,
         });
         Ok(pid)
     }
 
+    /// The exited stage's last stderr line, read to end of file. Bounded: a child of the stage
+    /// (ffmpeg, say) may still hold the pipe open after the stage itself has gone.
     fn last_err_of(p: &StageProc) -> String {
-        // Give the reader thread a moment to take the final line.
-        std::thread::sleep(Duration::from_millis(50));
+        let _ = p.stderr_eof.recv_timeout(STDERR_EOF_WAIT);
         p.last_err.lock().map(|s| s.clone()).unwrap_or_default()
     }
 
@@ -306,6 +335,10 @@ impl Supervisor {
                 } else {
                     err
                 };
+                if status.code() == Some(exit::CONFIG) {
+                    // A permanent configuration error: no restart can fix it.
+                    return Err(exit::ConfigFault::new(err).into());
+                }
                 bail!("{err}");
             }
             if start.elapsed() > timeout {
@@ -336,7 +369,7 @@ impl Supervisor {
 
     /// Records an event: stderr, the in-memory list, and the bus (the monitor's event log).
     pub fn event(&mut self, msg: String) {
-        eprintln!("x2c up: {msg}");
+        tracing::info!("{msg}");
         let _ = self.event_tx.send(EventMsg {
             t_ns: x2c_shared::time::monotonic_ns(),
             text: fixed_str(&msg),
@@ -371,8 +404,16 @@ impl Supervisor {
     pub fn supervise(&mut self, mut done: impl FnMut(&Supervisor) -> bool) -> Outcome {
         loop {
             self.poll_telemetry();
-            if let Some((stage, pid, how, last_err)) = self.reap_exited() {
-                match self.restart(stage) {
+            if let Some((stage, pid, how, last_err, permanent)) = self.reap_exited() {
+                let restarted = if permanent {
+                    Err(
+                        exit::ConfigFault::new("it exited 78, a permanent configuration error")
+                            .into(),
+                    )
+                } else {
+                    self.restart(stage)
+                };
+                match restarted {
                     Ok(new_pid) => {
                         let msg = format!(
                             "stage {} (pid {pid}) {how}; restarted as pid {new_pid} (generation {})",
@@ -392,6 +433,7 @@ impl Supervisor {
                             pid,
                             how,
                             last_err,
+                            permanent: why.downcast_ref::<exit::ConfigFault>().is_some(),
                             why_not_restarted: format!("{why:#}"),
                         };
                     }
@@ -408,20 +450,23 @@ impl Supervisor {
         }
     }
 
-    /// Takes one exited stage process out of `procs`, if any.
-    fn reap_exited(&mut self) -> Option<(Stage, u32, String, String)> {
+    /// Takes one exited stage process out of `procs`, if any; the bool says it exited 78 (a
+    /// permanent configuration error).
+    fn reap_exited(&mut self) -> Option<(Stage, u32, String, String, bool)> {
         let idx = self
             .procs
             .iter_mut()
             .position(|p| matches!(p.child.try_wait(), Ok(Some(_))))?;
         let mut p = self.procs.remove(idx);
-        let how = p
-            .child
-            .wait()
+        let status = p.child.wait();
+        let permanent = status
+            .as_ref()
+            .is_ok_and(|s| s.code() == Some(exit::CONFIG));
+        let how = status
             .map(describe)
             .unwrap_or_else(|e| format!("vanished ({e})"));
         let last_err = Self::last_err_of(&p);
-        Some((p.stage, p.pid, how, last_err))
+        Some((p.stage, p.pid, how, last_err, permanent))
     }
 
     /// Restarts a dead stage within the budget, after back-off. Errors say why not.
@@ -553,8 +598,8 @@ pub fn stop_proc(p: &mut StageProc, grace: Duration) {
             Ok(Some(_)) => return,
             Ok(None) if start.elapsed() < grace => std::thread::sleep(Duration::from_millis(10)),
             _ => {
-                eprintln!(
-                    "x2c: {} (pid {}) did not stop within {grace:?}; killing it",
+                tracing::warn!(
+                    "{} (pid {}) did not stop within {grace:?}; killing it",
                     p.stage.binary(),
                     p.pid
                 );
@@ -592,8 +637,8 @@ pub fn up(config_path: &Path) -> Result<()> {
         .iter()
         .map(|p| format!("{}={}", p.stage.as_str(), p.pid))
         .collect();
-    eprintln!(
-        "x2c up: pipeline `{}` running ({}); Ctrl-C stops it",
+    tracing::info!(
+        "pipeline `{}` running ({}); Ctrl-C stops it",
         sup.config.pipeline.name,
         pids.join(" ")
     );
@@ -605,6 +650,7 @@ pub fn up(config_path: &Path) -> Result<()> {
             pid,
             how,
             last_err,
+            permanent,
             why_not_restarted,
         } => {
             let detail = if last_err.is_empty() || how.contains("signal") {
@@ -612,10 +658,14 @@ pub fn up(config_path: &Path) -> Result<()> {
             } else {
                 format!(": {last_err}")
             };
-            bail!("stage {} (pid {pid}) {how}{detail}; not restarted ({why_not_restarted}); stopped the set", stage.as_str());
+            let msg = format!("stage {} (pid {pid}) {how}{detail}; not restarted ({why_not_restarted}); stopped the set", stage.as_str());
+            if permanent {
+                return Err(exit::ConfigFault::new(msg).into());
+            }
+            bail!("{msg}");
         }
         _ => {
-            eprintln!("x2c up: stopped");
+            tracing::info!("stopped");
             Ok(())
         }
     }

@@ -216,8 +216,8 @@ fn make_before_break(
                     break handover;
                 }
                 if start.elapsed() > DRAIN_TIMEOUT {
-                    eprintln!(
-                        "x2c up: {} pid {old_pid} did not finish within {DRAIN_TIMEOUT:?}; stopping it",
+                    tracing::warn!(
+                        "{} pid {old_pid} did not finish within {DRAIN_TIMEOUT:?}; stopping it",
                         stage.as_str()
                     );
                     sup.kill_pid(old_pid);
@@ -226,8 +226,8 @@ fn make_before_break(
             }
         }
         None => {
-            eprintln!(
-                "x2c up: {} pid {old_pid} did not answer Drain; stopping it",
+            tracing::warn!(
+                "{} pid {old_pid} did not answer Drain; stopping it",
                 stage.as_str()
             );
             sup.kill_pid(old_pid);
@@ -241,8 +241,8 @@ fn make_before_break(
         );
     }
     if !sup.wait_exit(old_pid, DRAIN_TIMEOUT) {
-        eprintln!(
-            "x2c up: {} pid {old_pid} did not exit within {DRAIN_TIMEOUT:?}; stopping it",
+        tracing::warn!(
+            "{} pid {old_pid} did not exit within {DRAIN_TIMEOUT:?}; stopping it",
             stage.as_str()
         );
         sup.kill_pid(old_pid);
@@ -292,8 +292,8 @@ fn handover(
     if !sup.wait_exit(old_pid, DRAIN_TIMEOUT) {
         // It still holds the link: stop it (its state file is written every tick, so the
         // replacement still continues from its last command).
-        eprintln!(
-            "x2c up: actuate pid {old_pid} did not hand over within {DRAIN_TIMEOUT:?}; stopping it"
+        tracing::warn!(
+            "actuate pid {old_pid} did not hand over within {DRAIN_TIMEOUT:?}; stopping it"
         );
         sup.kill_pid(old_pid);
     }

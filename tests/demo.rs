@@ -47,6 +47,18 @@ fn lossless_demo_delivers_every_frame_once_in_order() {
     }
     for k in ["p50", "p99", "max"] {
         assert!(r["latency_ms"][k].as_f64().unwrap() > 0.0);
+        assert!(r["overhead_ms"][k].as_f64().is_some());
+    }
+    // The overhead hop by hop: each hop is a wake-up of the next stage, never free, and none
+    // exceeds the whole capture->actuate latency.
+    let latency_max = r["latency_ms"]["max"].as_f64().unwrap();
+    for hop in ["capture_warp", "warp_regress", "regress_actuate"] {
+        let h = &r["overhead_hops_ms"][hop];
+        let (p50, max) = (h["p50"].as_f64().unwrap(), h["max"].as_f64().unwrap());
+        assert!(
+            p50 > 0.0 && max <= latency_max,
+            "{hop}: {h} (latency max {latency_max})"
+        );
     }
     // The shipped default is trained (models/README.md); the performer's ground truth gives the
     // closed-loop error of every frame.

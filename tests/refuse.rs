@@ -13,10 +13,14 @@ fn refuses(name: &str, pipeline: &str, model: std::path::PathBuf, expect: &[&str
     let mut cmd = x2c();
     cmd.arg("up").arg("--config").arg(&cfg);
     let out = run_with_timeout(cmd, Duration::from_secs(90));
-    assert!(!out.status.success(), "{name}: up must fail");
+    // A model that is missing or fails its contract is a permanent configuration error.
+    assert_eq!(out.status.code(), Some(78), "{name}: up must fail with 78");
     let stderr = String::from_utf8_lossy(&out.stderr);
     let last = stderr.lines().last().unwrap_or_default();
-    assert!(last.starts_with("x2c: error: "), "{name}: {stderr}");
+    assert!(
+        last.contains(" ERROR ") && last.contains("stage=\"supervisor\""),
+        "{name}: the supervisor's own error line: {stderr}"
+    );
     let file = model.file_name().unwrap().to_str().unwrap();
     assert!(last.contains(file), "{name}: error names the file: {last}");
     for e in expect {

@@ -68,6 +68,7 @@ fn sigkilled_stage_stops_the_set_cleanly_and_restart_is_clean() {
         .collect();
     let regress = pids[2];
 
+    // SAFETY: kill(2) on a pid this test started; no memory is involved.
     unsafe { libc::kill(regress as i32, libc::SIGKILL) };
     let (tx, rx) = std::sync::mpsc::channel();
     let stderr = up.stderr.take().unwrap();

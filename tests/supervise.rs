@@ -69,6 +69,7 @@ fn sigkilled_regress_is_restarted_and_the_pipeline_resumes() {
     );
     let old = st["stages"]["regress"]["pid"].as_u64().unwrap() as u32;
     let before = log_lines(&dir.join("actuate.jsonl")).len();
+    // SAFETY: kill(2) on a pid this test started; no memory is involved.
     unsafe { libc::kill(old as i32, libc::SIGKILL) };
     assert!(
         wait_until(Duration::from_secs(60), || {
@@ -411,6 +412,7 @@ fn repeated_crashes_stop_the_set_after_the_limit_with_the_robot_at_neutral() {
             "no control vectors"
         );
         let pid = st["stages"]["regress"]["pid"].as_u64().unwrap();
+        // SAFETY: kill(2) on a pid this test started; no memory is involved.
         unsafe { libc::kill(pid as i32, libc::SIGKILL) };
     }
     // The second crash is past the limit: the set stops, the actuator easing to neutral first.

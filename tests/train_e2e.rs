@@ -167,7 +167,7 @@ fn has_note(r: &serde_json::Value, text: &str) -> bool {
 #[test]
 fn trained_model_loads_in_regress_and_beats_mean_on_a_held_out_render() {
     let t = trained();
-    let m = x2c_regress::MappingModel::load(&t.model, 1).expect("the regress loader accepts it");
+    let m = x2c_model::MappingModel::load(&t.model, 1).expect("the regress loader accepts it");
     assert!(m.contract.trained);
     assert_eq!(m.contract.backbone, "shufflenet_v2_x0_5");
     assert_eq!((m.contract.input.width, m.contract.input.height), (64, 64));
@@ -208,7 +208,26 @@ fn trained_model_loads_in_regress_and_beats_mean_on_a_held_out_render() {
             );
         }
         assert_eq!(r["baselines"][k]["ci95"].as_array().unwrap().len(), 2);
+        // SD both ways: over per-sample means (`sd`, as before) and over single control errors.
+        let b = &r["baselines"][k];
+        assert_eq!(b["sd_samples"], b["sd"], "{k}");
+        assert!(
+            b["sd_controls"]
+                .as_f64()
+                .is_some_and(|v| v.is_finite() && v > 0.0),
+            "{k}: {b}"
+        );
     }
+    // The LMKC beside the model reads exact landmarks: it is the oracle; no detector LMKC here.
+    assert_eq!(
+        r["baselines"]["lmkc_oracle"]["mae"],
+        r["baselines"]["lmkc"]["mae"]
+    );
+    assert!(
+        r["baselines"]["lmkc_detector"].is_null(),
+        "{}",
+        r["baselines"]["lmkc_detector"]
+    );
     let mae = r["model"]["mae"].as_f64().unwrap();
     let mean = r["baselines"]["mean"]["mae"].as_f64().unwrap();
     let rc = r["baselines"]["rc"]["mae"].as_f64().unwrap();
@@ -300,7 +319,7 @@ fn python_and_rust_preprocess_and_infer_alike_on_one_png() {
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect();
-        let mut m = x2c_regress::MappingModel::load(&model, 1).unwrap();
+        let mut m = x2c_model::MappingModel::load(&model, 1).unwrap();
         m.prepare(crop.as_raw(), 120, 104, 3 * 120);
         let rust = m.prepared_input();
         assert_eq!(py.len(), rust.len());
@@ -328,7 +347,7 @@ fn python_and_rust_infer_alike(model: &Path, t: &Trained) {
     let img = t.held_out.join("images0/000003.png");
     let rgb = image::open(&img).unwrap().into_rgb8();
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-    let mut m = x2c_regress::MappingModel::load(model, 1).unwrap();
+    let mut m = x2c_model::MappingModel::load(model, 1).unwrap();
     let out = x2c_train(&[
         "predict",
         "--model",
@@ -553,4 +572,43 @@ fn quantized_lmkc_is_evaluated_on_the_same_grid() {
         "Rust {rust} vs Python {python}: the two sides snap differently"
     );
     assert!(has_note(&r, "16 x 16 px cell"), "{}", r["notes"]);
+    // Given as --lmkc, a snapped LMKC is the detector row, and there is no oracle row.
+    assert_eq!(
+        r["baselines"]["lmkc_detector"]["mae"],
+        r["baselines"]["lmkc"]["mae"]
+    );
+    assert!(r["baselines"]["lmkc_oracle"].is_null());
+
+    // Given as --lmkc-detector beside the exact one (the model's own, next to it): both rows.
+    let both = eval_model(
+        &t.model,
+        &t.train,
+        "test",
+        &t.dir.join("eval-both.png"),
+        &["--lmkc-detector", out.to_str().unwrap()],
+    );
+    let det = both["baselines"]["lmkc_detector"]["mae"].as_f64().unwrap();
+    let oracle = both["baselines"]["lmkc_oracle"]["mae"].as_f64().unwrap();
+    assert!(
+        (det - python).abs() < 1e-5,
+        "detector row {det} vs Python {python}"
+    );
+    assert_eq!(both["baselines"]["lmkc"]["mae"].as_f64().unwrap(), oracle);
+    assert!(
+        oracle < det,
+        "exact landmarks beat snapped ones: {oracle} vs {det}"
+    );
+    // An exact LMKC is refused as the detector one.
+    let exact = t.model.with_extension("lmkc.onnx");
+    let out = x2c()
+        .args(["eval", "--model"])
+        .arg(&t.model)
+        .arg("--data")
+        .arg(&t.train)
+        .arg("--lmkc-detector")
+        .arg(&exact)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("quantize_px is 0"));
 }

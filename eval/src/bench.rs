@@ -1,5 +1,5 @@
 //! The regress stage's per-frame cost (preprocess + inference, one frame at a time, as the
-//! stage runs it) through `x2c_regress::MappingModel`, against Python onnxruntime running the
+//! stage runs it) through `x2c_model::MappingModel`, against Python onnxruntime running the
 //! training package's preprocessing and the same model on the same decoded frames
 //! (`python -m x2c_train bench`). Rounds alternate Rust and Python so machine load hits both.
 
@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use x2c_regress::MappingModel;
+use x2c_model::MappingModel;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Timing {

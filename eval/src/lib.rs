@@ -2,7 +2,7 @@
 //! measures it (Table 2: MAE, SD, SEM, 95 % CI; plus per control, per group and normalised by
 //! each control's range) against its baselines RC, RT, MEAN and LMKC on the same split and seed.
 //!
-//! Images go through `x2c_regress::MappingModel::infer` - the regress stage's own loader
+//! Images go through `x2c_model::MappingModel::infer` - the regress stage's own loader
 //! (contract checks: a model without a contract or with other controls is refused exactly as
 //! the stage refuses it) and its own preprocessing - so what is measured is what is deployed.
 //!
@@ -22,7 +22,7 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 use x2c_dataset::layout::{self, AngleUnit, Dataset};
-use x2c_regress::MappingModel;
+use x2c_model::MappingModel;
 
 use crate::baselines::Baselines;
 use crate::lmkc::LmkcModel;
@@ -31,6 +31,10 @@ use crate::metrics::{Accumulator, Summary};
 /// The LMKC baseline trained with the shipped default model (same training data).
 pub const DEFAULT_LMKC: &[u8] = include_bytes!("../../models/x2c-default.lmkc.onnx");
 pub const DEFAULT_LMKC_NAME: &str = "x2c-default.lmkc.onnx";
+/// The shipped model's detector-resolution LMKC: landmarks snapped to 8 px cells of the 512 px
+/// renders, the 64 px grid the mapping network sees (`input.quantize_px` = 8).
+pub const DEFAULT_LMKC_DETECTOR: &[u8] = include_bytes!("../../models/x2c-default.lmkc-q8.onnx");
+pub const DEFAULT_LMKC_DETECTOR_NAME: &str = "x2c-default.lmkc-q8.onnx";
 
 /// Which records are evaluated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -66,6 +70,10 @@ pub struct EvalArgs {
     /// with the shipped model.
     #[arg(long)]
     pub lmkc: Option<PathBuf>,
+    /// LMKC on detector-resolution landmarks (a model with `input.quantize_px` > 0); default:
+    /// MODEL's stem + `.lmkc-q8.onnx` beside it, or the shipped one with the shipped model.
+    #[arg(long)]
+    pub lmkc_detector: Option<PathBuf>,
     /// Seed of RC and RT (and of the 80/20 split when a dataset has no split.json).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -118,6 +126,10 @@ pub struct Baseline4 {
     pub mean: MethodReport,
     /// Absent (null) when the dataset has no landmarks or no LMKC model was found.
     pub lmkc: Option<MethodReport>,
+    /// LMKC on the renderer's exact landmarks (close to an oracle: no detector sees them).
+    pub lmkc_oracle: Option<MethodReport>,
+    /// LMKC on landmarks snapped to a detector's resolution (`input.quantize_px`).
+    pub lmkc_detector: Option<MethodReport>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -144,6 +156,7 @@ pub struct EvalReport {
     /// Where RT and MEAN drew their training samples from.
     pub baseline_pool: String,
     pub lmkc_model: Option<PathBuf>,
+    pub lmkc_detector_model: Option<PathBuf>,
     pub notes: Vec<String>,
     pub png: PathBuf,
     pub seconds: f64,
@@ -291,23 +304,7 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
     };
     let marks = d.landmarks()?;
     let mut lmkc = match (&lmkc_path, &marks) {
-        (Some(p), Some(_)) => {
-            let m = LmkcModel::load(p)?;
-            if m.quantize_px() > 0 {
-                notes.push(format!(
-                    "LMKC {} reads each landmark snapped to the centre of its {q} x {q} px cell (input.quantize_px)",
-                    m.meta.model_id,
-                    q = m.quantize_px()
-                ));
-            }
-            if m.meta.training_data_hash != ct.training_data_hash {
-                notes.push(format!(
-                    "LMKC {} was trained on other data ({:?}) than the model ({:?})",
-                    m.meta.model_id, m.meta.training_data_hash, ct.training_data_hash
-                ));
-            }
-            Some(m)
-        }
+        (Some(p), Some(_)) => Some(load_lmkc(p, &ct, &mut notes)?),
         (None, _) => {
             notes.push("no LMKC model (give --lmkc): LMKC not evaluated".into());
             None
@@ -321,9 +318,37 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
             None
         }
     };
+    // The detector-resolution LMKC: explicit, beside the model, or shipped with the shipped model.
+    let det_path = match (&a.lmkc_detector, shipped) {
+        (Some(p), _) => Some(p.clone()),
+        (None, true) => {
+            let p = tmp.join(DEFAULT_LMKC_DETECTOR_NAME);
+            std::fs::write(&p, DEFAULT_LMKC_DETECTOR)
+                .with_context(|| format!("writing {}", p.display()))?;
+            Some(p)
+        }
+        (None, false) => {
+            let p = model_path.with_extension("lmkc-q8.onnx");
+            p.is_file().then_some(p)
+        }
+    };
+    let mut lmkc_det = match (&det_path, &marks) {
+        (Some(p), Some(_)) => {
+            let m = load_lmkc(p, &ct, &mut notes)?;
+            if m.quantize_px() == 0 {
+                bail!(
+                    "--lmkc-detector {}: its input.quantize_px is 0 (exact landmarks); train it with `python -m x2c_train lmkc --quantize-px 8`",
+                    p.display()
+                );
+            }
+            Some(m)
+        }
+        _ => None,
+    };
 
     let mut acc_model = Accumulator::default();
-    let (mut acc_rc, mut acc_rt, mut acc_mean, mut acc_lmkc) = (
+    let (mut acc_rc, mut acc_rt, mut acc_mean, mut acc_lmkc, mut acc_det) = (
+        Accumulator::default(),
         Accumulator::default(),
         Accumulator::default(),
         Accumulator::default(),
@@ -350,6 +375,9 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
         if let (Some(l), Some(m)) = (lmkc.as_mut(), marks.as_ref()) {
             acc_lmkc.add(&l.infer(&m[i], w, h)?, truth);
         }
+        if let (Some(l), Some(m)) = (lmkc_det.as_mut(), marks.as_ref()) {
+            acc_det.add(&l.infer(&m[i], w, h)?, truth);
+        }
     }
     let row = |name: &str, acc: &Accumulator| MethodReport {
         name: name.to_string(),
@@ -361,6 +389,15 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
         rt: row("RT", &acc_rt),
         mean: row("MEAN", &acc_mean),
         lmkc: lmkc.is_some().then(|| row("LMKC", &acc_lmkc)),
+        lmkc_oracle: lmkc
+            .as_ref()
+            .filter(|l| l.quantize_px() == 0)
+            .map(|_| row("LMKC oracle", &acc_lmkc)),
+        lmkc_detector: match (&lmkc_det, &lmkc) {
+            (Some(_), _) => Some(row("LMKC detector", &acc_det)),
+            (None, Some(l)) if l.quantize_px() > 0 => Some(row("LMKC detector", &acc_lmkc)),
+            _ => None,
+        },
     };
     let png = a.png.clone().unwrap_or_else(|| {
         a.data.join(format!(
@@ -375,6 +412,9 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
     let mut methods: Vec<(&str, &Summary)> = vec![("MODEL", &model_summary)];
     if let Some(l) = &baselines.lmkc {
         methods.push(("LMKC", &l.summary));
+    }
+    if let (Some(l), Some(_)) = (&baselines.lmkc_detector, &lmkc_det) {
+        methods.push(("LMKC-DET", &l.summary));
     }
     methods.push(("MEAN", &baselines.mean.summary));
     methods.push(("RT", &baselines.rt.summary));
@@ -412,11 +452,35 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
         baselines,
         baseline_pool: pool_name,
         lmkc_model: lmkc.map(|l| l.path),
+        lmkc_detector_model: lmkc_det.map(|l| l.path),
         notes,
         png,
         seconds: started.elapsed().as_secs_f64(),
         bench,
     })
+}
+
+/// Loads an LMKC model and notes how it reads its landmarks and what it was trained on.
+fn load_lmkc(
+    p: &Path,
+    ct: &x2c_shared::contract::ModelContract,
+    notes: &mut Vec<String>,
+) -> Result<LmkcModel> {
+    let m = LmkcModel::load(p)?;
+    if m.quantize_px() > 0 {
+        notes.push(format!(
+            "LMKC {} reads each landmark snapped to the centre of its {q} x {q} px cell (input.quantize_px)",
+            m.meta.model_id,
+            q = m.quantize_px()
+        ));
+    }
+    if m.meta.training_data_hash != ct.training_data_hash {
+        notes.push(format!(
+            "LMKC {} was trained on other data ({:?}) than the model ({:?})",
+            m.meta.model_id, m.meta.training_data_hash, ct.training_data_hash
+        ));
+    }
+    Ok(m)
 }
 
 fn run_bench(
@@ -484,29 +548,35 @@ pub fn table(r: &EvalReport) -> String {
     );
     let _ = writeln!(
         o,
-        "{:<22} {:>8} {:>8} {:>8} {:>20} {:>10}",
-        "method", "MAE", "SD", "SEM", "95% CI", "MAE/range"
+        "{:<22} {:>8} {:>8} {:>8} {:>20} {:>10} {:>8}",
+        "method", "MAE", "SD", "SEM", "95% CI", "MAE/range", "SD_ctl"
     );
     let mut rows: Vec<(&str, &Summary)> = vec![
         ("RC", &r.baselines.rc.summary),
         ("RT", &r.baselines.rt.summary),
         ("MEAN", &r.baselines.mean.summary),
     ];
-    if let Some(l) = &r.baselines.lmkc {
-        rows.push(("LMKC", &l.summary));
+    match (&r.baselines.lmkc_oracle, &r.baselines.lmkc) {
+        (Some(l), _) => rows.push(("LMKC (oracle)", &l.summary)),
+        (None, Some(l)) => rows.push(("LMKC", &l.summary)),
+        _ => {}
+    }
+    if let Some(l) = &r.baselines.lmkc_detector {
+        rows.push(("LMKC (detector)", &l.summary));
     }
     let label = format!("model ({})", mi.backbone);
     rows.push((&label, &r.model));
     for (n, s) in &rows {
         let _ = writeln!(
             o,
-            "{:<22} {:>8.4} {:>8.4} {:>8.4} {:>20} {:>10.4}",
+            "{:<22} {:>8.4} {:>8.4} {:>8.4} {:>20} {:>10.4} {:>8.4}",
             n,
             s.mae,
             s.sd,
             s.sem,
             ci(s),
-            s.mae_normalized
+            s.mae_normalized,
+            s.sd_controls
         );
     }
     let _ = writeln!(o, "MAE per group:");
@@ -577,6 +647,10 @@ pub fn table(r: &EvalReport) -> String {
             );
         }
     }
+    let _ = writeln!(
+        o,
+        "SD: over per-sample errors (SEM and CI use it); SD_ctl: over individual control errors (the paper's SD/MAE ratios)"
+    );
     for n in &r.notes {
         let _ = writeln!(o, "note: {n}");
     }

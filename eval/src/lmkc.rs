@@ -96,7 +96,7 @@ impl LmkcModel {
             path: p.clone(),
             msg,
         };
-        let env = x2c_regress::ortlib::environment().map_err(rt)?;
+        let env = x2c_model::ortlib::environment().map_err(rt)?;
         let session = (|| -> ort::Result<Session> {
             let b = Session::builder(env)?.with_intra_threads(1)?;
             let mut b = b.with_intra_op_spinning(false)?;

@@ -3,6 +3,11 @@
 //! * per-sample error `e_i` = mean absolute error over the 30 controls of sample `i`;
 //! * MAE = mean of `e_i`; SD = sample standard deviation of `e_i` (n - 1); SEM = SD / sqrt(n);
 //!   95 % CI = MAE +- 1.96 SEM (the paper's SEM values follow from these with n = 20,000);
+//! * SD two ways: `sd_samples` (= `sd`, over the per-sample means `e_i`) and `sd_controls` (over
+//!   all 30 n individual control errors `|p_ij - t_ij|`, n*30 - 1). The paper's SD/MAE ratios
+//!   (ResNet18 0.0650 / 0.0114 = 5.7, RC 0.81) are those of individual control errors: a mean
+//!   over 30 controls cannot spread 5.7x its own mean on a set where the per-control errors do
+//!   not. Its SEM column, SD / sqrt(20,000), divides that SD by the number of samples;
 //! * per-control MAE, and per-group MAE (mean over the group's controls and the samples);
 //! * range-normalised MAE: each control's absolute error divided by the width of its legal
 //!   range (`controls.csv`), averaged over controls and samples, so unit-valued controls and
@@ -20,6 +25,8 @@ use x2c_shared::schema::{controls, NUM_CONTROLS};
 pub struct Accumulator {
     sample_errors: Vec<f64>,
     abs_sum: [f64; NUM_CONTROLS],
+    /// Sum of the squares of every individual control error (for `sd_controls`).
+    abs_sq_sum: f64,
 }
 
 impl Default for Accumulator {
@@ -27,6 +34,7 @@ impl Default for Accumulator {
         Accumulator {
             sample_errors: Vec::new(),
             abs_sum: [0.0; NUM_CONTROLS],
+            abs_sq_sum: 0.0,
         }
     }
 }
@@ -48,7 +56,11 @@ pub struct ControlError {
 pub struct Summary {
     pub n: usize,
     pub mae: f64,
+    /// SD over the per-sample errors (the same as `sd_samples`; SEM and the CI use it).
     pub sd: f64,
+    pub sd_samples: f64,
+    /// SD over every individual control error (what the paper's SD/MAE ratios imply).
+    pub sd_controls: f64,
     pub sem: f64,
     pub ci95: [f64; 2],
     pub mae_normalized: f64,
@@ -63,6 +75,7 @@ impl Accumulator {
         for i in 0..NUM_CONTROLS {
             let e = (pred[i] as f64 - truth[i] as f64).abs();
             self.abs_sum[i] += e;
+            self.abs_sq_sum += e * e;
             sum += e;
         }
         self.sample_errors.push(sum / NUM_CONTROLS as f64);
@@ -92,6 +105,13 @@ impl Accumulator {
         };
         let sd = var.sqrt();
         let sem = sd / nf.sqrt();
+        // Over n * 30 individual errors whose mean is the MAE.
+        let m = nf * NUM_CONTROLS as f64;
+        let sd_controls = if m > 1.0 {
+            ((self.abs_sq_sum - m * mae * mae).max(0.0) / (m - 1.0)).sqrt()
+        } else {
+            f64::NAN
+        };
         let per_control: Vec<ControlError> = controls()
             .iter()
             .map(|c| {
@@ -116,6 +136,8 @@ impl Accumulator {
             n,
             mae,
             sd,
+            sd_samples: sd,
+            sd_controls,
             sem,
             ci95: [mae - 1.96 * sem, mae + 1.96 * sem],
             mae_normalized: per_control.iter().map(|c| c.mae_normalized).sum::<f64>()
@@ -151,6 +173,15 @@ mod tests {
         assert!((s.mae - 0.02).abs() < 1e-7, "{}", s.mae);
         // sample SD of 0.01, 0.02, 0.03 is 0.01
         assert!((s.sd - 0.01).abs() < 1e-7, "{}", s.sd);
+        assert_eq!(s.sd_samples, s.sd);
+        // Over the 90 individual errors: 0.3, 0.6, 0.9 and 87 zeros, mean 0.02:
+        // sum of squares 1.26, so var = (1.26 - 90 * 0.0004) / 89.
+        let want = ((1.26f64 - 90.0 * 0.0004) / 89.0).sqrt();
+        assert!(
+            (s.sd_controls - want).abs() < 1e-6,
+            "{} vs {want}",
+            s.sd_controls
+        );
         assert!((s.sem - 0.01 / 3f64.sqrt()).abs() < 1e-7);
         assert!((s.ci95[0] - (s.mae - 1.96 * s.sem)).abs() < 1e-12);
         assert!((s.ci95[1] - (s.mae + 1.96 * s.sem)).abs() < 1e-12);

@@ -10,6 +10,8 @@
 //! Frames are `[u8]` slices with a [`FrameHeader`] user header. A producer loans a slice of the
 //! exact size and writes pixels straight into shared memory; a consumer reads them in place.
 
+use std::cell::{Cell, RefCell};
+use std::rc::{Rc, Weak};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -174,6 +176,10 @@ pub struct Bus {
     names: ServiceNames,
     mode: DeliveryMode,
     block_timeout: Duration,
+    /// This process's receivers, so that a producer of the same process that waits for its
+    /// consumers also answers the handshakes addressed to its own receivers (see
+    /// [`handshake`]): two processes that each wait for the other's consumer cannot deadlock.
+    own_receivers: Rc<OwnReceivers>,
 }
 
 impl Bus {
@@ -198,6 +204,7 @@ impl Bus {
             names: ServiceNames::new(pipeline),
             mode,
             block_timeout,
+            own_receivers: Rc::new(OwnReceivers::default()),
         })
     }
 
@@ -226,14 +233,17 @@ impl Bus {
             .map_err(err("event service", &name))
     }
 
-    fn notifier(&self, data: &str) -> Result<Notifier<Ipc>, BusError> {
+    /// The notifier of `data`'s event service: the wake-up every producer sends after a
+    /// sample (public for the wake-up floor of `x2c bench overhead`).
+    pub fn notifier(&self, data: &str) -> Result<Notifier<Ipc>, BusError> {
         self.event_service(data)?
             .notifier_builder()
             .create()
             .map_err(err("notifier", data))
     }
 
-    fn listener(&self, data: &str) -> Result<Listener<Ipc>, BusError> {
+    /// The listener of `data`'s event service: what every consumer sleeps on.
+    pub fn listener(&self, data: &str) -> Result<Listener<Ipc>, BusError> {
         self.event_service(data)?
             .listener_builder()
             .create()
@@ -292,6 +302,7 @@ impl Bus {
             max_bytes,
             undelivered,
             svc,
+            own_receivers: self.own_receivers.clone(),
         })
     }
 
@@ -301,11 +312,15 @@ impl Bus {
             .subscriber_builder()
             .create()
             .map_err(err("subscriber", service))?;
-        Ok(FrameReceiver {
+        let port = Rc::new(RecvPort {
             subscriber,
+            ack: ConnectAck::new(self.notifier(&ServiceNames::connected(service))?),
+            publishers: Box::new(move || svc.dynamic_config().number_of_publishers()),
+        });
+        self.own_receivers.register(&port);
+        Ok(FrameReceiver {
+            port,
             listener: self.listener(service)?,
-            link: ConnectAck::new(self.notifier(&ServiceNames::connected(service))?),
-            svc,
             service: service.to_string(),
         })
     }
@@ -466,6 +481,7 @@ impl Bus {
             undelivered,
             svc,
             service: service.to_string(),
+            own_receivers: self.own_receivers.clone(),
         })
     }
 
@@ -480,11 +496,16 @@ impl Bus {
             b = b.history_request(history);
         }
         let subscriber = b.create().map_err(err("subscriber", service))?;
-        Ok(Receiver {
+        let port = Rc::new(RecvPort {
             subscriber,
+            ack: ConnectAck::new(self.notifier(&ServiceNames::connected(service))?),
+            publishers: Box::new(move || svc.dynamic_config().number_of_publishers()),
+        });
+        self.own_receivers.register(&port);
+        Ok(Receiver {
+            port,
             listener: self.listener(service)?,
-            link: ConnectAck::new(self.notifier(&ServiceNames::connected(service))?),
-            svc,
+            service: service.to_string(),
         })
     }
 
@@ -692,23 +713,40 @@ fn bounded_backpressure(
 /// ("hello"), they connect and notify `<service>/connected`, and the producer waits for `n`
 /// acknowledgements. (Events of one id coalesce, so `n` > 1 may count several consumers'
 /// acknowledgements as one; x2c's producers wait for one consumer.)
+///
+/// A consumer answers inside its `wait`/`try_recv`. A process that is itself blocked here (two
+/// processes that each wait for the other's consumer first, as a request/ack pair does) would
+/// never get there, so every round of this loop also answers the handshakes of the calling
+/// process's own receivers ([`OwnReceivers`]). iceoryx2 ports are not thread-safe, so this is
+/// done on the calling thread, not by a background one.
+///
+/// The waiting is on the acknowledgement listener (a file descriptor); the 5 ms bound is only
+/// how often "hello" is repeated for a consumer that subscribed after the last one.
 fn handshake<P: UpdateConnections>(
-    publisher: &P,
-    hello: &Notifier<Ipc>,
-    acks: &Listener<Ipc>,
-    service: &str,
+    p: Producer<'_, P>,
     n: usize,
+    consumers: impl Fn() -> usize,
     timeout: Duration,
 ) -> Result<(), BusError> {
+    let Producer {
+        publisher,
+        hello,
+        acks,
+        own,
+        service,
+    } = p;
     let start = Instant::now();
     let mut acked = 0usize;
     loop {
-        publisher
-            .update_connections()
-            .map_err(err("update connections", service))?;
-        hello.notify().map_err(err("notify", service))?;
+        own.answer_all();
+        if consumers() >= n {
+            publisher
+                .update_connections()
+                .map_err(err("update connections", service))?;
+            hello.notify().map_err(err("notify", service))?;
+        }
         let _ = acks.timed_wait(|_| acked += 1, Duration::from_millis(5));
-        if acked >= n {
+        if acked >= n && consumers() >= n {
             return Ok(());
         }
         if start.elapsed() >= timeout {
@@ -720,18 +758,28 @@ fn handshake<P: UpdateConnections>(
     }
 }
 
+/// A producer's side of the handshake: its publisher, the "hello" it sends on the data event,
+/// the listener its consumers acknowledge on, and its process's own receivers.
+struct Producer<'a, P> {
+    publisher: &'a P,
+    hello: &'a Notifier<Ipc>,
+    acks: &'a Listener<Ipc>,
+    own: &'a OwnReceivers,
+    service: &'a str,
+}
+
 /// The connection handshake, consumer side: whenever the number of producers grew, connect to
 /// them at once and acknowledge (see [`handshake`]).
 struct ConnectAck {
     ack: Notifier<Ipc>,
-    known_publishers: std::cell::Cell<usize>,
+    known_publishers: Cell<usize>,
 }
 
 impl ConnectAck {
     fn new(ack: Notifier<Ipc>) -> ConnectAck {
         ConnectAck {
             ack,
-            known_publishers: std::cell::Cell::new(0),
+            known_publishers: Cell::new(0),
         }
     }
 
@@ -747,24 +795,57 @@ impl ConnectAck {
     }
 }
 
-/// Waits until `count() >= n` or the timeout passes.
-fn wait_for(
-    service: &str,
-    n: usize,
-    timeout: Duration,
-    count: impl Fn() -> usize,
-) -> Result<(), BusError> {
-    let start = Instant::now();
-    while count() < n {
-        if start.elapsed() >= timeout {
-            return Err(BusError::NoConsumer {
-                service: service.to_string(),
-                waited_ms: timeout.as_millis() as u64,
-            });
-        }
-        std::thread::sleep(Duration::from_millis(5));
+/// A subscriber together with its half of the handshake; shared (`Rc`) between its receiver
+/// and the process's [`OwnReceivers`]. `publishers` reads the service's publisher count (it
+/// owns the service's port factory).
+struct RecvPort<S> {
+    subscriber: S,
+    ack: ConnectAck,
+    publishers: Box<dyn Fn() -> usize>,
+}
+
+impl<S: UpdateConnections> RecvPort<S> {
+    fn answer(&self) {
+        self.ack.check((self.publishers)(), &self.subscriber);
     }
-    Ok(())
+}
+
+/// Anything that can answer a producer's handshake.
+trait AnswerHandshake {
+    fn answer(&self);
+}
+
+impl<S: UpdateConnections> AnswerHandshake for RecvPort<S> {
+    fn answer(&self) {
+        RecvPort::answer(self)
+    }
+}
+
+/// The receivers a [`Bus`] made (weakly held: a dropped receiver drops out).
+#[derive(Default)]
+struct OwnReceivers {
+    ports: RefCell<Vec<Weak<dyn AnswerHandshake>>>,
+}
+
+impl OwnReceivers {
+    fn register<P: AnswerHandshake + 'static>(&self, port: &Rc<P>) {
+        let rc: Rc<dyn AnswerHandshake> = port.clone();
+        let mut ports = self.ports.borrow_mut();
+        ports.retain(|w| w.strong_count() > 0);
+        ports.push(Rc::downgrade(&rc));
+    }
+
+    fn answer_all(&self) {
+        let live: Vec<Rc<dyn AnswerHandshake>> = self
+            .ports
+            .borrow()
+            .iter()
+            .filter_map(Weak::upgrade)
+            .collect();
+        for p in live {
+            p.answer();
+        }
+    }
 }
 
 /// Publishes frames; see the module docs for the write-in-place protocol.
@@ -776,21 +857,24 @@ pub struct FrameSender {
     max_bytes: usize,
     undelivered: Arc<AtomicU64>,
     svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
+    own_receivers: Rc<OwnReceivers>,
 }
 
 impl FrameSender {
     /// Blocks until `n` consumers are connected (frames sent before a consumer exists are lost,
-    /// which lossless mode must not allow).
+    /// which lossless mode must not allow). Meanwhile it answers the handshakes of this
+    /// process's own receivers.
     pub fn wait_for_consumers(&self, n: usize, timeout: Duration) -> Result<(), BusError> {
-        wait_for(&self.service, n, timeout, || {
-            self.svc.dynamic_config().number_of_subscribers()
-        })?;
         handshake(
-            &self.publisher,
-            &self.notifier,
-            &self.acks,
-            &self.service,
+            Producer {
+                publisher: &self.publisher,
+                hello: &self.notifier,
+                acks: &self.acks,
+                own: &self.own_receivers,
+                service: &self.service,
+            },
             n,
+            || self.svc.dynamic_config().number_of_subscribers(),
             timeout,
         )
     }
@@ -828,6 +912,8 @@ impl FrameSender {
             let bytes = unsafe {
                 std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), payload.len())
             };
+            // SAFETY: `hdr` points at this sample's user header, valid and not aliased by
+            // `bytes` (see above) for the duration of `fill`.
             fill(unsafe { &mut *hdr }, bytes);
         }
         // SAFETY: every byte was written by `fill` (see above).
@@ -848,30 +934,25 @@ impl FrameSender {
 /// A received frame, read in place from shared memory.
 pub type FrameSample = Sample<Ipc, [u8], FrameHeader>;
 
+type FramePort = RecvPort<Subscriber<Ipc, [u8], FrameHeader>>;
+
 pub struct FrameReceiver {
-    subscriber: Subscriber<Ipc, [u8], FrameHeader>,
+    port: Rc<FramePort>,
     listener: Listener<Ipc>,
-    link: ConnectAck,
-    svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
     service: String,
 }
 
 impl FrameReceiver {
     /// Sleeps until a producer signals or `timeout` passes (no busy waiting).
     pub fn wait(&self, timeout: Duration) {
-        self.link.check(
-            self.svc.dynamic_config().number_of_publishers(),
-            &self.subscriber,
-        );
+        self.port.answer();
         let _ = self.listener.timed_wait(|_| {}, timeout);
     }
 
     pub fn try_recv(&self) -> Result<Option<FrameSample>, BusError> {
-        self.link.check(
-            self.svc.dynamic_config().number_of_publishers(),
-            &self.subscriber,
-        );
-        self.subscriber
+        self.port.answer();
+        self.port
+            .subscriber
             .receive()
             .map_err(err("receive", &self.service))
     }
@@ -885,6 +966,7 @@ pub struct Sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
     undelivered: Arc<AtomicU64>,
     svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
     service: String,
+    own_receivers: Rc<OwnReceivers>,
 }
 
 impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
@@ -897,16 +979,18 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
             .map_err(err("notify", &self.service))?;
         Ok(())
     }
+    /// As [`FrameSender::wait_for_consumers`].
     pub fn wait_for_consumers(&self, n: usize, timeout: Duration) -> Result<(), BusError> {
-        wait_for(&self.service, n, timeout, || {
-            self.svc.dynamic_config().number_of_subscribers()
-        })?;
         handshake(
-            &self.publisher,
-            &self.notifier,
-            &self.acks,
-            &self.service,
+            Producer {
+                publisher: &self.publisher,
+                hello: &self.notifier,
+                acks: &self.acks,
+                own: &self.own_receivers,
+                service: &self.service,
+            },
             n,
+            || self.svc.dynamic_config().number_of_subscribers(),
             timeout,
         )
     }
@@ -916,31 +1000,57 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
 }
 
 pub struct Receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
-    subscriber: Subscriber<Ipc, T, ()>,
+    port: Rc<RecvPort<Subscriber<Ipc, T, ()>>>,
     listener: Listener<Ipc>,
-    link: ConnectAck,
-    svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
+    service: String,
 }
 
 impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Receiver<T> {
     pub fn wait(&self, timeout: Duration) {
-        self.link.check(
-            self.svc.dynamic_config().number_of_publishers(),
-            &self.subscriber,
-        );
+        self.port.answer();
         let _ = self.listener.timed_wait(|_| {}, timeout);
     }
+    /// Sleeps until a producer signals or the CLOCK_MONOTONIC time `until_ns`, to the
+    /// timer's precision. `wait`'s timeout is a socket receive timeout, which the kernel rounds
+    /// up to its jiffies (1-4 ms late), so a loop that must also keep a deadline (the
+    /// actuator's tick) had to stop listening early and missed what arrived meanwhile. This
+    /// waits with `ppoll(2)` on the listener's descriptor instead: an hrtimer, which honours
+    /// the thread's timer slack, and still woken by the event at once.
+    pub fn wait_until_ns(&self, until_ns: u64) {
+        self.port.answer();
+        let now = crate::time::monotonic_ns();
+        if now >= until_ns {
+            return;
+        }
+        let left = until_ns - now;
+        let ts = libc::timespec {
+            tv_sec: (left / 1_000_000_000) as libc::time_t,
+            tv_nsec: (left % 1_000_000_000) as libc::c_long,
+        };
+        // SAFETY: the descriptor belongs to `self.listener`, which outlives this call; it is
+        // only polled here, never closed or read.
+        let fd = unsafe { self.listener.file_descriptor().native_handle() };
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd, a valid timespec, no signal mask.
+        let r = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+        if r > 0 {
+            // Consume the wake-ups (they coalesce; the caller drains the data anyway).
+            let _ = self.listener.try_wait(|_| {});
+        }
+    }
+
     pub fn try_recv(&self) -> Result<Option<T>, BusError> {
-        self.link.check(
-            self.svc.dynamic_config().number_of_publishers(),
-            &self.subscriber,
-        );
-        match self.subscriber.receive() {
+        self.port.answer();
+        match self.port.subscriber.receive() {
             Ok(Some(s)) => Ok(Some(*s.payload())),
             Ok(None) => Ok(None),
             Err(e) => Err(BusError::Service {
                 what: "receive",
-                service: String::new(),
+                service: self.service.clone(),
                 detail: format!("{e:?}"),
             }),
         }

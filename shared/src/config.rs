@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Deserializer};
 
 /// How frames move between stages.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum DeliveryMode {
     /// Newest frame wins: a slow consumer makes the producer overwrite what it has not read
@@ -194,16 +194,37 @@ fn one() -> usize {
     1
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+/// A section left out of the file is the section with every key at its serde default, so the
+/// defaults have one home (the attributes above).
+fn all_defaults<T: serde::de::DeserializeOwned>() -> T {
+    toml::from_str("").expect("every key of an optional section has a default")
+}
+
+impl Default for RegressSection {
+    fn default() -> Self {
+        all_defaults()
+    }
+}
+
+impl Default for ActuateSection {
+    fn default() -> Self {
+        all_defaults()
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SinkKind {
     /// One JSON line per command the actuator would send.
+    #[default]
     Jsonl,
 }
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActuateSection {
+    /// The log of received vectors (the only kind: `jsonl`, the default).
+    #[serde(default)]
     pub sink: SinkKind,
     /// Where the JSONL sink writes; default `<runtime dir>/actuate.jsonl`.
     #[serde(default)]
@@ -327,7 +348,11 @@ pub struct PipelineConfig {
     pub pipeline: PipelineSection,
     pub capture: CaptureSection,
     pub warp: WarpSection,
+    /// Optional: every key has a default (the shipped model, one thread).
+    #[serde(default)]
     pub regress: RegressSection,
+    /// Optional: every key has a default (JSONL log, the `sim` link, the built-in profile).
+    #[serde(default)]
     pub actuate: ActuateSection,
     /// How `x2c up` treats a stage that dies (optional; defaults below).
     #[serde(default)]
@@ -651,6 +676,34 @@ sink = "jsonl"
             .unwrap_err()
             .to_string();
         assert!(e.contains("line 3") && e.contains("pipeline name"), "{e}");
+    }
+
+    #[test]
+    fn sections_whose_keys_all_have_defaults_may_be_left_out() {
+        let text = GOOD
+            .replace("[regress]\nmodel = \"m.onnx\"\n", "")
+            .replace("[actuate]\nsink = \"jsonl\"\n", "");
+        assert!(
+            !text.contains("[regress]") && !text.contains("[actuate]"),
+            "{text}"
+        );
+        let cfg = PipelineConfig::parse(&text, Path::new("/etc/x2c/p.toml")).unwrap();
+        assert_eq!(cfg.regress.threads, 1, "the key's own default, not 0");
+        assert!(
+            cfg.regress.model.as_os_str().is_empty(),
+            "the shipped model, on load"
+        );
+        assert_eq!(cfg.actuate.sink, SinkKind::Jsonl);
+        assert_eq!(cfg.actuate.rate_hz, 50.0);
+        assert_eq!(cfg.actuate.stale_timeout_ms, 500);
+        // A section that must be given still must: capture has no default source.
+        let e = PipelineConfig::parse(
+            &GOOD.replace("[capture]", "[capture_x]"),
+            Path::new("p.toml"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("capture"), "{e}");
     }
 
     #[test]

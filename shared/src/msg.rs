@@ -11,7 +11,17 @@ use crate::schema::NUM_CONTROLS;
 
 /// The pipeline stages, in data-flow order.
 #[derive(
-    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Stage {
@@ -71,6 +81,13 @@ impl StageTimes {
     pub fn compute_ns(&self) -> u64 {
         self.done_ns.saturating_sub(self.recv_ns)
     }
+}
+
+/// The three hops of a message's way through the pipeline (capture -> warp, warp -> regress,
+/// regress -> actuate), each the next stage's `recv_ns` minus the previous stage's `done_ns`:
+/// transport plus waking, with no stage's compute in it. Indexed like the stages they leave.
+pub fn hops_ns(stages: &[StageTimes; 4]) -> [u64; 3] {
+    std::array::from_fn(|i| stages[i + 1].recv_ns.saturating_sub(stages[i].done_ns))
 }
 
 /// Pixel layouts a frame can carry.
@@ -424,16 +441,35 @@ pub struct SwapResponse {
 pub const ACT_ESTOP: u32 = 1;
 /// Input is stale: the robot is being eased to (or holds) neutral.
 pub const ACT_STALE: u32 = 2;
-/// The link to the robot is up.
+/// The link to the robot is up: its newest write succeeded (`link_state == LINK_UP`).
 pub const ACT_LINK_UP: u32 = 4;
 /// No persisted command was found at start: began from neutral.
 pub const ACT_COLD_START: u32 = 8;
+/// The JSONL log of received vectors failed (a full disk, say); the robot is still driven.
+pub const ACT_LOG_FAILED: u32 = 16;
+
+/// [`ActuatorTelemetry::link_state`]: no connection, and reopening it fails (device gone).
+pub const LINK_DOWN: u32 = 0;
+/// The newest write reached the link.
+pub const LINK_UP: u32 = 1;
+/// The device opens but writes fail (a port nobody reads: writes time out, it reconnects,
+/// and times out again). Frames are not reaching the robot.
+pub const LINK_STALLED: u32 = 2;
+
+/// The name of a `LINK_*` state.
+pub fn link_state_name(state: u32) -> &'static str {
+    match state {
+        LINK_UP => "up",
+        LINK_STALLED => "stalled",
+        _ => "down",
+    }
+}
 
 /// What the actuator actually sends, published a few times per second on
 /// `x2c/<pipeline>/telemetry/commands` (history 1) for the monitor.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("x2c::ActuatorTelemetry/v1")]
+#[type_name("x2c::ActuatorTelemetry/v2")]
 pub struct ActuatorTelemetry {
     pub pid: u32,
     /// `ACT_*` bits.
@@ -441,6 +477,14 @@ pub struct ActuatorTelemetry {
     pub published_ns: u64,
     pub ticks: u64,
     pub link_errors: u64,
+    /// `LINK_*`: what the robot actually gets.
+    pub link_state: u32,
+    /// Frames actually written to the link per second (not ticks: a stalled link writes none).
+    pub link_frames_hz: f32,
+    /// Frames written to the link since start.
+    pub link_sent: u64,
+    /// Failed writes of the JSONL log (see `ACT_LOG_FAILED`).
+    pub log_errors: u64,
     /// Bit i: control i was clamped on the last tick / held (invalid input).
     pub clamped_mask: u32,
     pub held_mask: u32,
@@ -519,22 +563,28 @@ impl PreviewMsg {
         }
         let scale = w.max(ht).div_ceil(PREVIEW_MAX_SIDE).max(1);
         let (pw, ph) = (w.div_ceil(scale), ht.div_ceil(scale));
+        // Row by row, cell by cell, over contiguous slices (no per-pixel index arithmetic or
+        // bounds checks): the regress stage makes this every 200 ms on a 2-core machine,
+        // where its time is the actuator's wake-up latency (ARCHITECTURE.md, "Waiting").
+        let mut sums = [0u32; PREVIEW_MAX_SIDE * 3];
         for py in 0..ph {
-            for px in 0..pw {
-                let mut sum = [0u32; 3];
-                let mut n = 0u32;
-                for y in py * scale..((py + 1) * scale).min(ht) {
-                    for x in px * scale..((px + 1) * scale).min(w) {
-                        let o = y * stride + x * 3;
-                        for (acc, &v) in sum.iter_mut().zip(&rgb[o..o + 3]) {
-                            *acc += v as u32;
-                        }
-                        n += 1;
+            let (y0, y1) = (py * scale, ((py + 1) * scale).min(ht));
+            sums[..pw * 3].fill(0);
+            for y in y0..y1 {
+                let row = &rgb[y * stride..y * stride + w * 3];
+                for (cell, acc) in row.chunks(scale * 3).zip(sums.chunks_exact_mut(3)) {
+                    for px in cell.chunks_exact(3) {
+                        acc[0] += px[0] as u32;
+                        acc[1] += px[1] as u32;
+                        acc[2] += px[2] as u32;
                     }
                 }
+            }
+            for px in 0..pw {
+                let n = ((y1 - y0) * (((px + 1) * scale).min(w) - px * scale)) as u32;
                 let o = (py * pw + px) * 3;
-                for (dst, acc) in p.rgb[o..o + 3].iter_mut().zip(sum) {
-                    *dst = (acc / n.max(1)) as u8;
+                for c in 0..3 {
+                    p.rgb[o + c] = (sums[px * 3 + c] / n.max(1)) as u8;
                 }
             }
         }
@@ -573,12 +623,7 @@ mod tests {
                 });
             }
         }
-        let hdr = FrameHeader {
-            width: w as u32,
-            height: h as u32,
-            stride: stride as u32,
-            ..FrameHeader::default()
-        };
+        let hdr = frame_header(w, h, stride);
         let p = PreviewMsg::from_rgb(&hdr, &rgb);
         // scale = ceil(200 / 64) = 4: 50 x 25.
         assert_eq!((p.width, p.height), (50, 25));
@@ -588,6 +633,58 @@ mod tests {
         // A payload shorter than its header says: empty, no panic.
         let short = PreviewMsg::from_rgb(&hdr, &rgb[..100]);
         assert_eq!((short.width, short.height), (0, 0));
+    }
+
+    fn frame_header(w: usize, h: usize, stride: usize) -> FrameHeader {
+        FrameHeader {
+            width: w as u32,
+            height: h as u32,
+            stride: stride as u32,
+            ..FrameHeader::default()
+        }
+    }
+
+    /// The box filter, written the plain way: every cell's mean, pixel by pixel.
+    fn reference_thumbnail(w: usize, h: usize, stride: usize, rgb: &[u8]) -> Vec<u8> {
+        let scale = w.max(h).div_ceil(PREVIEW_MAX_SIDE).max(1);
+        let (pw, ph) = (w.div_ceil(scale), h.div_ceil(scale));
+        let mut out = Vec::new();
+        for py in 0..ph {
+            for px in 0..pw {
+                let (mut s, mut n) = ([0u32; 3], 0u32);
+                for y in py * scale..((py + 1) * scale).min(h) {
+                    for x in px * scale..((px + 1) * scale).min(w) {
+                        for c in 0..3 {
+                            s[c] += rgb[y * stride + x * 3 + c] as u32;
+                        }
+                        n += 1;
+                    }
+                }
+                out.extend(s.map(|v| (v / n) as u8));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn preview_equals_the_plain_box_filter_on_odd_sizes_and_padded_rows() {
+        for (w, h, pad) in [
+            (512usize, 512usize, 0usize),
+            (333, 171, 5),
+            (64, 64, 0),
+            (65, 7, 3),
+        ] {
+            let stride = w * 3 + pad;
+            let rgb: Vec<u8> = (0..stride * h)
+                .map(|i| ((i * 7919 + i / 3) % 251) as u8)
+                .collect();
+            let hdr = frame_header(w, h, stride);
+            let p = PreviewMsg::from_rgb(&hdr, &rgb);
+            let want = reference_thumbnail(w, h, stride, &rgb);
+            let n = (p.width * p.height * 3) as usize;
+            assert_eq!(n, want.len(), "{w}x{h}");
+            assert_eq!(&p.rgb[..n], &want[..], "{w}x{h}");
+        }
     }
 
     #[test]

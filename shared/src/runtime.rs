@@ -192,6 +192,7 @@ impl StageRuntime {
     pub fn start(stage: Stage, args: &StageArgs) -> Result<StageRuntime, RuntimeError> {
         install_signal_handlers();
         let config = PipelineConfig::load(&args.config)?;
+        crate::log::record_pipeline(&config.pipeline.name);
         let bus = Bus::open(
             &config.pipeline.name,
             stage.binary(),
@@ -262,7 +263,7 @@ impl StageRuntime {
     ) -> bool {
         if monotonic_ns().saturating_sub(self.last_publish_ns) >= TELEMETRY_PERIOD_NS {
             if let Err(e) = self.publish() {
-                eprintln!("{}: telemetry: {e}", self.stage.binary());
+                tracing::warn!("telemetry: {e}");
             }
         }
         let state = self.telemetry.state;
@@ -412,15 +413,15 @@ pub struct StageCli {
 /// channel. Returns false if the stage was asked to stop first.
 pub fn wait_for_consumer(rt: &mut StageRuntime, mut connected: impl FnMut() -> bool) -> bool {
     let start = std::time::Instant::now();
+    let mut report = crate::ratelimit::Every::new(Duration::from_secs(10));
     while !connected() {
         if rt.housekeeping() {
             return false;
         }
-        if start.elapsed() > CONNECT_TIMEOUT {
-            eprintln!(
-                "{}: still waiting for a consumer after {:?}",
-                rt.stage.binary(),
-                start.elapsed()
+        if start.elapsed() > CONNECT_TIMEOUT && report.allow().is_some() {
+            tracing::warn!(
+                "still waiting for a consumer after {:.0} s",
+                start.elapsed().as_secs_f64()
             );
         }
         std::thread::sleep(Duration::from_millis(5));
@@ -440,6 +441,24 @@ pub fn drain_frames<E: From<BusError>>(
     seq: &mut SeqTracker,
     mut handle: impl FnMut(&mut StageRuntime, &crate::bus::FrameSample, u64) -> Result<(), E>,
 ) -> Result<bool, E> {
+    let mut none = None;
+    drain_frames_holding(rt, rx, seq, &mut none, |rt, s, recv_ns| {
+        handle(rt, s, recv_ns).map(|()| false)
+    })
+}
+
+/// [`drain_frames`], where `handle` may ask (by returning true) to keep the frame it was
+/// given: it is left in `hold`, still in shared memory, for work that must wait until the
+/// stage would otherwise sleep (regress's preview thumbnail, made after the actuator has run).
+/// `hold` is released when the drain starts; within one drain the newest kept frame stays.
+pub fn drain_frames_holding<E: From<BusError>>(
+    rt: &mut StageRuntime,
+    rx: &crate::bus::FrameReceiver,
+    seq: &mut SeqTracker,
+    hold: &mut Option<crate::bus::FrameSample>,
+    mut handle: impl FnMut(&mut StageRuntime, &crate::bus::FrameSample, u64) -> Result<bool, E>,
+) -> Result<bool, E> {
+    *hold = None;
     let realtime = rt.bus.mode() == crate::config::DeliveryMode::Realtime;
     let mut saw_last = false;
     if rt.in_standby() {
@@ -462,13 +481,15 @@ pub fn drain_frames<E: From<BusError>>(
         }
     }
     if let Some(sample) = seq.held.take() {
-        saw_last |= handle_one(rt, seq, &sample, monotonic_ns(), &mut handle)?;
+        saw_last |= handle_one(rt, seq, sample, monotonic_ns(), hold, &mut handle)?;
     }
     let mut pending: Option<crate::bus::FrameSample> = None;
     loop {
         if stop_requested() {
             break;
         }
+        // A frame kept in this drain (lossless only: realtime keeps `pending` instead) and the
+        // next one are two borrowed samples, `bus::limits::FRAME_BORROWED`.
         let next = rx.try_recv()?;
         let Some(sample) = next else { break };
         let recv_ns = monotonic_ns();
@@ -478,10 +499,10 @@ pub fn drain_frames<E: From<BusError>>(
             pending = Some(sample);
             continue;
         }
-        saw_last |= handle_one(rt, seq, &sample, recv_ns, &mut handle)?;
+        saw_last |= handle_one(rt, seq, sample, recv_ns, hold, &mut handle)?;
     }
     if let Some(sample) = pending {
-        saw_last |= handle_one(rt, seq, &sample, monotonic_ns(), &mut handle)?;
+        saw_last |= handle_one(rt, seq, sample, monotonic_ns(), hold, &mut handle)?;
     }
     Ok(saw_last)
 }
@@ -489,9 +510,10 @@ pub fn drain_frames<E: From<BusError>>(
 fn handle_one<E>(
     rt: &mut StageRuntime,
     seq: &mut SeqTracker,
-    sample: &crate::bus::FrameSample,
+    sample: crate::bus::FrameSample,
     recv_ns: u64,
-    handle: &mut impl FnMut(&mut StageRuntime, &crate::bus::FrameSample, u64) -> Result<(), E>,
+    hold: &mut Option<crate::bus::FrameSample>,
+    handle: &mut impl FnMut(&mut StageRuntime, &crate::bus::FrameSample, u64) -> Result<bool, E>,
 ) -> Result<bool, E> {
     let h = *sample.user_header();
     if rt.drain_before().is_some_and(|f| h.seq >= f) {
@@ -504,7 +526,10 @@ fn handle_one<E>(
         SeqVerdict::New { gap } => rt.telemetry.dropped += gap,
         SeqVerdict::Late => rt.telemetry.dropped = rt.telemetry.dropped.saturating_sub(1),
     }
-    handle(rt, sample, recv_ns)?;
+    let keep = handle(rt, &sample, recv_ns)?;
     rt.note_handled(h.stream_id, h.seq);
+    if keep {
+        *hold = Some(sample);
+    }
     Ok(h.is_last())
 }

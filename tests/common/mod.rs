@@ -26,6 +26,7 @@ impl std::ops::DerefMut for KillOnDrop {
 impl Drop for KillOnDrop {
     fn drop(&mut self) {
         if matches!(self.0.try_wait(), Ok(None)) {
+            // SAFETY: kill(2) on a pid this test started; no memory is involved.
             unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
             let start = Instant::now();
             while start.elapsed() < Duration::from_secs(15) {
@@ -113,6 +114,7 @@ pub fn run_with_timeout(mut cmd: Command, limit: Duration) -> Output {
     match rx.recv_timeout(limit) {
         Ok(out) => out.unwrap(),
         Err(_) => {
+            // SAFETY: kill(2) on a pid this test started; no memory is involved.
             unsafe { libc::kill(pid as i32, libc::SIGKILL) };
             panic!("command did not finish within {limit:?}");
         }

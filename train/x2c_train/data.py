@@ -185,7 +185,7 @@ def read_rgb(path):
 
 
 def source_identity(rgb):
-    """The warp stage's source-image identity (services/warp/src/source.rs): `sha256:` + hex of
+    """The warp stage's source-image identity (face/src/source.rs): `sha256:` + hex of
     SHA-256 over b"x2c-source-rgb8\\0", width and height (u32 little-endian), the RGB8 rows."""
     h, w, _ = rgb.shape
     d = hashlib.sha256()

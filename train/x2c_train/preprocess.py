@@ -1,5 +1,5 @@
 """Frame -> model input, exactly as docs/model-contract.md specifies and the Rust regress stage
-implements it (services/regress/src/preprocess.rs, `Resampler`):
+implements it (model/src/preprocess.rs, `Resampler`):
 
 1. RGB8 rows in;
 2. resize: `bilinear` with half-pixel centres, edge-clamped, no antialiasing (torch's

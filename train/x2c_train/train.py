@@ -144,7 +144,7 @@ def find_x2c():
 
 def source_image_identity(arg, ds):
     """The contract's `source_image`: the identity of the robot image a warp stage must use in
-    front of this model (services/warp/src/source.rs).
+    front of this model (face/src/source.rs).
 
     auto: for data `x2c dataset render` made in the robot look, the virtual robot's neutral
     render (what the warp stage uses by default), asked of `x2c models source-id`; otherwise

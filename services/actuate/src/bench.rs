@@ -28,19 +28,21 @@ pub struct Summary {
     pub max_us: f64,
 }
 
+/// The series' percentiles by x2c's one definition (`x2c_shared::stats::percentile_sorted`,
+/// nearest rank), as every other benchmark reports them.
 pub fn summarize(mut ns: Vec<u64>) -> Summary {
     ns.sort_unstable();
-    let at = |q: f64| {
+    let at = |p: f64| {
         if ns.is_empty() {
             0.0
         } else {
-            ns[((ns.len() - 1) as f64 * q).round() as usize] as f64 / 1e3
+            x2c_shared::stats::percentile_sorted(&ns, p) as f64 / 1e3
         }
     };
     Summary {
-        p50_us: at(0.5),
-        p99_us: at(0.99),
-        max_us: at(1.0),
+        p50_us: at(50.0),
+        p99_us: at(99.0),
+        max_us: at(100.0),
     }
 }
 
@@ -273,8 +275,8 @@ pub fn run(o: &BenchOptions, mut progress: impl FnMut(&Row)) -> Vec<Row> {
                         progress(&r);
                         rows.push(r);
                     }
-                    Ok(Err(e)) => eprintln!("x2c-actuate: bench: {label}: {e}; row skipped"),
-                    Err(_) => eprintln!("x2c-actuate: bench: {label}: thread panicked"),
+                    Ok(Err(e)) => tracing::warn!("bench: {label}: {e}; row skipped"),
+                    Err(_) => tracing::warn!("bench: {label}: thread panicked"),
                 }
             }
         }
@@ -337,6 +339,6 @@ mod tests {
     #[test]
     fn percentiles() {
         let s = summarize((1..=100).map(|v| v * 1000).collect());
-        assert_eq!((s.p50_us, s.p99_us, s.max_us), (51.0, 99.0, 100.0));
+        assert_eq!((s.p50_us, s.p99_us, s.max_us), (50.0, 99.0, 100.0));
     }
 }

@@ -21,3 +21,13 @@ pub mod truth;
 pub mod wire;
 
 pub use service::{run, LogLine};
+
+/// Permanent actuator set-up errors for [`x2c_shared::exit::code_of`]: the robot profile and a
+/// malformed link spec. A device that is busy, locked by another writer or gone may pass.
+pub fn is_permanent(e: &(dyn std::error::Error + 'static)) -> bool {
+    e.is::<profile::ProfileError>()
+        || matches!(
+            e.downcast_ref::<link::LinkError>(),
+            Some(link::LinkError::Spec { .. })
+        )
+}

@@ -94,6 +94,8 @@ const TOOL_FLAGS: [&str; 7] = [
 ];
 
 fn main() {
+    x2c_shared::exit::quiet_broken_pipe();
+    x2c_shared::log::init(None);
     let tool = std::env::args().any(|a| {
         TOOL_FLAGS
             .iter()
@@ -103,13 +105,18 @@ fn main() {
         dispatch(Cli::parse())
     } else {
         let cli = StageCli::parse();
+        let span = x2c_shared::log::process_span(Stage::Actuate.as_str(), cli.args.generation);
+        let _in_span = span.enter();
         StageRuntime::start(Stage::Actuate, &cli.args)
             .map_err(anyhow::Error::from)
             .and_then(|mut rt| service::run(&mut rt))
     };
     if let Err(e) = result {
-        eprintln!("x2c-actuate: error: {e:#}");
-        std::process::exit(2);
+        let code = x2c_shared::exit::code_of(e.chain(), x2c_actuate::is_permanent);
+        if code != x2c_shared::exit::OK {
+            tracing::error!("{e:#}");
+        }
+        std::process::exit(code);
     }
 }
 
@@ -170,11 +177,11 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
     }
     let parsed = replay::load(input)?;
     for s in parsed.skipped_lines.iter().take(5) {
-        eprintln!("x2c-actuate: replay: skipped {s}");
+        tracing::info!("replay: skipped {s}");
     }
     if !parsed.unknown_names.is_empty() {
-        eprintln!(
-            "x2c-actuate: replay: ignored unknown controls {:?}",
+        tracing::info!(
+            "replay: ignored unknown controls {:?}",
             parsed.unknown_names
         );
     }
@@ -218,8 +225,8 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
     for s in sinks {
         s.close(Duration::from_secs(5));
     }
-    eprintln!(
-        "x2c-actuate: replay: {} lines ({} skipped), {} ticks at {rate_hz} Hz, {} vectors rejected for their time stamp{}",
+    tracing::info!(
+        "replay: {} lines ({} skipped), {} ticks at {rate_hz} Hz, {} vectors rejected for their time stamp{}",
         parsed.lines,
         parsed.skipped_lines.len(),
         report.ticks,
@@ -298,14 +305,19 @@ fn bench_jitter(cli: &Cli) -> Result<()> {
         spin: Duration::from_micros(cli.spin_us),
         rt_priority: (cli.rt_priority > 0).then_some(cli.rt_priority),
     };
-    eprintln!(
-        "x2c-actuate: jitter bench, {} s per row, {} cores, {} hog threads when loaded",
-        o.seconds, cores, o.load_threads
+    tracing::info!(
+        "jitter bench, {} s per row, {} cores, {} hog threads when loaded",
+        o.seconds,
+        cores,
+        o.load_threads
     );
     let rows = bench::run(&o, |r| {
-        eprintln!(
+        tracing::info!(
             "  {} {} Hz {}: lateness p99 {:.1} us",
-            r.loop_kind, r.rate_hz, r.load, r.lateness.p99_us
+            r.loop_kind,
+            r.rate_hz,
+            r.load,
+            r.lateness.p99_us
         )
     });
     print!("{}", bench::table(&rows));

@@ -10,7 +10,9 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use x2c_shared::bus::Receiver;
 use x2c_shared::config::PipelineConfig;
-use x2c_shared::msg::{read_fixed_str, ControlKind, ControlMsg, Stage, StageState, StageTimes};
+use x2c_shared::msg::{
+    hops_ns, read_fixed_str, ControlKind, ControlMsg, Stage, StageState, StageTimes,
+};
 use x2c_shared::runtime::{stop_requested, SeqTracker, SeqVerdict, StageRuntime};
 use x2c_shared::schema::names;
 use x2c_shared::time::monotonic_ns;
@@ -41,6 +43,14 @@ pub struct LogLine {
     pub latency_us: u64,
     /// `latency_us` minus the upstream stages' own compute.
     pub overhead_us: u64,
+    /// The overhead hop by hop: capture -> warp, warp -> regress, regress -> actuate
+    /// (`msg::hops_ns`).
+    #[serde(default)]
+    pub hops_us: [u64; 3],
+    /// How late the tick that consumed this vector woke after its deadline: the live tick
+    /// loop's punctuality, sampled at the input rate.
+    #[serde(default)]
+    pub tick_late_us: u64,
     /// False when a newer vector arrived before the same tick (the newest is commanded).
     pub commanded: bool,
     /// Bit i: control i was outside its safety range and was clamped.
@@ -112,8 +122,8 @@ pub fn open_state(
     let (sf, persisted) = StateFile::open(path, fp)?;
     let (start, how) = match persisted {
         Some(p) if taking_over => {
-            eprintln!(
-                "x2c-actuate: taking over from the previous actuator's last command ({} ms old{}){}",
+            tracing::info!(
+                "taking over from the previous actuator's last command ({} ms old{}){}",
                 (p.age_s * 1000.0).round(),
                 if p.profile_fingerprint == fp {
                     ""
@@ -129,8 +139,8 @@ pub fn open_state(
             (p.start, "handover")
         }
         Some(p) if p.profile_fingerprint == fp => {
-            eprintln!(
-                "x2c-actuate: resuming from {} (written {:.1} s ago){}",
+            tracing::info!(
+                "resuming from {} (written {:.1} s ago){}",
                 path.display(),
                 p.age_s,
                 if p.start.estop {
@@ -142,17 +152,14 @@ pub fn open_state(
             (p.start, "resumed")
         }
         Some(_) => {
-            eprintln!(
-                "x2c-actuate: {} was written under another robot profile: cold start from neutral",
+            tracing::warn!(
+                "{} was written under another robot profile: cold start from neutral",
                 path.display()
             );
             (StartState::neutral(profile), "cold")
         }
         None => {
-            eprintln!(
-                "x2c-actuate: no state in {}: cold start from neutral",
-                path.display()
-            );
+            tracing::info!("no state in {}: cold start from neutral", path.display());
             (StartState::neutral(profile), "cold")
         }
     };
@@ -189,6 +196,8 @@ struct LiveIo<'a> {
     /// A `Handover` request: end at this tick boundary without the stop sequence.
     handover: bool,
     error: Option<anyhow::Error>,
+    /// Failed writes of the JSONL log (reported as the log's own state, `ACT_LOG_FAILED`).
+    log_errors: u64,
     status: StatusPublisher,
     /// Ground truth for the log (closed-loop error); never read by the safety path.
     truth: Option<crate::truth::Truth>,
@@ -202,7 +211,7 @@ impl LiveIo<'_> {
                 Ok(None) => break,
                 Err(e) => {
                     self.rt.telemetry.errors += 1;
-                    eprintln!("x2c-actuate: receive: {e}");
+                    tracing::warn!("receive: {e}");
                     break;
                 }
             };
@@ -241,8 +250,8 @@ impl LiveIo<'_> {
             _ => false,
         });
         for e in requests {
-            eprintln!(
-                "x2c-actuate: {}",
+            tracing::info!(
+                "{}",
                 if e == Event::EStop {
                     "E-STOP latched: holding the current command"
                 } else {
@@ -252,15 +261,17 @@ impl LiveIo<'_> {
             self.pending.push((e, None));
         }
         if handover && !self.handover {
-            eprintln!(
-                "x2c-actuate: handing over: final state at this tick, then the link is released"
-            );
+            tracing::info!("handing over: final state at this tick, then the link is released");
             self.handover = true;
         }
         self.stop |= stop;
     }
 
+    /// Counts and logs the vectors a tick consumed. The counters (telemetry, the control path's
+    /// view) never depend on the log: a log that cannot be written (a full disk) loses its
+    /// lines, reports the first error, and the counting goes on.
     fn log_batch(&mut self, out: &TickOut, consumed: &[(Event, Option<Verdict>)]) -> Result<()> {
+        let mut log_err: Option<anyhow::Error> = None;
         let newest = consumed.iter().rposition(|(e, v)| {
             matches!(e, Event::Sample(_)) && v.is_some_and(|v| v.rejected.is_none())
         });
@@ -282,7 +293,7 @@ impl LiveIo<'_> {
                 .sum();
             let commanded = Some(k) == newest;
             let truth = self.truth.as_mut().and_then(|t| t.take(m.stream_id, m.seq));
-            write_line(
+            let written = write_line(
                 &mut self.log,
                 &LogLine {
                     stream_id: m.stream_id,
@@ -291,6 +302,8 @@ impl LiveIo<'_> {
                     recv_ns: m.recv_ns,
                     latency_us: latency / 1000,
                     overhead_us: latency.saturating_sub(upstream) / 1000,
+                    hops_us: hops_ns(&stages).map(|h| h / 1000),
+                    tick_late_us: out.woke_ns.saturating_sub(out.t_ns) / 1000,
                     commanded,
                     clamped: verdict.clamped,
                     held: verdict.held,
@@ -298,7 +311,10 @@ impl LiveIo<'_> {
                     received: Some(m.values.to_vec()),
                     truth: truth.map(|t| t.to_vec()),
                 },
-            )?;
+            );
+            if let Err(e) = written {
+                log_err.get_or_insert(e);
+            }
             self.rt.telemetry.stream_id = m.stream_id;
             self.rt.telemetry.last_seq = m.seq;
             if commanded {
@@ -308,21 +324,26 @@ impl LiveIo<'_> {
         }
         let late = self.truth.as_mut().map(|t| t.late()).unwrap_or_default();
         for (stream_id, seq, v) in &late {
-            write_line(&mut self.log, &crate::truth::late_line(*stream_id, *seq, v))?;
-        }
-        if consumed.is_empty() && !late.is_empty() {
-            self.log.flush()?;
-        }
-        if !consumed.is_empty() {
-            self.log.flush()?;
-            if self.rt.telemetry.state == StageState::Ready as u32 {
-                self.rt.set_state(StageState::Running);
+            if let Err(e) = write_line(&mut self.log, &crate::truth::late_line(*stream_id, *seq, v))
+            {
+                log_err.get_or_insert(e);
             }
+        }
+        if !consumed.is_empty() || !late.is_empty() {
+            if let Err(e) = self.log.flush() {
+                log_err.get_or_insert(e.into());
+            }
+        }
+        if !consumed.is_empty() && self.rt.telemetry.state == StageState::Ready as u32 {
+            self.rt.set_state(StageState::Running);
         }
         if finished {
             self.rt.set_state(StageState::Finished);
         }
-        Ok(())
+        match log_err {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
     }
 }
 
@@ -333,8 +354,9 @@ impl Io for LiveIo<'_> {
             if now >= until_ns || self.stop || self.handover {
                 return;
             }
-            let wait = Duration::from_nanos((until_ns - now).min(50_000_000));
-            self.rx.wait(wait);
+            // Listens up to the tick's own precise wait (`idle_margin_ns` before the deadline):
+            // a vector that arrives meanwhile is stamped and queued at once.
+            self.rx.wait_until_ns(until_ns.min(now + 50_000_000));
             self.drain();
             self.serve();
         }
@@ -357,12 +379,13 @@ impl Io for LiveIo<'_> {
         if let Err(e) = self.log_batch(out, consumed) {
             // The log is not the robot: report once, keep the robot's frames flowing.
             if self.error.is_none() {
-                eprintln!("x2c-actuate: log: {e:#}");
+                tracing::warn!("log: {e:#}");
             }
             self.rt.telemetry.errors += 1;
+            self.log_errors += 1;
             self.error = Some(e);
         }
-        self.status.update(out, consumed);
+        self.status.update(out, consumed, self.log_errors);
         self.serve();
         if self.handover {
             // This tick's command is already in the state file (the loop records it before
@@ -407,7 +430,7 @@ fn wait_in_standby(rt: &mut StageRuntime, rx: &Receiver<ControlMsg>) -> Result<O
             return Ok(None);
         }
         if estop && !sb.estop {
-            eprintln!("x2c-actuate: E-STOP asked for in standby: latched at the start");
+            tracing::warn!("E-STOP asked for in standby: latched at the start");
             sb.estop = true;
         }
         rx.wait(Duration::from_millis(5));
@@ -474,11 +497,9 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         match ticker::set_realtime(prio) {
             Ok(()) => {
                 realtime = true;
-                eprintln!("x2c-actuate: tick loop under SCHED_FIFO priority {prio}");
+                tracing::info!("tick loop under SCHED_FIFO priority {prio}");
             }
-            Err(e) => eprintln!(
-                "x2c-actuate: warning: SCHED_FIFO priority {prio} refused ({e}); normal scheduling"
-            ),
+            Err(e) => tracing::warn!("SCHED_FIFO priority {prio} refused ({e}); normal scheduling"),
         }
     }
     // At normal priority spinning makes the tail worse (BENCHMARKS.md): spin only under FIFO.
@@ -550,7 +571,10 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         rate_hz: s.envelope.rate_hz,
         start_ns: None,
         stop_ease_ns: s.stop_ease_ns,
-        idle_margin_ns: 1_000_000,
+        // Input is listened for (`Receiver::wait_until_ns`, an hrtimer) up to 50 us before the
+        // deadline; the clock's own wait (and spin, under SCHED_FIFO) takes the rest. A vector
+        // that arrives in those 50 us waits for the tick's `take`, at most that long.
+        idle_margin_ns: 50_000,
     };
     let mut io = LiveIo {
         rt,
@@ -562,6 +586,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         stop: false,
         handover: false,
         error: None,
+        log_errors: 0,
         status,
         truth,
     };
@@ -599,7 +624,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         )?;
         log.flush()?;
         rt.set_state(StageState::Finished);
-        eprintln!("x2c-actuate: handed over after {} ticks", report.ticks);
+        tracing::info!("handed over after {} ticks", report.ticks);
         return Ok(());
     }
     rt.set_state(StageState::Stopping);
@@ -616,8 +641,8 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     )?;
     log.flush()?;
     if !report.reached_neutral {
-        eprintln!(
-            "x2c-actuate: stopped without reaching neutral ({})",
+        tracing::warn!(
+            "stopped without reaching neutral ({})",
             if env.estopped() {
                 "e-stop latched"
             } else {

@@ -5,9 +5,11 @@ use std::sync::Arc;
 
 use x2c_shared::bus::Sender;
 use x2c_shared::msg::{
-    fixed_str, ActuatorTelemetry, ACT_COLD_START, ACT_ESTOP, ACT_LINK_UP, ACT_STALE,
+    fixed_str, ActuatorTelemetry, ACT_COLD_START, ACT_ESTOP, ACT_LINK_UP, ACT_LOG_FAILED,
+    ACT_STALE, LINK_UP,
 };
 use x2c_shared::runtime::{StageRuntime, TELEMETRY_PERIOD_NS};
+use x2c_shared::stats::RateMeter;
 use x2c_shared::time::monotonic_ns;
 use x2c_shared::NUM_CONTROLS;
 
@@ -24,6 +26,7 @@ pub struct StatusPublisher {
     msg: ActuatorTelemetry,
     link: Arc<LinkStats>,
     last_ns: u64,
+    link_rate: RateMeter,
 }
 
 impl StatusPublisher {
@@ -37,7 +40,7 @@ impl StatusPublisher {
         let tx = match rt.bus.actuator_telemetry_sender() {
             Ok(tx) => Some(tx),
             Err(e) => {
-                eprintln!("x2c-actuate: actuator telemetry unavailable: {e}");
+                tracing::warn!("actuator telemetry unavailable: {e}");
                 None
             }
         };
@@ -49,6 +52,10 @@ impl StatusPublisher {
                 published_ns: 0,
                 ticks: 0,
                 link_errors: 0,
+                link_state: LINK_UP,
+                link_frames_hz: 0.0,
+                link_sent: 0,
+                log_errors: 0,
                 clamped_mask: 0,
                 held_mask: 0,
                 command: [0.0; NUM_CONTROLS],
@@ -58,10 +65,18 @@ impl StatusPublisher {
             },
             link,
             last_ns: 0,
+            link_rate: RateMeter::default(),
         }
     }
 
-    pub fn update(&mut self, out: &TickOut, consumed: &[(Event, Option<Verdict>)]) {
+    /// After every tick. `log_errors`: failed writes of the JSONL log so far (its failure is
+    /// its own state: the control path's counters do not depend on it).
+    pub fn update(
+        &mut self,
+        out: &TickOut,
+        consumed: &[(Event, Option<Verdict>)],
+        log_errors: u64,
+    ) {
         let Some(tx) = &self.tx else { return };
         let m = &mut self.msg;
         let mut flags = m.flags & ACT_COLD_START;
@@ -71,8 +86,12 @@ impl StatusPublisher {
         if out.flags & FLAG_STALE != 0 {
             flags |= ACT_STALE;
         }
-        if !self.link.down.load(Ordering::Relaxed) {
+        let link_state = self.link.state();
+        if link_state == LINK_UP {
             flags |= ACT_LINK_UP;
+        }
+        if log_errors > 0 {
+            flags |= ACT_LOG_FAILED;
         }
         if let Some(v) = consumed.iter().rev().find_map(|(_, v)| *v) {
             m.clamped_mask = v.clamped;
@@ -81,8 +100,12 @@ impl StatusPublisher {
         m.ticks = out.tick + 1;
         m.command = std::array::from_fn(|i| out.command[i] as f32);
         m.link_errors = self.link.errors.load(Ordering::Relaxed);
+        m.link_sent = self.link.sent.load(Ordering::Relaxed);
+        m.link_state = link_state;
+        m.log_errors = log_errors;
         let now = monotonic_ns();
         if flags != m.flags || now.saturating_sub(self.last_ns) >= TELEMETRY_PERIOD_NS {
+            m.link_frames_hz = self.link_rate.rate_hz(m.link_sent, now);
             m.flags = flags;
             m.published_ns = now;
             self.last_ns = now;

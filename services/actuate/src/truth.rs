@@ -78,7 +78,7 @@ impl Truth {
                 awaiting: VecDeque::new(),
             }),
             Err(e) => {
-                eprintln!("x2c-actuate: warning: no ground truth ({name}: {e}); the log will not carry it");
+                tracing::warn!("no ground truth ({name}: {e}); the log will not carry it");
                 None
             }
         }

@@ -572,3 +572,140 @@ fn live_estop_latches_survives_a_restart_and_clears_only_on_reset() {
     );
     assert!(stop(b).success());
 }
+
+/// Newest actuator telemetry, waiting until `ok` holds for it (or `limit` passes).
+fn actuator_telemetry_until(
+    bus: &Bus,
+    limit: Duration,
+    mut ok: impl FnMut(&x2c_shared::msg::ActuatorTelemetry) -> bool,
+) -> Option<x2c_shared::msg::ActuatorTelemetry> {
+    let rx = bus.actuator_telemetry_receiver().unwrap();
+    let mut last = None;
+    let hit = wait_until(limit, || {
+        if let Some(t) = rx.latest().unwrap() {
+            last = Some(t);
+        }
+        last.as_ref().is_some_and(&mut ok)
+    });
+    if hit {
+        last
+    } else {
+        eprintln!("last actuator telemetry: {last:?}");
+        None
+    }
+}
+
+/// A serial port that nobody reads: the pty's buffer fills, every write times out, the link
+/// reopens at once and times out again. Telemetry must say the robot gets nothing - link
+/// `stalled`, no frames written per second - not "link up".
+#[test]
+fn a_serial_port_nobody_reads_shows_as_stalled_with_no_frames_written() {
+    // Both ends stay open and nobody ever reads the master.
+    let (_master, slave) = TTYPort::pair().expect("pty pair");
+    let slave_path = slave.name().expect("slave name");
+    let live = Live::new("stall", &format!("serial:{slave_path}"));
+    let (a, err) = live.start("a");
+    let bus = live.bus();
+    let _input = Publisher::start(&live, pose());
+    let t = actuator_telemetry_until(&bus, Duration::from_secs(30), |t| {
+        t.link_state == x2c_shared::msg::LINK_STALLED && t.link_errors >= 2 && t.ticks > 100
+    });
+    let log = std::fs::read_to_string(&err).unwrap();
+    let t = t.unwrap_or_else(|| panic!("never reported stalled; stderr:\n{log}"));
+    assert_eq!(t.flags & ACT_LINK_UP, 0, "not `link up`: {:#x}", t.flags);
+    // Rate over the last telemetry period: nothing reaches the robot.
+    let t2 = actuator_telemetry_until(&bus, Duration::from_secs(5), |u| {
+        u.published_ns > t.published_ns && u.link_state == x2c_shared::msg::LINK_STALLED
+    })
+    .expect("still stalled");
+    assert!(
+        t2.link_frames_hz < 1.0,
+        "frames written per second: {}",
+        t2.link_frames_hz
+    );
+    assert!(t2.ticks > t.ticks, "the tick loop goes on");
+    kill9(a);
+    // The repeated failure is reported, not once per reconnect.
+    let log = std::fs::read_to_string(&err).unwrap();
+    let lines = log.lines().filter(|l| l.contains("reconnecting")).count();
+    assert!(lines >= 1, "{log}");
+    assert!(
+        (lines as u64) < t2.link_errors.max(2),
+        "rate-limited: {lines} lines for {} errors",
+        t2.link_errors
+    );
+}
+
+/// A tmpfs of 64 KiB mounted for the test, unmounted on drop.
+struct TinyFs(PathBuf);
+
+impl TinyFs {
+    fn mount(dir: &Path) -> TinyFs {
+        std::fs::create_dir_all(dir).unwrap();
+        let st = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", "size=64k", "tmpfs"])
+            .arg(dir)
+            .status()
+            .expect("mount runs");
+        assert!(
+            st.success(),
+            "mounting a tmpfs needs root (CI runs as root)"
+        );
+        TinyFs(dir.to_path_buf())
+    }
+}
+
+impl Drop for TinyFs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+/// The JSONL log's disk fills: the robot is still driven correctly and the telemetry says so
+/// (frames out and their rate go on, the link is up), with the log's failure as its own state.
+#[test]
+fn a_full_disk_under_the_log_is_its_own_state_and_the_control_counters_go_on() {
+    let live = Live::new("logfull", "sim");
+    let fs = TinyFs::mount(&live.dir.join("logfs"));
+    let log = fs.0.join("actuate.jsonl");
+    let text = std::fs::read_to_string(&live.config).unwrap().replace(
+        "log = \"actuate.jsonl\"",
+        &format!("log = {:?}", log.display().to_string()),
+    );
+    std::fs::write(&live.config, text).unwrap();
+    let (a, err) = live.start("a");
+    let bus = live.bus();
+    let _input = Publisher::start(&live, pose());
+    let t = actuator_telemetry_until(&bus, Duration::from_secs(60), |t| {
+        t.flags & x2c_shared::msg::ACT_LOG_FAILED != 0 && t.log_errors > 10
+    });
+    let stderr = std::fs::read_to_string(&err).unwrap();
+    let t = t.unwrap_or_else(|| panic!("log failure never reported; stderr:\n{stderr}"));
+    assert_eq!(
+        t.link_state,
+        x2c_shared::msg::LINK_UP,
+        "the robot still gets its frames"
+    );
+    assert!(t.flags & ACT_LINK_UP != 0);
+    // The stage's counters: vectors keep being commanded while the log fails.
+    let tel = bus.telemetry_receiver(Stage::Actuate).unwrap();
+    let mut first = None;
+    assert!(wait_until(Duration::from_secs(5), || {
+        first = tel.latest().unwrap().or(first);
+        first.is_some()
+    }));
+    let first = first.unwrap();
+    let mut later = None;
+    assert!(
+        wait_until(Duration::from_secs(10), || {
+            if let Some(t) = tel.latest().unwrap() {
+                later = Some(t);
+            }
+            later.is_some_and(|l| l.frames_out > first.frames_out + 50 && l.rate_out_hz > 10.0)
+        }),
+        "frames out stalled with the log: first {first:?}, later {later:?}"
+    );
+    let fs_used = std::fs::metadata(&log).map(|m| m.len()).unwrap_or(0);
+    assert!(fs_used <= 64 * 1024, "the log could not grow past the disk");
+    stop(a);
+}

@@ -154,10 +154,7 @@ mod imp {
                 match self.grab() {
                     Ok(img) => break img,
                     Err(e) => {
-                        eprintln!(
-                            "x2c-capture: camera {} lost ({e}); reconnecting",
-                            self.index
-                        );
+                        tracing::warn!("camera {} lost ({e}); reconnecting", self.index);
                         self.camera = None;
                         loop {
                             if stop_requested() {
@@ -166,7 +163,7 @@ mod imp {
                             std::thread::sleep(RECONNECT_PERIOD);
                             if self.connect().is_ok() {
                                 self.reconnects += 1;
-                                eprintln!("x2c-capture: camera {} reconnected", self.index);
+                                tracing::info!("camera {} reconnected", self.index);
                                 break;
                             }
                         }

@@ -174,3 +174,16 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     }
     Ok(())
 }
+
+/// Permanent capture set-up errors for [`x2c_shared::exit::code_of`]: a video file that is
+/// missing or holds no frames, a camera source in a build without the `camera` feature. A
+/// camera that is absent or busy, or ffmpeg failing, may pass.
+pub fn is_permanent(e: &(dyn std::error::Error + 'static)) -> bool {
+    matches!(
+        e.downcast_ref::<video::VideoError>(),
+        Some(video::VideoError::Missing { .. } | video::VideoError::Empty { .. })
+    ) || matches!(
+        e.downcast_ref::<camera::CameraError>(),
+        Some(camera::CameraError::NotBuilt)
+    )
+}

@@ -206,11 +206,12 @@ impl VideoSource {
         };
         // Keep draining stderr so a chatty ffmpeg never blocks on a full pipe.
         if let Some(mut e) = stderr {
+            let span = tracing::Span::current();
             std::thread::spawn(move || {
                 let mut sink = Vec::new();
                 let _ = e.read_to_end(&mut sink);
                 if !sink.is_empty() {
-                    eprintln!("x2c-capture: ffmpeg: {}", one_line(&sink));
+                    span.in_scope(|| tracing::warn!("ffmpeg: {}", one_line(&sink)));
                 }
             });
         }

@@ -1,12 +1,8 @@
 //! The regress stage: robot-face frames in (`warped`), control vectors out (`controls`).
 //!
 //! The model is an ONNX mapping network checked against its contract at start
-//! ([`model::MappingModel::load`]); a model that fails the check stops the stage before it
+//! ([`x2c_model::MappingModel::load`]); a model that fails the check stops the stage before it
 //! reports ready, with a one-line error naming the file and the mismatch.
-
-pub mod model;
-pub mod ortlib;
-pub mod preprocess;
 
 use std::time::Duration;
 
@@ -15,10 +11,12 @@ use x2c_shared::msg::{
     fixed_str, ControlMsg, PreviewMsg, Stage, StageState, StageTimes, ALL_VALID, FLAG_LAST,
     PREVIEW_PERIOD_NS,
 };
-use x2c_shared::runtime::{drain_frames, wait_for_consumer, SeqTracker, StageRuntime, IDLE_WAIT};
+use x2c_shared::runtime::{
+    drain_frames_holding, wait_for_consumer, SeqTracker, StageRuntime, IDLE_WAIT,
+};
 use x2c_shared::time::monotonic_ns;
 
-pub use model::{MappingModel, ModelError};
+pub use x2c_model::{MappingModel, ModelError};
 
 /// Validity bits of a control vector: a non-finite value is marked invalid (the actuator holds
 /// its previous target for that control).
@@ -36,8 +34,8 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let cfg = rt.config.regress.clone();
     let mut model = MappingModel::load(&cfg.model, cfg.threads)?;
     if !model.contract.trained {
-        eprintln!(
-            "x2c-regress: model {} has UNTRAINED weights: its controls carry no meaning",
+        tracing::warn!(
+            "model {} has UNTRAINED weights: its controls carry no meaning",
             model.model_id()
         );
     }
@@ -57,7 +55,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let preview = rt
         .bus
         .preview_sender()
-        .map_err(|e| eprintln!("x2c-regress: preview unavailable: {e}"))
+        .map_err(|e| tracing::warn!("preview unavailable: {e}"))
         .ok();
     let mut last_preview_ns = 0u64;
     rt.set_state(StageState::Ready);
@@ -66,47 +64,78 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     }
     rt.set_state(StageState::Running);
     let mut seq = SeqTracker::default();
-    while !rt.housekeeping() {
-        rx.wait(IDLE_WAIT);
-        let finished = drain_frames::<anyhow::Error>(rt, &rx, &mut seq, |rt, sample, recv_ns| {
-            let h = *sample.user_header();
-            let values = model.infer(
-                sample.payload(),
-                h.width as usize,
-                h.height as usize,
-                h.stride as usize,
-            )?;
-            let mut stages = h.stages;
-            stages[Stage::Regress.index()] = StageTimes {
-                recv_ns,
-                done_ns: monotonic_ns(),
-            };
-            rt.record_times(h.capture_ns, &stages);
-            tx.send(ControlMsg {
-                stream_id: h.stream_id,
-                seq: h.seq,
-                capture_ns: h.capture_ns,
-                stages,
-                values,
-                valid_mask: validity(&values),
-                flags: h.flags & FLAG_LAST,
-                model_id,
-            })?;
-            rt.telemetry.frames_out += 1;
-            rt.telemetry.undelivered = tx.undelivered();
-            if let Some(p) = preview.as_ref() {
-                let now = monotonic_ns();
-                if now.saturating_sub(last_preview_ns) >= PREVIEW_PERIOD_NS {
-                    last_preview_ns = now;
-                    // A 64 x 64 thumbnail, after the control vector is out (docs: the copy).
-                    let _ = p.send(PreviewMsg::from_rgb(&h, sample.payload()));
-                }
-            }
-            Ok(())
-        })?;
+    let mut held: Option<x2c_shared::bus::FrameSample> = None;
+    let mut drain_now = false;
+    loop {
+        if !drain_now {
+            rx.wait(IDLE_WAIT);
+        }
+        let mut sent = false;
+        let finished = drain_frames_holding::<anyhow::Error>(
+            rt,
+            &rx,
+            &mut seq,
+            &mut held,
+            |rt, sample, recv_ns| {
+                let h = *sample.user_header();
+                let values = model.infer(
+                    sample.payload(),
+                    h.width as usize,
+                    h.height as usize,
+                    h.stride as usize,
+                )?;
+                let mut stages = h.stages;
+                stages[Stage::Regress.index()] = StageTimes {
+                    recv_ns,
+                    done_ns: monotonic_ns(),
+                };
+                rt.record_times(h.capture_ns, &stages);
+                tx.send(ControlMsg {
+                    stream_id: h.stream_id,
+                    seq: h.seq,
+                    capture_ns: h.capture_ns,
+                    stages,
+                    values,
+                    valid_mask: validity(&values),
+                    flags: h.flags & FLAG_LAST,
+                    model_id,
+                })?;
+                rt.telemetry.frames_out += 1;
+                rt.telemetry.undelivered = tx.undelivered();
+                sent = true;
+                // Keep the frame for a preview thumbnail when one is due (made below, later).
+                let due = preview.is_some()
+                    && monotonic_ns().saturating_sub(last_preview_ns) >= PREVIEW_PERIOD_NS;
+                Ok(due)
+            },
+        )?;
+        drain_now = false;
+        if sent {
+            // The control vector is out and its consumer, the actuator, is being woken. On a
+            // small machine the kernel often wakes it onto this CPU, where it waits until this
+            // process sleeps: so sleep first (until the next frame or `CONSUMER_FIRST`), then
+            // the preview and the telemetry. Without this the preview's box filter, every
+            // 200 ms, made the regress->actuate hop's p99 1.5-1.8 ms (BENCHMARKS, "Pipeline
+            // overhead"). The wait may consume a new frame's wake-up: drain at once after it.
+            rx.wait(CONSUMER_FIRST);
+            drain_now = true;
+        }
+        if let (Some(sample), Some(p)) = (held.take(), preview.as_ref()) {
+            last_preview_ns = monotonic_ns();
+            // A 64 x 64 thumbnail (docs: the copy), off the control vector's path.
+            let _ = p.send(PreviewMsg::from_rgb(sample.user_header(), sample.payload()));
+        }
         if finished {
             rt.set_state(StageState::Finished);
+        }
+        if rt.housekeeping() {
+            break;
         }
     }
     Ok(())
 }
+
+/// How long regress sleeps after sending a control vector before its own follow-up work
+/// (preview, telemetry): well past the wake-up of an idle process on these machines
+/// (`x2c bench wake`: p99 0.1-0.2 ms, max 0.6 ms).
+const CONSUMER_FIRST: Duration = Duration::from_millis(1);

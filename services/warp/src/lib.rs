@@ -2,24 +2,11 @@
 //!
 //! * `mode = "passthrough"` forwards each frame unchanged ([`passthrough`]).
 //! * `mode = "liveportrait"` makes a fixed image of the robot's face show the performer's
-//!   expression: BlazeFace face detection, a smoothed similarity crop, LivePortrait's motion
-//!   extractor, motion relative to a neutral reference, stitching and warping_spade
-//!   ([`liveportrait`], [`stage`]). The bundle is user-supplied and checked at start
-//!   ([`bundle`]); `scripts/make_liveportrait_standin.py` writes stand-ins with the real
-//!   tensor names and shapes.
-//!
-//! The library also backs `x2c face detect` and `x2c models check|bench` ([`cli`]).
+//!   expression ([`stage`]) with the motion-transfer library `x2c-face` (`face/`): detection,
+//!   crop, motion extraction, stitching, warping. The bundle is user-supplied and checked at
+//!   start.
 
-pub mod blazeface;
-pub mod bundle;
-pub mod cli;
-pub mod crop;
-pub mod image;
-pub mod liveportrait;
-pub mod motion;
 pub mod passthrough;
-pub mod session;
-pub mod source;
 pub mod stage;
 
 use anyhow::Result;

@@ -17,7 +17,7 @@
 
 use std::time::Duration;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use x2c_shared::config::DeliveryMode;
 use x2c_shared::msg::{PixelFormat, Stage, StageState, StageTimes, FLAG_NO_FACE};
 use x2c_shared::runtime::{
@@ -26,11 +26,13 @@ use x2c_shared::runtime::{
 };
 use x2c_shared::time::monotonic_ns;
 
-use crate::blazeface;
-use crate::image::Rgb;
-use crate::liveportrait::{Engine, EngineOptions, Prepared, StepTimesUs, OUTPUT_BYTES, OUTPUT_PX};
-use crate::session::RunOptions;
-use crate::source::SourceImage;
+use x2c_face::blazeface;
+use x2c_face::image::Rgb;
+use x2c_face::liveportrait::{
+    Engine, EngineOptions, Prepared, StepTimesUs, OUTPUT_BYTES, OUTPUT_PX,
+};
+use x2c_face::session::RunOptions;
+use x2c_face::source::SourceImage;
 
 /// Sums of the per-step times, for the summary line at exit.
 #[derive(Default)]
@@ -69,23 +71,22 @@ impl StepTotals {
 /// Loads what the stage needs, in the order that fails fastest on a wrong set-up.
 pub fn build_engine(rt: &StageRuntime) -> Result<Engine> {
     let cfg = &rt.config.warp;
-    let bundle = cfg
-        .bundle
-        .as_ref()
-        .context("warp.bundle is required for mode = \"liveportrait\"")?;
+    let bundle = cfg.bundle.as_ref().ok_or_else(|| {
+        x2c_shared::exit::ConfigFault::new("warp.bundle is required for mode = \"liveportrait\"")
+    })?;
     let source = SourceImage::configured(cfg.source_image.as_deref())?;
     let model_path = &rt.config.regress.model;
-    let model = x2c_regress::MappingModel::load(model_path, 1)?;
-    source.check_against(model.contract.source_image.as_deref(), model_path)?;
-    if model.contract.source_image.is_none() {
-        eprintln!(
-            "x2c-warp: mapping model {} names no source image; cannot check that it was trained behind {} ({})",
+    // The contract only: no inference session is built for this check (`x2c_model::onnx_meta`).
+    let contract = x2c_model::read_contract(model_path)?;
+    source.check_against(contract.source_image.as_deref(), model_path)?;
+    if contract.source_image.is_none() {
+        tracing::info!(
+            "mapping model {} names no source image; cannot check that it was trained behind {} ({})",
             model_path.display(),
             source.origin,
             source.identity()
         );
     }
-    drop(model);
     let detector = cfg
         .detector
         .clone()
@@ -125,7 +126,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     while !rt.housekeeping() {
         if take_calibrate_request() {
             engine.calibrate();
-            eprintln!("x2c-warp: calibrate: the next frame with a face is the neutral reference");
+            tracing::info!("calibrate: the next frame with a face is the neutral reference");
         }
         rx.wait(IDLE_WAIT);
         let finished = drain_frames::<anyhow::Error>(rt, &rx, &mut seq, |rt, sample, recv_ns| {
@@ -197,9 +198,6 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
             rt.set_state(StageState::Finished);
         }
     }
-    eprintln!(
-        "x2c-warp: {}; {no_face} frames without a face",
-        totals.line()
-    );
+    tracing::info!("{}; {no_face} frames without a face", totals.line());
     Ok(())
 }

@@ -31,6 +31,28 @@ pub struct LinkStats {
     pub reconnects: AtomicU64,
     /// A connection is open (false between an error and the reconnect).
     pub down: std::sync::atomic::AtomicBool,
+    /// The last attempt to reopen the link failed (the device is gone, not just slow).
+    pub reconnect_failing: std::sync::atomic::AtomicBool,
+    /// When the newest successful write / failed write happened (CLOCK_MONOTONIC ns, 0 = never).
+    pub last_ok_ns: AtomicU64,
+    pub last_err_ns: AtomicU64,
+}
+
+impl LinkStats {
+    /// What the robot gets (`msg::LINK_*`): down while no connection can be opened; stalled
+    /// while the newest write failed although the device opens (a port nobody reads times out,
+    /// reconnects at once and times out again - never "down" for long, never delivering);
+    /// else up.
+    pub fn state(&self) -> u32 {
+        if self.down.load(Ordering::Relaxed) && self.reconnect_failing.load(Ordering::Relaxed) {
+            x2c_shared::msg::LINK_DOWN
+        } else if self.last_err_ns.load(Ordering::Relaxed) > self.last_ok_ns.load(Ordering::Relaxed)
+        {
+            x2c_shared::msg::LINK_STALLED
+        } else {
+            x2c_shared::msg::LINK_UP
+        }
+    }
 }
 
 #[derive(Default)]
@@ -56,9 +78,11 @@ impl LinkWriter {
         let shared: Arc<(Mutex<Mailbox>, Condvar)> = Arc::default();
         let stats: Arc<LinkStats> = Arc::default();
         let (s, st) = (shared.clone(), stats.clone());
+        // Its log lines belong to the actuator's process span.
+        let span = tracing::Span::current();
         let thread = std::thread::Builder::new()
             .name("x2c-link".into())
-            .spawn(move || writer_thread(name, first, reconnect, s, st))
+            .spawn(move || span.in_scope(|| writer_thread(name, first, reconnect, s, st)))
             .ok();
         LinkWriter {
             shared,
@@ -121,6 +145,9 @@ fn writer_thread(
     let mut backoff = BACKOFF_MIN;
     let mut next_try = Instant::now();
     let mut last_report = None::<Instant>;
+    // A port that opens but never takes a write fails and reconnects every few hundred ms.
+    let mut write_failures = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
+    let mut reconnected = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
     loop {
         let (frame, closing) = {
             let (m, cv) = &*shared;
@@ -136,17 +163,24 @@ fn writer_thread(
         if link.is_none() && Instant::now() >= next_try {
             match reconnect() {
                 Ok(l) => {
-                    eprintln!("x2c-actuate: link {name}: reconnected");
+                    if let Some(held) = reconnected.allow() {
+                        tracing::info!(
+                            "link {name}: reconnected{}",
+                            x2c_shared::ratelimit::held_note(held)
+                        );
+                    }
                     stats.reconnects.fetch_add(1, Ordering::Relaxed);
+                    stats.reconnect_failing.store(false, Ordering::Relaxed);
                     stats.down.store(false, Ordering::Relaxed);
                     link = Some(l);
                     backoff = BACKOFF_MIN;
                 }
                 Err(e) => {
+                    stats.reconnect_failing.store(true, Ordering::Relaxed);
                     next_try = Instant::now() + backoff;
                     backoff = (backoff * 2).min(BACKOFF_MAX);
                     if last_report.is_none_or(|t: Instant| t.elapsed() > Duration::from_secs(5)) {
-                        eprintln!("x2c-actuate: link {name}: reconnect failed: {e}");
+                        tracing::warn!("link {name}: reconnect failed: {e}");
                         last_report = Some(Instant::now());
                     }
                 }
@@ -157,10 +191,21 @@ fn writer_thread(
                 Some(l) => match l.write(&f) {
                     Ok(()) => {
                         stats.sent.fetch_add(1, Ordering::Relaxed);
+                        stats
+                            .last_ok_ns
+                            .store(x2c_shared::time::monotonic_ns(), Ordering::Relaxed);
                     }
                     Err(e) => {
                         stats.errors.fetch_add(1, Ordering::Relaxed);
-                        eprintln!("x2c-actuate: link {name}: {e}; reconnecting");
+                        stats
+                            .last_err_ns
+                            .store(x2c_shared::time::monotonic_ns(), Ordering::Relaxed);
+                        if let Some(held) = write_failures.allow() {
+                            tracing::warn!(
+                                "link {name}: {e}; reconnecting{}",
+                                x2c_shared::ratelimit::held_note(held)
+                            );
+                        }
                         link = None;
                         stats.down.store(true, Ordering::Relaxed);
                         next_try = Instant::now() + backoff;
@@ -174,7 +219,7 @@ fn writer_thread(
         if closing {
             if let Some(mut l) = link.take() {
                 if let Err(e) = l.close() {
-                    eprintln!("x2c-actuate: link {name}: close: {e}");
+                    tracing::warn!("link {name}: close: {e}");
                 }
             }
             return;
@@ -210,7 +255,7 @@ impl Sink {
                 if let Err(e) = link.write(out) {
                     *errors += 1;
                     if *errors <= 3 {
-                        eprintln!("x2c-actuate: sink {name}: {e}");
+                        tracing::warn!("sink {name}: {e}");
                     }
                 }
             }
@@ -233,7 +278,7 @@ impl Sink {
             Sink::Threaded(w) => w.close(limit),
             Sink::Inline { name, mut link, .. } => {
                 if let Err(e) = link.close() {
-                    eprintln!("x2c-actuate: sink {name}: close: {e}");
+                    tracing::warn!("sink {name}: close: {e}");
                 }
             }
         }

@@ -6,16 +6,16 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use x2c_warp::blazeface::{default_model_path, BlazeFace};
-use x2c_warp::bundle::{Bundle, BundleError};
-use x2c_warp::crop::CropBox;
-use x2c_warp::image::Rgb;
-use x2c_warp::liveportrait::{Engine, EngineOptions, Prepared, OUTPUT_BYTES, OUTPUT_PX};
-use x2c_warp::session::RunOptions;
-use x2c_warp::source::SourceImage;
+use x2c_face::blazeface::{default_model_path, BlazeFace};
+use x2c_face::bundle::{Bundle, BundleError};
+use x2c_face::crop::CropBox;
+use x2c_face::image::Rgb;
+use x2c_face::liveportrait::{Engine, EngineOptions, Prepared, OUTPUT_BYTES, OUTPUT_PX};
+use x2c_face::session::RunOptions;
+use x2c_face::source::SourceImage;
 
 fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 /// Writes a small stand-in bundle (optionally with one wrong file) into a fresh temp folder.
@@ -139,12 +139,12 @@ fn moved(img: &SourceImage, angle: f32, dx: f32) -> Vec<u8> {
     let m = b.to_image(img.width);
     let shift = nalgebra::Matrix3::new(1.0, 0.0, c.x - 256.0, 0.0, 1.0, c.y - 256.0, 0.0, 0.0, 1.0);
     let m = m * shift.try_inverse().unwrap();
-    x2c_warp::image::warp_affine(
+    x2c_face::image::warp_affine(
         &img.rgb(),
         &m,
         (img.width, img.height),
-        x2c_warp::image::Layout::Nhwc,
-        x2c_warp::image::Normalize {
+        x2c_face::image::Layout::Nhwc,
+        x2c_face::image::Normalize {
             scale: 1.0,
             offset: 0.0,
         },

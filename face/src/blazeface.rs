@@ -379,7 +379,7 @@ pub fn default_model_path() -> PathBuf {
     }
     cands.push(
         Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../.x2c/blazeface")
+            .join("../.x2c/blazeface")
             .join(DEFAULT_MODEL),
     );
     cands

@@ -1,7 +1,7 @@
 //! The motion arithmetic against golden values from an independent numpy implementation
 //! (`tests/fixtures/motion_golden.py`, float64; compared here in f32).
 
-use x2c_warp::motion::{apply_stitching, relative, to_row_major, Motion, RawMotion, NUM_KP};
+use x2c_face::motion::{apply_stitching, relative, to_row_major, Motion, RawMotion, NUM_KP};
 
 fn golden() -> serde_json::Value {
     let p = concat!(

@@ -1,6 +1,6 @@
 //! ONNX Runtime sessions for the warp models: one place that applies the configured execution
 //! provider and thread count, and that describes a model's inputs and outputs for checks and
-//! for `x2c models check`. The runtime library itself is found by `x2c_regress::ortlib`.
+//! for `x2c models check`. The runtime library itself is found by `x2c_model::ortlib`.
 
 use std::path::Path;
 
@@ -71,7 +71,7 @@ pub fn signature(s: &Session) -> (Vec<TensorDesc>, Vec<TensorDesc>) {
 /// lacks (CUDA with the CPU-only library `scripts/setup.sh` installs) is an error, not a
 /// silent fall-back to the CPU.
 pub fn open(path: &Path, opts: RunOptions) -> Result<Session, String> {
-    let env = x2c_regress::ortlib::environment()?;
+    let env = x2c_model::ortlib::environment()?;
     let b = Session::builder(env).map_err(|e| e.to_string())?;
     let b = b
         .with_intra_threads(opts.threads)

@@ -265,7 +265,7 @@ mod tests {
 
     fn fixture(name: &str) -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../tests/fixtures/models")
+            .join("../tests/fixtures/models")
             .join(name)
     }
 
@@ -278,7 +278,7 @@ mod tests {
         // permuted.onnx is the default network with its outputs reversed and a contract that
         // says so: after mapping, both must agree exactly.
         let default =
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/x2c-untrained-tiny.onnx");
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/x2c-untrained-tiny.onnx");
         let mut a = MappingModel::load(&default, 1).unwrap();
         let mut b = MappingModel::load(&fixture("permuted.onnx"), 1).unwrap();
         let f = frame(96, 80);
@@ -295,7 +295,7 @@ mod tests {
     #[test]
     fn different_frames_give_different_outputs() {
         let default =
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/x2c-untrained-tiny.onnx");
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/x2c-untrained-tiny.onnx");
         let mut m = MappingModel::load(&default, 1).unwrap();
         let a = m.infer(&frame(64, 64), 64, 64, 192).unwrap();
         let b = m.infer(&vec![0u8; 64 * 64 * 3], 64, 64, 192).unwrap();

@@ -21,7 +21,7 @@ pub fn candidates() -> Vec<PathBuf> {
     }
     out.push(PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../.x2c/lib/libonnxruntime.so"
+        "/../.x2c/lib/libonnxruntime.so"
     )));
     out
 }

@@ -1,0 +1,149 @@
+//! One log for every x2c binary: `tracing` events on stderr, each with a level and a time
+//! stamp, inside a span that names the process (`process{pipeline, stage, pid, generation}`),
+//! filtered by `RUST_LOG` (default `info`). `--log-format json` (`x2c up`, `x2c demo`, any
+//! command) or `X2C_LOG_FORMAT=json` makes every stderr line one JSON object
+//! (`timestamp`, `level`, `fields.message`, `span.{pipeline, stage, pid, generation}`); the
+//! supervisor passes the format to its stages through that variable.
+//!
+//! Stderr stays the channel of last resort: a stage that fails before or without the bus
+//! still reports there, and the supervisor reads the message back with [`message_of`].
+
+use std::sync::OnceLock;
+
+/// How stderr lines are written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines: time stamp, level, the process span, the message.
+    #[default]
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+/// The environment variable that carries the format to child processes.
+pub const FORMAT_ENV: &str = "X2C_LOG_FORMAT";
+
+impl LogFormat {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LogFormat::Text => "text",
+            LogFormat::Json => "json",
+        }
+    }
+
+    /// `X2C_LOG_FORMAT`, else text.
+    pub fn from_env() -> LogFormat {
+        match std::env::var(FORMAT_ENV).as_deref() {
+            Ok("json") => LogFormat::Json,
+            _ => LogFormat::Text,
+        }
+    }
+}
+
+static FORMAT: OnceLock<LogFormat> = OnceLock::new();
+
+/// The format [`init`] chose (text before it ran).
+pub fn format() -> LogFormat {
+    FORMAT.get().copied().unwrap_or_default()
+}
+
+/// Installs the subscriber once per process; `format` None = from the environment. Also
+/// exports the choice in `X2C_LOG_FORMAT`, so processes started from here log alike.
+pub fn init(format: Option<LogFormat>) {
+    let format = format.unwrap_or_else(LogFormat::from_env);
+    if FORMAT.set(format).is_err() {
+        return;
+    }
+    // Child processes inherit it. Set before any thread of ours exists (the first thing
+    // every `main` does), which is what makes `set_var` sound.
+    std::env::set_var(FORMAT_ENV, format.as_str());
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false);
+    let _ = match format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder
+            .json()
+            .with_current_span(true)
+            .with_span_list(false)
+            .try_init(),
+    };
+}
+
+/// The span every line of a process runs in; enter it for the process's life. The pipeline
+/// is filled in by [`record_pipeline`] once the config is read (a config error is still
+/// reported inside the span, naming the stage).
+pub fn process_span(stage: &str, generation: u32) -> tracing::Span {
+    tracing::info_span!(
+        "process",
+        pipeline = tracing::field::Empty,
+        stage = stage,
+        pid = std::process::id(),
+        generation = generation
+    )
+}
+
+/// Names the pipeline in the current process span.
+pub fn record_pipeline(name: &str) {
+    tracing::Span::current().record("pipeline", name);
+}
+
+/// The message of one stderr line of an x2c process, without time stamp, level and span (for
+/// the supervisor's one-line reports): `fields.message` of a JSON line; after the level and
+/// the `process{...}:` span of a text line; a line of any other shape as it is.
+pub fn message_of(line: &str) -> String {
+    let line = line.trim_end();
+    if line.starts_with('{') {
+        if let Ok(v) = serde_json::from_str::<serde_json::Value>(line) {
+            if let Some(m) = v["fields"]["message"].as_str() {
+                return m.to_string();
+            }
+        }
+        return line.to_string();
+    }
+    let mut rest = line;
+    // `{timestamp} {LEVEL} ...`, the level right-aligned to five columns.
+    if let Some((_ts, r)) = line.split_once(' ') {
+        if let Some((level, r2)) = r.trim_start().split_once(' ') {
+            if ["TRACE", "DEBUG", "INFO", "WARN", "ERROR"].contains(&level) {
+                rest = r2.trim_start();
+            }
+        }
+    }
+    if rest.starts_with("process{") {
+        let mut depth = 0usize;
+        for (i, c) in rest.char_indices() {
+            match c {
+                '{' => depth += 1,
+                '}' => {
+                    depth = depth.saturating_sub(1);
+                    if depth == 0 {
+                        let after = &rest[i + 1..];
+                        return after.strip_prefix(": ").unwrap_or(after).to_string();
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    rest.to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn messages_come_back_from_either_format() {
+        let text = "2026-12-17T23:30:01.123456Z ERROR process{pipeline=\"demo\" stage=\"regress\" pid=12 generation=0}: model /m.onnx: file not found";
+        assert_eq!(message_of(text), "model /m.onnx: file not found");
+        let padded = "2026-12-17T23:30:01.123456Z  INFO process{pipeline=\"demo\" stage=\"warp\" pid=12 generation=1}: ready";
+        assert_eq!(message_of(padded), "ready");
+        let json = r#"{"timestamp":"2026-12-17T23:30:01.1Z","level":"ERROR","fields":{"message":"model /m.onnx: file not found"},"span":{"stage":"regress"}}"#;
+        assert_eq!(message_of(json), "model /m.onnx: file not found");
+        assert_eq!(message_of("ffmpeg: some line"), "ffmpeg: some line");
+    }
+}

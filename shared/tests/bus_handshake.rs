@@ -1,0 +1,139 @@
+//! The connect handshake of the bus (`bus::handshake`): a lossless producer sends nothing until
+//! its consumer has connected, in either start order, and two parties that each wait for the
+//! other's consumer first (a request/acknowledge pair, as `x2c bench bus` is) cannot deadlock.
+//!
+//! Each party is a thread with its own `Bus` (its own iceoryx2 node, as a process has); ports
+//! never cross threads. Every wait has a deadline, so a deadlock fails the test instead of
+//! hanging it.
+
+use std::sync::mpsc;
+use std::thread;
+use std::time::Duration;
+
+use x2c_shared::bus::Bus;
+use x2c_shared::config::DeliveryMode;
+
+const CONNECT: Duration = Duration::from_secs(10);
+const N: u64 = 20;
+const N_TWO_WAY: u64 = (x2c_shared::bus::limits::SMALL_BUFFER / 2) as u64;
+
+fn pipeline(name: &str) -> String {
+    format!("hs{name}{}", std::process::id())
+}
+
+fn open(p: &str, node: &str) -> Bus {
+    Bus::open(p, node, DeliveryMode::Lossless, Duration::from_secs(5)).expect("bus")
+}
+
+/// Receives until `n` messages arrived, each wait bounded; returns them in order.
+fn receive_all(rx: &x2c_shared::bus::Receiver<u64>, n: u64) -> Vec<u64> {
+    let mut got = Vec::new();
+    let deadline = std::time::Instant::now() + CONNECT;
+    while (got.len() as u64) < n && std::time::Instant::now() < deadline {
+        match rx.try_recv().expect("receive") {
+            Some(v) => got.push(v),
+            None => rx.wait(Duration::from_millis(100)),
+        }
+    }
+    got
+}
+
+fn one_way(producer_first: bool, name: &str) {
+    let p = pipeline(name);
+    let (ready_tx, ready_rx) = mpsc::channel::<()>();
+    let p2 = p.clone();
+    let consumer = thread::spawn(move || {
+        if producer_first {
+            // Wait until the producer is up and waiting for us.
+            ready_rx.recv().expect("producer started");
+        }
+        let bus = open(&p2, "hs-consumer");
+        let rx = bus
+            .receiver::<u64>(&format!("x2c/{p2}/data"))
+            .expect("receiver");
+        receive_all(&rx, N)
+    });
+    if !producer_first {
+        // Give the consumer's thread the head start, by a condition, not a sleep: its service
+        // exists once its subscriber does.
+        let probe = open(&p, "hs-probe");
+        let deadline = std::time::Instant::now() + CONNECT;
+        while std::time::Instant::now() < deadline
+            && !iceoryx2_exists(&probe, &format!("x2c/{p}/data"))
+        {
+            thread::yield_now();
+        }
+    }
+    let bus = open(&p, "hs-producer");
+    let tx = bus.sender::<u64>(&format!("x2c/{p}/data")).expect("sender");
+    let _ = ready_tx.send(());
+    tx.wait_for_consumers(1, CONNECT)
+        .expect("the consumer connected");
+    for i in 0..N {
+        tx.send(i).expect("send");
+    }
+    let got = consumer.join().expect("consumer thread");
+    assert_eq!(
+        got,
+        (0..N).collect::<Vec<_>>(),
+        "every message once, in order"
+    );
+    assert_eq!(tx.undelivered(), 0);
+}
+
+fn iceoryx2_exists(bus: &Bus, service: &str) -> bool {
+    use iceoryx2::prelude::*;
+    let Ok(name) = ServiceName::new(service) else {
+        return false;
+    };
+    matches!(
+        <x2c_shared::bus::Ipc as iceoryx2::service::Service>::does_exist(
+            &name,
+            bus.node().config(),
+            MessagingPattern::PublishSubscribe,
+        ),
+        Ok(true)
+    )
+}
+
+#[test]
+fn producer_first_then_consumer() {
+    one_way(true, "pf");
+}
+
+#[test]
+fn consumer_first_then_producer() {
+    one_way(false, "cf");
+}
+
+/// Both parties create a sender and a receiver, then each waits for the other's consumer
+/// before it reads anything: the ack of each handshake can only come from a party that is
+/// itself blocked in `wait_for_consumers`.
+#[test]
+fn a_two_way_pair_that_waits_first_on_both_sides_connects() {
+    let p = pipeline("tw");
+    let party = |me: &'static str, out: &'static str, inp: &'static str, p: String| {
+        thread::spawn(move || {
+            let bus = open(&p, me);
+            let tx = bus
+                .sender::<u64>(&format!("x2c/{p}/{out}"))
+                .expect("sender");
+            let rx = bus
+                .receiver::<u64>(&format!("x2c/{p}/{inp}"))
+                .expect("receiver");
+            tx.wait_for_consumers(1, CONNECT)
+                .unwrap_or_else(|e| panic!("{me}: {e}"));
+            // Both send before either reads, so stay inside one consumer buffer (lossless
+            // back-pressure would otherwise hold each party up on the other).
+            for i in 0..N_TWO_WAY {
+                tx.send(i).expect("send");
+            }
+            receive_all(&rx, N_TWO_WAY)
+        })
+    };
+    let a = party("hs-a", "ping", "pong", p.clone());
+    let b = party("hs-b", "pong", "ping", p);
+    let (ga, gb) = (a.join().expect("a"), b.join().expect("b"));
+    assert_eq!(ga, (0..N_TWO_WAY).collect::<Vec<_>>());
+    assert_eq!(gb, (0..N_TWO_WAY).collect::<Vec<_>>());
+}

@@ -1,0 +1,104 @@
+//! Every benchmark command runs to completion (short, no timing thresholds): shape and sanity
+//! of their JSON, so none of them can silently break again (`x2c bench bus` once deadlocked in
+//! its own connect handshake and nothing noticed).
+
+mod common;
+
+use common::x2c;
+
+fn last_json(out: &std::process::Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "status {:?}\nstdout:\n{}\nstderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text.lines().last().expect("a last line");
+    serde_json::from_str(line).unwrap_or_else(|e| panic!("last line is not JSON ({e}): {line}"))
+}
+
+#[test]
+fn bench_bus_completes_with_four_rows_in_order() {
+    let out = x2c()
+        .args([
+            "bench",
+            "bus",
+            "--frames",
+            "50",
+            "--rate-frames",
+            "10",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    let v = last_json(&out);
+    let rows = v.as_array().expect("a JSON array");
+    assert_eq!(rows.len(), 4, "{v}");
+    let want = [
+        ("bus", false, 50),
+        ("uds", false, 50),
+        ("bus", true, 10),
+        ("uds", true, 10),
+    ];
+    for (row, (transport, rated, frames)) in rows.iter().zip(want) {
+        assert_eq!(row["transport"], transport, "{row}");
+        let rate = row["rate_hz"].as_f64().unwrap();
+        assert_eq!(rate > 0.0, rated, "{row}");
+        assert_eq!(row["frames"], frames, "{row}");
+        let (p50, p99, max) = (
+            row["p50_us"].as_f64().unwrap(),
+            row["p99_us"].as_f64().unwrap(),
+            row["max_us"].as_f64().unwrap(),
+        );
+        assert!(p50 > 0.0 && p50 <= p99 && p99 <= max, "{row}");
+    }
+}
+
+#[test]
+fn bench_wake_measures_both_doorbells() {
+    let out = x2c()
+        .args(["bench", "wake", "--wakes", "20", "--hz", "200", "--json"])
+        .output()
+        .unwrap();
+    let v = last_json(&out);
+    let rows = v.as_array().expect("a JSON array");
+    assert_eq!(rows.len(), 2, "{v}");
+    for (row, kind) in rows.iter().zip(["event", "eventfd"]) {
+        assert_eq!(row["kind"], kind);
+        assert_eq!(row["wakes"], 20);
+        let (p50, p99) = (
+            row["p50_us"].as_f64().unwrap(),
+            row["p99_us"].as_f64().unwrap(),
+        );
+        assert!(p50 > 0.0 && p50 <= p99, "{row}");
+    }
+}
+
+#[test]
+fn bench_overhead_reports_hops_and_the_floor() {
+    let out = x2c()
+        .args([
+            "bench", "overhead", "--runs", "1", "--frames", "30", "--fps", "60", "--wakes", "10",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    let v = last_json(&out);
+    let runs = v.as_array().expect("a JSON array");
+    assert_eq!(runs.len(), 1);
+    let r = &runs[0];
+    assert_eq!(r["controls_actuated"], 30, "{r}");
+    assert_eq!(r["lost"], 0, "{r}");
+    assert_eq!(r["floor"].as_array().unwrap().len(), 2);
+    let oh_p99 = r["overhead_ms"]["p99"].as_f64().unwrap();
+    let mut hop_sum_p50 = 0.0;
+    for hop in ["capture_warp", "warp_regress", "regress_actuate"] {
+        let h = &r["overhead_hops_ms"][hop];
+        let p50 = h["p50"].as_f64().unwrap();
+        assert!(p50 > 0.0, "hop {hop} measured: {r}");
+        hop_sum_p50 += p50;
+    }
+    assert!(oh_p99 > 0.0 && hop_sum_p50 > 0.0, "{r}");
+}
