@@ -573,6 +573,23 @@ fn live_estop_latches_survives_a_restart_and_clears_only_on_reset() {
     assert!(stop(b).success());
 }
 
+/// An actuator that is SIGKILLed when dropped, so a failing assertion leaves nothing running.
+struct KillOnDrop(Option<Child>);
+
+impl KillOnDrop {
+    fn take(&mut self) -> Child {
+        self.0.take().expect("still owned")
+    }
+}
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        if let Some(c) = self.0.take() {
+            kill9(c);
+        }
+    }
+}
+
 /// Newest actuator telemetry, waiting until `ok` holds for it (or `limit` passes).
 fn actuator_telemetry_until(
     bus: &Bus,
@@ -605,6 +622,7 @@ fn a_serial_port_nobody_reads_shows_as_stalled_with_no_frames_written() {
     let slave_path = slave.name().expect("slave name");
     let live = Live::new("stall", &format!("serial:{slave_path}"));
     let (a, err) = live.start("a");
+    let mut a = KillOnDrop(Some(a));
     let bus = live.bus();
     let _input = Publisher::start(&live, pose());
     let t = actuator_telemetry_until(&bus, Duration::from_secs(30), |t| {
@@ -624,7 +642,7 @@ fn a_serial_port_nobody_reads_shows_as_stalled_with_no_frames_written() {
         t2.link_frames_hz
     );
     assert!(t2.ticks > t.ticks, "the tick loop goes on");
-    kill9(a);
+    kill9(a.take());
     // The repeated failure is reported, not once per reconnect.
     let log = std::fs::read_to_string(&err).unwrap();
     let lines = log.lines().filter(|l| l.contains("reconnecting")).count();
@@ -674,6 +692,7 @@ fn a_full_disk_under_the_log_is_its_own_state_and_the_control_counters_go_on() {
     );
     std::fs::write(&live.config, text).unwrap();
     let (a, err) = live.start("a");
+    let mut a = KillOnDrop(Some(a));
     let bus = live.bus();
     let _input = Publisher::start(&live, pose());
     let t = actuator_telemetry_until(&bus, Duration::from_secs(60), |t| {
@@ -707,5 +726,5 @@ fn a_full_disk_under_the_log_is_its_own_state_and_the_control_counters_go_on() {
     );
     let fs_used = std::fs::metadata(&log).map(|m| m.len()).unwrap_or(0);
     assert!(fs_used <= 64 * 1024, "the log could not grow past the disk");
-    stop(a);
+    stop(a.take());
 }
