@@ -127,7 +127,7 @@ pub fn run_pair(
             let bus = bus.expect("bus");
             let tx = bus.frame_sender(&format!("x2c/{tag}/frames"), bytes)?;
             let ack = bus.receiver::<u64>(&format!("x2c/{tag}/ack"))?;
-            // Answers the peer's handshake on `ack` while it waits (see `bus::handshake`).
+            // Answers the peer's handshake on `ack` while it waits (see `bus::ProducerLink::handshake`).
             tx.wait_for_consumers(1, Duration::from_secs(20))?;
             let start = monotonic_ns();
             for i in 0..total {

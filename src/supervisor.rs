@@ -264,10 +264,8 @@ impl Supervisor {
             let last = last_err.clone();
             let echo = self.echo_stderr;
             let name = stage.as_str();
-            let json = x2c_shared::log::format() == x2c_shared::log::LogFormat::Json;
-            // A line the stage did not write through its log (a panic, a library's own
-            // output) is logged here inside a span naming the stage, so a JSON log stays
-            // one object per line.
+            // The stage's lines are logged again here, in a span naming the stage, at their
+            // own level (`log::relay`): one format on the supervisor's stderr, text or JSON.
             let span = tracing::info_span!(
                 "process",
                 pipeline = %self.config.pipeline.name,
@@ -278,13 +276,7 @@ impl Supervisor {
             std::thread::spawn(move || {
                 for line in BufReader::new(err).lines().map_while(Result::ok) {
                     if echo {
-                        if !json {
-                            eprintln!("[{name}] {line}");
-                        } else if line.starts_with('{') {
-                            eprintln!("{line}");
-                        } else {
-                            span.in_scope(|| tracing::warn!("{line}"));
-                        }
+                        span.in_scope(|| x2c_shared::log::relay(&line));
                     }
                     if let Ok(mut l) = last.lock() {
                         *l = x2c_shared::log::message_of(&line);

@@ -87,7 +87,7 @@ fn a_model_deleted_under_a_running_set_stops_it_with_78_after_one_restart_attemp
     let attempts = text
         .lines()
         .filter(|l| {
-            l.starts_with("[regress]") && l.contains("ERROR") && l.contains("file not found")
+            l.contains("stage=\"regress\"") && l.contains("ERROR") && l.contains("file not found")
         })
         .count();
     assert_eq!(attempts, 1, "one replacement tried, not retried:\n{text}");

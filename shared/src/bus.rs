@@ -233,6 +233,17 @@ impl Bus {
             .map_err(err("event service", &name))
     }
 
+    /// A producer's wake-up and handshake ports. Made before the publisher, so that no
+    /// consumer's acknowledgement of that publisher can be missed.
+    fn producer_link(&self, service: &str) -> Result<ProducerLink, BusError> {
+        Ok(ProducerLink {
+            acks: self.listener(&ServiceNames::connected(service))?,
+            notifier: self.notifier(service)?,
+            own: self.own_receivers.clone(),
+            service: service.to_string(),
+        })
+    }
+
     /// The notifier of `data`'s event service: the wake-up every producer sends after a
     /// sample (public for the wake-up floor of `x2c bench overhead`).
     pub fn notifier(&self, data: &str) -> Result<Notifier<Ipc>, BusError> {
@@ -290,19 +301,14 @@ impl Bus {
                     undelivered.clone(),
                 ));
         }
-        // The acknowledgement listener exists before the publisher, so no consumer's ack of
-        // this publisher can be missed.
-        let acks = self.listener(&ServiceNames::connected(service))?;
+        let link = self.producer_link(service)?;
         let publisher = builder.create().map_err(err("publisher", service))?;
         Ok(FrameSender {
             publisher,
-            notifier: self.notifier(service)?,
-            acks,
-            service: service.to_string(),
+            link,
             max_bytes,
             undelivered,
             svc,
-            own_receivers: self.own_receivers.clone(),
         })
     }
 
@@ -472,16 +478,13 @@ impl Bus {
                     undelivered.clone(),
                 ));
         }
-        let acks = self.listener(&ServiceNames::connected(service))?;
+        let link = self.producer_link(service)?;
         let publisher = b.create().map_err(err("publisher", service))?;
         Ok(Sender {
             publisher,
-            notifier: self.notifier(service)?,
-            acks,
+            link,
             undelivered,
             svc,
-            service: service.to_string(),
-            own_receivers: self.own_receivers.clone(),
         })
     }
 
@@ -722,54 +725,61 @@ fn bounded_backpressure(
 ///
 /// The waiting is on the acknowledgement listener (a file descriptor); the 5 ms bound is only
 /// how often "hello" is repeated for a consumer that subscribed after the last one.
-fn handshake<P: UpdateConnections>(
-    p: Producer<'_, P>,
-    n: usize,
-    consumers: impl Fn() -> usize,
-    timeout: Duration,
-) -> Result<(), BusError> {
-    let Producer {
-        publisher,
-        hello,
-        acks,
-        own,
-        service,
-    } = p;
-    let start = Instant::now();
-    let mut acked = 0usize;
-    loop {
-        own.answer_all();
-        if consumers() >= n {
-            publisher
-                .update_connections()
-                .map_err(err("update connections", service))?;
-            hello.notify().map_err(err("notify", service))?;
+impl ProducerLink {
+    fn handshake<P: UpdateConnections>(
+        &self,
+        publisher: &P,
+        n: usize,
+        consumers: impl Fn() -> usize,
+        timeout: Duration,
+    ) -> Result<(), BusError> {
+        let service = &self.service;
+        let start = Instant::now();
+        let mut acked = 0usize;
+        loop {
+            self.own.answer_all();
+            if consumers() >= n {
+                publisher
+                    .update_connections()
+                    .map_err(err("update connections", service))?;
+                self.notifier.notify().map_err(err("notify", service))?;
+            }
+            let _ = self
+                .acks
+                .timed_wait(|_| acked += 1, Duration::from_millis(5));
+            if acked >= n && consumers() >= n {
+                return Ok(());
+            }
+            if start.elapsed() >= timeout {
+                return Err(BusError::NoConsumer {
+                    service: service.to_string(),
+                    waited_ms: timeout.as_millis() as u64,
+                });
+            }
         }
-        let _ = acks.timed_wait(|_| acked += 1, Duration::from_millis(5));
-        if acked >= n && consumers() >= n {
-            return Ok(());
-        }
-        if start.elapsed() >= timeout {
-            return Err(BusError::NoConsumer {
-                service: service.to_string(),
-                waited_ms: timeout.as_millis() as u64,
-            });
-        }
+    }
+
+    /// Wakes the consumers after a sample was sent.
+    fn notify(&self) -> Result<(), BusError> {
+        self.notifier
+            .notify()
+            .map(|_| ())
+            .map_err(err("notify", &self.service))
     }
 }
 
-/// A producer's side of the handshake: its publisher, the "hello" it sends on the data event,
-/// the listener its consumers acknowledge on, and its process's own receivers.
-struct Producer<'a, P> {
-    publisher: &'a P,
-    hello: &'a Notifier<Ipc>,
-    acks: &'a Listener<Ipc>,
-    own: &'a OwnReceivers,
-    service: &'a str,
+/// A producer's side of the handshake (see [`ProducerLink::handshake`]): the wake-up it sends
+/// on the data event (also its "hello"), the listener its consumers acknowledge on, and its
+/// process's own receivers.
+struct ProducerLink {
+    notifier: Notifier<Ipc>,
+    acks: Listener<Ipc>,
+    own: Rc<OwnReceivers>,
+    service: String,
 }
 
 /// The connection handshake, consumer side: whenever the number of producers grew, connect to
-/// them at once and acknowledge (see [`handshake`]).
+/// them at once and acknowledge (see [`ProducerLink::handshake`]).
 struct ConnectAck {
     ack: Notifier<Ipc>,
     known_publishers: Cell<usize>,
@@ -851,13 +861,10 @@ impl OwnReceivers {
 /// Publishes frames; see the module docs for the write-in-place protocol.
 pub struct FrameSender {
     publisher: Publisher<Ipc, [u8], FrameHeader>,
-    notifier: Notifier<Ipc>,
-    acks: Listener<Ipc>,
-    service: String,
+    link: ProducerLink,
     max_bytes: usize,
     undelivered: Arc<AtomicU64>,
     svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
-    own_receivers: Rc<OwnReceivers>,
 }
 
 impl FrameSender {
@@ -865,14 +872,8 @@ impl FrameSender {
     /// which lossless mode must not allow). Meanwhile it answers the handshakes of this
     /// process's own receivers.
     pub fn wait_for_consumers(&self, n: usize, timeout: Duration) -> Result<(), BusError> {
-        handshake(
-            Producer {
-                publisher: &self.publisher,
-                hello: &self.notifier,
-                acks: &self.acks,
-                own: &self.own_receivers,
-                service: &self.service,
-            },
+        self.link.handshake(
+            &self.publisher,
             n,
             || self.svc.dynamic_config().number_of_subscribers(),
             timeout,
@@ -899,7 +900,7 @@ impl FrameSender {
         let mut sample = self
             .publisher
             .loan_slice_uninit(len)
-            .map_err(err("loan", &self.service))?;
+            .map_err(err("loan", &self.link.service))?;
         *sample.user_header_mut() = FrameHeader::default();
         {
             let hdr: *mut FrameHeader = sample.user_header_mut();
@@ -918,11 +919,8 @@ impl FrameSender {
         }
         // SAFETY: every byte was written by `fill` (see above).
         let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(err("send", &self.service))?;
-        self.notifier
-            .notify()
-            .map_err(err("notify", &self.service))?;
-        Ok(())
+        sample.send().map_err(err("send", &self.link.service))?;
+        self.link.notify()
     }
 
     /// Messages a consumer did not take within the bounded wait.
@@ -961,34 +959,22 @@ impl FrameReceiver {
 /// Publishes fixed-size messages and wakes consumers.
 pub struct Sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
     publisher: Publisher<Ipc, T, ()>,
-    notifier: Notifier<Ipc>,
-    acks: Listener<Ipc>,
+    link: ProducerLink,
     undelivered: Arc<AtomicU64>,
     svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
-    service: String,
-    own_receivers: Rc<OwnReceivers>,
 }
 
 impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
     pub fn send(&self, value: T) -> Result<(), BusError> {
         self.publisher
             .send_copy(value)
-            .map_err(err("send", &self.service))?;
-        self.notifier
-            .notify()
-            .map_err(err("notify", &self.service))?;
-        Ok(())
+            .map_err(err("send", &self.link.service))?;
+        self.link.notify()
     }
     /// As [`FrameSender::wait_for_consumers`].
     pub fn wait_for_consumers(&self, n: usize, timeout: Duration) -> Result<(), BusError> {
-        handshake(
-            Producer {
-                publisher: &self.publisher,
-                hello: &self.notifier,
-                acks: &self.acks,
-                own: &self.own_receivers,
-                service: &self.service,
-            },
+        self.link.handshake(
+            &self.publisher,
             n,
             || self.svc.dynamic_config().number_of_subscribers(),
             timeout,

@@ -91,6 +91,40 @@ pub fn record_pipeline(name: &str) {
     tracing::Span::current().record("pipeline", name);
 }
 
+/// The level of one stderr line of an x2c process (`level` of a JSON line, the word after the
+/// time stamp of a text line); `None` for a line of any other shape.
+pub fn level_of(line: &str) -> Option<tracing::Level> {
+    let word = if line.starts_with('{') {
+        serde_json::from_str::<serde_json::Value>(line)
+            .ok()?
+            .get("level")?
+            .as_str()?
+            .to_string()
+    } else {
+        line.split_once(' ')?
+            .1
+            .trim_start()
+            .split(' ')
+            .next()?
+            .to_string()
+    };
+    word.parse().ok()
+}
+
+/// Logs a line a child process wrote to stderr (the caller enters the child's span): its level
+/// and message go through this process's log, so the supervisor's stderr is one format; a line
+/// the child did not write through its log (a panic, a library's own output) is a warning.
+pub fn relay(line: &str) {
+    let msg = message_of(line);
+    match level_of(line).unwrap_or(tracing::Level::WARN) {
+        tracing::Level::ERROR => tracing::error!("{msg}"),
+        tracing::Level::WARN => tracing::warn!("{msg}"),
+        tracing::Level::INFO => tracing::info!("{msg}"),
+        tracing::Level::DEBUG => tracing::debug!("{msg}"),
+        _ => tracing::trace!("{msg}"),
+    }
+}
+
 /// The message of one stderr line of an x2c process, without time stamp, level and span (for
 /// the supervisor's one-line reports): `fields.message` of a JSON line; after the level and
 /// the `process{...}:` span of a text line; a line of any other shape as it is.
@@ -145,5 +179,9 @@ mod tests {
         let json = r#"{"timestamp":"2026-12-17T23:30:01.1Z","level":"ERROR","fields":{"message":"model /m.onnx: file not found"},"span":{"stage":"regress"}}"#;
         assert_eq!(message_of(json), "model /m.onnx: file not found");
         assert_eq!(message_of("ffmpeg: some line"), "ffmpeg: some line");
+        assert_eq!(level_of(text), Some(tracing::Level::ERROR));
+        assert_eq!(level_of(padded), Some(tracing::Level::INFO));
+        assert_eq!(level_of(json), Some(tracing::Level::ERROR));
+        assert_eq!(level_of("ffmpeg: some line"), None);
     }
 }

@@ -1,4 +1,4 @@
-//! The connect handshake of the bus (`bus::handshake`): a lossless producer sends nothing until
+//! The connect handshake of the bus (`bus::ProducerLink::handshake`): a lossless producer sends nothing until
 //! its consumer has connected, in either start order, and two parties that each wait for the
 //! other's consumer first (a request/acknowledge pair, as `x2c bench bus` is) cannot deadlock.
 //!

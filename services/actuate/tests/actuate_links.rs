@@ -590,12 +590,13 @@ impl Drop for KillOnDrop {
     }
 }
 
-/// Newest actuator telemetry, waiting until `ok` holds for it (or `limit` passes).
+/// Newest actuator telemetry, waiting until `ok` holds for it (or `limit` passes): `Err` says
+/// which was seen last, for the failure message.
 fn actuator_telemetry_until(
     bus: &Bus,
     limit: Duration,
     mut ok: impl FnMut(&x2c_shared::msg::ActuatorTelemetry) -> bool,
-) -> Option<x2c_shared::msg::ActuatorTelemetry> {
+) -> Result<x2c_shared::msg::ActuatorTelemetry, String> {
     let rx = bus.actuator_telemetry_receiver().unwrap();
     let mut last = None;
     let hit = wait_until(limit, || {
@@ -604,11 +605,9 @@ fn actuator_telemetry_until(
         }
         last.as_ref().is_some_and(&mut ok)
     });
-    if hit {
-        last
-    } else {
-        eprintln!("last actuator telemetry: {last:?}");
-        None
+    match last {
+        Some(t) if hit => Ok(t),
+        _ => Err(format!("{last:?}")),
     }
 }
 
@@ -629,13 +628,13 @@ fn a_serial_port_nobody_reads_shows_as_stalled_with_no_frames_written() {
         t.link_state == x2c_shared::msg::LINK_STALLED && t.link_errors >= 2 && t.ticks > 100
     });
     let log = std::fs::read_to_string(&err).unwrap();
-    let t = t.unwrap_or_else(|| panic!("never reported stalled; stderr:\n{log}"));
+    let t = t.unwrap_or_else(|last| panic!("never reported stalled (last {last}); stderr:\n{log}"));
     assert_eq!(t.flags & ACT_LINK_UP, 0, "not `link up`: {:#x}", t.flags);
     // Rate over the last telemetry period: nothing reaches the robot.
     let t2 = actuator_telemetry_until(&bus, Duration::from_secs(5), |u| {
         u.published_ns > t.published_ns && u.link_state == x2c_shared::msg::LINK_STALLED
     })
-    .expect("still stalled");
+    .unwrap_or_else(|last| panic!("not still stalled: {last}"));
     assert!(
         t2.link_frames_hz < 1.0,
         "frames written per second: {}",
@@ -699,7 +698,9 @@ fn a_full_disk_under_the_log_is_its_own_state_and_the_control_counters_go_on() {
         t.flags & x2c_shared::msg::ACT_LOG_FAILED != 0 && t.log_errors > 10
     });
     let stderr = std::fs::read_to_string(&err).unwrap();
-    let t = t.unwrap_or_else(|| panic!("log failure never reported; stderr:\n{stderr}"));
+    let t = t.unwrap_or_else(|last| {
+        panic!("log failure never reported (last {last}); stderr:\n{stderr}")
+    });
     assert_eq!(
         t.link_state,
         x2c_shared::msg::LINK_UP,

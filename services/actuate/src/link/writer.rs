@@ -144,7 +144,7 @@ fn writer_thread(
     let mut link = Some(first);
     let mut backoff = BACKOFF_MIN;
     let mut next_try = Instant::now();
-    let mut last_report = None::<Instant>;
+    let mut reconnect_failures = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
     // A port that opens but never takes a write fails and reconnects every few hundred ms.
     let mut write_failures = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
     let mut reconnected = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
@@ -179,9 +179,11 @@ fn writer_thread(
                     stats.reconnect_failing.store(true, Ordering::Relaxed);
                     next_try = Instant::now() + backoff;
                     backoff = (backoff * 2).min(BACKOFF_MAX);
-                    if last_report.is_none_or(|t: Instant| t.elapsed() > Duration::from_secs(5)) {
-                        tracing::warn!("link {name}: reconnect failed: {e}");
-                        last_report = Some(Instant::now());
+                    if let Some(held) = reconnect_failures.allow() {
+                        tracing::warn!(
+                            "link {name}: reconnect failed: {e}{}",
+                            x2c_shared::ratelimit::held_note(held)
+                        );
                     }
                 }
             }
