@@ -266,7 +266,9 @@ impl Supervisor {
             let name = stage.as_str();
             // The stage's lines are logged again here, in a span naming the stage, at their
             // own level (`log::relay`): one format on the supervisor's stderr, text or JSON.
+            // A root span: the stage's lines are the stage's, not the supervisor's.
             let span = tracing::info_span!(
+                parent: None,
                 "process",
                 pipeline = %self.config.pipeline.name,
                 stage = name,
