@@ -218,9 +218,14 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
             || s.telemetry(Stage::Actuate)
                 .is_some_and(|t| t.state() == StageState::Finished)
     });
-    // One more telemetry round so the counters are final.
-    std::thread::sleep(Duration::from_millis(300));
-    sup.poll_telemetry();
+    // One more telemetry round so the counters are final: every running stage publishes again
+    // (4 Hz) after this point.
+    let mark_ns = x2c_shared::time::monotonic_ns();
+    sup.wait_for(Duration::from_secs(2), |s| {
+        Stage::ALL.iter().all(|&st| {
+            s.pid(st).is_none() || s.telemetry(st).is_some_and(|t| t.published_ns > mark_ns)
+        })
+    });
     let mut stages = BTreeMap::new();
     for st in Stage::ALL {
         let t = sup.telemetry(st);

@@ -9,6 +9,7 @@ pub mod bench_wake;
 pub mod cleanup;
 pub mod demo;
 pub mod monitor;
+pub mod procs;
 pub mod status;
 pub mod supervisor;
 pub mod swap;

@@ -1,7 +1,7 @@
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use x2c::bench::{self, Transport};
 use x2c::bench_wake;
@@ -261,12 +261,11 @@ fn run(cli: Cli) -> Result<()> {
             };
             // SAFETY: plain kill(2).
             unsafe { libc::kill(pid as i32, libc::SIGTERM) };
-            let start = Instant::now();
-            while supervisor::process_alive(pid) {
-                if start.elapsed() > Duration::from_secs(30) {
-                    bail!("supervisor {pid} of `{p}` did not stop within 30 s");
-                }
-                std::thread::sleep(Duration::from_millis(20));
+            // The supervisor stops its stages in order first (the actuator eases to neutral).
+            let gone = x2c::procs::wait_gone(pid, Duration::from_secs(30))
+                .with_context(|| format!("waiting for supervisor {pid} of `{p}`"))?;
+            if !gone {
+                bail!("supervisor {pid} of `{p}` did not stop within 30 s");
             }
             println!("pipeline `{p}` stopped");
             Ok(())

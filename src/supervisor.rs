@@ -1,26 +1,35 @@
 //! `x2c up`: starts the four stages as separate OS processes, watches them, restarts a stage
 //! that dies (with back-off, within a budget), serves `x2c swap`, and stops them in order.
 //!
-//! Each child gets its own process group (a Ctrl-C in the terminal reaches only the
-//! supervisor, which then stops the stages in order) and a parent-death signal (if the
-//! supervisor itself dies, the kernel sends SIGTERM to every stage, so nothing is orphaned).
+//! The supervisor is one event loop ([`Supervisor::supervise`]) over crossbeam channels: child
+//! exits (one waiter thread per child, [`crate::procs`]), signals (signal-hook, through a
+//! channel), and a tick. The tick is there because the bus side has no wake-up for the
+//! supervisor: stages publish telemetry (4 Hz) and clients send swap requests without notifying
+//! an event, so both are read on each tick ([`TICK`]). Nothing sleeps to synchronise: a
+//! restart's back-off, a ready deadline, a stop's grace period and every swap phase are
+//! deadlines checked on the loop's wake-ups. Restarts and swaps are state ([`Restart`],
+//! [`crate::swap::Desk`]) that the loop advances, so a crash of one stage is handled while
+//! another is being swapped.
 
-use std::collections::HashMap;
-use std::io::{BufRead, BufReader};
-use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
-use x2c_shared::bus::{Bus, Receiver, Sender, SupervisorServer};
+use anyhow::{anyhow, bail, Context, Result};
+use crossbeam_channel::{select, Receiver as Chan, Sender as ChanTx};
+use x2c_shared::bus::{Bus, Receiver, Sender, SupervisorServer, SwapTicket};
 use x2c_shared::config::PipelineConfig;
-use x2c_shared::msg::{fixed_str, EventMsg, Stage, StageState, Telemetry};
+use x2c_shared::exit;
+use x2c_shared::msg::{
+    fixed_str, ControlKind, ControlRequest, ControlResponse, EventMsg, Stage, StageState, SwapKind,
+    Telemetry,
+};
 
 use crate::cleanup;
-use x2c_shared::exit;
+use crate::procs::{Exit, Proc, Procs};
+use crate::swap::{self, Desk, Plan, SwapOps, Timeouts};
 
 /// Stop order: the source first, the actuator last so it can finish its stop sequence.
 pub const STOP_ORDER: [Stage; 4] = [Stage::Capture, Stage::Warp, Stage::Regress, Stage::Actuate];
@@ -30,21 +39,48 @@ pub const START_ORDER: [Stage; 4] = [Stage::Actuate, Stage::Regress, Stage::Warp
 /// Grace period after SIGTERM before SIGKILL; the actuator gets more for its stop sequence.
 pub const STOP_GRACE: Duration = Duration::from_secs(3);
 pub const ACTUATE_STOP_GRACE: Duration = Duration::from_secs(6);
-/// Longest wait for an exited stage's stderr to reach end of file.
-const STDERR_EOF_WAIT: Duration = Duration::from_millis(500);
+/// How long a SIGKILLed child may take to be reaped.
+const KILL_WAIT: Duration = Duration::from_secs(5);
+/// How often the loop reads the bus (telemetry, swap requests), which has no wake-up for it.
+pub const TICK: Duration = Duration::from_millis(10);
 
 static SIGNALLED: AtomicBool = AtomicBool::new(false);
 
-extern "C" fn on_signal(_: libc::c_int) {
-    SIGNALLED.store(true, Ordering::SeqCst);
+/// Wakes the event loop when SIGINT/SIGTERM arrives ([`SIGNALLED`] is the fact, this the
+/// doorbell: a wake-up seen by one wait is not lost to the next, the flag stays set).
+fn signal_channel() -> &'static (ChanTx<()>, Chan<()>) {
+    static CHANNEL: OnceLock<(ChanTx<()>, Chan<()>)> = OnceLock::new();
+    CHANNEL.get_or_init(|| crossbeam_channel::bounded(1))
 }
 
+/// SIGINT and SIGTERM stop the supervisor in order instead of killing it: signal-hook's
+/// handler writes to a pipe, a thread turns that into [`signalled`] and a wake-up.
 pub fn install_signal_handlers() {
-    // SAFETY: the handler only stores to an atomic.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-    }
+    static INSTALLED: OnceLock<()> = OnceLock::new();
+    INSTALLED.get_or_init(|| {
+        let signals = signal_hook::iterator::Signals::new([
+            signal_hook::consts::SIGINT,
+            signal_hook::consts::SIGTERM,
+        ]);
+        let mut signals = match signals {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!("installing the SIGINT/SIGTERM handlers: {e}");
+                return;
+            }
+        };
+        let spawned = std::thread::Builder::new()
+            .name("signals".into())
+            .spawn(move || {
+                for _ in signals.forever() {
+                    SIGNALLED.store(true, Ordering::SeqCst);
+                    let _ = signal_channel().0.try_send(());
+                }
+            });
+        if let Err(e) = spawned {
+            tracing::warn!("starting the signal thread: {e}");
+        }
+    });
 }
 
 pub fn signalled() -> bool {
@@ -67,17 +103,6 @@ pub fn pid_file(cfg: &PipelineConfig) -> PathBuf {
     cfg.runtime_dir().join("supervisor.pid")
 }
 
-/// A running stage process.
-pub struct StageProc {
-    pub stage: Stage,
-    pub child: Child,
-    pub pid: u32,
-    /// Last line the stage wrote to stderr (its error, if it failed).
-    pub last_err: Arc<Mutex<String>>,
-    /// Closed by the stderr reader at end of file: the last line is then final.
-    stderr_eof: std::sync::mpsc::Receiver<()>,
-}
-
 /// Why supervision ended.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Outcome {
@@ -97,10 +122,215 @@ pub enum Outcome {
     },
 }
 
+/// The processes, what they report and how they ended: everything a swap needs
+/// ([`SwapOps`]), kept apart from the supervisor's policy (restarts, swaps, stopping).
+struct Plant {
+    procs: Procs,
+    exits_rx: Chan<Exit>,
+    /// Running children, oldest first (a swap briefly has two of one stage).
+    live: Vec<Proc>,
+    /// Exits seen and not yet consumed, by pid.
+    exits: HashMap<u32, Exit>,
+    /// Exits of children nobody was stopping, oldest first: crashes, or a swap's own.
+    unexpected: VecDeque<Exit>,
+    /// Newest telemetry per process (two processes of a stage publish during a swap).
+    latest: HashMap<u32, Telemetry>,
+    telemetry: Vec<Receiver<Telemetry>>,
+    bus: Bus,
+    pipeline: String,
+    /// Relay stages' stderr lines into our log.
+    echo_stderr: bool,
+}
+
+impl Plant {
+    fn record(&mut self, e: Exit) {
+        if let Some(i) = self.live.iter().position(|p| p.pid == e.pid) {
+            self.live.remove(i);
+            self.unexpected.push_back(e.clone());
+        }
+        self.exits.insert(e.pid, e);
+    }
+
+    /// Takes every exit and telemetry message that is already there.
+    fn absorb(&mut self) {
+        while let Ok(e) = self.exits_rx.try_recv() {
+            self.record(e);
+        }
+        for rx in &self.telemetry {
+            while let Ok(Some(t)) = rx.try_recv() {
+                self.latest.insert(t.pid, t);
+            }
+        }
+    }
+
+    /// Newest running process of `stage`.
+    fn pid(&self, stage: Stage) -> Option<u32> {
+        self.live
+            .iter()
+            .rev()
+            .find(|p| p.stage == stage)
+            .map(|p| p.pid)
+    }
+
+    fn spawn_stage(
+        &mut self,
+        stage: Stage,
+        config: &Path,
+        generation: u32,
+        standby: bool,
+    ) -> Result<u32> {
+        let bin = bin_dir()?.join(stage.binary());
+        let mut args = vec![
+            "--config".to_string(),
+            config.display().to_string(),
+            "--generation".to_string(),
+            generation.to_string(),
+        ];
+        if standby {
+            args.push("--standby".into());
+        }
+        // The stage's lines are logged again here, in a span naming the stage, at their own
+        // level (`log::relay`): one format on the supervisor's stderr, text or JSON. A root
+        // span: the stage's lines are the stage's, not the supervisor's. The pid is known only
+        // after the fork, so the span is made by the first line.
+        let echo = self.echo_stderr;
+        let pipeline = self.pipeline.clone();
+        let span: OnceLock<tracing::Span> = OnceLock::new();
+        let on_line = Box::new(move |line: &str| {
+            if !echo {
+                return;
+            }
+            let span = span.get_or_init(|| {
+                tracing::info_span!(
+                    parent: None,
+                    "process",
+                    pipeline = %pipeline,
+                    stage = stage.as_str(),
+                    generation
+                )
+            });
+            span.in_scope(|| x2c_shared::log::relay(line));
+        });
+        let p = self.procs.spawn(stage, &bin, &args, on_line)?;
+        let pid = p.pid;
+        tracing::debug!(stage = stage.as_str(), pid, generation, standby, "started");
+        self.live.push(p);
+        Ok(pid)
+    }
+
+    /// Waits until `pid`'s exit has been seen or `deadline` passes.
+    fn wait_gone(&mut self, pid: u32, deadline: Instant) -> bool {
+        loop {
+            if self.exits.contains_key(&pid) {
+                return true;
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return false;
+            }
+            let exits = self.exits_rx.clone();
+            select! {
+                recv(exits) -> e => if let Ok(e) = e { self.record(e) },
+                default(left) => {}
+            }
+        }
+    }
+
+    /// SIGTERM, up to `grace` to exit, then SIGKILL; returns once it is gone (or has
+    /// outlived SIGKILL's wait too, which is logged).
+    fn stop(&mut self, pid: u32, grace: Duration) {
+        let Some(i) = self.live.iter().position(|p| p.pid == pid) else {
+            return; // already exited
+        };
+        // Out of `live` first: its exit is then expected, not a crash.
+        let p = self.live.remove(i);
+        p.signal(libc::SIGTERM);
+        if self.wait_gone(pid, Instant::now() + grace) {
+            return;
+        }
+        tracing::warn!(
+            "{} (pid {pid}) did not stop within {grace:?}; killing it",
+            p.stage.binary()
+        );
+        p.signal(libc::SIGKILL);
+        if !self.wait_gone(pid, Instant::now() + KILL_WAIT) {
+            tracing::error!(
+                "{} (pid {pid}) outlived SIGKILL for {KILL_WAIT:?}",
+                p.stage.binary()
+            );
+        }
+    }
+}
+
+fn grace_of(stage: Stage) -> Duration {
+    if stage == Stage::Actuate {
+        ACTUATE_STOP_GRACE
+    } else {
+        STOP_GRACE
+    }
+}
+
+impl SwapOps for Plant {
+    fn spawn(
+        &mut self,
+        stage: Stage,
+        config: &Path,
+        generation: u32,
+        standby: bool,
+    ) -> Result<u32> {
+        self.spawn_stage(stage, config, generation, standby)
+    }
+
+    fn telemetry(&self, pid: u32) -> Option<Telemetry> {
+        self.latest.get(&pid).copied()
+    }
+
+    fn exited(&self, pid: u32) -> Option<Exit> {
+        self.exits.get(&pid).cloned()
+    }
+
+    fn control(
+        &mut self,
+        stage: Stage,
+        kind: ControlKind,
+        pid: u32,
+        arg: u64,
+    ) -> Result<Option<ControlResponse>> {
+        let r = self.bus.control_request(
+            stage,
+            ControlRequest::new(kind, pid, arg),
+            Duration::from_secs(2),
+        )?;
+        Ok(r)
+    }
+
+    fn kill(&mut self, pid: u32) {
+        let stage = self
+            .live
+            .iter()
+            .find(|p| p.pid == pid)
+            .map(|p| p.stage)
+            .unwrap_or(Stage::Capture);
+        self.stop(pid, grace_of(stage));
+    }
+
+    fn reap_dead(&mut self) {
+        cleanup::reap_dead_nodes(&self.pipeline);
+    }
+}
+
+/// A stage that died and is being brought back: first the back-off (until `at`), then its
+/// successor (`pid`) has until `deadline` to report ready.
+struct Restart {
+    dead: Exit,
+    at: Instant,
+    pid: Option<u32>,
+    deadline: Instant,
+}
+
 pub struct Supervisor {
     pub config: PipelineConfig,
     pub config_path: PathBuf,
-    pub procs: Vec<StageProc>,
     /// The config each stage runs with. A swap records the new one here, so a later restart
     /// brings back the new stage, not the old.
     pub stage_configs: [PathBuf; 4],
@@ -109,30 +339,12 @@ pub struct Supervisor {
     /// Every restart and swap, newest last.
     pub events: Vec<String>,
     crashes: [Vec<Instant>; 4],
-    /// The supervisor's own node: telemetry subscriptions, control requests, swap server.
-    bus: Bus,
-    telemetry: Vec<Receiver<Telemetry>>,
-    /// Newest telemetry per process (two processes of a stage publish during a swap).
-    latest: HashMap<u32, Telemetry>,
+    plant: Plant,
+    restarts: Vec<Restart>,
+    swaps: Desk<SwapTicket>,
     swap_server: Option<SupervisorServer>,
     event_tx: Sender<EventMsg>,
-    /// Forward stages' stderr lines to our stderr (prefixed).
-    pub echo_stderr: bool,
-}
-
-pub fn describe(status: std::process::ExitStatus) -> String {
-    if let Some(sig) = status.signal() {
-        let name = match sig {
-            libc::SIGKILL => " (SIGKILL)",
-            libc::SIGSEGV => " (SIGSEGV)",
-            libc::SIGABRT => " (SIGABRT)",
-            libc::SIGTERM => " (SIGTERM)",
-            _ => "",
-        };
-        format!("was killed by signal {sig}{name}")
-    } else {
-        format!("exited with status {}", status.code().unwrap_or(-1))
-    }
+    ticker: Chan<Instant>,
 }
 
 impl Supervisor {
@@ -168,200 +380,134 @@ impl Supervisor {
         let config_path =
             std::fs::canonicalize(config_path).unwrap_or_else(|_| config_path.to_path_buf());
         let ready_timeout = ready_timeout(&config);
+        let procs = Procs::new();
+        let exits_rx = procs.exits().clone();
         let mut sup = Supervisor {
             config,
             stage_configs: std::array::from_fn(|_| config_path.clone()),
             config_path,
-            procs: Vec::new(),
             generations: [0; 4],
             events: Vec::new(),
             crashes: Default::default(),
-            bus,
-            telemetry,
-            latest: HashMap::new(),
+            plant: Plant {
+                procs,
+                exits_rx,
+                live: Vec::new(),
+                exits: HashMap::new(),
+                unexpected: VecDeque::new(),
+                latest: HashMap::new(),
+                telemetry,
+                bus,
+                pipeline,
+                echo_stderr,
+            },
+            restarts: Vec::new(),
+            swaps: Desk::default(),
             swap_server,
             event_tx,
-            echo_stderr,
+            ticker: crossbeam_channel::tick(TICK),
         };
         // Written only once `sup` exists, so every error path below removes it again (stop()).
         if let Err(e) = std::fs::write(&pidf, std::process::id().to_string()) {
             bail!("writing the pid file {}: {e}", pidf.display());
         }
         for st in START_ORDER {
+            let config = sup.stage_configs[st.index()].clone();
             let started = sup
-                .spawn(st)
+                .plant
+                .spawn_stage(st, &config, 0, false)
                 .and_then(|pid| sup.wait_ready(pid, ready_timeout));
             if let Err(e) = started {
                 sup.stop();
                 return Err(e);
             }
         }
+        sup.plant.unexpected.clear();
         Ok(sup)
     }
 
-    /// Starts a process of `stage` with its recorded config and generation and adds it to
-    /// `procs` (a swap briefly has two processes of one stage). Returns its pid.
-    pub(crate) fn spawn(&mut self, stage: Stage) -> Result<u32> {
-        let config = self.stage_configs[stage.index()].clone();
-        self.spawn_with(stage, &config, self.generations[stage.index()])
-    }
-
-    /// Starts a swap replacement (`--standby`).
-    pub(crate) fn spawn_standby(
-        &mut self,
-        stage: Stage,
-        config: &Path,
-        generation: u32,
-    ) -> Result<u32> {
-        self.spawn_cmd(stage, config, generation, true)
-    }
-
-    pub(crate) fn spawn_with(
-        &mut self,
-        stage: Stage,
-        config: &Path,
-        generation: u32,
-    ) -> Result<u32> {
-        self.spawn_cmd(stage, config, generation, false)
-    }
-
-    fn spawn_cmd(
-        &mut self,
-        stage: Stage,
-        config: &Path,
-        generation: u32,
-        standby: bool,
-    ) -> Result<u32> {
-        let bin = bin_dir()?.join(stage.binary());
-        let mut cmd = Command::new(&bin);
-        cmd.arg("--config")
-            .arg(config)
-            .arg("--generation")
-            .arg(generation.to_string());
-        if standby {
-            cmd.arg("--standby");
+    /// Sleeps until something happens: a child exits, a signal arrives, or the tick (then the
+    /// bus is read). Takes in everything that is there.
+    fn wait_event(&mut self) {
+        let exits = self.plant.exits_rx.clone();
+        let signals = signal_channel().1.clone();
+        let ticker = self.ticker.clone();
+        select! {
+            recv(exits) -> e => if let Ok(e) = e { self.plant.record(e) },
+            recv(signals) -> _ => {},
+            recv(ticker) -> _ => {},
         }
-        cmd.stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped());
-        cmd.process_group(0);
-        // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
-        unsafe {
-            cmd.pre_exec(|| {
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
-        let mut child = cmd
-            .spawn()
-            .with_context(|| format!("starting {}", bin.display()))?;
-        let pid = child.id();
-        let last_err = Arc::new(Mutex::new(String::new()));
-        let (eof_tx, stderr_eof) = std::sync::mpsc::channel::<()>();
-        if let Some(err) = child.stderr.take() {
-            let last = last_err.clone();
-            let echo = self.echo_stderr;
-            let name = stage.as_str();
-            // The stage's lines are logged again here, in a span naming the stage, at their
-            // own level (`log::relay`): one format on the supervisor's stderr, text or JSON.
-            // A root span: the stage's lines are the stage's, not the supervisor's.
-            let span = tracing::info_span!(
-                parent: None,
-                "process",
-                pipeline = %self.config.pipeline.name,
-                stage = name,
-                pid,
-                generation = self.generations[stage.index()]
-            );
-            std::thread::spawn(move || {
-                for line in BufReader::new(err).lines().map_while(Result::ok) {
-                    if echo {
-                        span.in_scope(|| x2c_shared::log::relay(&line));
-                    }
-                    if let Ok(mut l) = last.lock() {
-                        *l = x2c_shared::log::message_of(&line);
-                    }
-                }
-                drop(eof_tx); // end of file: the stage's last line is in `last`
-            });
-        }
-        self.procs.push(StageProc {
-            stage,
-            child,
-            pid,
-            last_err,
-            stderr_eof,
-        });
-        Ok(pid)
-    }
-
-    /// The exited stage's last stderr line, read to end of file. Bounded: a child of the stage
-    /// (ffmpeg, say) may still hold the pipe open after the stage itself has gone.
-    fn last_err_of(p: &StageProc) -> String {
-        let _ = p.stderr_eof.recv_timeout(STDERR_EOF_WAIT);
-        p.last_err.lock().map(|s| s.clone()).unwrap_or_default()
+        self.plant.absorb();
     }
 
     /// Waits until process `pid` reports it left `starting` (model loaded, warmed up,
-    /// connected). Fails with the process's own last stderr line if it exits first.
-    pub(crate) fn wait_ready(&mut self, pid: u32, timeout: Duration) -> Result<()> {
-        let start = Instant::now();
+    /// connected). Fails with the process's own last stderr line if it exits first; a 78
+    /// exit is a [`exit::ConfigFault`].
+    fn wait_ready(&mut self, pid: u32, timeout: Duration) -> Result<()> {
+        let deadline = Instant::now() + timeout;
         loop {
-            self.poll_telemetry();
             if self
+                .plant
                 .latest
                 .get(&pid)
                 .is_some_and(|t| t.state != StageState::Starting as u32)
             {
                 return Ok(());
             }
-            let p = self
-                .procs
-                .iter_mut()
-                .find(|p| p.pid == pid)
-                .context("stage process vanished")?;
-            if let Some(status) = p.child.try_wait()? {
-                let err = Self::last_err_of(p);
-                let err = if err.is_empty() {
-                    format!("{} {}", p.stage.binary(), describe(status))
-                } else {
-                    err
-                };
-                if status.code() == Some(exit::CONFIG) {
+            if let Some(e) = self.plant.exits.get(&pid) {
+                if e.permanent() {
                     // A permanent configuration error: no restart can fix it.
-                    return Err(exit::ConfigFault::new(err).into());
+                    return Err(exit::ConfigFault::new(e.message()).into());
                 }
-                bail!("{err}");
+                bail!("{}", e.message());
             }
-            if start.elapsed() > timeout {
-                bail!(
-                    "{} (pid {pid}) did not report ready within {timeout:?}",
-                    p.stage.binary()
-                );
+            let stage = self
+                .plant
+                .live
+                .iter()
+                .find(|p| p.pid == pid)
+                .map(|p| p.stage);
+            let name = stage.map(|s| s.binary()).unwrap_or("the stage");
+            if Instant::now() > deadline {
+                bail!("{name} (pid {pid}) did not report ready within {timeout:?}");
             }
             if signalled() {
-                bail!("interrupted while starting {}", p.stage.binary());
+                bail!("interrupted while starting {name}");
             }
-            std::thread::sleep(Duration::from_millis(10));
+            self.wait_event();
         }
     }
 
-    /// Reads all new telemetry.
+    /// Reads all new telemetry (and exits).
     pub fn poll_telemetry(&mut self) {
-        for rx in &self.telemetry {
-            while let Ok(Some(t)) = rx.try_recv() {
-                self.latest.insert(t.pid, t);
+        self.plant.absorb();
+    }
+
+    /// Runs the event loop (no restarts, no swaps) until `cond` holds or `timeout` passes;
+    /// true if it held.
+    pub fn wait_for(
+        &mut self,
+        timeout: Duration,
+        mut cond: impl FnMut(&Supervisor) -> bool,
+    ) -> bool {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.plant.absorb();
+            if cond(self) {
+                return true;
             }
+            if Instant::now() > deadline || signalled() {
+                return false;
+            }
+            self.wait_event();
         }
     }
 
     pub fn bus(&self) -> &Bus {
-        &self.bus
+        &self.plant.bus
     }
 
-    /// Records an event: stderr, the in-memory list, and the bus (the monitor's event log).
+    /// Records an event: the log, the in-memory list, and the bus (the monitor's event log).
     pub fn event(&mut self, msg: String) {
         tracing::info!("{msg}");
         let _ = self.event_tx.send(EventMsg {
@@ -374,105 +520,111 @@ impl Supervisor {
     /// Newest telemetry of the stage's current process.
     pub fn telemetry(&self, stage: Stage) -> Option<Telemetry> {
         self.pid(stage)
-            .and_then(|pid| self.latest.get(&pid).copied())
+            .and_then(|pid| self.plant.latest.get(&pid).copied())
     }
 
     pub fn telemetry_of_pid(&self, pid: u32) -> Option<Telemetry> {
-        self.latest.get(&pid).copied()
+        self.plant.latest.get(&pid).copied()
     }
 
     /// Pid of the stage's current (newest) process.
     pub fn pid(&self, stage: Stage) -> Option<u32> {
-        self.procs
-            .iter()
-            .rev()
-            .find(|p| p.stage == stage)
-            .map(|p| p.pid)
+        self.plant.pid(stage)
+    }
+
+    /// `stage=pid` of every running process.
+    pub fn pids(&self) -> Vec<(Stage, u32)> {
+        self.plant.live.iter().map(|p| (p.stage, p.pid)).collect()
     }
 
     /// Watches the stages until `done` says so, a signal arrives, or a stage exits for good.
     /// A stage that dies is restarted with back-off while the restart budget lasts
     /// (`supervisor.max_restarts` within `restart_window_s`); past it supervision ends with
-    /// that exit and the caller stops the set (actuate last, easing to neutral). While a stage
-    /// is down, the actuator's input goes stale. Swap requests are served here too.
+    /// that exit and the caller stops the set (actuate last, easing to neutral). A stage that
+    /// exits 78 is never restarted. While a stage is down, the actuator's input goes stale.
+    /// Swap requests are served here too.
     pub fn supervise(&mut self, mut done: impl FnMut(&Supervisor) -> bool) -> Outcome {
         loop {
-            self.poll_telemetry();
-            if let Some((stage, pid, how, last_err, permanent)) = self.reap_exited() {
-                let restarted = if permanent {
-                    Err(
-                        exit::ConfigFault::new("it exited 78, a permanent configuration error")
-                            .into(),
-                    )
-                } else {
-                    self.restart(stage)
-                };
-                match restarted {
-                    Ok(new_pid) => {
-                        let msg = format!(
-                            "stage {} (pid {pid}) {how}; restarted as pid {new_pid} (generation {})",
-                            stage.as_str(),
-                            self.generations[stage.index()]
-                        );
-                        self.event(msg);
-                        continue;
-                    }
-                    Err(why) => {
-                        self.event(format!(
-                            "stage {} (pid {pid}) {how}; not restarted: {why:#}",
-                            stage.as_str()
-                        ));
-                        return Outcome::StageExited {
-                            stage,
-                            pid,
-                            how,
-                            last_err,
-                            permanent: why.downcast_ref::<exit::ConfigFault>().is_some(),
-                            why_not_restarted: format!("{why:#}"),
-                        };
-                    }
-                }
-            }
-            self.serve_swaps();
             if signalled() {
                 return Outcome::Signal;
+            }
+            let now = Instant::now();
+            while let Some(e) = self.plant.unexpected.pop_front() {
+                // A swap's processes are the swap's; a restarting stage's successor is its
+                // restart's (both read the exit from `plant.exits`).
+                if self.swaps.owns(e.pid) || self.restarts.iter().any(|r| r.pid == Some(e.pid)) {
+                    continue;
+                }
+                if let Some(out) = self.on_crash(e, now) {
+                    return out;
+                }
+            }
+            if let Some(out) = self.step_restarts(now) {
+                return out;
+            }
+            if let Some(out) = self.serve_swaps(now) {
+                return out;
             }
             if done(self) {
                 return Outcome::Done;
             }
-            std::thread::sleep(Duration::from_millis(20));
+            if self.swaps.busy().is_none() && self.restarts.is_empty() {
+                self.plant.exits.clear();
+            }
+            self.wait_event();
         }
     }
 
-    /// Takes one exited stage process out of `procs`, if any; the bool says it exited 78 (a
-    /// permanent configuration error).
-    fn reap_exited(&mut self) -> Option<(Stage, u32, String, String, bool)> {
-        let idx = self
-            .procs
-            .iter_mut()
-            .position(|p| matches!(p.child.try_wait(), Ok(Some(_))))?;
-        let mut p = self.procs.remove(idx);
-        let status = p.child.wait();
-        let permanent = status
-            .as_ref()
-            .is_ok_and(|s| s.code() == Some(exit::CONFIG));
-        let how = status
-            .map(describe)
-            .unwrap_or_else(|e| format!("vanished ({e})"));
-        let last_err = Self::last_err_of(&p);
-        Some((p.stage, p.pid, how, last_err, permanent))
+    /// A stage exited by itself: schedule its restart after back-off, or end supervision if
+    /// it exited 78 or is past its restart budget.
+    fn on_crash(&mut self, dead: Exit, now: Instant) -> Option<Outcome> {
+        let why = if dead.permanent() {
+            Err(exit::ConfigFault::new("it exited 78, a permanent configuration error").into())
+        } else {
+            self.restart_budget(dead.stage, now)
+        };
+        match why {
+            Ok(backoff) => {
+                tracing::debug!(stage = dead.stage.as_str(), "restarting in {backoff:?}");
+                self.restarts.push(Restart {
+                    dead,
+                    at: now + backoff,
+                    pid: None,
+                    deadline: now,
+                });
+                None
+            }
+            Err(why) => Some(self.not_restarted(dead, why)),
+        }
     }
 
-    /// Restarts a dead stage within the budget, after back-off. Errors say why not.
-    fn restart(&mut self, stage: Stage) -> Result<u32> {
-        let policy = self.config.supervisor.clone();
+    fn not_restarted(&mut self, dead: Exit, why: anyhow::Error) -> Outcome {
+        self.event(format!(
+            "stage {} (pid {}) {}; not restarted: {why:#}",
+            dead.stage.as_str(),
+            dead.pid,
+            dead.how
+        ));
+        Outcome::StageExited {
+            stage: dead.stage,
+            pid: dead.pid,
+            how: dead.how,
+            last_err: dead.last_err,
+            permanent: why.downcast_ref::<exit::ConfigFault>().is_some(),
+            why_not_restarted: format!("{why:#}"),
+        }
+    }
+
+    /// The back-off before the next restart of `stage`, or why there is none.
+    fn restart_budget(&mut self, stage: Stage, now: Instant) -> Result<Duration> {
+        let policy = &self.config.supervisor;
         if policy.max_restarts == 0 {
             bail!("restarts are off (supervisor.max_restarts = 0)");
         }
         let window = Duration::from_secs_f64(policy.restart_window_s.max(0.0));
         let crashes = &mut self.crashes[stage.index()];
-        crashes.retain(|t| t.elapsed() < window);
-        crashes.push(Instant::now());
+        crashes.retain(|t| now.duration_since(*t) < window);
+        crashes.push(now);
         let n = crashes.len() as u32;
         if n > policy.max_restarts {
             bail!(
@@ -481,84 +633,154 @@ impl Supervisor {
                 policy.max_restarts
             );
         }
-        let backoff = Duration::from_millis(
+        Ok(Duration::from_millis(
             policy
                 .restart_backoff_ms
                 .saturating_mul(1 << (n - 1).min(6)),
-        );
-        let until = Instant::now() + backoff;
-        while Instant::now() < until {
-            if signalled() {
-                bail!("interrupted");
+        ))
+    }
+
+    /// Advances every restart: start the successor once its back-off is over, then wait for it
+    /// to report ready. A successor that fails ends supervision (its message says why).
+    fn step_restarts(&mut self, now: Instant) -> Option<Outcome> {
+        let mut i = 0;
+        while i < self.restarts.len() {
+            let stage = self.restarts[i].dead.stage;
+            match self.restarts[i].pid {
+                None if now < self.restarts[i].at => {}
+                None => {
+                    // What the dead process left (ports, connections) must go before its
+                    // successor opens the same services; this also releases producers
+                    // blocked on its full buffers.
+                    cleanup::reap_dead_nodes(&self.config.pipeline.name);
+                    self.generations[stage.index()] += 1;
+                    let config = self.stage_configs[stage.index()].clone();
+                    let generation = self.generations[stage.index()];
+                    match self.plant.spawn_stage(stage, &config, generation, false) {
+                        Ok(pid) => {
+                            let r = &mut self.restarts[i];
+                            r.pid = Some(pid);
+                            r.deadline = now + ready_timeout(&self.config);
+                        }
+                        Err(e) => {
+                            let r = self.restarts.remove(i);
+                            return Some(self.not_restarted(r.dead, e));
+                        }
+                    }
+                }
+                Some(pid) => {
+                    let ready = self
+                        .plant
+                        .latest
+                        .get(&pid)
+                        .is_some_and(|t| t.state != StageState::Starting as u32);
+                    let failed = match self.plant.exits.get(&pid) {
+                        Some(e) if e.permanent() => {
+                            Some(exit::ConfigFault::new(e.message()).into())
+                        }
+                        Some(e) => Some(anyhow!("{}", e.message())),
+                        None if now > self.restarts[i].deadline => {
+                            self.plant.stop(pid, STOP_GRACE);
+                            Some(anyhow!(
+                                "{} (pid {pid}) did not report ready within {:?}",
+                                stage.binary(),
+                                ready_timeout(&self.config)
+                            ))
+                        }
+                        None => None,
+                    };
+                    if ready {
+                        let r = self.restarts.remove(i);
+                        let msg = format!(
+                            "stage {} (pid {}) {}; restarted as pid {pid} (generation {})",
+                            stage.as_str(),
+                            r.dead.pid,
+                            r.dead.how,
+                            self.generations[stage.index()]
+                        );
+                        self.event(msg);
+                        continue;
+                    }
+                    if let Some(why) = failed {
+                        let r = self.restarts.remove(i);
+                        return Some(self.not_restarted(r.dead, why));
+                    }
+                }
             }
-            self.serve_swaps_refusing();
-            std::thread::sleep(Duration::from_millis(10));
+            i += 1;
         }
-        // What the dead process left (ports, connections) must go before its successor opens
-        // the same services; this also releases producers blocked on its full buffers.
-        cleanup::reap_dead_nodes(&self.config.pipeline.name);
-        self.generations[stage.index()] += 1;
-        let pid = self.spawn(stage)?;
-        if let Err(e) = self.wait_ready(pid, ready_timeout(&self.config)) {
-            self.kill_pid(pid);
-            return Err(e);
-        }
-        Ok(pid)
+        None
     }
 
-    /// SIGTERM, then SIGKILL after the grace period, for one of our processes.
-    pub(crate) fn kill_pid(&mut self, pid: u32) {
-        let Some(idx) = self.procs.iter().position(|p| p.pid == pid) else {
-            return;
-        };
-        let mut p = self.procs.remove(idx);
-        stop_proc(&mut p, STOP_GRACE);
-    }
-
-    /// Waits up to `timeout` for process `pid` to exit by itself; false if it is still there.
-    pub(crate) fn wait_exit(&mut self, pid: u32, timeout: Duration) -> bool {
-        let start = Instant::now();
-        while start.elapsed() < timeout {
-            let Some(idx) = self.procs.iter().position(|p| p.pid == pid) else {
-                return true;
-            };
-            if matches!(self.procs[idx].child.try_wait(), Ok(Some(_))) {
-                self.procs.remove(idx);
-                return true;
-            }
-            self.poll_telemetry();
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        false
-    }
-
-    fn serve_swaps(&mut self) {
-        let Some(server) = self.swap_server.take() else {
-            return;
-        };
-        let _ = server.serve_one(|req| crate::swap::handle(self, req));
-        self.swap_server = Some(server);
-    }
-
-    fn serve_swaps_refusing(&mut self) {
+    /// Takes new swap requests and advances the running swap.
+    fn serve_swaps(&mut self, now: Instant) -> Option<Outcome> {
+        let mut finished = Vec::new();
         if let Some(server) = &self.swap_server {
-            let _ = server
-                .serve_one(|req| crate::swap::refuse(req, "a stage is being restarted; try again"));
+            while let Ok(Some(ticket)) = server.receive() {
+                if !self.restarts.is_empty() {
+                    ticket.answer(swap::refusal("a stage is being restarted; try again"));
+                    continue;
+                }
+                let req = *ticket.request();
+                let pids: [Option<u32>; 4] = Stage::ALL.map(|s| self.plant.pid(s));
+                let (config, stage_configs, generations) =
+                    (&self.config, &self.stage_configs, &self.generations);
+                let plan = || plan_swap(config, stage_configs, generations, &pids, &req);
+                if let Some(done) = self.swaps.offer(ticket, plan, &mut self.plant, now) {
+                    finished.push(done);
+                }
+            }
         }
+        if let Some(done) = self.swaps.step(&mut self.plant, now) {
+            finished.push(done);
+        }
+        for (ticket, result) in finished {
+            match result {
+                Ok(s) => {
+                    self.stage_configs[s.stage.index()] = s.config.clone();
+                    self.generations[s.stage.index()] = s.generation;
+                    self.event(s.message.clone());
+                    ticket.answer(s.response());
+                }
+                Err(e) => {
+                    let msg = format!("{e:#}");
+                    self.event(format!("swap refused: {msg}"));
+                    ticket.answer(swap::refusal(&msg));
+                }
+            }
+        }
+        // A failed swap can leave a stage without a process (the old one drained, its
+        // replacement failed): that is a crash, restarted like one.
+        if self.swaps.busy().is_none() {
+            for stage in Stage::ALL {
+                let restarting = self.restarts.iter().any(|r| r.dead.stage == stage);
+                if self.plant.pid(stage).is_none() && !restarting {
+                    let dead = Exit {
+                        pid: 0,
+                        stage,
+                        how: "was left without a process by a failed swap".into(),
+                        code: None,
+                        last_err: String::new(),
+                    };
+                    if let Some(out) = self.on_crash(dead, now) {
+                        return Some(out);
+                    }
+                }
+            }
+        }
+        None
     }
 
     /// Stops the stages in [`STOP_ORDER`] (SIGTERM, grace, then SIGKILL), reaps what any dead
     /// stage left in shared memory and removes the pid file.
     pub fn stop(&mut self) {
+        if let Some(ticket) = self.swaps.abandon() {
+            ticket.answer(swap::refusal("the supervisor is stopping"));
+        }
+        self.restarts.clear();
         for st in STOP_ORDER {
-            while let Some(idx) = self.procs.iter().position(|p| p.stage == st) {
-                let mut p = self.procs.remove(idx);
-                let grace = if st == Stage::Actuate {
-                    ACTUATE_STOP_GRACE
-                } else {
-                    STOP_GRACE
-                };
-                stop_proc(&mut p, grace);
+            while let Some(pid) = self.plant.pid(st) {
+                self.plant.stop(pid, grace_of(st));
             }
         }
         self.swap_server = None;
@@ -567,9 +789,51 @@ impl Supervisor {
     }
 }
 
+/// Checks a swap request against the running set and says what it will do.
+fn plan_swap(
+    config: &PipelineConfig,
+    stage_configs: &[PathBuf; 4],
+    generations: &[u32; 4],
+    pids: &[Option<u32>; 4],
+    req: &x2c_shared::msg::SwapRequest,
+) -> Result<(Plan, Timeouts)> {
+    let (stage, kind, path) = swap::requested(req)?;
+    let generation = generations[stage.index()] + 1;
+    let new_config = match kind {
+        SwapKind::Model => {
+            let out = config
+                .runtime_dir()
+                .join(format!("regress.gen{generation}.toml"));
+            swap::config_with_model(&stage_configs[stage.index()], &path, &out)?
+        }
+        SwapKind::Config => path,
+    };
+    let new_cfg = PipelineConfig::load(&new_config)?;
+    if new_cfg.pipeline.name != config.pipeline.name
+        || new_cfg.pipeline.mode != config.pipeline.mode
+    {
+        bail!(
+            "a swap cannot change `pipeline.name` or `pipeline.mode` ({})",
+            new_config.display()
+        );
+    }
+    let old_pid = pids[stage.index()].context("the stage is not running")?;
+    Ok((
+        Plan {
+            stage,
+            config: new_config,
+            generation,
+            old_pid,
+            previous_config: stage_configs[stage.index()].clone(),
+            previous_generation: generations[stage.index()],
+        },
+        Timeouts::with_ready(ready_timeout(config)),
+    ))
+}
+
 impl Drop for Supervisor {
     fn drop(&mut self) {
-        if !self.procs.is_empty() {
+        if !self.plant.live.is_empty() {
             self.stop();
         }
     }
@@ -577,32 +841,6 @@ impl Drop for Supervisor {
 
 pub fn ready_timeout(cfg: &PipelineConfig) -> Duration {
     Duration::from_secs_f64(cfg.supervisor.ready_timeout_s.max(1.0))
-}
-
-/// SIGTERM, wait up to `grace`, then SIGKILL.
-pub fn stop_proc(p: &mut StageProc, grace: Duration) {
-    if matches!(p.child.try_wait(), Ok(Some(_))) {
-        return;
-    }
-    // SAFETY: kill has no memory-safety preconditions; pid is our own child.
-    unsafe { libc::kill(p.pid as i32, libc::SIGTERM) };
-    let start = Instant::now();
-    loop {
-        match p.child.try_wait() {
-            Ok(Some(_)) => return,
-            Ok(None) if start.elapsed() < grace => std::thread::sleep(Duration::from_millis(10)),
-            _ => {
-                tracing::warn!(
-                    "{} (pid {}) did not stop within {grace:?}; killing it",
-                    p.stage.binary(),
-                    p.pid
-                );
-                let _ = p.child.kill();
-                let _ = p.child.wait();
-                return;
-            }
-        }
-    }
 }
 
 pub fn read_pid(path: &Path) -> Option<u32> {
@@ -627,9 +865,9 @@ pub fn up(config_path: &Path) -> Result<()> {
     install_signal_handlers();
     let mut sup = Supervisor::start(config_path, true)?;
     let pids: Vec<String> = sup
-        .procs
+        .pids()
         .iter()
-        .map(|p| format!("{}={}", p.stage.as_str(), p.pid))
+        .map(|(stage, pid)| format!("{}={pid}", stage.as_str()))
         .collect();
     tracing::info!(
         "pipeline `{}` running ({}); Ctrl-C stops it",

@@ -102,3 +102,25 @@ fn bench_overhead_reports_hops_and_the_floor() {
     }
     assert!(oh_p99 > 0.0 && hop_sum_p50 > 0.0, "{r}");
 }
+
+#[test]
+fn bench_swap_measures_a_swap_and_a_restart() {
+    let out = x2c()
+        .args([
+            "bench", "swap", "--swaps", "1", "--kills", "1", "--fps", "30",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let v = last_json(&out);
+    assert_eq!(
+        (v["swaps"].as_u64(), v["kills"].as_u64()),
+        (Some(1), Some(1)),
+        "{v}"
+    );
+    let restarts = v["restart_ms"].as_array().expect("restart_ms");
+    assert_eq!(restarts.len(), 1, "{v}");
+    assert!(restarts[0].as_f64().is_some_and(|ms| ms > 0.0), "{v}");
+    assert_eq!(v["duplicates"], 0, "{v}");
+    assert!(v["frames_received"].as_u64().unwrap_or(0) >= 30, "{v}");
+}

@@ -1,0 +1,175 @@
+//! Frame services: `[u8]` pixels with a [`FrameHeader`] user header, loaned at the exact size
+//! and written in place by the producer, read in place by the consumer (no copy on the bus).
+
+use super::handshake::{ConnectAck, ProducerLink, RecvPort};
+use super::*;
+
+impl Bus {
+    /// Frame service (`[u8]` pixels + [`FrameHeader`]). Lossless mode turns safe overflow off
+    /// so producers feel back-pressure; realtime mode lets the newest frame overwrite.
+    fn frame_service(
+        &self,
+        service: &str,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
+        BusError,
+    > {
+        let sname = ServiceName::new(service).map_err(err("service name", service))?;
+        self.node
+            .service_builder(&sname)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .max_publishers(limits::FRAME_PUBLISHERS)
+            .max_subscribers(limits::FRAME_SUBSCRIBERS)
+            .subscriber_max_buffer_size(limits::FRAME_BUFFER)
+            .subscriber_max_borrowed_samples(limits::FRAME_BORROWED)
+            .history_size(0)
+            .enable_safe_overflow(self.mode == DeliveryMode::Realtime)
+            .open_or_create()
+            .map_err(err("frame service", service))
+    }
+
+    /// Publisher of frames up to `max_bytes` each.
+    pub fn frame_sender(&self, service: &str, max_bytes: usize) -> Result<FrameSender, BusError> {
+        let svc = self.frame_service(service)?;
+        let undelivered = Arc::new(AtomicU64::new(0));
+        let mut builder = svc
+            .publisher_builder()
+            .initial_max_slice_len(max_bytes)
+            .max_loaned_samples(1);
+        if self.mode == DeliveryMode::Lossless {
+            builder = builder
+                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                .set_backpressure_handler(bounded_backpressure(
+                    self.block_timeout,
+                    undelivered.clone(),
+                ));
+        }
+        let link = self.producer_link(service)?;
+        let publisher = builder.create().map_err(err("publisher", service))?;
+        Ok(FrameSender {
+            publisher,
+            link,
+            max_bytes,
+            undelivered,
+            svc,
+        })
+    }
+
+    pub fn frame_receiver(&self, service: &str) -> Result<FrameReceiver, BusError> {
+        let svc = self.frame_service(service)?;
+        let subscriber = svc
+            .subscriber_builder()
+            .create()
+            .map_err(err("subscriber", service))?;
+        let port = Rc::new(RecvPort {
+            subscriber,
+            ack: ConnectAck::new(self.notifier(&ServiceNames::connected(service))?),
+            publishers: Box::new(move || svc.dynamic_config().number_of_publishers()),
+        });
+        self.own_receivers.register(&port);
+        Ok(FrameReceiver {
+            port,
+            listener: self.listener(service)?,
+            service: service.to_string(),
+        })
+    }
+}
+
+/// Publishes frames; see the module docs for the write-in-place protocol.
+pub struct FrameSender {
+    publisher: Publisher<Ipc, [u8], FrameHeader>,
+    link: ProducerLink,
+    max_bytes: usize,
+    undelivered: Arc<AtomicU64>,
+    svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
+}
+
+impl FrameSender {
+    /// Blocks until `n` consumers are connected (frames sent before a consumer exists are lost,
+    /// which lossless mode must not allow). Meanwhile it answers the handshakes of this
+    /// process's own receivers.
+    pub fn wait_for_consumers(&self, n: usize, timeout: Duration) -> Result<(), BusError> {
+        self.link.handshake(
+            &self.publisher,
+            n,
+            || self.svc.dynamic_config().number_of_subscribers(),
+            timeout,
+        )
+    }
+
+    pub fn consumers(&self) -> usize {
+        self.svc.dynamic_config().number_of_subscribers()
+    }
+
+    /// Loans a frame-sized sample, lets `fill` write the header and the pixels straight into
+    /// shared memory, sends it and wakes the consumers. This is the only write of the pixels.
+    pub fn send_with(
+        &self,
+        len: usize,
+        fill: impl FnOnce(&mut FrameHeader, &mut [u8]),
+    ) -> Result<(), BusError> {
+        if len > self.max_bytes {
+            return Err(BusError::FrameTooLarge {
+                requested: len,
+                max: self.max_bytes,
+            });
+        }
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(err("loan", &self.link.service))?;
+        *sample.user_header_mut() = FrameHeader::default();
+        {
+            let hdr: *mut FrameHeader = sample.user_header_mut();
+            let payload = sample.payload_mut();
+            // SAFETY: the chunk lies in a shared-memory segment whose pages the kernel handed
+            // out zero-filled and iceoryx2 only ever reuses, so every byte holds a valid u8;
+            // `MaybeUninit` only records that the previous frame's bytes are still there.
+            // `fill` overwrites all `len` bytes. Header and payload are disjoint parts of the
+            // chunk, so the two &mut borrows do not alias.
+            let bytes = unsafe {
+                std::slice::from_raw_parts_mut(payload.as_mut_ptr().cast::<u8>(), payload.len())
+            };
+            // SAFETY: `hdr` points at this sample's user header, valid and not aliased by
+            // `bytes` (see above) for the duration of `fill`.
+            fill(unsafe { &mut *hdr }, bytes);
+        }
+        // SAFETY: every byte was written by `fill` (see above).
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(err("send", &self.link.service))?;
+        self.link.notify()
+    }
+
+    /// Messages a consumer did not take within the bounded wait.
+    pub fn undelivered(&self) -> u64 {
+        self.undelivered.load(Ordering::Relaxed)
+    }
+}
+
+/// A received frame, read in place from shared memory.
+pub type FrameSample = Sample<Ipc, [u8], FrameHeader>;
+
+type FramePort = RecvPort<Subscriber<Ipc, [u8], FrameHeader>>;
+
+pub struct FrameReceiver {
+    port: Rc<FramePort>,
+    listener: Listener<Ipc>,
+    service: String,
+}
+
+impl FrameReceiver {
+    /// Sleeps until a producer signals or `timeout` passes (no busy waiting).
+    pub fn wait(&self, timeout: Duration) {
+        self.port.answer();
+        let _ = self.listener.timed_wait(|_| {}, timeout);
+    }
+
+    pub fn try_recv(&self) -> Result<Option<FrameSample>, BusError> {
+        self.port.answer();
+        self.port
+            .subscriber
+            .receive()
+            .map_err(err("receive", &self.service))
+    }
+}

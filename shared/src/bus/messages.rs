@@ -1,0 +1,283 @@
+//! Fixed-size messages (control vectors, telemetry, previews, events): one service per topic,
+//! its delivery (lossless, advisory, latest-only) fixed where the service is made.
+
+use super::handshake::{ConnectAck, ProducerLink, RecvPort};
+use super::*;
+
+impl Bus {
+    fn small_service<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        service: &str,
+        safe_overflow: bool,
+        history: usize,
+        buffer: usize,
+        subscribers: usize,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>, BusError>
+    {
+        let sname = ServiceName::new(service).map_err(err("service name", service))?;
+        self.node
+            .service_builder(&sname)
+            .publish_subscribe::<T>()
+            .max_publishers(limits::SMALL_PUBLISHERS)
+            .max_subscribers(subscribers)
+            .subscriber_max_buffer_size(buffer)
+            .subscriber_max_borrowed_samples(1)
+            .history_size(history)
+            .enable_safe_overflow(safe_overflow)
+            .open_or_create()
+            .map_err(err("service", service))
+    }
+
+    /// Sender of fixed-size messages that follow the delivery mode (control vectors).
+    pub fn sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<Sender<T>, BusError> {
+        let lossless = self.mode == DeliveryMode::Lossless;
+        let svc = self.small_service::<T>(
+            service,
+            !lossless,
+            0,
+            limits::SMALL_BUFFER,
+            limits::SMALL_SUBSCRIBERS,
+        )?;
+        self.make_sender(svc, service, lossless)
+    }
+
+    pub fn receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<Receiver<T>, BusError> {
+        let lossless = self.mode == DeliveryMode::Lossless;
+        let svc = self.small_service::<T>(
+            service,
+            !lossless,
+            0,
+            limits::SMALL_BUFFER,
+            limits::SMALL_SUBSCRIBERS,
+        )?;
+        self.make_receiver(svc, service, 0)
+    }
+
+    /// Sender of advisory messages (ground truth): never blocks, overflows oldest first.
+    pub fn advisory_sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<Sender<T>, BusError> {
+        let svc = self.small_service::<T>(service, true, 0, 64, limits::SMALL_SUBSCRIBERS)?;
+        self.make_sender(svc, service, false)
+    }
+
+    pub fn advisory_receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<Receiver<T>, BusError> {
+        let svc = self.small_service::<T>(service, true, 0, 64, limits::SMALL_SUBSCRIBERS)?;
+        self.make_receiver(svc, service, 0)
+    }
+
+    /// An advisory service of the last `history` messages: safe overflow, so no reader (a
+    /// stopped monitor, a late `x2c status`) can ever hold its publisher up, and a late reader
+    /// gets the newest at once.
+    fn latest_sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        name: &str,
+        history: usize,
+    ) -> Result<Sender<T>, BusError> {
+        let svc =
+            self.small_service::<T>(name, true, history, history, limits::TELEMETRY_SUBSCRIBERS)?;
+        self.make_sender(svc, name, false)
+    }
+
+    fn latest_receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        name: &str,
+        history: usize,
+    ) -> Result<Receiver<T>, BusError> {
+        let svc =
+            self.small_service::<T>(name, true, history, history, limits::TELEMETRY_SUBSCRIBERS)?;
+        self.make_receiver(svc, name, history)
+    }
+
+    /// Telemetry of a stage: history 1, so a late reader (`x2c status`) gets the latest at once.
+    pub fn telemetry_sender(&self, stage: Stage) -> Result<Sender<Telemetry>, BusError> {
+        self.latest_sender(&self.names.telemetry(stage), 1)
+    }
+
+    pub fn telemetry_receiver(&self, stage: Stage) -> Result<Receiver<Telemetry>, BusError> {
+        self.latest_receiver(&self.names.telemetry(stage), 1)
+    }
+
+    /// Actuator telemetry: history 1, never blocks the actuator.
+    pub fn actuator_telemetry_sender(&self) -> Result<Sender<ActuatorTelemetry>, BusError> {
+        self.latest_sender(&self.names.actuator_telemetry(), 1)
+    }
+
+    pub fn actuator_telemetry_receiver(&self) -> Result<Receiver<ActuatorTelemetry>, BusError> {
+        self.latest_receiver(&self.names.actuator_telemetry(), 1)
+    }
+
+    /// Preview thumbnails: history 1; a reader that stops reading (a paused or stopped
+    /// monitor) never holds the publishing stage up.
+    pub fn preview_sender(&self) -> Result<Sender<PreviewMsg>, BusError> {
+        self.latest_sender(&self.names.preview(), 1)
+    }
+
+    pub fn preview_receiver(&self) -> Result<Receiver<PreviewMsg>, BusError> {
+        self.latest_receiver(&self.names.preview(), 1)
+    }
+
+    /// The supervisor's event log: the last 16 events reach a late reader.
+    pub fn event_sender(&self) -> Result<Sender<EventMsg>, BusError> {
+        self.latest_sender(&self.names.events(), 16)
+    }
+
+    pub fn event_receiver(&self) -> Result<Receiver<EventMsg>, BusError> {
+        self.latest_receiver(&self.names.events(), 16)
+    }
+
+    fn make_sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
+        service: &str,
+        lossless: bool,
+    ) -> Result<Sender<T>, BusError> {
+        let undelivered = Arc::new(AtomicU64::new(0));
+        let mut b = svc.publisher_builder().max_loaned_samples(1);
+        if lossless {
+            b = b
+                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                .set_backpressure_handler(bounded_backpressure(
+                    self.block_timeout,
+                    undelivered.clone(),
+                ));
+        }
+        let link = self.producer_link(service)?;
+        let publisher = b.create().map_err(err("publisher", service))?;
+        Ok(Sender {
+            publisher,
+            link,
+            undelivered,
+            svc,
+        })
+    }
+
+    fn make_receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
+        service: &str,
+        history: usize,
+    ) -> Result<Receiver<T>, BusError> {
+        let mut b = svc.subscriber_builder();
+        if history > 0 {
+            b = b.history_request(history);
+        }
+        let subscriber = b.create().map_err(err("subscriber", service))?;
+        let port = Rc::new(RecvPort {
+            subscriber,
+            ack: ConnectAck::new(self.notifier(&ServiceNames::connected(service))?),
+            publishers: Box::new(move || svc.dynamic_config().number_of_publishers()),
+        });
+        self.own_receivers.register(&port);
+        Ok(Receiver {
+            port,
+            listener: self.listener(service)?,
+            service: service.to_string(),
+        })
+    }
+}
+
+/// Publishes fixed-size messages and wakes consumers.
+pub struct Sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
+    publisher: Publisher<Ipc, T, ()>,
+    link: ProducerLink,
+    undelivered: Arc<AtomicU64>,
+    svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
+}
+
+impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
+    pub fn send(&self, value: T) -> Result<(), BusError> {
+        self.publisher
+            .send_copy(value)
+            .map_err(err("send", &self.link.service))?;
+        self.link.notify()
+    }
+    /// As [`FrameSender::wait_for_consumers`].
+    pub fn wait_for_consumers(&self, n: usize, timeout: Duration) -> Result<(), BusError> {
+        self.link.handshake(
+            &self.publisher,
+            n,
+            || self.svc.dynamic_config().number_of_subscribers(),
+            timeout,
+        )
+    }
+    pub fn undelivered(&self) -> u64 {
+        self.undelivered.load(Ordering::Relaxed)
+    }
+}
+
+pub struct Receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
+    port: Rc<RecvPort<Subscriber<Ipc, T, ()>>>,
+    listener: Listener<Ipc>,
+    service: String,
+}
+
+impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Receiver<T> {
+    pub fn wait(&self, timeout: Duration) {
+        self.port.answer();
+        let _ = self.listener.timed_wait(|_| {}, timeout);
+    }
+    /// Sleeps until a producer signals or the CLOCK_MONOTONIC time `until_ns`, to the
+    /// timer's precision. `wait`'s timeout is a socket receive timeout, which the kernel rounds
+    /// up to its jiffies (1-4 ms late), so a loop that must also keep a deadline (the
+    /// actuator's tick) had to stop listening early and missed what arrived meanwhile. This
+    /// waits with `ppoll(2)` on the listener's descriptor instead: an hrtimer, which honours
+    /// the thread's timer slack, and still woken by the event at once.
+    pub fn wait_until_ns(&self, until_ns: u64) {
+        self.port.answer();
+        let now = crate::time::monotonic_ns();
+        if now >= until_ns {
+            return;
+        }
+        let left = until_ns - now;
+        let ts = libc::timespec {
+            tv_sec: (left / 1_000_000_000) as libc::time_t,
+            tv_nsec: (left % 1_000_000_000) as libc::c_long,
+        };
+        // SAFETY: the descriptor belongs to `self.listener`, which outlives this call; it is
+        // only polled here, never closed or read.
+        let fd = unsafe { self.listener.file_descriptor().native_handle() };
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd, a valid timespec, no signal mask.
+        let r = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+        if r > 0 {
+            // Consume the wake-ups (they coalesce; the caller drains the data anyway).
+            let _ = self.listener.try_wait(|_| {});
+        }
+    }
+
+    pub fn try_recv(&self) -> Result<Option<T>, BusError> {
+        self.port.answer();
+        match self.port.subscriber.receive() {
+            Ok(Some(s)) => Ok(Some(*s.payload())),
+            Ok(None) => Ok(None),
+            Err(e) => Err(BusError::Service {
+                what: "receive",
+                service: self.service.clone(),
+                detail: format!("{e:?}"),
+            }),
+        }
+    }
+    /// Drains everything queued and returns the newest message, if any.
+    pub fn latest(&self) -> Result<Option<T>, BusError> {
+        let mut last = None;
+        while let Some(v) = self.try_recv()? {
+            last = Some(v);
+        }
+        Ok(last)
+    }
+}

@@ -1,0 +1,198 @@
+//! The iceoryx2 layer every x2c process uses: one place that fixes service names, explicit
+//! service limits (memory is sized on purpose), the delivery mode, event-driven waiting and
+//! bounded back-pressure.
+//!
+//! Data and wake-ups travel separately: each data service `T` has an event service `T/event`.
+//! A producer sends a sample and then notifies; a consumer sleeps on its listener (a file
+//! descriptor, no spinning) and drains its subscriber when woken. A wake-up may find nothing
+//! (events coalesce), and a sample may arrive before its wake-up: consumers always drain.
+//!
+//! Frames are `[u8]` slices with a [`FrameHeader`] user header. A producer loans a slice of the
+//! exact size and writes pixels straight into shared memory; a consumer reads them in place.
+//!
+//! Files: `names` (service names, the only place they are spelled), `handshake` (the
+//! connection handshake that makes lossless delivery lossless from the first message),
+//! `frames` (frame services, written and read in place), `messages` (fixed-size messages),
+//! `rpc` (request/response: stage control and the supervisor's swap channel).
+
+use std::cell::{Cell, RefCell};
+use std::rc::{Rc, Weak};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+
+use crate::config::DeliveryMode;
+use crate::msg::{
+    ActuatorTelemetry, ControlRequest, ControlResponse, EventMsg, FrameHeader, PreviewMsg, Stage,
+    SwapRequest, SwapResponse, Telemetry,
+};
+
+pub type Ipc = ipc::Service;
+
+/// Explicit limits of the frame services. The data segment of one publisher holds
+/// `max_subscribers * (buffer + borrowed) + loaned` frames, so these numbers decide how much
+/// shared memory a 512x512 RGB stream maps (~786 KB a frame): 3 * (2 + 2) + 1 = 13 frames,
+/// 10.2 MB per publisher.
+pub mod limits {
+    /// A live producer plus its replacement during a swap.
+    pub const FRAME_PUBLISHERS: usize = 2;
+    /// The next stage, its replacement during a swap, and one preview.
+    pub const FRAME_SUBSCRIBERS: usize = 3;
+    /// Frames queued per consumer: 2 lets a producer work on frame n+1 while n is consumed.
+    pub const FRAME_BUFFER: usize = 2;
+    /// Realtime consumers hold the newest frame while they look for a newer one.
+    pub const FRAME_BORROWED: usize = 2;
+    pub const SMALL_PUBLISHERS: usize = 2;
+    pub const SMALL_SUBSCRIBERS: usize = 4;
+    pub const SMALL_BUFFER: usize = 16;
+    pub const TELEMETRY_SUBSCRIBERS: usize = 8;
+    /// Every subscriber notifies `<service>/connected` (telemetry has up to 8 readers).
+    pub const EVENT_NOTIFIERS: usize = 16;
+    pub const EVENT_LISTENERS: usize = 8;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("iceoryx2 {what} `{service}`: {detail}")]
+    Service {
+        what: &'static str,
+        service: String,
+        detail: String,
+    },
+    #[error("no consumer connected to `{service}` within {waited_ms} ms")]
+    NoConsumer { service: String, waited_ms: u64 },
+    #[error("frame of {requested} bytes exceeds the {max} bytes this publisher was sized for")]
+    FrameTooLarge { requested: usize, max: usize },
+}
+
+fn err<'a, E: std::fmt::Debug>(
+    what: &'static str,
+    service: &'a str,
+) -> impl FnOnce(E) -> BusError + 'a {
+    move |e| BusError::Service {
+        what,
+        service: service.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+mod frames;
+mod handshake;
+mod messages;
+mod names;
+mod rpc;
+
+pub use frames::{FrameReceiver, FrameSample, FrameSender};
+use handshake::OwnReceivers;
+pub use messages::{Receiver, Sender};
+pub use names::{iceoryx_config, shm_prefix, ServiceNames};
+pub use rpc::{ControlServer, SupervisorServer, SwapTicket};
+
+/// One process's connection to a pipeline's bus.
+pub struct Bus {
+    node: Node<Ipc>,
+    names: ServiceNames,
+    mode: DeliveryMode,
+    block_timeout: Duration,
+    /// This process's receivers, so that a producer of the same process that waits for its
+    /// consumers also answers the handshakes addressed to its own receivers (see
+    /// [`handshake`]): two processes that each wait for the other's consumer cannot deadlock.
+    own_receivers: Rc<OwnReceivers>,
+}
+
+impl Bus {
+    /// Creates this process's iceoryx2 node. Creating a node also reaps what dead nodes of the
+    /// pipeline left behind (a SIGKILLed stage), so a restart starts clean.
+    pub fn open(
+        pipeline: &str,
+        node_name: &str,
+        mode: DeliveryMode,
+        block_timeout: Duration,
+    ) -> Result<Bus, BusError> {
+        let cfg = iceoryx_config(pipeline);
+        let name = NodeName::new(node_name).map_err(err("node name", node_name))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&cfg)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Ipc>()
+            .map_err(err("node", node_name))?;
+        Ok(Bus {
+            node,
+            names: ServiceNames::new(pipeline),
+            mode,
+            block_timeout,
+            own_receivers: Rc::new(OwnReceivers::default()),
+        })
+    }
+
+    pub fn names(&self) -> &ServiceNames {
+        &self.names
+    }
+    pub fn mode(&self) -> DeliveryMode {
+        self.mode
+    }
+    pub fn node(&self) -> &Node<Ipc> {
+        &self.node
+    }
+
+    fn event_service(
+        &self,
+        data: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
+        let name = ServiceNames::event(data);
+        let sname = ServiceName::new(&name).map_err(err("service name", &name))?;
+        self.node
+            .service_builder(&sname)
+            .event()
+            .max_notifiers(limits::EVENT_NOTIFIERS)
+            .max_listeners(limits::EVENT_LISTENERS)
+            .open_or_create()
+            .map_err(err("event service", &name))
+    }
+
+    /// The notifier of `data`'s event service: the wake-up every producer sends after a
+    /// sample (public for the wake-up floor of `x2c bench overhead`).
+    pub fn notifier(&self, data: &str) -> Result<Notifier<Ipc>, BusError> {
+        self.event_service(data)?
+            .notifier_builder()
+            .create()
+            .map_err(err("notifier", data))
+    }
+
+    /// The listener of `data`'s event service: what every consumer sleeps on.
+    pub fn listener(&self, data: &str) -> Result<Listener<Ipc>, BusError> {
+        self.event_service(data)?
+            .listener_builder()
+            .create()
+            .map_err(err("listener", data))
+    }
+}
+
+/// Lossless back-pressure with a bound: retry (iceoryx2 waits adaptively between retries) while
+/// the consumer is full, give up on that consumer for this message after `timeout` and count it.
+/// A hung consumer can stall a producer for at most `timeout` per message; a dead one is
+/// disconnected by iceoryx2 as soon as its node is reaped.
+fn bounded_backpressure(
+    timeout: Duration,
+    undelivered: Arc<AtomicU64>,
+) -> impl Fn(&iceoryx2::port::BackpressureInfo) -> BackpressureAction + Send + 'static {
+    move |info| {
+        if info.elapsed_time < timeout {
+            BackpressureAction::Retry
+        } else {
+            undelivered.fetch_add(1, Ordering::Relaxed);
+            BackpressureAction::DiscardData
+        }
+    }
+}

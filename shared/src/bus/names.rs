@@ -1,0 +1,92 @@
+//! Service names and the iceoryx2 configuration of a pipeline.
+
+use super::*;
+
+/// Service names of one pipeline: `x2c/<pipeline>/<topic>`. The only place they are spelled.
+#[derive(Debug, Clone)]
+pub struct ServiceNames {
+    pipeline: String,
+}
+
+impl ServiceNames {
+    pub fn new(pipeline: &str) -> ServiceNames {
+        ServiceNames {
+            pipeline: pipeline.to_string(),
+        }
+    }
+    pub fn pipeline(&self) -> &str {
+        &self.pipeline
+    }
+    fn topic(&self, t: &str) -> String {
+        format!("x2c/{}/{}", self.pipeline, t)
+    }
+    /// Camera-side frames (capture -> warp).
+    pub fn frames(&self) -> String {
+        self.topic("frames")
+    }
+    /// Robot-face frames (warp -> regress).
+    pub fn warped(&self) -> String {
+        self.topic("warped")
+    }
+    /// Control vectors (regress -> actuate).
+    pub fn controls(&self) -> String {
+        self.topic("controls")
+    }
+    /// Ground-truth controls of synthetic frames, keyed by frame id.
+    pub fn truth(&self) -> String {
+        self.topic("truth")
+    }
+    pub fn telemetry(&self, stage: Stage) -> String {
+        self.topic(&format!("telemetry/{}", stage.as_str()))
+    }
+    pub fn control(&self, stage: Stage) -> String {
+        self.topic(&format!("control/{}", stage.as_str()))
+    }
+    /// What the actuator actually sends (for the monitor).
+    pub fn actuator_telemetry(&self) -> String {
+        self.topic("telemetry/commands")
+    }
+    /// Thumbnails for the monitor's image view (`msg::PreviewMsg`).
+    pub fn preview(&self) -> String {
+        self.topic("preview")
+    }
+    /// The supervisor's event log.
+    pub fn events(&self) -> String {
+        self.topic("events")
+    }
+    /// The data service a stage sleeps on (None for capture, which has no input).
+    pub fn input_of(&self, stage: Stage) -> Option<String> {
+        match stage {
+            Stage::Capture => None,
+            Stage::Warp => Some(self.frames()),
+            Stage::Regress => Some(self.warped()),
+            Stage::Actuate => Some(self.controls()),
+        }
+    }
+    /// The supervisor's request-response service (`x2c swap`).
+    pub fn supervisor(&self) -> String {
+        self.topic("control/supervisor")
+    }
+    pub fn event(data_service: &str) -> String {
+        format!("{data_service}/event")
+    }
+    /// Event service on which consumers acknowledge that they connected to a new producer.
+    pub fn connected(data_service: &str) -> String {
+        format!("{data_service}/connected")
+    }
+}
+
+/// iceoryx2 configuration of a pipeline: its own file prefix under /dev/shm, so that its shared
+/// memory can be accounted (`x2c status`) and cleaned without touching other pipelines.
+pub fn iceoryx_config(pipeline: &str) -> Config {
+    let mut cfg = Config::default();
+    let prefix = shm_prefix(pipeline);
+    cfg.global.prefix =
+        FileName::new(prefix.as_bytes()).expect("validated pipeline names form valid file names");
+    cfg
+}
+
+/// File-name prefix of every shared-memory object of a pipeline.
+pub fn shm_prefix(pipeline: &str) -> String {
+    format!("x2c_{pipeline}_")
+}

@@ -1,0 +1,221 @@
+//! Request/response: each stage's control channel (drain, resume, handover) and the
+//! supervisor's swap channel.
+
+use super::*;
+
+impl Bus {
+    fn control_service(
+        &self,
+        stage: Stage,
+    ) -> Result<
+        iceoryx2::service::port_factory::request_response::PortFactory<
+            Ipc,
+            ControlRequest,
+            (),
+            ControlResponse,
+            (),
+        >,
+        BusError,
+    > {
+        let name = self.names.control(stage);
+        let sname = ServiceName::new(&name).map_err(err("service name", &name))?;
+        self.node
+            .service_builder(&sname)
+            .request_response::<ControlRequest, ControlResponse>()
+            .max_servers(2)
+            .max_clients(4)
+            .open_or_create()
+            .map_err(err("control service", &name))
+    }
+
+    /// The stage side of its control channel.
+    pub fn control_server(&self, stage: Stage) -> Result<ControlServer, BusError> {
+        let svc = self.control_service(stage)?;
+        let server = svc
+            .server_builder()
+            .create()
+            .map_err(err("server", &self.names.control(stage)))?;
+        Ok(ControlServer { server, _svc: svc })
+    }
+
+    /// Sends one request to a stage and waits up to `timeout` for its answer.
+    pub fn control_request(
+        &self,
+        stage: Stage,
+        req: ControlRequest,
+        timeout: Duration,
+    ) -> Result<Option<ControlResponse>, BusError> {
+        let name = self.names.control(stage);
+        let svc = self.control_service(stage)?;
+        let client = svc
+            .client_builder()
+            .create()
+            .map_err(err("client", &name))?;
+        let deadline = Instant::now() + timeout;
+        // A stage answers its control channel between messages; it sleeps on its input's event,
+        // so poke that event to have it look now rather than at its next frame or timeout.
+        let poke = match self.names.input_of(stage) {
+            Some(input) => Some(self.notifier(&input)?),
+            None => None,
+        };
+        // The server connects lazily too: resend until it has seen us or time runs out
+        // (every request kind is idempotent).
+        while Instant::now() < deadline {
+            let pending = client.send_copy(req).map_err(err("request", &name))?;
+            if let Some(p) = &poke {
+                let _ = p.notify();
+            }
+            let round = Instant::now() + Duration::from_millis(25);
+            while Instant::now() < round.min(deadline) {
+                while let Some(resp) = pending.receive().map_err(err("response", &name))? {
+                    let r = *resp.payload();
+                    // With two servers (a swap in progress) only the addressed one counts.
+                    if req.target_pid == 0 || r.pid == req.target_pid {
+                        return Ok(Some(r));
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        }
+        Ok(None)
+    }
+}
+
+impl Bus {
+    fn supervisor_service(
+        &self,
+    ) -> Result<
+        iceoryx2::service::port_factory::request_response::PortFactory<
+            Ipc,
+            SwapRequest,
+            (),
+            SwapResponse,
+            (),
+        >,
+        BusError,
+    > {
+        let name = self.names.supervisor();
+        let sname = ServiceName::new(&name).map_err(err("service name", &name))?;
+        self.node
+            .service_builder(&sname)
+            .request_response::<SwapRequest, SwapResponse>()
+            .max_servers(1)
+            .max_clients(4)
+            .open_or_create()
+            .map_err(err("supervisor service", &name))
+    }
+
+    /// The supervisor's side of `x2c swap`.
+    pub fn supervisor_server(&self) -> Result<SupervisorServer, BusError> {
+        let svc = self.supervisor_service()?;
+        let server = svc
+            .server_builder()
+            .create()
+            .map_err(err("server", &self.names.supervisor()))?;
+        Ok(SupervisorServer { server, _svc: svc })
+    }
+
+    /// Sends a swap request to the running supervisor and waits up to `timeout` for the answer.
+    pub fn swap_request(
+        &self,
+        req: SwapRequest,
+        timeout: Duration,
+    ) -> Result<Option<SwapResponse>, BusError> {
+        let name = self.names.supervisor();
+        let svc = self.supervisor_service()?;
+        let client = svc
+            .client_builder()
+            .create()
+            .map_err(err("client", &name))?;
+        let connect_deadline = Instant::now() + Duration::from_secs(2);
+        while svc.dynamic_config().number_of_servers() == 0 {
+            if Instant::now() > connect_deadline {
+                return Ok(None);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let pending = client.send_copy(req).map_err(err("request", &name))?;
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            if let Some(resp) = pending.receive().map_err(err("response", &name))? {
+                return Ok(Some(*resp.payload()));
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        Ok(None)
+    }
+}
+
+/// The supervisor side of the swap channel.
+pub struct SupervisorServer {
+    server: iceoryx2::port::server::Server<Ipc, SwapRequest, (), SwapResponse, ()>,
+    _svc: iceoryx2::service::port_factory::request_response::PortFactory<
+        Ipc,
+        SwapRequest,
+        (),
+        SwapResponse,
+        (),
+    >,
+}
+
+impl SupervisorServer {
+    /// Takes one pending request, if any. The supervisor may answer it later (a swap runs
+    /// across many turns of its event loop); a ticket dropped unanswered leaves the client to
+    /// its own timeout.
+    pub fn receive(&self) -> Result<Option<SwapTicket>, BusError> {
+        match self.server.receive() {
+            Ok(active) => Ok(active.map(|active| SwapTicket { active })),
+            Err(e) => Err(BusError::Service {
+                what: "supervisor receive",
+                service: String::new(),
+                detail: format!("{e:?}"),
+            }),
+        }
+    }
+}
+
+/// A swap request the supervisor has taken and not yet answered.
+pub struct SwapTicket {
+    active: iceoryx2::active_request::ActiveRequest<Ipc, SwapRequest, (), SwapResponse, ()>,
+}
+
+impl SwapTicket {
+    pub fn request(&self) -> &SwapRequest {
+        self.active.payload()
+    }
+
+    /// Sends the answer (a client that has already given up is not an error).
+    pub fn answer(self, resp: SwapResponse) {
+        let _ = self.active.send_copy(resp);
+    }
+}
+
+/// The stage side of the control channel.
+pub struct ControlServer {
+    server: iceoryx2::port::server::Server<Ipc, ControlRequest, (), ControlResponse, ()>,
+    _svc: iceoryx2::service::port_factory::request_response::PortFactory<
+        Ipc,
+        ControlRequest,
+        (),
+        ControlResponse,
+        (),
+    >,
+}
+
+impl ControlServer {
+    /// Answers every pending request with `handle` (non-blocking).
+    pub fn serve(
+        &self,
+        mut handle: impl FnMut(&ControlRequest) -> ControlResponse,
+    ) -> Result<(), BusError> {
+        while let Some(active) = self.server.receive().map_err(|e| BusError::Service {
+            what: "control receive",
+            service: String::new(),
+            detail: format!("{e:?}"),
+        })? {
+            let resp = handle(active.payload());
+            let _ = active.send_copy(resp);
+        }
+        Ok(())
+    }
+}
