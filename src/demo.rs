@@ -30,6 +30,8 @@ pub struct DemoOptions {
     pub mode: String,
     /// Use this model instead of the embedded default.
     pub model: Option<PathBuf>,
+    /// Also record the side-by-side video (`x2c record`) into this file.
+    pub video: Option<PathBuf>,
 }
 
 impl Default for DemoOptions {
@@ -42,6 +44,7 @@ impl Default for DemoOptions {
             height: 512,
             mode: "lossless".into(),
             model: None,
+            video: None,
         }
     }
 }
@@ -119,6 +122,67 @@ pub struct DemoReport {
     /// Actuated (and predicted) controls vs the performer's ground truth, from the actuator's
     /// log (`x2c_eval::closed_loop`); null without ground truth.
     pub closed_loop: Option<x2c_eval::closed_loop::ClosedLoop>,
+    /// With `--video`: the recorder's report (`x2c record --json`), and the `jsonl:` link's
+    /// output (every tick the robot would have got), which the video's twin panel shows.
+    pub video: Option<serde_json::Value>,
+    pub ticks_log: Option<PathBuf>,
+}
+
+/// `x2c record` as a child of the demo.
+struct Recorder {
+    child: std::process::Child,
+    lines: std::io::Lines<std::io::BufReader<std::process::ChildStdout>>,
+}
+
+impl Recorder {
+    /// Starts it and waits for its first line: it is subscribed to every channel then.
+    fn start(pipeline: &str, out: &Path, fps: f64) -> Result<Recorder> {
+        use std::io::BufRead;
+        let exe = std::env::current_exe().context("locating the x2c executable")?;
+        let mut child = std::process::Command::new(exe)
+            .args([
+                "record",
+                "--pipeline",
+                pipeline,
+                "--json",
+                "--until-stale-ms",
+                "600",
+            ])
+            .arg("--fps")
+            .arg(format!("{}", if fps > 0.0 { fps } else { 30.0 }))
+            .arg("--out")
+            .arg(out)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .context("starting x2c record")?;
+        let stdout = child.stdout.take().context("x2c record has no stdout")?;
+        let mut lines = std::io::BufReader::new(stdout).lines();
+        match lines.next() {
+            Some(Ok(l)) if l.contains("\"recording\"") => Ok(Recorder { child, lines }),
+            _ => {
+                let status = child.wait().ok();
+                bail!("x2c record did not start ({status:?}; its error is above)")
+            }
+        }
+    }
+
+    /// Waits up to `limit` for it to end by itself (the input stale), else stops it; returns
+    /// its JSON report.
+    fn finish(mut self, limit: Duration) -> Result<serde_json::Value> {
+        let pid = self.child.id();
+        if !crate::procs::wait_gone(pid, limit).unwrap_or(false) {
+            // SAFETY: plain kill(2) of our own child, not yet reaped.
+            unsafe { libc::kill(pid as i32, libc::SIGTERM) };
+        }
+        let last = self.lines.by_ref().map_while(Result::ok).last();
+        let status = self.child.wait().context("waiting for x2c record")?;
+        if !status.success() {
+            bail!("x2c record {status}");
+        }
+        let last = last.context("x2c record printed no report")?;
+        serde_json::from_str(&last).with_context(|| format!("x2c record's report: {last}"))
+    }
 }
 
 /// Writes the demo's config (and the embedded model) into the pipeline's runtime directory.
@@ -138,6 +202,15 @@ pub fn write_demo_config(o: &DemoOptions) -> Result<PathBuf> {
         "# written by `x2c demo`\n[pipeline]\nname = \"{}\"\nmode = \"{}\"\n\n[capture]\nsource = \"performer\"\nlook = \"robot\"\nfps = {}\nwidth = {}\nheight = {}\nframes = {}\n\n[warp]\nmode = \"passthrough\"\n\n[regress]\nmodel = {:?}\n\n[actuate]\nsink = \"jsonl\"\nlog = {:?}\n",
         o.pipeline, o.mode, o.fps, o.width, o.height, o.frames, model.display().to_string(), dir.join("actuate.jsonl").display().to_string()
     );
+    let text = if o.video.is_some() {
+        // Every tick the robot would get, to hold the video's twin against.
+        format!(
+            "{text}link = {:?}\n",
+            format!("jsonl:{}", dir.join("ticks.jsonl").display())
+        )
+    } else {
+        text
+    };
     let path = dir.join("demo.toml");
     std::fs::write(&path, text)?;
     Ok(path)
@@ -204,6 +277,11 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
     install_signal_handlers();
     let started = Instant::now();
     let config = write_demo_config(o)?;
+    // The recorder subscribes before any stage starts, so it sees the first frame.
+    let mut recorder = match &o.video {
+        Some(out) => Some(Recorder::start(&o.pipeline, out, o.fps)?),
+        None => None,
+    };
     let mut sup = Supervisor::start(&config, true)?;
     let log_path = sup.config.actuate_log();
     let limit = Duration::from_secs_f64(
@@ -245,6 +323,11 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
             },
         );
     }
+    // The video ends once the input has been stale a while (the robot easing to neutral).
+    let video = match recorder.take() {
+        Some(r) => Some(r.finish(Duration::from_secs(30))?),
+        None => None,
+    };
     let shm = shm_usage(&o.pipeline);
     let model_path = sup.config.regress.model.clone();
     sup.stop();
@@ -298,6 +381,10 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
         },
         shm,
         closed_loop: x2c_eval::closed_loop::from_actuate_log(&log_path)?,
+        ticks_log: video
+            .is_some()
+            .then(|| runtime_dir(&o.pipeline).join("ticks.jsonl")),
+        video,
         actuate_log: log_path,
         wall_s: started.elapsed().as_secs_f64(),
     })

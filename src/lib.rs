@@ -10,6 +10,7 @@ pub mod cleanup;
 pub mod demo;
 pub mod monitor;
 pub mod procs;
+pub mod record;
 pub mod status;
 pub mod supervisor;
 pub mod swap;

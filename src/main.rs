@@ -81,6 +81,32 @@ enum Cmd {
         /// Print one JSON object as the last line.
         #[arg(long)]
         json: bool,
+        /// Also record a side-by-side video (captured | warped | the robot's twin, with a
+        /// caption) into this MP4; it ends with the input going stale after the last frame.
+        #[arg(long, value_name = "FILE.mp4")]
+        video: Option<PathBuf>,
+    },
+    /// Record a running pipeline as a side-by-side video: captured | warped | the robot's twin
+    /// (the virtual face rendered from the commands the actuator sent), with a caption.
+    Record {
+        /// The running pipeline.
+        #[arg(long, default_value = "demo")]
+        pipeline: String,
+        /// The MP4 to write (H.264, yuv420p); `<FILE>.frames.jsonl` says what each frame shows.
+        #[arg(long, value_name = "FILE.mp4")]
+        out: PathBuf,
+        /// Stop after this many seconds (default: at Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Frame rate of the video (and of hold frames while no new input comes).
+        #[arg(long, default_value_t = 30.0)]
+        fps: f64,
+        /// Stop once the input has been stale this long (after at least one frame).
+        #[arg(long, value_name = "MS")]
+        until_stale_ms: Option<u64>,
+        /// Print JSON lines: one when recording starts, the report at the end.
+        #[arg(long)]
+        json: bool,
     },
     /// Watch a running pipeline (terminal UI; `--json` for scripts).
     Monitor {
@@ -291,6 +317,7 @@ fn run(cli: Cli) -> Result<()> {
             mode,
             model,
             json,
+            video,
         } => {
             validate_pipeline_name(&pipeline).map_err(anyhow::Error::msg)?;
             let opts = DemoOptions {
@@ -303,12 +330,49 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 .into(),
                 model,
+                video,
                 ..DemoOptions::default()
             };
             let report = demo::run(&opts)?;
             demo::print_human(&report);
             if json {
                 println!("{}", serde_json::to_string(&report)?);
+            }
+            Ok(())
+        }
+        Cmd::Record {
+            pipeline,
+            out,
+            seconds,
+            fps,
+            until_stale_ms,
+            json,
+        } => {
+            validate_pipeline_name(&pipeline).map_err(anyhow::Error::msg)?;
+            supervisor::install_signal_handlers();
+            let mut o = x2c::record::RecordOptions::new(&pipeline, &out);
+            o.seconds = seconds;
+            o.fps = fps;
+            o.until_stale_ms = until_stale_ms;
+            let r = x2c::record::run(&o, supervisor::signalled, || {
+                tracing::info!("recording pipeline `{pipeline}` into {}", out.display());
+                if json {
+                    println!("{}", serde_json::json!({"event": "recording", "out": out}));
+                }
+            })?;
+            println!(
+                "{}: {} frames ({} from control vectors, {} held), {} left out, {} ticks missed; CPU {:.1} s ({:.0} % of a core)",
+                r.out.display(),
+                r.frames,
+                r.vector_frames,
+                r.hold_frames,
+                r.left_out,
+                r.ticks_missed,
+                r.cpu_s,
+                r.cpu_percent_of_core
+            );
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
             }
             Ok(())
         }

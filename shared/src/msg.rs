@@ -465,6 +465,50 @@ pub fn link_state_name(state: u32) -> &'static str {
     }
 }
 
+/// `TickMsg::flags`: the e-stop is latched (the command is held).
+pub const TICK_ESTOP: u32 = 1;
+/// `TickMsg::flags`: the input is stale (the command eases to neutral).
+pub const TICK_STALE: u32 = 2;
+/// `TickMsg::flags`: the stop sequence is running.
+pub const TICK_STOPPING: u32 = 4;
+
+/// One message per actuator tick on `x2c/<pipeline>/ticks`: exactly what the link got at that
+/// tick (after the safety envelope), and which control vector it came from - so a frame can
+/// be matched to the command it caused (the twin, `x2c record`, `x2c collect`). Safe overflow:
+/// no reader can hold the actuator up.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize)]
+#[repr(C)]
+#[type_name("x2c::TickMsg/v1")]
+pub struct TickMsg {
+    /// Tick number since this actuator process started.
+    pub tick: u64,
+    /// The tick's deadline, CLOCK_MONOTONIC ns.
+    pub t_ns: u64,
+    /// The newest control vector the command follows (`u64::MAX`: none yet).
+    pub stream_id: u64,
+    pub last_seq: u64,
+    /// That vector's capture time stamp (capture -> actuate latency: `t_ns - capture_ns`).
+    pub capture_ns: u64,
+    pub pid: u32,
+    /// `TICK_*` bits.
+    pub flags: u32,
+    /// Canonical order and units: the command sent.
+    pub command: [f32; NUM_CONTROLS],
+}
+
+impl TickMsg {
+    pub fn stale(&self) -> bool {
+        self.flags & TICK_STALE != 0
+    }
+    pub fn estop(&self) -> bool {
+        self.flags & TICK_ESTOP != 0
+    }
+    /// The vector it follows, if any.
+    pub fn source(&self) -> Option<(u64, u64)> {
+        (self.last_seq != u64::MAX).then_some((self.stream_id, self.last_seq))
+    }
+}
+
 /// What the actuator actually sends, published a few times per second on
 /// `x2c/<pipeline>/telemetry/commands` (history 1) for the monitor.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use crate::bus::{Bus, BusError, ControlServer, Sender};
+use crate::bus::{Bus, BusError, ControlServer, FrameSender, Sender};
 use crate::config::{ConfigError, PipelineConfig};
 use crate::msg::{fixed_str, ControlKind, ControlResponse, Stage, StageState, Telemetry};
 use crate::stats::{LatencyWindow, RateMeter};
@@ -189,6 +189,22 @@ pub struct StageRuntime {
 }
 
 impl StageRuntime {
+    /// A sender of frame service `service` that also feeds its recording side channel
+    /// (`x2c record`: one copy per frame, only while a recorder is subscribed). Without the
+    /// side channel (it could not be opened) the stage runs on, unrecorded.
+    pub fn recorded_frame_sender(
+        &self,
+        service: &str,
+        max_bytes: usize,
+    ) -> Result<FrameSender, BusError> {
+        let mut tx = self.bus.frame_sender(service, max_bytes)?;
+        match self.bus.recording_tap(service, max_bytes) {
+            Ok(tap) => tx.attach_recording(tap),
+            Err(e) => tracing::warn!("recording side channel of {service} unavailable: {e}"),
+        }
+        Ok(tx)
+    }
+
     pub fn start(stage: Stage, args: &StageArgs) -> Result<StageRuntime, RuntimeError> {
         install_signal_handlers();
         let config = PipelineConfig::load(&args.config)?;

@@ -18,6 +18,7 @@ pub mod state;
 pub mod status;
 pub mod ticker;
 pub mod truth;
+pub mod video;
 pub mod wire;
 
 pub use service::{run, LogLine};

@@ -37,6 +37,10 @@ struct Cli {
     /// Replay: where ticks go (repeatable), e.g. `jsonl:OUT.jsonl`, `serial:/dev/pts/3`.
     #[arg(long)]
     sink: Vec<String>,
+    /// Replay: also render every tick as the robot's twin into this MP4 (H.264, one frame
+    /// per tick at the tick rate).
+    #[arg(long, value_name = "OUT.mp4")]
+    video: Option<PathBuf>,
     /// Replay: tick rate (10-500 Hz, default 50).
     #[arg(long)]
     rate: Option<f64>,
@@ -161,8 +165,8 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
     if cli.max_input_age_ms < cli.stale_timeout_ms || cli.stale_timeout_ms == 0 {
         bail!("need 0 < --stale-timeout-ms <= --max-input-age-ms");
     }
-    if cli.sink.is_empty() {
-        bail!("--replay needs at least one --sink (e.g. --sink jsonl:out.jsonl)");
+    if cli.sink.is_empty() && cli.video.is_none() {
+        bail!("--replay needs at least one --sink (e.g. --sink jsonl:out.jsonl) or --video");
     }
     let profile = std::sync::Arc::new(profile_of(cli)?);
     let cwd = std::env::current_dir().unwrap_or_default();
@@ -174,6 +178,13 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
             .open(&profile)
             .with_context(|| format!("sink {}", spec.describe()))?;
         sinks.push(Sink::inline(spec.describe(), link));
+    }
+    if let Some(path) = &cli.video {
+        let video = x2c_actuate::video::VideoSink::create(path, rate_hz)?;
+        sinks.push(Sink::inline(
+            format!("video:{}", path.display()),
+            Box::new(video),
+        ));
     }
     let parsed = replay::load(input)?;
     for s in parsed.skipped_lines.iter().take(5) {
@@ -222,8 +233,12 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
             idle_margin_ns: 0,
         },
     );
-    for s in sinks {
-        s.close(Duration::from_secs(5));
+    let failed: Vec<String> = sinks
+        .into_iter()
+        .filter_map(|s| s.close(Duration::from_secs(5)).err())
+        .collect();
+    if !failed.is_empty() {
+        bail!("replay: {}", failed.join("; "));
     }
     tracing::info!(
         "replay: {} lines ({} skipped), {} ticks at {rate_hz} Hz, {} vectors rejected for their time stamp{}",

@@ -8,16 +8,19 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use x2c_shared::bus::Receiver;
+use x2c_shared::bus::{Receiver, Sender};
 use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::{
-    hops_ns, read_fixed_str, ControlKind, ControlMsg, Stage, StageState, StageTimes,
+    hops_ns, read_fixed_str, ControlKind, ControlMsg, Stage, StageState, StageTimes, TickMsg,
+    TICK_ESTOP, TICK_STALE, TICK_STOPPING,
 };
 use x2c_shared::runtime::{stop_requested, SeqTracker, SeqVerdict, StageRuntime};
 use x2c_shared::schema::names;
 use x2c_shared::time::monotonic_ns;
 
-use crate::envelope::{Envelope, EnvelopeConfig, Event, StartState, TickOut};
+use crate::envelope::{
+    Envelope, EnvelopeConfig, Event, StartState, TickOut, FLAG_ESTOP, FLAG_STALE, FLAG_STOPPING,
+};
 use crate::gate::{InputRules, Sample, Verdict};
 use crate::link::writer::{LinkWriter, Sink};
 use crate::link::LinkSpec;
@@ -201,6 +204,11 @@ struct LiveIo<'a> {
     status: StatusPublisher,
     /// Ground truth for the log (closed-loop error); never read by the safety path.
     truth: Option<crate::truth::Truth>,
+    /// The per-tick command stream (twin, recorder, collector); `None` if it could not be
+    /// opened (logged once: the robot does not depend on it).
+    ticks: Option<Sender<TickMsg>>,
+    /// The newest vector a command followed: (stream, seq, capture stamp).
+    followed: (u64, u64, u64),
 }
 
 impl LiveIo<'_> {
@@ -292,6 +300,9 @@ impl LiveIo<'_> {
                 .map(StageTimes::compute_ns)
                 .sum();
             let commanded = Some(k) == newest;
+            if commanded {
+                self.followed = (m.stream_id, m.seq, m.capture_ns);
+            }
             let truth = self.truth.as_mut().and_then(|t| t.take(m.stream_id, m.seq));
             let written = write_line(
                 &mut self.log,
@@ -347,6 +358,38 @@ impl LiveIo<'_> {
     }
 }
 
+impl LiveIo<'_> {
+    /// One message per tick: what the link got, and from which vector. Never blocks (safe
+    /// overflow); a failed send is counted as an error, the tick goes on.
+    fn publish_tick(&mut self, out: &TickOut) {
+        let Some(tx) = &self.ticks else { return };
+        let mut flags = 0;
+        if out.flags & FLAG_ESTOP != 0 {
+            flags |= TICK_ESTOP;
+        }
+        if out.flags & FLAG_STALE != 0 {
+            flags |= TICK_STALE;
+        }
+        if out.flags & FLAG_STOPPING != 0 {
+            flags |= TICK_STOPPING;
+        }
+        let (stream_id, last_seq, capture_ns) = self.followed;
+        let msg = TickMsg {
+            tick: out.tick,
+            t_ns: out.t_ns,
+            stream_id,
+            last_seq,
+            capture_ns,
+            pid: std::process::id(),
+            flags,
+            command: std::array::from_fn(|i| out.command[i] as f32),
+        };
+        if tx.send(msg).is_err() {
+            self.rt.telemetry.errors += 1;
+        }
+    }
+}
+
 impl Io for LiveIo<'_> {
     fn idle(&mut self, until_ns: u64) {
         loop {
@@ -386,6 +429,7 @@ impl Io for LiveIo<'_> {
             self.error = Some(e);
         }
         self.status.update(out, consumed, self.log_errors);
+        self.publish_tick(out);
         self.serve();
         if self.handover {
             // This tick's command is already in the state file (the loop records it before
@@ -565,6 +609,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         &s.link.describe(),
         how == "cold",
     );
+    let rt_ticks = rt.bus.tick_sender();
     let mut sinks = vec![Sink::Threaded(writer)];
     let mut clock = MonotonicClock::new(spin);
     let cfg = LoopConfig {
@@ -589,6 +634,14 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         log_errors: 0,
         status,
         truth,
+        ticks: match rt_ticks {
+            Ok(tx) => Some(tx),
+            Err(e) => {
+                tracing::warn!("per-tick command stream unavailable: {e}");
+                None
+            }
+        },
+        followed: (0, u64::MAX, 0),
     };
     let report = ticker::run(
         &mut env,
@@ -609,7 +662,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         // The final state is on disk (recorded with the last tick); release the link (its
         // frames flushed, its exclusive lock dropped) and the state file, then tell.
         for sink in sinks {
-            sink.close(Duration::from_secs(1));
+            let _ = sink.close(Duration::from_secs(1));
         }
         drop(state);
         write_line(
@@ -651,7 +704,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         );
     }
     for sink in sinks {
-        sink.close(Duration::from_secs(1));
+        let _ = sink.close(Duration::from_secs(1));
     }
     rt.publish()?;
     Ok(())

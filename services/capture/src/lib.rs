@@ -93,7 +93,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let stride = w as usize * PixelFormat::Rgb8.bytes_per_pixel();
     let len = stride * h as usize;
     let names = rt.bus.names().clone();
-    let tx = rt.bus.frame_sender(&names.frames(), len)?;
+    let tx = rt.recorded_frame_sender(&names.frames(), len)?;
     let truth_tx = rt.bus.advisory_sender::<GroundTruthMsg>(&names.truth())?;
     let stream_id = new_stream_id();
     rt.telemetry.stream_id = stream_id;

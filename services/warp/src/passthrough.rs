@@ -19,7 +19,7 @@ pub fn output_bytes(rt: &StageRuntime) -> usize {
 pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let names = rt.bus.names().clone();
     let rx = rt.bus.frame_receiver(&names.frames())?;
-    let tx = rt.bus.frame_sender(&names.warped(), output_bytes(rt))?;
+    let tx = rt.recorded_frame_sender(&names.warped(), output_bytes(rt))?;
     rt.set_model_id("passthrough");
     rt.set_state(StageState::Ready);
     if !wait_for_consumer(rt, || tx.consumers() > 0) {

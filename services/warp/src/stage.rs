@@ -112,7 +112,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let lossless = rt.bus.mode() == DeliveryMode::Lossless;
     let names = rt.bus.names().clone();
     let rx = rt.bus.frame_receiver(&names.frames())?;
-    let tx = rt.bus.frame_sender(&names.warped(), OUTPUT_BYTES)?;
+    let tx = rt.recorded_frame_sender(&names.warped(), OUTPUT_BYTES)?;
     rt.set_model_id("liveportrait");
     rt.set_state(StageState::Ready);
     if !wait_for_consumer(rt, || tx.consumers() > 0) {

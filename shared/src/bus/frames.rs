@@ -5,6 +5,75 @@ use super::handshake::{ConnectAck, ProducerLink, RecvPort};
 use super::*;
 
 impl Bus {
+    /// The recording side channel of frame service `data`: always safe overflow, whatever the
+    /// delivery mode, because its reader (a recorder) must never hold the pipeline up. In
+    /// lossless mode the frame services themselves cannot overflow (safe overflow is a
+    /// property of a service, so every subscriber of `frames` is waited for); this is why a
+    /// recorder reads copies on a service of its own instead.
+    fn recording_service(
+        &self,
+        data: &str,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
+        BusError,
+    > {
+        let service = ServiceNames::recording(data);
+        let sname = ServiceName::new(&service).map_err(err("service name", &service))?;
+        self.node
+            .service_builder(&sname)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .max_publishers(limits::FRAME_PUBLISHERS)
+            .max_subscribers(limits::RECORDING_SUBSCRIBERS)
+            .subscriber_max_buffer_size(limits::RECORDING_BUFFER)
+            .subscriber_max_borrowed_samples(limits::FRAME_BORROWED)
+            .history_size(0)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(err("recording service", &service))
+    }
+
+    /// The producer side of `data`'s recording channel, for [`FrameSender::attach_recording`].
+    pub fn recording_tap(&self, data: &str, max_bytes: usize) -> Result<RecordingTap, BusError> {
+        let svc = self.recording_service(data)?;
+        let service = ServiceNames::recording(data);
+        let publisher = svc
+            .publisher_builder()
+            .initial_max_slice_len(max_bytes)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(err("publisher", &service))?;
+        Ok(RecordingTap {
+            publisher,
+            notifier: self.notifier(&service)?,
+            svc,
+            service,
+            copies: AtomicU64::new(0),
+        })
+    }
+
+    /// A reader of `data`'s recording channel (a recorder). It may fall behind: the oldest
+    /// frames are overwritten, which the reader sees as gaps in the frame ids.
+    pub fn recording_receiver(&self, data: &str) -> Result<FrameReceiver, BusError> {
+        let svc = self.recording_service(data)?;
+        let service = ServiceNames::recording(data);
+        let subscriber = svc
+            .subscriber_builder()
+            .create()
+            .map_err(err("subscriber", &service))?;
+        let port = Rc::new(RecvPort {
+            subscriber,
+            ack: ConnectAck::new(self.notifier(&ServiceNames::connected(&service))?),
+            publishers: Box::new(move || svc.dynamic_config().number_of_publishers()),
+        });
+        self.own_receivers.register(&port);
+        Ok(FrameReceiver {
+            port,
+            listener: self.listener(&service)?,
+            service,
+        })
+    }
+
     /// Frame service (`[u8]` pixels + [`FrameHeader`]). Lossless mode turns safe overflow off
     /// so producers feel back-pressure; realtime mode lets the newest frame overwrite.
     fn frame_service(
@@ -48,6 +117,7 @@ impl Bus {
         let link = self.producer_link(service)?;
         let publisher = builder.create().map_err(err("publisher", service))?;
         Ok(FrameSender {
+            tap: None,
             publisher,
             link,
             max_bytes,
@@ -78,6 +148,8 @@ impl Bus {
 
 /// Publishes frames; see the module docs for the write-in-place protocol.
 pub struct FrameSender {
+    /// Copies each frame to a recorder while one is subscribed.
+    tap: Option<RecordingTap>,
     publisher: Publisher<Ipc, [u8], FrameHeader>,
     link: ProducerLink,
     max_bytes: usize,
@@ -137,6 +209,9 @@ impl FrameSender {
         }
         // SAFETY: every byte was written by `fill` (see above).
         let sample = unsafe { sample.assume_init() };
+        if let Some(tap) = &self.tap {
+            tap.copy(sample.user_header(), sample.payload());
+        }
         sample.send().map_err(err("send", &self.link.service))?;
         self.link.notify()
     }
@@ -144,6 +219,63 @@ impl FrameSender {
     /// Messages a consumer did not take within the bounded wait.
     pub fn undelivered(&self) -> u64 {
         self.undelivered.load(Ordering::Relaxed)
+    }
+
+    /// From now on every frame is also copied to `tap` while a recorder is subscribed.
+    pub fn attach_recording(&mut self, tap: RecordingTap) {
+        self.tap = Some(tap);
+    }
+
+    /// Frames copied to the recording channel so far.
+    pub fn recorded(&self) -> u64 {
+        self.tap
+            .as_ref()
+            .map_or(0, |t| t.copies.load(Ordering::Relaxed))
+    }
+}
+
+/// The producer side of a recording side channel (see [`Bus::recording_tap`]).
+///
+/// **This is a copy, on purpose**: one memcpy of the frame into the recording service's own
+/// sample, and only while somebody is subscribed (otherwise it costs one read of the service's
+/// subscriber count). The frame path itself stays zero-copy: a reader of the recording channel
+/// can fall behind, be stopped or die without the pipeline waiting for it, which a subscriber
+/// of the frame service itself could not in lossless mode. BENCHMARKS.md states the cost.
+pub struct RecordingTap {
+    publisher: Publisher<Ipc, [u8], FrameHeader>,
+    notifier: Notifier<Ipc>,
+    svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
+    service: String,
+    copies: AtomicU64,
+}
+
+impl RecordingTap {
+    pub fn subscribed(&self) -> bool {
+        self.svc.dynamic_config().number_of_subscribers() > 0
+    }
+
+    /// Copies one frame to the recorder, if one is subscribed. Best effort: a failure is
+    /// logged at debug level and never reaches the frame path.
+    pub fn copy(&self, header: &FrameHeader, pixels: &[u8]) {
+        if !self.subscribed() {
+            return;
+        }
+        let sent = self
+            .publisher
+            .loan_slice_uninit(pixels.len())
+            .map_err(|e| format!("{e:?}"))
+            .and_then(|mut sample| {
+                *sample.user_header_mut() = *header;
+                let sample = sample.write_from_slice(pixels);
+                sample.send().map(|_| ()).map_err(|e| format!("{e:?}"))
+            });
+        match sent {
+            Ok(()) => {
+                self.copies.fetch_add(1, Ordering::Relaxed);
+                let _ = self.notifier.notify();
+            }
+            Err(e) => tracing::debug!("recording copy to {}: {e}", self.service),
+        }
     }
 }
 

@@ -127,6 +127,33 @@ impl Bus {
         self.latest_receiver(&self.names.preview(), 1)
     }
 
+    /// The per-tick command stream: safe overflow (a stopped reader never holds the actuator
+    /// up), a reader's buffer of [`limits::TICK_BUFFER`] ticks (it may read in bursts, e.g. once
+    /// per video frame), and history 1 (a late reader gets the current command at once).
+    pub fn tick_sender(&self) -> Result<Sender<TickMsg>, BusError> {
+        let name = self.names.ticks();
+        let svc = self.small_service::<TickMsg>(
+            &name,
+            true,
+            1,
+            limits::TICK_BUFFER,
+            limits::TELEMETRY_SUBSCRIBERS,
+        )?;
+        self.make_sender(svc, &name, false)
+    }
+
+    pub fn tick_receiver(&self) -> Result<Receiver<TickMsg>, BusError> {
+        let name = self.names.ticks();
+        let svc = self.small_service::<TickMsg>(
+            &name,
+            true,
+            1,
+            limits::TICK_BUFFER,
+            limits::TELEMETRY_SUBSCRIBERS,
+        )?;
+        self.make_receiver(svc, &name, 1)
+    }
+
     /// The supervisor's event log: the last 16 events reach a late reader.
     pub fn event_sender(&self) -> Result<Sender<EventMsg>, BusError> {
         self.latest_sender(&self.names.events(), 16)

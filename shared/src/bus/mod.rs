@@ -34,7 +34,7 @@ use iceoryx2::sample::Sample;
 use crate::config::DeliveryMode;
 use crate::msg::{
     ActuatorTelemetry, ControlRequest, ControlResponse, EventMsg, FrameHeader, PreviewMsg, Stage,
-    SwapRequest, SwapResponse, Telemetry,
+    SwapRequest, SwapResponse, Telemetry, TickMsg,
 };
 
 pub type Ipc = ipc::Service;
@@ -56,6 +56,13 @@ pub mod limits {
     pub const SMALL_SUBSCRIBERS: usize = 4;
     pub const SMALL_BUFFER: usize = 16;
     pub const TELEMETRY_SUBSCRIBERS: usize = 8;
+    /// Ticks a reader of the per-tick stream may fall behind before the oldest are overwritten
+    /// (1.3 s at 50 Hz).
+    pub const TICK_BUFFER: usize = 64;
+    /// Readers of a recording side channel (a recorder and one spare).
+    pub const RECORDING_SUBSCRIBERS: usize = 2;
+    /// Frames a recorder may fall behind before the oldest are overwritten.
+    pub const RECORDING_BUFFER: usize = 4;
     /// Every subscriber notifies `<service>/connected` (telemetry has up to 8 readers).
     pub const EVENT_NOTIFIERS: usize = 16;
     pub const EVENT_LISTENERS: usize = 8;
@@ -92,7 +99,7 @@ mod messages;
 mod names;
 mod rpc;
 
-pub use frames::{FrameReceiver, FrameSample, FrameSender};
+pub use frames::{FrameReceiver, FrameSample, FrameSender, RecordingTap};
 use handshake::OwnReceivers;
 pub use messages::{Receiver, Sender};
 pub use names::{iceoryx_config, shm_prefix, ServiceNames};

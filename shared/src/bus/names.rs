@@ -46,6 +46,15 @@ impl ServiceNames {
     pub fn actuator_telemetry(&self) -> String {
         self.topic("telemetry/commands")
     }
+    /// The actuator's per-tick command stream (`msg::TickMsg`).
+    pub fn ticks(&self) -> String {
+        self.topic("ticks")
+    }
+    /// The recording side channel of frame service `data` (`frames`, `warped`): a copy of each
+    /// frame, written only while it has a subscriber.
+    pub fn recording(data: &str) -> String {
+        format!("{data}/rec")
+    }
     /// Thumbnails for the monitor's image view (`msg::PreviewMsg`).
     pub fn preview(&self) -> String {
         self.topic("preview")

@@ -316,7 +316,7 @@ impl Link for SimLink {
     }
 }
 
-/// One JSON line per tick: `{"t_ms": ..., "controls": {"<name>": value, ...}}`.
+/// One JSON line per tick: `{"t_ms": ..., "tick": n, "flags": f, "controls": {"<name>": value, ...}}`.
 pub struct JsonlLink {
     out: std::io::BufWriter<std::fs::File>,
     path: PathBuf,
@@ -352,7 +352,15 @@ pub fn tick_json(out: &TickOut) -> serde_json::Value {
     for (name, v) in x2c_shared::schema::names().zip(out.command) {
         controls.insert(name.to_string(), serde_json::json!(v));
     }
-    serde_json::json!({ "t_ms": out.t_ns as f64 / 1e6, "controls": controls })
+    // `tick` matches the line to the actuator's per-tick stream (`x2c/<p>/ticks`) and to a
+    // recorded video's frames; `flags` is the `FLAG_*` byte. A replay reads `t_ms` and
+    // `controls` and ignores both, so a link's output replays as it is.
+    serde_json::json!({
+        "t_ms": out.t_ns as f64 / 1e6,
+        "tick": out.tick,
+        "flags": out.flags,
+        "controls": controls
+    })
 }
 
 impl Link for JsonlLink {

@@ -275,12 +275,25 @@ impl Sink {
         }
     }
 
-    pub fn close(self, limit: Duration) {
+    /// Closes the sink. An inline sink's write or close failure is returned (an offline run -
+    /// a replay - must not report success with a broken output); a threaded link reports
+    /// through its stats, as it does while running.
+    pub fn close(self, limit: Duration) -> Result<(), String> {
         match self {
-            Sink::Threaded(w) => w.close(limit),
-            Sink::Inline { name, mut link, .. } => {
-                if let Err(e) = link.close() {
-                    tracing::warn!("sink {name}: close: {e}");
+            Sink::Threaded(w) => {
+                w.close(limit);
+                Ok(())
+            }
+            Sink::Inline {
+                name,
+                mut link,
+                errors,
+            } => {
+                let closed = link.close();
+                match (closed, errors) {
+                    (Err(e), _) => Err(format!("sink {name}: {e}")),
+                    (Ok(()), 0) => Ok(()),
+                    (Ok(()), n) => Err(format!("sink {name}: {n} writes failed")),
                 }
             }
         }

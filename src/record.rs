@@ -1,0 +1,394 @@
+//! `x2c record`: a side-by-side video of a running set - captured frame | warped frame | the
+//! robot's twin (the virtual face rendered from the command the actuator sent) - with a
+//! caption (frame id, capture -> actuate latency, stale / e-stop).
+//!
+//! What it reads, and why it can never slow the robot down:
+//! * `frames/rec` and `warped/rec`: the stages' recording side channels (`bus::RecordingTap`),
+//!   safe overflow whatever the delivery mode; a copy is made only while this recorder is
+//!   subscribed. A recorder that falls behind loses the oldest frames there, never upstream.
+//! * `ticks`: the actuator's per-tick command stream (`msg::TickMsg`), safe overflow too.
+//!
+//! One video frame per control vector the actuator commanded (the first tick that followed
+//! it), so the twin shows exactly what the link got for that frame. While no new vector comes
+//! (the input stalls, goes stale, the e-stop holds) the recorder keeps the video's clock going
+//! with "hold" frames from the ticks, at the video's frame rate: the twin shows the robot
+//! easing to neutral or frozen, the camera panels their last frame. A vector whose frames the
+//! recorder no longer holds (it fell behind) is left out and counted.
+//!
+//! Beside the video, `<out>.frames.jsonl` says for each video frame which tick and which
+//! frame id it shows, so a tool (or a test) can check the twin against the link's output.
+//!
+//! The recorder lowers its own priority (nice 10; its ffmpeg inherits it) and reports the CPU
+//! time it and ffmpeg used.
+
+use std::collections::{HashMap, VecDeque};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use x2c_shared::bus::{Bus, FrameReceiver};
+use x2c_shared::config::DeliveryMode;
+use x2c_shared::msg::{PixelFormat, TickMsg};
+use x2c_video::{Canvas, Encoder, Twin};
+
+/// Size of each panel (the camera panels are box-filtered down to it).
+pub const PANEL_PX: u32 = 256;
+/// Height of the caption strip under the panels.
+pub const CAPTION_PX: u32 = 24;
+/// Camera frames kept per panel while their control vector is on its way.
+const KEEP_FRAMES: usize = 64;
+
+#[derive(Debug, Clone)]
+pub struct RecordOptions {
+    pub pipeline: String,
+    pub out: PathBuf,
+    /// Stop after this long; `None`: at SIGINT/SIGTERM (or `until_stale_ms`).
+    pub seconds: Option<f64>,
+    /// The video's frame rate (also the rate of hold frames while no new vector comes).
+    pub fps: f64,
+    /// Stop once the input has been stale this long after at least one frame (a finished
+    /// source: the clip ends with the robot easing to neutral).
+    pub until_stale_ms: Option<u64>,
+    /// Give up if no tick arrives within this long (the set is not up).
+    pub connect_timeout: Duration,
+}
+
+impl RecordOptions {
+    pub fn new(pipeline: &str, out: &Path) -> RecordOptions {
+        RecordOptions {
+            pipeline: pipeline.to_string(),
+            out: out.to_path_buf(),
+            seconds: None,
+            fps: 30.0,
+            until_stale_ms: None,
+            connect_timeout: Duration::from_secs(60),
+        }
+    }
+}
+
+/// What a recording did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RecordReport {
+    pub out: PathBuf,
+    pub sidecar: PathBuf,
+    pub width: u32,
+    pub height: u32,
+    /// Video frames written: `vector_frames + hold_frames`.
+    pub frames: u64,
+    /// One per control vector the actuator commanded.
+    pub vector_frames: u64,
+    /// Frames from the ticks while no new vector came (stale, stalled, e-stop).
+    pub hold_frames: u64,
+    /// Vectors whose camera frames the recorder no longer held (it fell behind): left out.
+    pub left_out: u64,
+    /// Ticks that never reached the recorder (the tick stream overflowed).
+    pub ticks_missed: u64,
+    pub ticks_seen: u64,
+    pub wall_s: f64,
+    /// CPU time of the recorder and its ffmpeg, and that as a share of one core.
+    pub cpu_s: f64,
+    pub cpu_percent_of_core: f64,
+}
+
+/// One sidecar line: what a video frame shows.
+#[derive(Debug, Serialize)]
+struct FrameLine {
+    frame: u64,
+    tick: u64,
+    stream_id: u64,
+    seq: Option<u64>,
+    hold: bool,
+    stale: bool,
+    estop: bool,
+    latency_ms: Option<f64>,
+}
+
+/// The camera-side panels of recent frames, by (stream, seq).
+#[derive(Default)]
+struct Panels {
+    by_id: HashMap<(u64, u64), Vec<u8>>,
+    order: VecDeque<(u64, u64)>,
+}
+
+impl Panels {
+    /// Takes every frame waiting on `rx`, box-filtered down to a panel.
+    fn drain(&mut self, rx: &FrameReceiver) {
+        while let Ok(Some(sample)) = rx.try_recv() {
+            let h = *sample.user_header();
+            if PixelFormat::from_u32(h.pixel_format) != Some(PixelFormat::Rgb8) {
+                continue;
+            }
+            // The one copy the recorder itself makes: down to panel size, out of shared
+            // memory, so the sample goes back at once.
+            let mut c = Canvas::new(PANEL_PX, PANEL_PX);
+            c.draw_rows(
+                sample.payload(),
+                h.width,
+                h.height,
+                h.stride as usize,
+                0,
+                0,
+                PANEL_PX,
+                PANEL_PX,
+            );
+            let id = (h.stream_id, h.seq);
+            if self.by_id.insert(id, c.rgb).is_none() {
+                self.order.push_back(id);
+            }
+            while self.order.len() > KEEP_FRAMES {
+                if let Some(old) = self.order.pop_front() {
+                    self.by_id.remove(&old);
+                }
+            }
+        }
+    }
+
+    fn get(&self, id: (u64, u64)) -> Option<&Vec<u8>> {
+        self.by_id.get(&id)
+    }
+}
+
+/// The caption of one video frame: the frame id, the tick, capture -> actuate latency (for a
+/// hold frame: how old the last input is), stale / e-stop.
+pub fn caption(t: &TickMsg, seq: Option<u64>, hold: bool) -> String {
+    let mut s = match seq {
+        Some(q) => format!("FRAME {q}"),
+        None => "NO INPUT".to_string(),
+    };
+    s.push_str(&format!("  TICK {}", t.tick));
+    if t.source().is_some() && t.capture_ns > 0 {
+        let ms = t.t_ns.saturating_sub(t.capture_ns) as f64 / 1e6;
+        let what = if hold { "AGE" } else { "LAT" };
+        s.push_str(&format!("  {what} {ms:.1} MS"));
+    }
+    if t.stale() {
+        s.push_str("  STALE");
+    }
+    if t.estop() {
+        s.push_str("  E-STOP");
+    }
+    s
+}
+
+fn cpu_seconds() -> f64 {
+    let mut total = 0.0;
+    for who in [libc::RUSAGE_SELF, libc::RUSAGE_CHILDREN] {
+        // SAFETY: getrusage writes one rusage struct, which we own.
+        let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+        // SAFETY: see above; `who` is a valid selector.
+        if unsafe { libc::getrusage(who, &mut ru) } == 0 {
+            let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 / 1e6;
+            total += tv(ru.ru_utime) + tv(ru.ru_stime);
+        }
+    }
+    total
+}
+
+/// The sidecar path of a video: `<out>.frames.jsonl`.
+pub fn sidecar_of(out: &Path) -> PathBuf {
+    let mut s = out.as_os_str().to_owned();
+    s.push(".frames.jsonl");
+    PathBuf::from(s)
+}
+
+struct Writer {
+    enc: Encoder,
+    canvas: Canvas,
+    twin: Twin,
+    sidecar: std::io::BufWriter<std::fs::File>,
+    report: RecordReport,
+}
+
+impl Writer {
+    fn frame(
+        &mut self,
+        t: &TickMsg,
+        seq: Option<u64>,
+        camera: Option<&Vec<u8>>,
+        warped: Option<&Vec<u8>>,
+        hold: bool,
+    ) -> Result<()> {
+        let c = &mut self.canvas;
+        c.fill([0, 0, 0]);
+        if let Some(p) = camera {
+            c.draw_scaled(p, PANEL_PX, PANEL_PX, 0, 0, PANEL_PX, PANEL_PX);
+        }
+        if let Some(p) = warped {
+            c.draw_scaled(p, PANEL_PX, PANEL_PX, PANEL_PX, 0, PANEL_PX, PANEL_PX);
+        }
+        let twin = self.twin.render(&t.command);
+        c.draw_scaled(
+            twin,
+            PANEL_PX,
+            PANEL_PX,
+            2 * PANEL_PX,
+            0,
+            PANEL_PX,
+            PANEL_PX,
+        );
+        c.fill_rect(0, PANEL_PX, c.width, CAPTION_PX, [16, 16, 16]);
+        let color = if t.estop() {
+            [255, 80, 80]
+        } else if t.stale() {
+            [255, 200, 80]
+        } else {
+            [230, 230, 230]
+        };
+        c.text(6, PANEL_PX + 5, &caption(t, seq, hold), 2, color);
+        self.enc.write(&c.rgb)?;
+        let line = FrameLine {
+            frame: self.report.frames,
+            tick: t.tick,
+            stream_id: t.stream_id,
+            seq,
+            hold,
+            stale: t.stale(),
+            estop: t.estop(),
+            latency_ms: (t.source().is_some() && t.capture_ns > 0)
+                .then(|| t.t_ns.saturating_sub(t.capture_ns) as f64 / 1e6),
+        };
+        serde_json::to_writer(&mut self.sidecar, &line)?;
+        self.sidecar.write_all(b"\n")?;
+        self.report.frames += 1;
+        if hold {
+            self.report.hold_frames += 1;
+        } else {
+            self.report.vector_frames += 1;
+        }
+        Ok(())
+    }
+}
+
+/// Records until `o.seconds`, `o.until_stale_ms` or `stop()` says so. `subscribed` is called
+/// once the recorder reads every channel (frames published from then on can be recorded).
+pub fn run(
+    o: &RecordOptions,
+    stop: impl Fn() -> bool,
+    subscribed: impl FnOnce(),
+) -> Result<RecordReport> {
+    if !(o.fps > 0.0 && o.fps <= 120.0) {
+        bail!("--fps {} is outside (0, 120]", o.fps);
+    }
+    // SAFETY: setpriority on our own process; a failure only leaves the priority as it was.
+    if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) } != 0 {
+        tracing::debug!("could not lower the recorder's priority");
+    }
+    let bus = Bus::open(
+        &o.pipeline,
+        &format!("x2c-record-{}", std::process::id()),
+        DeliveryMode::Realtime,
+        Duration::from_millis(10),
+    )?;
+    let names = bus.names().clone();
+    let ticks = bus.tick_receiver()?;
+    let rx_camera = bus.recording_receiver(&names.frames())?;
+    let rx_warped = bus.recording_receiver(&names.warped())?;
+    if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let canvas = Canvas::new(3 * PANEL_PX, PANEL_PX + CAPTION_PX);
+    let enc = Encoder::create(&o.out, canvas.width, canvas.height, o.fps)?;
+    let sidecar_path = sidecar_of(&o.out);
+    let sidecar = std::fs::File::create(&sidecar_path)
+        .with_context(|| format!("creating {}", sidecar_path.display()))?;
+    let mut w = Writer {
+        report: RecordReport {
+            out: o.out.clone(),
+            sidecar: sidecar_path,
+            width: canvas.width,
+            height: canvas.height,
+            ..Default::default()
+        },
+        enc,
+        canvas,
+        twin: Twin::new(PANEL_PX)?,
+        sidecar: std::io::BufWriter::new(sidecar),
+    };
+    subscribed();
+    let (start, cpu0) = (Instant::now(), cpu_seconds());
+    let mut camera = Panels::default();
+    let mut warped = Panels::default();
+    let mut batch: Vec<TickMsg> = Vec::new();
+    let mut last_tick: Option<u64> = None;
+    let mut last_source: Option<(u64, u64)> = None;
+    // The panels of the last vector frame (shown again in hold frames).
+    let mut shown: Option<(u64, u64)> = None;
+    let mut last_frame_ns: Option<u64> = None;
+    let mut stale_since_ns: Option<u64> = None;
+    let frame_ns = (1e9 / o.fps) as u64;
+    let mut done = false;
+    while !done {
+        if stop()
+            || o.seconds
+                .is_some_and(|s| start.elapsed().as_secs_f64() >= s)
+        {
+            break;
+        }
+        if last_tick.is_none() && start.elapsed() > o.connect_timeout {
+            bail!(
+                "no tick from pipeline `{}` within {:?} (is it up?)",
+                o.pipeline,
+                o.connect_timeout
+            );
+        }
+        // The actuator notifies every tick: this is the recorder's clock.
+        ticks.wait(Duration::from_millis(100));
+        batch.clear();
+        while let Ok(Some(t)) = ticks.try_recv() {
+            batch.push(t);
+        }
+        // After the ticks: every frame published before them is in by now.
+        camera.drain(&rx_camera);
+        warped.drain(&rx_warped);
+        for t in &batch {
+            // (A new actuator - a swap, a restart - counts from 0 again: no gap then.)
+            if let Some(prev) = last_tick.filter(|&p| t.tick > p + 1) {
+                w.report.ticks_missed += t.tick - prev - 1;
+            }
+            last_tick = Some(t.tick);
+            w.report.ticks_seen += 1;
+            let source = t.source();
+            if source.is_some() && source != last_source {
+                last_source = source;
+                let id = source.unwrap_or_default();
+                match camera.get(id) {
+                    Some(cam) => {
+                        let cam = cam.clone();
+                        w.frame(t, Some(id.1), Some(&cam), warped.get(id), false)?;
+                        shown = Some(id);
+                        last_frame_ns = Some(t.t_ns);
+                    }
+                    None => w.report.left_out += 1,
+                }
+            } else if last_frame_ns.is_some_and(|f| t.t_ns >= f + frame_ns) {
+                // No new vector for a frame period: keep the clock going with the command.
+                let cam = shown.and_then(|id| camera.get(id)).cloned();
+                let war = shown.and_then(|id| warped.get(id)).cloned();
+                w.frame(t, shown.map(|s| s.1), cam.as_ref(), war.as_ref(), true)?;
+                last_frame_ns = Some(t.t_ns);
+            }
+            if t.stale() {
+                let since = *stale_since_ns.get_or_insert(t.t_ns);
+                if o.until_stale_ms
+                    .is_some_and(|ms| w.report.frames > 0 && t.t_ns >= since + ms * 1_000_000)
+                {
+                    done = true;
+                    break;
+                }
+            } else {
+                stale_since_ns = None;
+            }
+        }
+    }
+    w.sidecar.flush()?;
+    let Writer {
+        enc, mut report, ..
+    } = w;
+    enc.finish()?;
+    report.wall_s = start.elapsed().as_secs_f64();
+    report.cpu_s = cpu_seconds() - cpu0;
+    report.cpu_percent_of_core = 100.0 * report.cpu_s / report.wall_s.max(1e-9);
+    Ok(report)
+}

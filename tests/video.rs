@@ -1,0 +1,235 @@
+//! `x2c demo --video`: the side-by-side video and its twin panel, held against what the
+//! `jsonl:` link wrote at each tick.
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::process::Command;
+
+use common::*;
+
+fn have_ffmpeg() -> bool {
+    Command::new("ffmpeg").arg("-version").output().is_ok()
+}
+
+/// (width, frames) as ffprobe counts them.
+fn probe(path: &Path) -> (u64, u64) {
+    let out = Command::new("ffprobe")
+        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
+        .args([
+            "-show_entries",
+            "stream=width,nb_read_frames",
+            "-of",
+            "csv=p=0",
+        ])
+        .arg(path)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    let v: Vec<u64> = text.trim().split(',').map(|x| x.parse().unwrap()).collect();
+    (v[0], v[1])
+}
+
+/// Every frame of `path` as packed RGB8 of `w` x `h`.
+fn decode(path: &Path, w: usize, h: usize) -> Vec<Vec<u8>> {
+    let out = Command::new("ffmpeg")
+        .args(["-v", "error", "-i"])
+        .arg(path)
+        .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "pipe:1"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out.stdout
+        .chunks_exact(3 * w * h)
+        .map(<[u8]>::to_vec)
+        .collect()
+}
+
+fn crop(rgb: &[u8], w: usize, x: usize, y: usize, cw: usize, ch: usize) -> Vec<u8> {
+    let mut out = Vec::with_capacity(3 * cw * ch);
+    for row in y..y + ch {
+        out.extend_from_slice(&rgb[3 * (row * w + x)..3 * (row * w + x + cw)]);
+    }
+    out
+}
+
+/// tick -> (command in canonical order, FLAG_* byte), from a `jsonl:` link's output.
+fn link_ticks(path: &Path) -> HashMap<u64, ([f32; 30], u64)> {
+    let names: Vec<&str> = x2c_shared::schema::names().collect();
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let c = &v["controls"];
+            let cmd: [f32; 30] = std::array::from_fn(|i| c[names[i]].as_f64().unwrap() as f32);
+            (
+                v["tick"].as_u64().unwrap(),
+                (cmd, v["flags"].as_u64().unwrap()),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_tick() {
+    if !have_ffmpeg() {
+        eprintln!("SKIP: ffmpeg not installed (scripts/setup.sh installs it)");
+        return;
+    }
+    let pipeline = unique_pipeline("video");
+    let dir = scratch("video");
+    let video = dir.join("demo.mp4");
+    let out = run_with_timeout(
+        {
+            let mut c = x2c();
+            c.args(["demo", "--frames", "90", "--json", "--pipeline", &pipeline])
+                .arg("--video")
+                .arg(&video);
+            c
+        },
+        std::time::Duration::from_secs(300),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report = last_json_line(&out);
+    let rec = &report["video"];
+    assert_eq!(
+        rec["vector_frames"], 90,
+        "one frame per control vector: {rec}"
+    );
+    assert_eq!(rec["left_out"], 0, "{rec}");
+    let (width, frames) = probe(&video);
+    assert_eq!(width, 3 * 256, "three 256 px panels");
+    assert!(frames * 100 >= 95 * 90, "{frames} frames of 90");
+    let (w, h) = (width as usize, 280usize);
+    let decoded = decode(&video, w, h);
+    assert_eq!(decoded.len() as u64, frames);
+
+    let ticks = link_ticks(Path::new(report["ticks_log"].as_str().unwrap()));
+    let sidecar = std::fs::read_to_string(x2c::record::sidecar_of(&video)).unwrap();
+    let lines: Vec<serde_json::Value> = sidecar
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len() as u64, frames, "the sidecar names every frame");
+    let mut twin = x2c_video::Twin::new(256).unwrap();
+    let mut ssim = x2c_dataset::ssim::Ssim::new();
+    let (mut worst, mut stale_checked) = (1.0f64, 0);
+    for (frame, line) in decoded.iter().zip(&lines) {
+        let tick = line["tick"].as_u64().unwrap();
+        let (cmd, flags) = ticks
+            .get(&tick)
+            .unwrap_or_else(|| panic!("tick {tick} is not in the link's output"));
+        // The link's flags and the video's agree on stale (FLAG_STALE = 2).
+        assert_eq!(line["stale"].as_bool().unwrap(), flags & 2 != 0, "{line}");
+        let panel = crop(frame, w, 512, 0, 256, 256);
+        let s = ssim.rgb(&panel, twin.render(cmd), 256, 256).unwrap();
+        worst = worst.min(s);
+        stale_checked += usize::from(flags & 2 != 0);
+    }
+    assert!(
+        worst >= 0.98,
+        "twin panel vs a fresh render of the link's command: SSIM {worst}"
+    );
+    assert!(
+        stale_checked >= 5,
+        "the clip ends with stale input: {stale_checked} frames"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn log_seqs(path: &Path) -> Vec<u64> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["seq"].as_u64())
+        .collect()
+}
+
+#[test]
+fn a_stopped_recorder_never_holds_up_a_lossless_set() {
+    if !have_ffmpeg() {
+        eprintln!("SKIP: ffmpeg not installed (scripts/setup.sh installs it)");
+        return;
+    }
+    use std::io::BufRead;
+    use std::time::Duration;
+    let pipeline = unique_pipeline("recstop");
+    let dir = scratch("recstop");
+    let cfg = write_config(
+        &dir,
+        &pipeline,
+        &repo().join("models/x2c-untrained-tiny.onnx"),
+        0,
+        30.0,
+        "lossless",
+    );
+    let log = dir.join("actuate.jsonl");
+    let mut up = spawn_up(&cfg);
+    assert!(
+        wait_until(Duration::from_secs(60), || log_seqs(&log).len() > 10),
+        "the set never ran"
+    );
+    let mut rec = KillOnDrop(
+        x2c()
+            .args(["record", "--pipeline", &pipeline, "--json", "--out"])
+            .arg(dir.join("rec.mp4"))
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let mut lines = std::io::BufReader::new(rec.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    assert!(first.contains("\"recording\""), "{first}");
+    // Recording: frames reach the recorder's channels.
+    let n0 = log_seqs(&log).len();
+    assert!(wait_until(Duration::from_secs(60), || log_seqs(&log).len() > n0 + 30));
+    // The recorder stops reading (SIGSTOP) while 150 more frames (5 s at 30 fps) go through.
+    // SAFETY: kill(2) on a pid this test started.
+    unsafe { libc::kill(rec.id() as i32, libc::SIGSTOP) };
+    let n1 = log_seqs(&log).len();
+    assert!(
+        wait_until(Duration::from_secs(120), || log_seqs(&log).len()
+            >= n1 + 150),
+        "the set stalled behind a stopped recorder: {} -> {}",
+        n1,
+        log_seqs(&log).len()
+    );
+    let st = status_json(&pipeline);
+    // SAFETY: as above.
+    unsafe {
+        libc::kill(rec.id() as i32, libc::SIGCONT);
+        libc::kill(rec.id() as i32, libc::SIGTERM);
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&lines.map_while(Result::ok).last().unwrap()).unwrap();
+    assert!(rec.wait().unwrap().success());
+    assert!(report["vector_frames"].as_u64().unwrap() > 0, "{report}");
+    for stage in ["capture", "warp", "regress", "actuate"] {
+        assert_eq!(st["stages"][stage]["undelivered"], 0, "{stage}: {st}");
+    }
+    let out = x2c()
+        .args(["down", "--pipeline", &pipeline])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let _ = up.wait();
+    let seqs = log_seqs(&log);
+    let n = seqs.len() as u64;
+    assert_eq!(seqs, (0..n).collect::<Vec<_>>(), "every seq once, in order");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,201 @@
+//! Raw RGB8 frames into an MP4 through an `ffmpeg` child (stdin: rawvideo).
+//!
+//! The codec is pinned so that every x2c video decodes alike: H.264 (libx264), yuv420p,
+//! `-preset veryfast -crf 18` (near-transparent for the flat-shaded twin: a decoded twin panel
+//! keeps SSIM >= 0.98 against a fresh render), constant frame rate. Width and height must be
+//! even (yuv420p halves the chroma planes).
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::{Arc, Mutex};
+
+#[derive(Debug, thiserror::Error)]
+pub enum VideoError {
+    #[error("the `ffmpeg` command was not found on PATH ({0}); install it (Debian: apt-get install ffmpeg; scripts/setup.sh does)")]
+    NoFfmpeg(String),
+    #[error("video {width}x{height}: width and height must be even and at least 16")]
+    Size { width: u32, height: u32 },
+    #[error("video frame of {got} bytes; {width}x{height} RGB needs {want}")]
+    FrameSize {
+        got: usize,
+        want: usize,
+        width: u32,
+        height: u32,
+    },
+    #[error("writing {path}: ffmpeg failed: {message}")]
+    Ffmpeg { path: PathBuf, message: String },
+}
+
+/// One MP4 being written.
+pub struct Encoder {
+    child: Child,
+    stdin: Option<ChildStdin>,
+    path: PathBuf,
+    width: u32,
+    height: u32,
+    frames: u64,
+    stderr: Arc<Mutex<Vec<String>>>,
+}
+
+impl Encoder {
+    /// Starts `ffmpeg` writing `path` (overwritten) at `fps` frames per second.
+    pub fn create(path: &Path, width: u32, height: u32, fps: f64) -> Result<Encoder, VideoError> {
+        if (width | height) & 1 != 0 || width < 16 || height < 16 {
+            return Err(VideoError::Size { width, height });
+        }
+        let mut child = Command::new("ffmpeg")
+            .args(["-hide_banner", "-loglevel", "error", "-nostdin", "-y"])
+            .args(["-f", "rawvideo", "-pix_fmt", "rgb24"])
+            .args(["-s", &format!("{width}x{height}")])
+            .args(["-r", &format!("{fps}")])
+            .args(["-i", "pipe:0"])
+            .args(["-c:v", "libx264", "-preset", "veryfast", "-crf", "18"])
+            .args(["-pix_fmt", "yuv420p", "-movflags", "+faststart"])
+            .arg(path)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|e| VideoError::NoFfmpeg(e.to_string()))?;
+        let stderr = Arc::new(Mutex::new(Vec::new()));
+        if let Some(err) = child.stderr.take() {
+            let sink = stderr.clone();
+            // Drained all along so a chatty ffmpeg never blocks on a full pipe.
+            let _ = std::thread::Builder::new()
+                .name("ffmpeg-stderr".into())
+                .spawn(move || {
+                    for line in BufReader::new(err).lines().map_while(Result::ok) {
+                        if let Ok(mut s) = sink.lock() {
+                            s.push(line);
+                            let n = s.len();
+                            if n > 20 {
+                                s.drain(..n - 20);
+                            }
+                        }
+                    }
+                });
+        }
+        let stdin = child.stdin.take();
+        Ok(Encoder {
+            child,
+            stdin,
+            path: path.to_path_buf(),
+            width,
+            height,
+            frames: 0,
+            stderr,
+        })
+    }
+
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Frames written so far.
+    pub fn frames(&self) -> u64 {
+        self.frames
+    }
+
+    fn failure(&self, fallback: String) -> VideoError {
+        let lines = self.stderr.lock().map(|s| s.join("; ")).unwrap_or_default();
+        VideoError::Ffmpeg {
+            path: self.path.clone(),
+            message: if lines.is_empty() { fallback } else { lines },
+        }
+    }
+
+    /// Appends one frame (packed RGB8, `width` x `height`).
+    pub fn write(&mut self, rgb: &[u8]) -> Result<(), VideoError> {
+        let want = 3 * self.width as usize * self.height as usize;
+        if rgb.len() != want {
+            return Err(VideoError::FrameSize {
+                got: rgb.len(),
+                want,
+                width: self.width,
+                height: self.height,
+            });
+        }
+        let Some(stdin) = self.stdin.as_mut() else {
+            return Err(self.failure("already finished".into()));
+        };
+        if let Err(e) = stdin.write_all(rgb) {
+            return Err(self.failure(e.to_string()));
+        }
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// Ends the file and waits for ffmpeg. Returns the number of frames written.
+    pub fn finish(mut self) -> Result<u64, VideoError> {
+        drop(self.stdin.take());
+        match self.child.wait() {
+            Ok(s) if s.success() => Ok(self.frames),
+            Ok(s) => Err(self.failure(format!("ffmpeg {s}"))),
+            Err(e) => Err(self.failure(e.to_string())),
+        }
+    }
+}
+
+impl Drop for Encoder {
+    fn drop(&mut self) {
+        // Not finished (an error path): close the input so ffmpeg ends, and reap it.
+        if self.stdin.take().is_some() {
+            let _ = self.child.wait();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ffprobe_frames(path: &Path) -> Option<(u64, u64)> {
+        let out = Command::new("ffprobe")
+            .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
+            .args([
+                "-show_entries",
+                "stream=nb_read_frames,width",
+                "-of",
+                "csv=p=0",
+            ])
+            .arg(path)
+            .output()
+            .ok()?;
+        let text = String::from_utf8_lossy(&out.stdout);
+        let mut it = text.trim().split(',');
+        let w = it.next()?.parse().ok()?;
+        let n = it.next()?.parse().ok()?;
+        Some((w, n))
+    }
+
+    #[test]
+    fn writes_a_playable_file_with_every_frame() {
+        if Command::new("ffmpeg").arg("-version").output().is_err() {
+            // No ffmpeg on this machine (scripts/setup.sh installs it): nothing to test.
+            return;
+        }
+        let dir = std::env::temp_dir().join(format!("x2c-video-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("t.mp4");
+        let mut enc = Encoder::create(&path, 64, 32, 25.0).unwrap();
+        for k in 0..10u8 {
+            enc.write(&vec![k * 20; 64 * 32 * 3]).unwrap();
+        }
+        assert!(matches!(
+            enc.write(&[0; 5]),
+            Err(VideoError::FrameSize { .. })
+        ));
+        assert_eq!(enc.finish().unwrap(), 10);
+        assert_eq!(ffprobe_frames(&path), Some((64, 10)));
+        assert!(matches!(
+            Encoder::create(&path, 63, 32, 25.0),
+            Err(VideoError::Size { .. })
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
