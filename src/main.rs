@@ -180,6 +180,15 @@ enum Cmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// What the recording side channel costs a stage per frame (no tap / idle tap / recorder).
+    Record {
+        /// Frames per row.
+        #[arg(long, default_value_t = 600)]
+        frames: usize,
+        /// Print the rows as one JSON array as the last line.
+        #[arg(long)]
+        json: bool,
+    },
     /// The wake-up floor: one process waking another at a fixed rate (iceoryx2 event, eventfd).
     Wake {
         /// Wake-ups per row.
@@ -451,6 +460,16 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 x2c::monitor::run_tui(&pipeline)
             }
+        }
+        Cmd::Bench {
+            what: BenchCmd::Record { frames, json },
+        } => {
+            let rows = x2c::bench_record::run(frames)?;
+            x2c::bench_record::print_table(&rows);
+            if json {
+                println!("{}", serde_json::to_string(&rows)?);
+            }
+            Ok(())
         }
         Cmd::Bench {
             what: BenchCmd::Wake { wakes, hz, json },

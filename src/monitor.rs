@@ -6,7 +6,9 @@
 //! Its keys send requests on the stages' control channels (calibrate, e-stop, reset) and to the
 //! supervisor (swap). The image view shows the regress stage's input as a 64 x 64 thumbnail the
 //! stage publishes five times a second on its own safe-overflow service (`msg::PreviewMsg`):
-//! the monitor never subscribes to a frame service.
+//! the monitor never subscribes to a frame service. Beside it the monitor draws the robot's
+//! twin (the virtual face rendered from the newest command on the actuator's per-tick stream,
+//! `msg::TickMsg`) and, with a synthetic performer, the ground truth rendered the same way.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::Write;
@@ -16,14 +18,14 @@ use anyhow::Result;
 use ratatui::layout::{Constraint, Direction, Layout, Rect};
 use ratatui::style::{Color, Modifier, Style};
 use ratatui::text::{Line, Span};
-use ratatui::widgets::{Block, Borders, Cell, Paragraph, Row, Table};
+use ratatui::widgets::{Block, Borders, Cell, Paragraph, Row, Sparkline, Table};
 use ratatui::Frame;
 use serde::Serialize;
 use x2c_shared::bus::{Bus, Receiver};
 use x2c_shared::config::DeliveryMode;
 use x2c_shared::msg::{
-    read_fixed_str, ActuatorTelemetry, ControlKind, ControlRequest, EventMsg, PreviewMsg, Stage,
-    SwapKind, Telemetry, ACT_ESTOP, ACT_LINK_UP, ACT_STALE,
+    read_fixed_str, ActuatorTelemetry, ControlKind, ControlRequest, EventMsg, GroundTruthMsg,
+    PreviewMsg, Stage, SwapKind, Telemetry, TickMsg, ACT_ESTOP, ACT_LINK_UP, ACT_STALE,
 };
 use x2c_shared::schema::{controls, NUM_CONTROLS};
 use x2c_shared::time::monotonic_ns;
@@ -43,6 +45,68 @@ pub struct MonitorState {
     pub prompt: Option<String>,
     /// The newest thumbnail of the regress stage's input.
     pub preview: Option<Box<PreviewMsg>>,
+    /// The newest tick of the actuator (what the robot got).
+    pub tick: Option<TickMsg>,
+    /// The twin of that tick's command, and the ground truth (synthetic performer), rendered.
+    pub twin: Option<Image>,
+    pub truth: Option<Image>,
+    /// One sample per second of the last minute, oldest first (the overview's sparklines).
+    pub history: VecDeque<HistorySample>,
+}
+
+/// A small RGB8 image (packed).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Image {
+    pub width: usize,
+    pub height: usize,
+    pub rgb: Vec<u8>,
+    /// What it shows (the tick, the frame id).
+    pub label: String,
+}
+
+impl Image {
+    fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
+        let (x, y) = (x.min(self.width - 1), y.min(self.height - 1));
+        let i = 3 * (y * self.width + x);
+        [self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]]
+    }
+}
+
+/// The actuator's view of the last second: capture -> actuate latency and frame rate.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct HistorySample {
+    pub t_ns: u64,
+    pub latency_p50_ms: f64,
+    pub latency_p99_ms: f64,
+    pub fps: f64,
+}
+
+/// Samples kept for the sparklines (one per second).
+pub const HISTORY_LEN: usize = 60;
+
+impl MonitorState {
+    /// Adds a sample of the actuator's telemetry, at most one per second.
+    pub fn sample_history(&mut self, now_ns: u64) {
+        let Some(t) = self.stages.get(&Stage::Actuate) else {
+            return;
+        };
+        if self
+            .history
+            .back()
+            .is_some_and(|h| now_ns < h.t_ns + 1_000_000_000)
+        {
+            return;
+        }
+        self.history.push_back(HistorySample {
+            t_ns: now_ns,
+            latency_p50_ms: t.since_capture.p50 as f64 / 1000.0,
+            latency_p99_ms: t.since_capture.p99 as f64 / 1000.0,
+            fps: t.rate_in_hz as f64,
+        });
+        while self.history.len() > HISTORY_LEN {
+            self.history.pop_front();
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -74,7 +138,14 @@ pub struct Feeds {
     actuator: Receiver<ActuatorTelemetry>,
     events: Receiver<EventMsg>,
     preview: Receiver<PreviewMsg>,
+    ticks: Receiver<TickMsg>,
+    truth: Receiver<GroundTruthMsg>,
+    /// Renders the twin and the ground truth (the monitor renders; it reads no frames).
+    renderer: std::cell::RefCell<Option<x2c_video::Twin>>,
 }
+
+/// Side of the twin and ground-truth images (the preview's size).
+const TWIN_PX: u32 = 64;
 
 impl Feeds {
     pub fn open(pipeline: &str) -> Result<Feeds> {
@@ -91,12 +162,17 @@ impl Feeds {
         let actuator = bus.actuator_telemetry_receiver()?;
         let events = bus.event_receiver()?;
         let preview = bus.preview_receiver()?;
+        let ticks = bus.tick_receiver()?;
+        let truth = bus.advisory_receiver::<GroundTruthMsg>(&bus.names().truth())?;
         Ok(Feeds {
             bus,
             stages,
             actuator,
             events,
             preview,
+            ticks,
+            truth,
+            renderer: std::cell::RefCell::new(x2c_video::Twin::new(TWIN_PX).ok()),
         })
     }
 
@@ -123,6 +199,24 @@ impl Feeds {
         if let Ok(Some(p)) = self.preview.latest() {
             st.preview = Some(Box::new(p));
         }
+        let mut renderer = self.renderer.borrow_mut();
+        if let Ok(Some(t)) = self.ticks.latest() {
+            if st
+                .tick
+                .is_none_or(|old| old.command != t.command || old.flags != t.flags)
+            {
+                st.twin = renderer
+                    .as_mut()
+                    .map(|r| render(r, &t.command, &twin_label(&t)));
+            }
+            st.tick = Some(t);
+        }
+        if let Ok(Some(g)) = self.truth.latest() {
+            st.truth = renderer
+                .as_mut()
+                .map(|r| render(r, &g.values, &format!("frame {}", g.seq)));
+        }
+        st.sample_history(monotonic_ns());
         while let Ok(Some(e)) = self.events.try_recv() {
             st.events.push_back(read_fixed_str(&e.text));
             if st.events.len() > MAX_EVENTS {
@@ -130,6 +224,26 @@ impl Feeds {
             }
         }
     }
+}
+
+fn render(r: &mut x2c_video::Twin, command: &[f32; NUM_CONTROLS], label: &str) -> Image {
+    let rgb = r.render(command).to_vec();
+    Image {
+        width: r.size_px() as usize,
+        height: r.size_px() as usize,
+        rgb,
+        label: label.to_string(),
+    }
+}
+
+fn twin_label(t: &TickMsg) -> String {
+    let mut s = format!("tick {}", t.tick);
+    if t.estop() {
+        s.push_str(", E-STOP");
+    } else if t.stale() {
+        s.push_str(", stale");
+    }
+    s
 }
 
 /// One `--json` line.
@@ -344,7 +458,7 @@ pub fn draw(f: &mut Frame, st: &MonitorState) {
         rows[1],
     );
     match st.view {
-        View::Overview => draw_bars(f, st, rows[2]),
+        View::Overview => draw_overview(f, st, rows[2]),
         View::Events => draw_events(f, st, rows[2]),
         View::Image => draw_image(f, st, rows[2]),
     }
@@ -406,7 +520,57 @@ fn status_line(st: &MonitorState) -> Line<'static> {
     Line::from(spans)
 }
 
-fn draw_bars(f: &mut Frame, st: &MonitorState, area: Rect) {
+/// Columns of control bars for a screen `width` wide: two up to 179 columns, three from 180.
+pub fn bar_columns(width: u16) -> usize {
+    if width >= 180 {
+        3
+    } else {
+        2
+    }
+}
+
+/// One control's line, exactly `width` characters: name (cut to fit), bar, value, and a
+/// two-space gap on the right so neighbouring columns never run into each other.
+pub fn control_line(
+    c: &x2c_shared::schema::ControlSpec,
+    v: f32,
+    smin: f32,
+    smax: f32,
+    width: usize,
+) -> String {
+    const VALUE: usize = 7;
+    const GAP: usize = 2;
+    let name_w = 25.min(width.saturating_sub(VALUE + GAP + 2 + 8));
+    let bar_w = width.saturating_sub(name_w + VALUE + GAP + 2).max(8);
+    let name: String = c.name.chars().take(name_w).collect();
+    let value = if v.is_finite() {
+        format!("{v:>7.3}")
+    } else {
+        "      -".into()
+    };
+    format!(
+        "{name:<name_w$} {} {value}{:GAP$}",
+        bar(v, c.min, c.max, c.neutral, smin, smax, bar_w),
+        ""
+    )
+}
+
+/// The overview: the control bars, then the last minute (latency and fps sparklines, the
+/// link and the envelope's state) in the room that is left.
+fn draw_overview(f: &mut Frame, st: &MonitorState, area: Rect) {
+    let ncols = bar_columns(area.width);
+    let bar_rows = NUM_CONTROLS.div_ceil(ncols) as u16 + 2;
+    let parts = Layout::default()
+        .direction(Direction::Vertical)
+        .constraints([Constraint::Length(bar_rows), Constraint::Min(0)])
+        .split(area);
+    draw_bars(f, st, parts[0], ncols);
+    if parts[1].height >= 4 {
+        draw_history(f, st, parts[1]);
+    }
+}
+
+fn draw_bars(f: &mut Frame, st: &MonitorState, area: Rect, ncols: usize) {
     let block = Block::default()
         .borders(Borders::ALL)
         .title(" controls: [ ] safety range, | neutral, # command ");
@@ -414,11 +578,11 @@ fn draw_bars(f: &mut Frame, st: &MonitorState, area: Rect) {
     f.render_widget(block, area);
     let cols = Layout::default()
         .direction(Direction::Horizontal)
-        .constraints([Constraint::Percentage(50), Constraint::Percentage(50)])
+        .constraints(vec![Constraint::Ratio(1, ncols as u32); ncols])
         .split(inner);
-    let bar_w = (cols[0].width as usize).saturating_sub(34).max(8);
-    let half = NUM_CONTROLS.div_ceil(2);
-    for (col, chunk) in controls().chunks(half).enumerate() {
+    let per_col = NUM_CONTROLS.div_ceil(ncols);
+    for (col, chunk) in controls().chunks(per_col).enumerate() {
+        let width = cols[col].width as usize;
         let lines: Vec<Line> = chunk
             .iter()
             .map(|c| {
@@ -430,25 +594,137 @@ fn draw_bars(f: &mut Frame, st: &MonitorState, area: Rect) {
                     ),
                     None => (f32::NAN, c.min, c.max),
                 };
-                let value = if v.is_finite() {
-                    format!("{v:>7.3}")
-                } else {
-                    "      -".into()
-                };
-                Line::from(format!(
-                    "{:<25} {} {value}",
-                    c.name,
-                    bar(v, c.min, c.max, c.neutral, smin, smax, bar_w)
-                ))
+                Line::from(control_line(c, v, smin, smax, width))
             })
             .collect();
         f.render_widget(Paragraph::new(lines), cols[col]);
     }
 }
 
-/// The preview in half blocks: each cell shows two pixels (upper = foreground of `▀`, lower =
-/// background), scaled (nearest) to fit the area.
+/// What an operator watches over the last minute.
+fn draw_history(f: &mut Frame, st: &MonitorState, area: Rect) {
+    let block = Block::default()
+        .borders(Borders::ALL)
+        .title(" last minute ");
+    let inner = block.inner(area);
+    f.render_widget(block, area);
+    let rows = Layout::default()
+        .direction(Direction::Vertical)
+        .constraints([
+            Constraint::Length(1),
+            Constraint::Ratio(1, 2),
+            Constraint::Ratio(1, 2),
+        ])
+        .split(inner);
+    let mut state = vec![Span::raw(match st.actuator {
+        Some(a) => format!(
+            "link {}: {}  ",
+            read_fixed_str(&a.link),
+            x2c_shared::msg::link_state_name(a.link_state)
+        ),
+        None => "no actuator telemetry  ".into(),
+    })];
+    if let Some(a) = st.actuator {
+        let on = |bit: u32| a.flags & bit != 0;
+        state.push(if on(ACT_ESTOP) {
+            Span::styled(
+                "E-STOP  ",
+                Style::default().fg(Color::Red).add_modifier(Modifier::BOLD),
+            )
+        } else {
+            Span::raw("e-stop off  ")
+        });
+        state.push(if on(ACT_STALE) {
+            Span::styled(
+                "STALE  ",
+                Style::default()
+                    .fg(Color::Yellow)
+                    .add_modifier(Modifier::BOLD),
+            )
+        } else {
+            Span::raw("input fresh  ")
+        });
+    }
+    f.render_widget(Paragraph::new(Line::from(state)), rows[0]);
+    let series = |k: fn(&HistorySample) -> f64, scale: f64| -> Vec<u64> {
+        st.history
+            .iter()
+            .map(|h| (k(h) * scale).round().max(0.0) as u64)
+            .collect()
+    };
+    let range = |k: fn(&HistorySample) -> f64| -> (f64, f64, f64) {
+        let v: Vec<f64> = st.history.iter().map(k).collect();
+        let last = v.last().copied().unwrap_or(f64::NAN);
+        let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        (last, lo, hi)
+    };
+    let (l, lo, hi) = range(|h| h.latency_p99_ms);
+    let lat = Sparkline::default()
+        .block(Block::default().title(format!(
+            "capture->actuate p99 ms: now {l:.1}, min {lo:.1}, max {hi:.1}"
+        )))
+        .data(series(|h| h.latency_p99_ms, 10.0))
+        .style(Style::default().fg(Color::Cyan));
+    f.render_widget(lat, rows[1]);
+    let (l, lo, hi) = range(|h| h.fps);
+    let fps = Sparkline::default()
+        .block(Block::default().title(format!(
+            "frames/s at the actuator: now {l:.1}, min {lo:.1}, max {hi:.1}"
+        )))
+        .data(series(|h| h.fps, 10.0))
+        .style(Style::default().fg(Color::Green));
+    f.render_widget(fps, rows[2]);
+}
+
+/// Draws `px` (an image of `pw` x `ph`) in half blocks into `area`: each cell shows two
+/// pixels (upper = foreground of `▀`, lower = background), scaled (nearest) to fit.
+fn draw_pixels(
+    f: &mut Frame,
+    area: Rect,
+    pw: usize,
+    ph: usize,
+    px: impl Fn(usize, usize) -> [u8; 3],
+) {
+    let (cols, rows) = (area.width as usize, area.height as usize);
+    if cols == 0 || rows == 0 || pw == 0 || ph == 0 {
+        return;
+    }
+    // Pixels per cell column / per half-row, the same both ways so the face keeps its shape.
+    let step = (pw as f64 / cols as f64)
+        .max(ph as f64 / (2 * rows) as f64)
+        .max(1.0);
+    let (w, h) = (
+        ((pw as f64 / step) as usize).min(cols),
+        ((ph as f64 / step / 2.0 - 1e-9).ceil() as usize).min(rows),
+    );
+    let color = |x: usize, y: usize| {
+        let (x, y) = ((x as f64 * step) as usize, (y as f64 * step) as usize);
+        let [r, g, b] = px(x.min(pw - 1), y.min(ph - 1));
+        Color::Rgb(r, g, b)
+    };
+    let buf = f.buffer_mut();
+    for cy in 0..h {
+        for cx in 0..w {
+            let cell = &mut buf[(area.x + cx as u16, area.y + cy as u16)];
+            cell.set_symbol("▀");
+            cell.set_fg(color(cx, 2 * cy));
+            cell.set_bg(color(cx, 2 * cy + 1));
+        }
+    }
+}
+
+/// The image view, side by side: the regress stage's input (its preview thumbnail), the twin
+/// (what the robot got at the newest tick) and, with a synthetic performer, the ground truth.
 fn draw_image(f: &mut Frame, st: &MonitorState, area: Rect) {
+    let panes = Layout::default()
+        .direction(Direction::Horizontal)
+        .constraints([
+            Constraint::Ratio(1, 3),
+            Constraint::Ratio(1, 3),
+            Constraint::Ratio(1, 3),
+        ])
+        .split(area);
     let title = match &st.preview {
         Some(p) => format!(
             " regress input, frame {} ({}x{} preview) ",
@@ -457,35 +733,27 @@ fn draw_image(f: &mut Frame, st: &MonitorState, area: Rect) {
         None => " regress input: no preview yet ".to_string(),
     };
     let block = Block::default().borders(Borders::ALL).title(title);
-    let inner = block.inner(area);
-    f.render_widget(block, area);
-    let Some(p) = st.preview.as_ref().filter(|p| p.width > 0 && p.height > 0) else {
-        return;
-    };
-    let (cols, rows) = (inner.width as usize, inner.height as usize);
-    if cols == 0 || rows == 0 {
-        return;
+    let inner = block.inner(panes[0]);
+    f.render_widget(block, panes[0]);
+    if let Some(p) = st.preview.as_ref().filter(|p| p.width > 0 && p.height > 0) {
+        draw_pixels(f, inner, p.width as usize, p.height as usize, |x, y| {
+            p.pixel(x, y)
+        });
     }
-    let (pw, ph) = (p.width as usize, p.height as usize);
-    // Pixels per cell column / per half-row, the same both ways so the face keeps its shape.
-    let step = (pw as f64 / cols as f64)
-        .max(ph as f64 / (2 * rows) as f64)
-        .max(1.0);
-    let (w, h) = (
-        ((pw as f64 / step) as usize).min(cols),
-        ((ph as f64 / step / 2.0).ceil() as usize).min(rows),
-    );
-    let color = |x: usize, y: usize| {
-        let [r, g, b] = p.pixel((x as f64 * step) as usize, (y as f64 * step) as usize);
-        Color::Rgb(r, g, b)
-    };
-    let buf = f.buffer_mut();
-    for cy in 0..h {
-        for cx in 0..w {
-            let cell = &mut buf[(inner.x + cx as u16, inner.y + cy as u16)];
-            cell.set_symbol("▀");
-            cell.set_fg(color(cx, 2 * cy));
-            cell.set_bg(color(cx, 2 * cy + 1));
+    for (pane, img, what) in [
+        (panes[1], &st.twin, "twin"),
+        (panes[2], &st.truth, "ground truth"),
+    ] {
+        let title = match img {
+            Some(i) => format!(" {what}, {} ", i.label),
+            None if what == "twin" => " twin: no ticks yet ".to_string(),
+            None => " ground truth: none (not a synthetic performer) ".to_string(),
+        };
+        let block = Block::default().borders(Borders::ALL).title(title);
+        let inner = block.inner(pane);
+        f.render_widget(block, pane);
+        if let Some(i) = img.as_ref().filter(|i| i.width > 0 && i.height > 0) {
+            draw_pixels(f, inner, i.width, i.height, |x, y| i.pixel(x, y));
         }
     }
 }
@@ -637,7 +905,11 @@ mod tests {
     }
 
     fn screen(st: &MonitorState) -> String {
-        let mut term = Terminal::new(TestBackend::new(140, 32)).unwrap();
+        screen_sized(st, 140, 32)
+    }
+
+    fn screen_sized(st: &MonitorState, w: u16, h: u16) -> String {
+        let mut term = Terminal::new(TestBackend::new(w, h)).unwrap();
         term.draw(|f| draw(f, st)).unwrap();
         let buf = term.backend().buffer().clone();
         let mut out = String::new();
@@ -694,6 +966,124 @@ mod tests {
             assert!(s.contains(c.name), "{} missing:\n{s}", c.name);
         }
         assert!(s.contains('#') && s.contains('[') && s.contains('|'));
+    }
+
+    fn running_state() -> MonitorState {
+        let mut st = MonitorState {
+            pipeline: "t".into(),
+            ..Default::default()
+        };
+        for s in Stage::ALL {
+            let mut t = Telemetry::new(s, 0);
+            t.pid = std::process::id();
+            t.state = StageState::Running as u32;
+            t.rate_in_hz = 30.0;
+            t.since_capture.p99 = 41_000;
+            st.stages.insert(s, t);
+        }
+        let mut a = ActuatorTelemetry {
+            pid: 1,
+            flags: ACT_STALE | ACT_LINK_UP,
+            published_ns: 0,
+            ticks: 99,
+            link_errors: 0,
+            link_state: x2c_shared::msg::LINK_UP,
+            link_frames_hz: 50.0,
+            link_sent: 99,
+            log_errors: 0,
+            clamped_mask: 0,
+            held_mask: 0,
+            // Values with three decimals everywhere: the widest a value gets.
+            command: std::array::from_fn(|i| {
+                controls()[i].min + 0.262 * (controls()[i].max - controls()[i].min)
+            }),
+            safety_min: std::array::from_fn(|i| controls()[i].min),
+            safety_max: std::array::from_fn(|i| controls()[i].max),
+            link: x2c_shared::msg::fixed_str("sim"),
+        };
+        a.command[0] = 0.262;
+        st.actuator = Some(a);
+        for k in 0..HISTORY_LEN as u64 + 5 {
+            st.sample_history(k * 1_000_000_000);
+        }
+        st
+    }
+
+    #[test]
+    fn the_overview_keeps_columns_apart_from_80_to_200_columns_and_fills_the_room() {
+        let st = running_state();
+        assert_eq!(
+            st.history.len(),
+            HISTORY_LEN,
+            "one sample per second, the last minute"
+        );
+        for w in [80u16, 100, 120, 160, 200] {
+            let s = screen_sized(&st, w, 50);
+            let lines: Vec<&str> = s.lines().collect();
+            // A value is never glued to the next column's name ("0.262Lip Bottom Curl").
+            for l in lines.iter().filter(|l| !l.contains("x2c")) {
+                let chars: Vec<char> = l.chars().collect();
+                for k in 1..chars.len() {
+                    assert!(
+                        !(chars[k - 1].is_ascii_digit() && chars[k].is_ascii_alphabetic()),
+                        "{w} columns: {l}"
+                    );
+                }
+            }
+            // Every control is there (names cut only when the screen is narrow).
+            for c in controls() {
+                let shown: String = c.name.chars().take(if w >= 100 { 25 } else { 8 }).collect();
+                assert!(s.contains(&shown), "{w} columns: {} missing:\n{s}", c.name);
+            }
+            assert!(
+                s.contains("last minute") && s.contains("capture->actuate p99 ms: now 41.0"),
+                "{w}:\n{s}"
+            );
+            assert!(
+                s.contains("frames/s at the actuator") && s.contains("STALE"),
+                "{w}:\n{s}"
+            );
+        }
+        // 180 columns and more: three columns of bars, so the bars take fewer rows.
+        assert_eq!(bar_columns(200), 3);
+        assert_eq!(bar_columns(160), 2);
+        for w in [40usize, 60, 80, 100] {
+            let line = control_line(&controls()[2], 0.262, 0.0, 1.0, w);
+            assert_eq!(line.chars().count(), w.max(8 + 7 + 2 + 2), "{line:?}");
+            assert!(line.ends_with("  "), "{line:?}");
+        }
+    }
+
+    #[test]
+    fn the_image_view_shows_input_twin_and_ground_truth_side_by_side() {
+        let mut st = running_state();
+        st.view = View::Image;
+        let mut twin = x2c_video::Twin::new(TWIN_PX).unwrap();
+        let cmd = x2c_shared::schema::neutral();
+        st.twin = Some(render(&mut twin, &cmd, "tick 7"));
+        st.truth = Some(render(&mut twin, &cmd, "frame 3"));
+        let mut term = Terminal::new(TestBackend::new(150, 44)).unwrap();
+        term.draw(|f| draw(f, &st)).unwrap();
+        let buf = term.backend().buffer().clone();
+        let text = screen_sized(&st, 150, 44);
+        assert!(
+            text.contains("no preview yet") && text.contains("twin, tick 7"),
+            "{text}"
+        );
+        assert!(text.contains("ground truth, frame 3"), "{text}");
+        // The twin pane (the middle third) is drawn in half blocks with the face's colours.
+        let drawn = (51..99u16)
+            .flat_map(|x| (11..40u16).map(move |y| (x, y)))
+            .filter(|&(x, y)| buf[(x, y)].symbol() == "▀")
+            .count();
+        assert!(drawn > 500, "{drawn} half-block cells in the twin pane");
+        st.twin = None;
+        st.truth = None;
+        let text = screen_sized(&st, 150, 44);
+        assert!(
+            text.contains("twin: no ticks yet") && text.contains("ground truth: none"),
+            "{text}"
+        );
     }
 
     #[test]

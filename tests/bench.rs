@@ -124,3 +124,26 @@ fn bench_swap_measures_a_swap_and_a_restart() {
     assert_eq!(v["duplicates"], 0, "{v}");
     assert!(v["frames_received"].as_u64().unwrap_or(0) >= 30, "{v}");
 }
+
+#[test]
+fn bench_record_measures_the_three_producers() {
+    let out = x2c()
+        .args(["bench", "record", "--frames", "20", "--json"])
+        .output()
+        .unwrap();
+    let v = last_json(&out);
+    let rows = v.as_array().expect("a JSON array");
+    let kinds: Vec<&str> = rows.iter().map(|r| r["kind"].as_str().unwrap()).collect();
+    assert_eq!(
+        kinds,
+        ["no tap", "tap, no recorder", "tap, recorder subscribed"]
+    );
+    for r in rows {
+        assert_eq!(r["frames"], 20, "{r}");
+        assert!(r["send_p50_us"].as_f64().unwrap() <= r["send_p99_us"].as_f64().unwrap());
+    }
+    // Only a subscribed recorder gets copies, and it gets every one here (it keeps up).
+    assert_eq!(rows[0]["recorded"], 0);
+    assert_eq!(rows[1]["recorded"], 0);
+    assert_eq!(rows[2]["recorded"], 20);
+}

@@ -111,6 +111,8 @@ fn naive(rate_hz: f64, seconds: f64, env: &mut Envelope) -> (Vec<u64>, Vec<u64>)
 
 /// A synthetic face moving on a slow sine, one sample per tick, no waiting on anything.
 struct BenchIo {
+    /// Publishes every tick as live does (the "+ tick stream" rows).
+    stream: Option<crate::ticks::TickPublisher>,
     n: u64,
     ticks: u64,
     deadlines: Vec<u64>,
@@ -133,6 +135,9 @@ impl Io for BenchIo {
     }
 
     fn after_tick(&mut self, _: &Envelope, out: &TickOut, _: &[(Event, Option<Verdict>)]) -> Flow {
+        if let Some(t) = self.stream.as_mut() {
+            t.publish(out, (1, out.tick, out.t_ns));
+        }
         self.deadlines.push(out.t_ns);
         self.woke.push(out.woke_ns);
         self.ticks += 1;
@@ -149,6 +154,7 @@ fn tick_loop(
     seconds: f64,
     spin: Duration,
     profile: &Profile,
+    stream: Option<crate::ticks::TickPublisher>,
 ) -> (Vec<u64>, Vec<u64>) {
     let cfg = EnvelopeConfig {
         rate_hz,
@@ -158,6 +164,7 @@ fn tick_loop(
     let mut clock = MonotonicClock::new(spin);
     let n = (seconds * rate_hz) as u64;
     let mut io = BenchIo {
+        stream,
         n,
         ticks: 0,
         deadlines: Vec::with_capacity(n as usize),
@@ -179,6 +186,29 @@ fn tick_loop(
         },
     );
     (io.deadlines, io.woke)
+}
+
+/// A bench-only bus with a tick publisher and one reader that never reads.
+struct TickStream {
+    publisher: crate::ticks::TickPublisher,
+    _reader: x2c_shared::bus::Receiver<x2c_shared::msg::TickMsg>,
+    _bus: x2c_shared::bus::Bus,
+}
+
+impl TickStream {
+    fn open() -> Result<TickStream, x2c_shared::bus::BusError> {
+        let bus = x2c_shared::bus::Bus::open(
+            &format!("bench-jitter-{}", std::process::id()),
+            "x2c-bench-jitter",
+            x2c_shared::config::DeliveryMode::Realtime,
+            Duration::from_millis(10),
+        )?;
+        Ok(TickStream {
+            publisher: crate::ticks::TickPublisher::open(&bus)?,
+            _reader: bus.tick_receiver()?,
+            _bus: bus,
+        })
+    }
 }
 
 /// CPU hogs at normal priority, one per core, until dropped.
@@ -252,11 +282,28 @@ pub fn run(o: &BenchOptions, mut progress: impl FnMut(&Row)) -> Vec<Row> {
             let r = row("naive sleep(period)", rate, load, &d, &w);
             progress(&r);
             rows.push(r);
-            let (d, w) = tick_loop(rate, o.seconds, Duration::ZERO, &profile);
+            let (d, w) = tick_loop(rate, o.seconds, Duration::ZERO, &profile, None);
             let r = row("tick loop, abs sleep", rate, load, &d, &w);
             progress(&r);
             rows.push(r);
-            let (d, w) = tick_loop(rate, o.seconds, o.spin, &profile);
+            // The same, publishing every tick on the per-tick stream with a reader attached
+            // that never reads (the stream overflows safely): what live runs do.
+            match TickStream::open() {
+                Ok(stream) => {
+                    let (d, w) = tick_loop(
+                        rate,
+                        o.seconds,
+                        Duration::ZERO,
+                        &profile,
+                        Some(stream.publisher),
+                    );
+                    let r = row("tick loop, abs sleep + tick stream", rate, load, &d, &w);
+                    progress(&r);
+                    rows.push(r);
+                }
+                Err(e) => tracing::warn!("bench: tick stream unavailable ({e}); row skipped"),
+            }
+            let (d, w) = tick_loop(rate, o.seconds, o.spin, &profile, None);
             let label = format!("tick loop, abs sleep + {} us spin", o.spin.as_micros());
             let r = row(&label, rate, load, &d, &w);
             progress(&r);
@@ -265,7 +312,7 @@ pub fn run(o: &BenchOptions, mut progress: impl FnMut(&Row)) -> Vec<Row> {
                 // On a thread of its own: the policy must not leak into the hog threads.
                 let (spin, seconds, p) = (o.spin, o.seconds, profile.clone());
                 let result = std::thread::spawn(move || {
-                    ticker::set_realtime(prio).map(|()| tick_loop(rate, seconds, spin, &p))
+                    ticker::set_realtime(prio).map(|()| tick_loop(rate, seconds, spin, &p, None))
                 })
                 .join();
                 let label = format!("{label}, SCHED_FIFO {prio}");
@@ -326,14 +373,15 @@ mod tests {
             },
             |_| {},
         );
-        assert_eq!(rows.len(), 3);
+        assert_eq!(rows.len(), 4);
+        assert_eq!(rows[2].loop_kind, "tick loop, abs sleep + tick stream");
         for r in &rows {
             assert_eq!(r.ticks, 20, "{r:?}");
             assert!(r.lateness.max_us >= r.lateness.p50_us);
         }
         // The naive loop drifts: each sleep adds its own overshoot plus the tick's work.
         assert!(rows[0].final_lateness_us > 0.0);
-        assert!(table(&rows).lines().count() == 5);
+        assert!(table(&rows).lines().count() == 6);
     }
 
     #[test]

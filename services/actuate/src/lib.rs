@@ -17,6 +17,7 @@ pub mod service;
 pub mod state;
 pub mod status;
 pub mod ticker;
+pub mod ticks;
 pub mod truth;
 pub mod video;
 pub mod wire;

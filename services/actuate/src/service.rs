@@ -8,19 +8,16 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use x2c_shared::bus::{Receiver, Sender};
+use x2c_shared::bus::Receiver;
 use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::{
-    hops_ns, read_fixed_str, ControlKind, ControlMsg, Stage, StageState, StageTimes, TickMsg,
-    TICK_ESTOP, TICK_STALE, TICK_STOPPING,
+    hops_ns, read_fixed_str, ControlKind, ControlMsg, Stage, StageState, StageTimes,
 };
 use x2c_shared::runtime::{stop_requested, SeqTracker, SeqVerdict, StageRuntime};
 use x2c_shared::schema::names;
 use x2c_shared::time::monotonic_ns;
 
-use crate::envelope::{
-    Envelope, EnvelopeConfig, Event, StartState, TickOut, FLAG_ESTOP, FLAG_STALE, FLAG_STOPPING,
-};
+use crate::envelope::{Envelope, EnvelopeConfig, Event, StartState, TickOut};
 use crate::gate::{InputRules, Sample, Verdict};
 use crate::link::writer::{LinkWriter, Sink};
 use crate::link::LinkSpec;
@@ -206,7 +203,7 @@ struct LiveIo<'a> {
     truth: Option<crate::truth::Truth>,
     /// The per-tick command stream (twin, recorder, collector); `None` if it could not be
     /// opened (logged once: the robot does not depend on it).
-    ticks: Option<Sender<TickMsg>>,
+    ticks: Option<crate::ticks::TickPublisher>,
     /// The newest vector a command followed: (stream, seq, capture stamp).
     followed: (u64, u64, u64),
 }
@@ -358,38 +355,6 @@ impl LiveIo<'_> {
     }
 }
 
-impl LiveIo<'_> {
-    /// One message per tick: what the link got, and from which vector. Never blocks (safe
-    /// overflow); a failed send is counted as an error, the tick goes on.
-    fn publish_tick(&mut self, out: &TickOut) {
-        let Some(tx) = &self.ticks else { return };
-        let mut flags = 0;
-        if out.flags & FLAG_ESTOP != 0 {
-            flags |= TICK_ESTOP;
-        }
-        if out.flags & FLAG_STALE != 0 {
-            flags |= TICK_STALE;
-        }
-        if out.flags & FLAG_STOPPING != 0 {
-            flags |= TICK_STOPPING;
-        }
-        let (stream_id, last_seq, capture_ns) = self.followed;
-        let msg = TickMsg {
-            tick: out.tick,
-            t_ns: out.t_ns,
-            stream_id,
-            last_seq,
-            capture_ns,
-            pid: std::process::id(),
-            flags,
-            command: std::array::from_fn(|i| out.command[i] as f32),
-        };
-        if tx.send(msg).is_err() {
-            self.rt.telemetry.errors += 1;
-        }
-    }
-}
-
 impl Io for LiveIo<'_> {
     fn idle(&mut self, until_ns: u64) {
         loop {
@@ -429,7 +394,11 @@ impl Io for LiveIo<'_> {
             self.error = Some(e);
         }
         self.status.update(out, consumed, self.log_errors);
-        self.publish_tick(out);
+        if let Some(t) = self.ticks.as_mut() {
+            if !t.publish(out, self.followed) {
+                self.rt.telemetry.errors += 1;
+            }
+        }
         self.serve();
         if self.handover {
             // This tick's command is already in the state file (the loop records it before
@@ -609,7 +578,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         &s.link.describe(),
         how == "cold",
     );
-    let rt_ticks = rt.bus.tick_sender();
+    let rt_ticks = crate::ticks::TickPublisher::open(&rt.bus);
     let mut sinks = vec![Sink::Threaded(writer)];
     let mut clock = MonotonicClock::new(spin);
     let cfg = LoopConfig {

@@ -1,0 +1,86 @@
+//! The per-tick command stream (`x2c/<pipeline>/ticks`): one [`TickMsg`] per tick, exactly
+//! what the link got and which control vector it followed. Safe overflow (no reader can hold
+//! the tick loop up); the send is one small loan, copy into shared memory and notify per tick,
+//! measured by `--bench-jitter` ("+ tick stream" rows).
+
+use x2c_shared::bus::{Bus, BusError, Sender};
+use x2c_shared::msg::{TickMsg, TICK_ESTOP, TICK_STALE, TICK_STOPPING};
+
+use crate::envelope::{TickOut, FLAG_ESTOP, FLAG_STALE, FLAG_STOPPING};
+
+/// The message of one tick; `followed` is (stream, seq, capture stamp) of the newest vector
+/// the command follows (seq `u64::MAX`: none yet).
+pub fn tick_msg(out: &TickOut, followed: (u64, u64, u64)) -> TickMsg {
+    let mut flags = 0;
+    if out.flags & FLAG_ESTOP != 0 {
+        flags |= TICK_ESTOP;
+    }
+    if out.flags & FLAG_STALE != 0 {
+        flags |= TICK_STALE;
+    }
+    if out.flags & FLAG_STOPPING != 0 {
+        flags |= TICK_STOPPING;
+    }
+    let (stream_id, last_seq, capture_ns) = followed;
+    TickMsg {
+        tick: out.tick,
+        t_ns: out.t_ns,
+        stream_id,
+        last_seq,
+        capture_ns,
+        pid: std::process::id(),
+        flags,
+        command: std::array::from_fn(|i| out.command[i] as f32),
+    }
+}
+
+pub struct TickPublisher {
+    tx: Sender<TickMsg>,
+    /// Sends that failed (never blocks the loop; counted).
+    pub errors: u64,
+}
+
+impl TickPublisher {
+    pub fn open(bus: &Bus) -> Result<TickPublisher, BusError> {
+        Ok(TickPublisher {
+            tx: bus.tick_sender()?,
+            errors: 0,
+        })
+    }
+
+    /// Publishes one tick; false if the send failed.
+    pub fn publish(&mut self, out: &TickOut, followed: (u64, u64, u64)) -> bool {
+        let ok = self.tx.send(tick_msg(out, followed)).is_ok();
+        if !ok {
+            self.errors += 1;
+        }
+        ok
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_and_command_carry_over() {
+        let mut out = TickOut {
+            tick: 7,
+            t_ns: 1_000,
+            woke_ns: 1_000,
+            command: [0.25; x2c_shared::NUM_CONTROLS],
+            velocity: [0.0; x2c_shared::NUM_CONTROLS],
+            flags: FLAG_ESTOP | FLAG_STALE,
+        };
+        out.command[3] = 0.75;
+        let m = tick_msg(&out, (9, 41, 500));
+        assert_eq!(
+            (m.tick, m.t_ns, m.stream_id, m.last_seq, m.capture_ns),
+            (7, 1_000, 9, 41, 500)
+        );
+        assert!(m.estop() && m.stale() && m.flags & TICK_STOPPING == 0);
+        assert_eq!(m.command[3], 0.75);
+        assert_eq!(m.source(), Some((9, 41)));
+        assert_eq!(tick_msg(&out, (0, u64::MAX, 0)).source(), None);
+    }
+}
