@@ -8,6 +8,7 @@ pub mod bench_record;
 pub mod bench_swap;
 pub mod bench_wake;
 pub mod cleanup;
+pub mod collect;
 pub mod demo;
 pub mod monitor;
 pub mod procs;

@@ -86,6 +86,40 @@ enum Cmd {
         #[arg(long, value_name = "FILE.mp4")]
         video: Option<PathBuf>,
     },
+    /// Collect an X2C dataset from a robot: play animations through the actuator (its safety
+    /// envelope), film the robot, keep (image, command sent) pairs once the pose settled.
+    /// Rerun the same command to resume an interrupted collection.
+    Collect {
+        /// Pipeline config: its capture source films the robot (`twin` = the virtual robot),
+        /// its actuate section drives it (link, profile). Warp and regress are not started.
+        #[arg(long)]
+        config: PathBuf,
+        /// A folder of animation files (`*.json`, x2c-sim's key-frame format), played in name
+        /// order.
+        #[arg(long)]
+        animations: PathBuf,
+        /// The dataset directory (X2C release layout); an existing collection is resumed.
+        #[arg(long)]
+        out: PathBuf,
+        /// A pose is settled once no control's command changed for this long.
+        #[arg(long, default_value_t = 100)]
+        settle_ms: u64,
+        /// Then this much more before the frame is taken (the robot's own lag).
+        #[arg(long, default_value_t = 50)]
+        extra_delay_ms: u64,
+        /// Sample spacing along each animation (the paper: 0.05 s).
+        #[arg(long, default_value_t = 0.05)]
+        dt: f64,
+        /// Drop a pair whose image has SSIM above this with the last kept one.
+        #[arg(long, default_value_t = 0.99)]
+        threshold: f64,
+        /// Give a sample up (counted unsettled) after this long.
+        #[arg(long, default_value_t = 5000)]
+        sample_timeout_ms: u64,
+        /// Print the report as one JSON object as the last line.
+        #[arg(long)]
+        json: bool,
+    },
     /// Record a running pipeline as a side-by-side video: captured | warped | the robot's twin
     /// (the virtual face rendered from the commands the actuator sent), with a caption.
     Record {
@@ -270,7 +304,7 @@ fn main() {
     let cli = Cli::parse();
     x2c_shared::log::init(cli.log_format);
     let role = match cli.cmd {
-        Cmd::Up { .. } | Cmd::Demo { .. } => "supervisor",
+        Cmd::Up { .. } | Cmd::Demo { .. } | Cmd::Collect { .. } => "supervisor",
         _ => "x2c",
     };
     let span = x2c_shared::log::process_span(role, 0);
@@ -346,6 +380,44 @@ fn run(cli: Cli) -> Result<()> {
             demo::print_human(&report);
             if json {
                 println!("{}", serde_json::to_string(&report)?);
+            }
+            Ok(())
+        }
+        Cmd::Collect {
+            config,
+            animations,
+            out,
+            settle_ms,
+            extra_delay_ms,
+            dt,
+            threshold,
+            sample_timeout_ms,
+            json,
+        } => {
+            if !(dt.is_finite() && dt > 0.0 && (0.0..=1.0).contains(&threshold)) {
+                bail!("need --dt > 0 and --threshold in [0, 1]");
+            }
+            supervisor::install_signal_handlers();
+            let mut o = x2c::collect::CollectOptions::new(&config, &animations, &out);
+            o.settle_ms = settle_ms;
+            o.extra_delay_ms = extra_delay_ms;
+            o.dt_s = dt;
+            o.threshold = threshold;
+            o.sample_timeout_ms = sample_timeout_ms;
+            let r = x2c::collect::run(&o, supervisor::signalled)?;
+            println!(
+                "{}: {} pairs; this run kept {}, dropped {} moving, {} duplicate, {} unsettled; {} samples done before; coverage chart {}",
+                r.out.display(),
+                r.pairs,
+                r.kept,
+                r.dropped_moving,
+                r.dropped_duplicate,
+                r.unsettled,
+                r.resumed_past,
+                r.coverage_png.display()
+            );
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
             }
             Ok(())
         }

@@ -268,7 +268,7 @@ pub fn run(
     stop: impl Fn() -> bool,
     subscribed: impl FnOnce(),
 ) -> Result<RecordReport> {
-    if !(o.fps > 0.0 && o.fps <= 120.0) {
+    if !(o.fps.is_finite() && o.fps > 0.0 && o.fps <= 120.0) {
         bail!("--fps {} is outside (0, 120]", o.fps);
     }
     // SAFETY: setpriority on our own process; a failure only leaves the priority as it was.

@@ -345,6 +345,8 @@ pub struct Supervisor {
     swap_server: Option<SupervisorServer>,
     event_tx: Sender<EventMsg>,
     ticker: Chan<Instant>,
+    /// The stages this supervisor runs (all four for `x2c up`).
+    managed: Vec<Stage>,
 }
 
 impl Supervisor {
@@ -352,6 +354,16 @@ impl Supervisor {
     /// first, each one only after the previous reported ready. If any stage fails to start,
     /// everything started so far is stopped and the stage's own one-line error is returned.
     pub fn start(config_path: &Path, echo_stderr: bool) -> Result<Supervisor> {
+        Supervisor::start_stages(config_path, echo_stderr, &START_ORDER)
+    }
+
+    /// Like [`Supervisor::start`], for some of the stages (`x2c collect` runs capture and
+    /// actuate and is itself the producer of control vectors). They start in [`START_ORDER`].
+    pub fn start_stages(
+        config_path: &Path,
+        echo_stderr: bool,
+        stages: &[Stage],
+    ) -> Result<Supervisor> {
         let config = PipelineConfig::load(config_path)?;
         let pipeline = config.pipeline.name.clone();
         x2c_shared::log::record_pipeline(&pipeline);
@@ -406,12 +418,13 @@ impl Supervisor {
             swap_server,
             event_tx,
             ticker: crossbeam_channel::tick(TICK),
+            managed: stages.to_vec(),
         };
         // Written only once `sup` exists, so every error path below removes it again (stop()).
         if let Err(e) = std::fs::write(&pidf, std::process::id().to_string()) {
             bail!("writing the pid file {}: {e}", pidf.display());
         }
-        for st in START_ORDER {
+        for st in START_ORDER.into_iter().filter(|s| stages.contains(s)) {
             let config = sup.stage_configs[st.index()].clone();
             let started = sup
                 .plant
@@ -752,7 +765,7 @@ impl Supervisor {
         // A failed swap can leave a stage without a process (the old one drained, its
         // replacement failed): that is a crash, restarted like one.
         if self.swaps.busy().is_none() {
-            for stage in Stage::ALL {
+            for stage in self.managed.clone() {
                 let restarting = self.restarts.iter().any(|r| r.dead.stage == stage);
                 if self.plant.pid(stage).is_none() && !restarting {
                     let dead = Exit {

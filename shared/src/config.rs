@@ -53,6 +53,11 @@ pub enum SourceKind {
     /// The virtual face (x2c-sim) playing animations - a folder of animation files or the
     /// seeded generator - with the true controls of each frame on the truth service.
     Performer,
+    /// A camera pointed at the robot's twin: the virtual face (robot look) rendered from the
+    /// actuator's per-tick commands (`x2c/<p>/ticks`), `twin_lag_ms` late - so `x2c collect`
+    /// runs its whole loop without hardware. Each frame's rendered command goes on the truth
+    /// service.
+    Twin,
 }
 
 /// How the synthetic performer looks.
@@ -106,6 +111,9 @@ pub struct CaptureSection {
     /// Performer: seed of the generated animations.
     #[serde(default)]
     pub seed: u64,
+    /// Twin: how far behind the commands the rendered face is (a robot's own lag).
+    #[serde(default)]
+    pub twin_lag_ms: u64,
 }
 
 /// Pixel formats a camera can be asked for.
@@ -123,10 +131,11 @@ fn default_size() -> u32 {
     512
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum WarpMode {
     /// Forward the capture frame unchanged (one copy into the warp stage's own sample).
+    #[default]
     Passthrough,
     /// LivePortrait motion transfer: the performer's motion drives a fixed robot-face image.
     Liveportrait,
@@ -145,6 +154,8 @@ pub enum ExecutionProvider {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WarpSection {
+    /// Default `passthrough`.
+    #[serde(default)]
     pub mode: WarpMode,
     /// LivePortrait: folder of the ONNX bundle (appearance_feature_extractor.onnx, ...).
     #[serde(default)]
@@ -198,6 +209,12 @@ fn one() -> usize {
 /// defaults have one home (the attributes above).
 fn all_defaults<T: serde::de::DeserializeOwned>() -> T {
     toml::from_str("").expect("every key of an optional section has a default")
+}
+
+impl Default for WarpSection {
+    fn default() -> Self {
+        all_defaults()
+    }
 }
 
 impl Default for RegressSection {
@@ -347,6 +364,8 @@ impl Default for SupervisorSection {
 pub struct PipelineConfig {
     pub pipeline: PipelineSection,
     pub capture: CaptureSection,
+    /// Optional: every key has a default (passthrough).
+    #[serde(default)]
     pub warp: WarpSection,
     /// Optional: every key has a default (the shipped model, one thread).
     #[serde(default)]

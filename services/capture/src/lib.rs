@@ -9,6 +9,7 @@ pub mod camera;
 pub mod folder;
 pub mod performer;
 pub mod synthetic;
+pub mod twin;
 pub mod video;
 
 use std::time::Duration;
@@ -57,6 +58,11 @@ pub fn make_source(cfg: &CaptureSection) -> Result<Box<dyn FrameSource>> {
             )?)
         }
         SourceKind::Performer => Box::new(performer::Performer::from_config(cfg)?),
+        SourceKind::Twin => {
+            anyhow::bail!(
+                "source = \"twin\" reads the actuator's tick stream: it runs in the capture stage"
+            )
+        }
         SourceKind::Camera => camera::open(cfg)?,
         SourceKind::Video => {
             let path = cfg
@@ -88,7 +94,10 @@ pub fn new_stream_id() -> u64 {
 /// Runs the capture stage until its source ends (then idles until stopped) or it is stopped.
 pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let cfg = rt.config.capture.clone();
-    let mut source = make_source(&cfg)?;
+    let mut source: Box<dyn FrameSource> = match cfg.source {
+        SourceKind::Twin => Box::new(twin::TwinCamera::open(&rt.bus, &cfg)?),
+        _ => make_source(&cfg)?,
+    };
     let (w, h) = source.size();
     let stride = w as usize * PixelFormat::Rgb8.bytes_per_pixel();
     let len = stride * h as usize;
