@@ -706,6 +706,27 @@ pub fn run(o: &CollectOptions, stop: impl Fn() -> bool) -> Result<CollectReport>
     coverage_chart(&hist, &report.coverage_png)?;
     report.wall_s = start.elapsed().as_secs_f64();
     x2c_dataset::layout::write_json(&o.out.join(REPORT), &report)?;
+    // The manifest the X2C tools read (image size, units, control and landmark names).
+    let (w, h) = out.size.unwrap_or((cfg.capture.width, cfg.capture.height));
+    let manifest = serde_json::json!({
+        "generator": "x2c collect",
+        "source": format!("{:?} camera, link {}", cfg.capture.source,
+            cfg.actuate.link.as_deref().unwrap_or("sim")),
+        "animations": o.animations,
+        "width": w,
+        "height": h,
+        "dt_s": o.dt_s,
+        "settle_ms": o.settle_ms,
+        "extra_delay_ms": o.extra_delay_ms,
+        "ssim_threshold": o.threshold,
+        "kept": out.pairs,
+        "neutral_image": NEUTRAL_IMAGE,
+        "angle_unit": "rad",
+        "file_name_includes_folder": true,
+        "controls": x2c_shared::schema::names().collect::<Vec<_>>(),
+        "landmarks": if twin { x2c_sim::LANDMARK_NAMES.to_vec() } else { Vec::new() },
+    });
+    x2c_dataset::layout::write_json(&o.out.join(x2c_dataset::layout::MANIFEST), &manifest)?;
     Ok(report)
 }
 

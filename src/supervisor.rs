@@ -43,6 +43,11 @@ pub const ACTUATE_STOP_GRACE: Duration = Duration::from_secs(6);
 const KILL_WAIT: Duration = Duration::from_secs(5);
 /// How often the loop reads the bus (telemetry, swap requests), which has no wake-up for it.
 pub const TICK: Duration = Duration::from_millis(10);
+/// The same while a swap runs: in lossless mode the replacement's held frames back-pressure
+/// the stage before it until `Resume`, so each phase change must be seen at once, not at the
+/// next 10 ms tick (`x2c bench swap`: the largest gap per swap went from 1.11 to 2.0 frame
+/// periods with the slow tick alone).
+pub const SWAP_TICK: Duration = Duration::from_millis(1);
 
 static SIGNALLED: AtomicBool = AtomicBool::new(false);
 
@@ -345,6 +350,7 @@ pub struct Supervisor {
     swap_server: Option<SupervisorServer>,
     event_tx: Sender<EventMsg>,
     ticker: Chan<Instant>,
+    swap_ticker: Chan<Instant>,
     /// The stages this supervisor runs (all four for `x2c up`).
     managed: Vec<Stage>,
 }
@@ -418,6 +424,7 @@ impl Supervisor {
             swap_server,
             event_tx,
             ticker: crossbeam_channel::tick(TICK),
+            swap_ticker: crossbeam_channel::tick(SWAP_TICK),
             managed: stages.to_vec(),
         };
         // Written only once `sup` exists, so every error path below removes it again (stop()).
@@ -444,7 +451,11 @@ impl Supervisor {
     fn wait_event(&mut self) {
         let exits = self.plant.exits_rx.clone();
         let signals = signal_channel().1.clone();
-        let ticker = self.ticker.clone();
+        let ticker = if self.swaps.busy().is_some() {
+            self.swap_ticker.clone()
+        } else {
+            self.ticker.clone()
+        };
         select! {
             recv(exits) -> e => if let Ok(e) = e { self.plant.record(e) },
             recv(signals) -> _ => {},

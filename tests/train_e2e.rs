@@ -612,3 +612,59 @@ fn quantized_lmkc_is_evaluated_on_the_same_grid() {
     assert_eq!(out.status.code(), Some(1), "{out:?}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("quantize_px is 0"));
 }
+
+/// `x2c collect` on the twin camera, then `train/` on what it collected: the whole "train a
+/// model for your own robot" path on the virtual robot.
+#[test]
+fn a_model_trained_on_a_collection_from_the_twin_loads_in_regress_and_beats_mean() {
+    let dir = scratch("collect-train");
+    let pipeline = unique_pipeline("collect-train");
+    let anims = dir.join("anims");
+    std::fs::create_dir_all(&anims).unwrap();
+    for k in 0..8 {
+        let a = x2c_sim::generate::generate(31, k);
+        std::fs::write(anims.join(format!("gen-{k}.json")), a.to_json()).unwrap();
+    }
+    let cfg = dir.join("collect.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[pipeline]\nname = \"{pipeline}\"\nmode = \"lossless\"\n\n[capture]\nsource = \"twin\"\nfps = 30\nwidth = 128\nheight = 128\n\n[actuate]\nlog = {:?}\n",
+            dir.join("actuate.jsonl").display().to_string()
+        ),
+    )
+    .unwrap();
+    let ds = dir.join("ds");
+    let out = x2c_ok(&[
+        "collect",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--animations",
+        anims.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+        "--dt",
+        "0.1",
+        "--json",
+    ]);
+    let report: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let pairs = report["pairs"].as_u64().unwrap();
+    assert!(pairs >= 100, "{report}");
+    let model = dir.join("collected.onnx");
+    train_tiny(&ds, &model, &["--epochs", "12"]);
+    let m = x2c_model::MappingModel::load(&model, 1).expect("the regress loader accepts it");
+    assert!(m.contract.trained);
+    // The held-out 20 % of the collection (the seeded split train/ used too).
+    let r = eval_model(&model, &ds, "test", &dir.join("eval.png"), &[]);
+    let mae = r["model"]["mae"].as_f64().unwrap();
+    let mean = r["baselines"]["mean"]["mae"].as_f64().unwrap();
+    eprintln!(
+        "collected {pairs} pairs; held-out n {}: model MAE {mae:.4} vs MEAN {mean:.4}",
+        r["n"]
+    );
+    assert!(
+        mae < mean,
+        "model {mae} vs MEAN {mean} on the held-out collection"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
