@@ -922,22 +922,22 @@ mod tests {
         out
     }
 
-    #[test]
-    fn draws_all_stages_and_control_bars() {
+    /// Every stage running (generation `generation`), and actuator telemetry with `flags`,
+    /// the link `sim` and the default safety ranges.
+    fn state_with(flags: u32, generation: u32) -> MonitorState {
         let mut st = MonitorState {
             pipeline: "t".into(),
             ..Default::default()
         };
         for s in Stage::ALL {
-            let mut t = Telemetry::new(s, 2);
+            let mut t = Telemetry::new(s, generation);
             t.pid = std::process::id();
             t.state = StageState::Running as u32;
-            t.frames_out = 1234;
             st.stages.insert(s, t);
         }
         let mut a = ActuatorTelemetry {
             pid: 1,
-            flags: ACT_ESTOP | ACT_LINK_UP,
+            flags,
             published_ns: 0,
             ticks: 99,
             link_errors: 0,
@@ -957,6 +957,15 @@ mod tests {
             a.safety_max[c.index] = c.seen_max.min(c.max);
         }
         st.actuator = Some(a);
+        st
+    }
+
+    #[test]
+    fn draws_all_stages_and_control_bars() {
+        let mut st = state_with(ACT_ESTOP | ACT_LINK_UP, 2);
+        for t in st.stages.values_mut() {
+            t.frames_out = 1234;
+        }
         let s = screen(&st);
         for stage in ["capture", "warp", "regress", "actuate"] {
             assert!(s.contains(stage), "{stage} missing:\n{s}");
@@ -969,40 +978,18 @@ mod tests {
     }
 
     fn running_state() -> MonitorState {
-        let mut st = MonitorState {
-            pipeline: "t".into(),
-            ..Default::default()
-        };
-        for s in Stage::ALL {
-            let mut t = Telemetry::new(s, 0);
-            t.pid = std::process::id();
-            t.state = StageState::Running as u32;
+        let mut st = state_with(ACT_STALE | ACT_LINK_UP, 0);
+        for t in st.stages.values_mut() {
             t.rate_in_hz = 30.0;
             t.since_capture.p99 = 41_000;
-            st.stages.insert(s, t);
         }
-        let mut a = ActuatorTelemetry {
-            pid: 1,
-            flags: ACT_STALE | ACT_LINK_UP,
-            published_ns: 0,
-            ticks: 99,
-            link_errors: 0,
-            link_state: x2c_shared::msg::LINK_UP,
-            link_frames_hz: 50.0,
-            link_sent: 99,
-            log_errors: 0,
-            clamped_mask: 0,
-            held_mask: 0,
+        if let Some(a) = st.actuator.as_mut() {
             // Values with three decimals everywhere: the widest a value gets.
-            command: std::array::from_fn(|i| {
+            a.command = std::array::from_fn(|i| {
                 controls()[i].min + 0.262 * (controls()[i].max - controls()[i].min)
-            }),
-            safety_min: std::array::from_fn(|i| controls()[i].min),
-            safety_max: std::array::from_fn(|i| controls()[i].max),
-            link: x2c_shared::msg::fixed_str("sim"),
-        };
-        a.command[0] = 0.262;
-        st.actuator = Some(a);
+            });
+            a.command[0] = 0.262;
+        }
         for k in 0..HISTORY_LEN as u64 + 5 {
             st.sample_history(k * 1_000_000_000);
         }

@@ -2,7 +2,7 @@
 
 mod common;
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -63,19 +63,15 @@ fn meta_lines(ds: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-/// tick -> command (canonical order) of a `jsonl:` link's output.
-fn link_ticks(path: &Path) -> HashMap<u64, Vec<f64>> {
-    let names: Vec<&str> = x2c_shared::schema::names().collect();
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).unwrap();
-            let cmd = names
-                .iter()
-                .map(|n| v["controls"][*n].as_f64().unwrap())
-                .collect();
-            (v["tick"].as_u64().unwrap(), cmd)
+/// The (animation, sample) of each line.
+fn samples_of(lines: &[serde_json::Value]) -> HashSet<(String, u64)> {
+    lines
+        .iter()
+        .map(|m| {
+            (
+                m["animation"].as_str().unwrap().to_string(),
+                m["sample"].as_u64().unwrap(),
+            )
         })
         .collect()
 }
@@ -141,7 +137,7 @@ fn collect_on_the_twin_stores_the_links_command_and_an_image_of_it() {
             .map(|v| v.as_f64().unwrap() as f32)
             .collect();
         let tick = m["tick"].as_u64().unwrap();
-        let sent = ticks
+        let (sent, _) = ticks
             .get(&tick)
             .unwrap_or_else(|| panic!("tick {tick} is not in the link's output"));
         for (i, (a, b)) in stored.iter().zip(sent).enumerate() {
@@ -229,30 +225,14 @@ fn a_sigkilled_collection_resumes_without_a_missing_or_duplicate_pair() {
     let images = std::fs::read_dir(ds.join("images0")).unwrap().count();
     assert_eq!(images, meta.len(), "an image without its metadata line");
     // No sample twice, and every sample attempted once over both runs.
-    let pairs: HashSet<(String, u64)> = meta
-        .iter()
-        .map(|m| {
-            (
-                m["animation"].as_str().unwrap().to_string(),
-                m["sample"].as_u64().unwrap(),
-            )
-        })
-        .collect();
+    let pairs = samples_of(&meta);
     assert_eq!(pairs.len(), meta.len(), "a sample was stored twice");
     let progress: Vec<serde_json::Value> = std::fs::read_to_string(ds.join("progress.jsonl"))
         .unwrap()
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    let attempted: HashSet<(String, u64)> = progress
-        .iter()
-        .map(|p| {
-            (
-                p["animation"].as_str().unwrap().to_string(),
-                p["sample"].as_u64().unwrap(),
-            )
-        })
-        .collect();
+    let attempted = samples_of(&progress);
     assert!(
         progress.len() <= 183 + 1,
         "{} progress lines",

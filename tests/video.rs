@@ -3,52 +3,9 @@
 
 mod common;
 
-use std::collections::HashMap;
 use std::path::Path;
-use std::process::Command;
 
 use common::*;
-
-fn have_ffmpeg() -> bool {
-    Command::new("ffmpeg").arg("-version").output().is_ok()
-}
-
-/// (width, frames) as ffprobe counts them.
-fn probe(path: &Path) -> (u64, u64) {
-    let out = Command::new("ffprobe")
-        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
-        .args([
-            "-show_entries",
-            "stream=width,nb_read_frames",
-            "-of",
-            "csv=p=0",
-        ])
-        .arg(path)
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    let v: Vec<u64> = text.trim().split(',').map(|x| x.parse().unwrap()).collect();
-    (v[0], v[1])
-}
-
-/// Every frame of `path` as packed RGB8 of `w` x `h`.
-fn decode(path: &Path, w: usize, h: usize) -> Vec<Vec<u8>> {
-    let out = Command::new("ffmpeg")
-        .args(["-v", "error", "-i"])
-        .arg(path)
-        .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "pipe:1"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out.stdout
-        .chunks_exact(3 * w * h)
-        .map(<[u8]>::to_vec)
-        .collect()
-}
 
 fn crop(rgb: &[u8], w: usize, x: usize, y: usize, cw: usize, ch: usize) -> Vec<u8> {
     let mut out = Vec::with_capacity(3 * cw * ch);
@@ -58,27 +15,9 @@ fn crop(rgb: &[u8], w: usize, x: usize, y: usize, cw: usize, ch: usize) -> Vec<u
     out
 }
 
-/// tick -> (command in canonical order, FLAG_* byte), from a `jsonl:` link's output.
-fn link_ticks(path: &Path) -> HashMap<u64, ([f32; 30], u64)> {
-    let names: Vec<&str> = x2c_shared::schema::names().collect();
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).unwrap();
-            let c = &v["controls"];
-            let cmd: [f32; 30] = std::array::from_fn(|i| c[names[i]].as_f64().unwrap() as f32);
-            (
-                v["tick"].as_u64().unwrap(),
-                (cmd, v["flags"].as_u64().unwrap()),
-            )
-        })
-        .collect()
-}
-
 #[test]
 fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_tick() {
-    if !have_ffmpeg() {
+    if !x2c_video::ffmpeg_available() {
         eprintln!("SKIP: ffmpeg not installed (scripts/setup.sh installs it)");
         return;
     }
@@ -107,11 +46,11 @@ fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_ti
         "one frame per control vector: {rec}"
     );
     assert_eq!(rec["left_out"], 0, "{rec}");
-    let (width, frames) = probe(&video);
+    let (width, frames) = x2c_video::probe(&video).unwrap();
     assert_eq!(width, 3 * 256, "three 256 px panels");
     assert!(frames * 100 >= 95 * 90, "{frames} frames of 90");
     let (w, h) = (width as usize, 280usize);
-    let decoded = decode(&video, w, h);
+    let decoded = x2c_video::decode_rgb(&video, w as u32, h as u32).unwrap();
     assert_eq!(decoded.len() as u64, frames);
 
     let ticks = link_ticks(Path::new(report["ticks_log"].as_str().unwrap()));
@@ -129,10 +68,11 @@ fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_ti
         let (cmd, flags) = ticks
             .get(&tick)
             .unwrap_or_else(|| panic!("tick {tick} is not in the link's output"));
+        let cmd: [f32; 30] = std::array::from_fn(|i| cmd[i] as f32);
         // The link's flags and the video's agree on stale (FLAG_STALE = 2).
         assert_eq!(line["stale"].as_bool().unwrap(), flags & 2 != 0, "{line}");
         let panel = crop(frame, w, 512, 0, 256, 256);
-        let s = ssim.rgb(&panel, twin.render(cmd), 256, 256).unwrap();
+        let s = ssim.rgb(&panel, twin.render(&cmd), 256, 256).unwrap();
         worst = worst.min(s);
         stale_checked += usize::from(flags & 2 != 0);
     }
@@ -157,7 +97,7 @@ fn log_seqs(path: &Path) -> Vec<u64> {
 
 #[test]
 fn a_stopped_recorder_never_holds_up_a_lossless_set() {
-    if !have_ffmpeg() {
+    if !x2c_video::ffmpeg_available() {
         eprintln!("SKIP: ffmpeg not installed (scripts/setup.sh installs it)");
         return;
     }

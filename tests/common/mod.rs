@@ -232,3 +232,24 @@ pub fn status_json(pipeline: &str) -> serde_json::Value {
     );
     serde_json::from_slice(&out.stdout).unwrap()
 }
+
+/// A `jsonl:` link's output, by tick: (command in canonical order, `FLAG_*` byte).
+#[allow(dead_code)]
+pub fn link_ticks(path: &Path) -> std::collections::HashMap<u64, (Vec<f64>, u64)> {
+    let names: Vec<&str> = x2c_shared::schema::names().collect();
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let cmd = names
+                .iter()
+                .map(|n| v["controls"][*n].as_f64().unwrap())
+                .collect();
+            (
+                v["tick"].as_u64().unwrap(),
+                (cmd, v["flags"].as_u64().unwrap()),
+            )
+        })
+        .collect()
+}

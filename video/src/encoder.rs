@@ -150,32 +150,68 @@ impl Drop for Encoder {
     }
 }
 
+/// Whether the `ffmpeg` command runs here.
+pub fn ffmpeg_available() -> bool {
+    Command::new("ffmpeg").arg("-version").output().is_ok()
+}
+
+/// (width, frames) of the first video stream of `path`, as ffprobe counts them (decoding).
+pub fn probe(path: &Path) -> Result<(u32, u64), VideoError> {
+    let out = Command::new("ffprobe")
+        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
+        .args([
+            "-show_entries",
+            "stream=width,nb_read_frames",
+            "-of",
+            "csv=p=0",
+        ])
+        .arg(path)
+        .output()
+        .map_err(|e| VideoError::NoFfmpeg(e.to_string()))?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut it = text.trim().split(',');
+    match (
+        it.next().and_then(|w| w.parse().ok()),
+        it.next().and_then(|n| n.parse().ok()),
+    ) {
+        (Some(w), Some(n)) if out.status.success() => Ok((w, n)),
+        _ => Err(VideoError::Ffmpeg {
+            path: path.to_path_buf(),
+            message: format!(
+                "ffprobe: {} {}",
+                text.trim(),
+                String::from_utf8_lossy(&out.stderr).trim()
+            ),
+        }),
+    }
+}
+
+/// Every frame of `path` decoded to packed RGB8 of `width` x `height` (what a viewer of the
+/// file sees, after the codec).
+pub fn decode_rgb(path: &Path, width: u32, height: u32) -> Result<Vec<Vec<u8>>, VideoError> {
+    let out = Command::new("ffmpeg")
+        .args(["-v", "error", "-nostdin", "-i"])
+        .arg(path)
+        .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "pipe:1"])
+        .output()
+        .map_err(|e| VideoError::NoFfmpeg(e.to_string()))?;
+    if !out.status.success() {
+        return Err(VideoError::Ffmpeg {
+            path: path.to_path_buf(),
+            message: String::from_utf8_lossy(&out.stderr).trim().to_string(),
+        });
+    }
+    let n = 3 * width as usize * height as usize;
+    Ok(out.stdout.chunks_exact(n).map(<[u8]>::to_vec).collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn ffprobe_frames(path: &Path) -> Option<(u64, u64)> {
-        let out = Command::new("ffprobe")
-            .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
-            .args([
-                "-show_entries",
-                "stream=nb_read_frames,width",
-                "-of",
-                "csv=p=0",
-            ])
-            .arg(path)
-            .output()
-            .ok()?;
-        let text = String::from_utf8_lossy(&out.stdout);
-        let mut it = text.trim().split(',');
-        let w = it.next()?.parse().ok()?;
-        let n = it.next()?.parse().ok()?;
-        Some((w, n))
-    }
-
     #[test]
     fn writes_a_playable_file_with_every_frame() {
-        if Command::new("ffmpeg").arg("-version").output().is_err() {
+        if !ffmpeg_available() {
             // No ffmpeg on this machine (scripts/setup.sh installs it): nothing to test.
             return;
         }
@@ -191,7 +227,15 @@ mod tests {
             Err(VideoError::FrameSize { .. })
         ));
         assert_eq!(enc.finish().unwrap(), 10);
-        assert_eq!(ffprobe_frames(&path), Some((64, 10)));
+        assert_eq!(probe(&path).unwrap(), (64, 10));
+        let frames = decode_rgb(&path, 64, 32).unwrap();
+        assert_eq!(frames.len(), 10);
+        // Flat grey frames survive the codec within a few levels.
+        assert!(
+            frames[5].iter().all(|&v| (v as i32 - 100).abs() <= 3),
+            "{:?}",
+            &frames[5][..6]
+        );
         assert!(matches!(
             Encoder::create(&path, 63, 32, 25.0),
             Err(VideoError::Size { .. })

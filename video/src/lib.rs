@@ -14,5 +14,5 @@ pub mod font;
 pub mod twin;
 
 pub use canvas::Canvas;
-pub use encoder::{Encoder, VideoError};
+pub use encoder::{decode_rgb, ffmpeg_available, probe, Encoder, VideoError};
 pub use twin::Twin;

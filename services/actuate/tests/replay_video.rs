@@ -1,30 +1,6 @@
 //! `--replay ... --video`: a session rendered tick by tick as the robot's twin.
 
-use std::path::Path;
 use std::process::Command;
-
-fn have_ffmpeg() -> bool {
-    Command::new("ffmpeg").arg("-version").output().is_ok()
-}
-
-/// Every frame of `path` as packed RGB8 of `w` x `h`.
-fn decode(path: &Path, w: usize, h: usize) -> Vec<Vec<u8>> {
-    let out = Command::new("ffmpeg")
-        .args(["-v", "error", "-i"])
-        .arg(path)
-        .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "pipe:1"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out.stdout
-        .chunks_exact(3 * w * h)
-        .map(<[u8]>::to_vec)
-        .collect()
-}
 
 /// Mean absolute difference of the twin panels (the top `w` x `w` square) of two frames.
 fn panel_diff(a: &[u8], b: &[u8], w: usize) -> f64 {
@@ -39,7 +15,7 @@ fn panel_diff(a: &[u8], b: &[u8], w: usize) -> f64 {
 
 #[test]
 fn a_replay_through_an_e_stop_is_one_frame_per_tick_frozen_from_the_e_stop_on() {
-    if !have_ffmpeg() {
+    if !x2c_video::ffmpeg_available() {
         eprintln!("SKIP: ffmpeg not installed (scripts/setup.sh installs it)");
         return;
     }
@@ -88,7 +64,7 @@ fn a_replay_through_an_e_stop_is_one_frame_per_tick_frozen_from_the_e_stop_on() 
         })
         .collect();
     let (w, h) = (256usize, 280usize);
-    let frames = decode(&video, w, h);
+    let frames = x2c_video::decode_rgb(&video, w as u32, h as u32).unwrap();
     assert_eq!(frames.len(), flags.len(), "one video frame per tick");
     let estop_tick = flags
         .iter()

@@ -132,26 +132,27 @@ impl Bus {
     /// per video frame), and history 1 (a late reader gets the current command at once).
     pub fn tick_sender(&self) -> Result<Sender<TickMsg>, BusError> {
         let name = self.names.ticks();
-        let svc = self.small_service::<TickMsg>(
-            &name,
-            true,
-            1,
-            limits::TICK_BUFFER,
-            limits::TELEMETRY_SUBSCRIBERS,
-        )?;
-        self.make_sender(svc, &name, false)
+        self.make_sender(self.tick_service()?, &name, false)
     }
 
     pub fn tick_receiver(&self) -> Result<Receiver<TickMsg>, BusError> {
         let name = self.names.ticks();
-        let svc = self.small_service::<TickMsg>(
-            &name,
+        self.make_receiver(self.tick_service()?, &name, 1)
+    }
+
+    fn tick_service(
+        &self,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, TickMsg, ()>,
+        BusError,
+    > {
+        self.small_service::<TickMsg>(
+            &self.names.ticks(),
             true,
             1,
             limits::TICK_BUFFER,
             limits::TELEMETRY_SUBSCRIBERS,
-        )?;
-        self.make_receiver(svc, &name, 1)
+        )
     }
 
     /// The supervisor's event log: the last 16 events reach a late reader.
