@@ -98,8 +98,12 @@ pub struct CollectedLine {
     pub ctrl_value: Vec<f32>,
     pub animation: String,
     pub sample: usize,
-    /// The actuator tick whose command this is (a `jsonl:` link's line has the same `tick`).
+    /// The actuator tick whose command this is (a `jsonl:` link's line has the same `tick`),
+    /// counted by the actuator process `actuator_pid` (a resumed collection's ticks are another
+    /// actuator's and count from 0 again).
     pub tick: u64,
+    #[serde(default)]
+    pub actuator_pid: u32,
     pub capture_ns: u64,
 }
 
@@ -140,6 +144,7 @@ enum Outcome1 {
         size: (u32, u32),
         command: [f32; NUM_CONTROLS],
         tick: u64,
+        actuator_pid: u32,
         capture_ns: u64,
     },
     Moving,
@@ -420,7 +425,7 @@ impl Out {
         rgb: &[u8],
         (w, h): (u32, u32),
         command: &[f32; NUM_CONTROLS],
-        tick: u64,
+        (tick, actuator_pid): (u64, u32),
         capture_ns: u64,
     ) -> Result<Option<usize>> {
         if self.size.is_some_and(|s| s != (w, h)) {
@@ -457,6 +462,7 @@ impl Out {
                 animation: anim.to_string(),
                 sample,
                 tick,
+                actuator_pid,
                 capture_ns,
             },
         )?;
@@ -657,8 +663,17 @@ pub fn run(o: &CollectOptions, stop: impl Fn() -> bool) -> Result<CollectReport>
                         size,
                         command,
                         tick,
+                        actuator_pid,
                         capture_ns,
-                    } => match out.push(name, k, &rgb, size, &command, tick, capture_ns)? {
+                    } => match out.push(
+                        name,
+                        k,
+                        &rgb,
+                        size,
+                        &command,
+                        (tick, actuator_pid),
+                        capture_ns,
+                    )? {
                         Some(idx) => {
                             report.kept += 1;
                             out.progress(name, k, "kept", Some(idx))?;
@@ -801,6 +816,7 @@ fn take(
                 size: (frame.width, frame.height),
                 command: tick.command,
                 tick: tick.tick,
+                actuator_pid: tick.pid,
                 capture_ns: frame.capture_ns,
             }));
         }
