@@ -286,11 +286,44 @@ VARIANTS = {
 }
 
 
+def to_fp16_boundary(path):
+    """Rewrites the model at `path` so that every graph input and output is float16 (a Cast at
+    each boundary, the float32 body unchanged): the signature of an fp16 export, which the CPU
+    provider cannot run end to end (no float16 GridSample) and x2c must refuse by its dtype."""
+    m = onnx.load(path)
+    g = m.graph
+    casts_in, casts_out = [], []
+    for i in g.input:
+        if i.type.tensor_type.elem_type != TensorProto.FLOAT:
+            continue
+        inner = i.name + "_f32"
+        for n in g.node:
+            n.input[:] = [inner if x == i.name else x for x in n.input]
+        casts_in.append(helper.make_node("Cast", [i.name], [inner], to=TensorProto.FLOAT))
+        i.type.tensor_type.elem_type = TensorProto.FLOAT16
+    for o in g.output:
+        if o.type.tensor_type.elem_type != TensorProto.FLOAT:
+            continue
+        inner = o.name + "_f32"
+        for n in g.node:
+            n.output[:] = [inner if x == o.name else x for x in n.output]
+            n.input[:] = [inner if x == o.name else x for x in n.input]
+        casts_out.append(helper.make_node("Cast", [inner], [o.name], to=TensorProto.FLOAT16))
+        o.type.tensor_type.elem_type = TensorProto.FLOAT16
+    nodes = casts_in + list(g.node) + casts_out
+    del g.node[:]
+    g.node.extend(nodes)
+    onnx.checker.check_model(m)
+    onnx.save(m, path)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--variant", choices=sorted(VARIANTS), default="small")
     ap.add_argument("--out", required=True)
     ap.add_argument("--wrong", choices=["motion_extractor", "warping_spade", "appearance_feature_extractor"])
+    ap.add_argument("--fp16", choices=["motion_extractor", "warping_spade", "appearance_feature_extractor"],
+                    help="give this model float16 inputs and outputs (an fp16 export's signature)")
     a = ap.parse_args()
     w = VARIANTS[a.variant]
     os.makedirs(a.out, exist_ok=True)
@@ -301,6 +334,8 @@ def main():
     mlp(p("stitching"), 126, [128, 128, 64], 65, 4)
     mlp(p("stitching_eye"), 66, [256, 256, 128, 128, 64], 63, 5)
     mlp(p("stitching_lip"), 65, [128, 128, 64], 63, 6)
+    if a.fp16:
+        to_fp16_boundary(p(a.fp16))
     for f in sorted(os.listdir(a.out)):
         print(f"{f}: {os.path.getsize(os.path.join(a.out, f))} bytes")
 

@@ -112,6 +112,16 @@ pub enum BundleError {
         expected: String,
         actual: String,
     },
+    /// A tensor that is not float32 (an fp16 export, say): ONNX Runtime's CPU provider has no
+    /// float16 kernel for GridSample, so such a bundle would start and then fail inside the
+    /// runtime with an unclear type error. Refused up front instead.
+    #[error("warp bundle: {path}: {kind} `{tensor}` is {dtype}; x2c runs the LivePortrait models in float32 (ONNX Runtime's CPU provider has no float16 GridSample): use the bundle's fp32 export (FasterLivePortrait's fp32 `liveportrait_onnx/` files, docs/warp.md) instead of its {dtype} one")]
+    Dtype {
+        path: PathBuf,
+        kind: &'static str,
+        tensor: String,
+        dtype: String,
+    },
 }
 
 fn dims_match(want: &[i64], have: &[i64]) -> bool {
@@ -146,6 +156,17 @@ pub fn check_signature(
         expected,
         actual,
     };
+    // Element types first: an fp16 export has the right names and shapes.
+    for (kind, list) in [("input", ins), ("output", outs)] {
+        if let Some(t) = list.iter().find(|t| t.dtype != "float32") {
+            return Err(BundleError::Dtype {
+                path: path.to_path_buf(),
+                kind,
+                tensor: t.name.clone(),
+                dtype: t.dtype.clone(),
+            });
+        }
+    }
     for (name, want) in spec.inputs {
         let Some(t) = ins.iter().find(|t| t.name == *name) else {
             return Err(mismatch(
@@ -345,7 +366,32 @@ mod tests {
         TensorDesc {
             name: name.into(),
             dims: dims.to_vec(),
+            dtype: "float32".into(),
         }
+    }
+
+    #[test]
+    fn a_float16_tensor_is_refused_naming_file_tensor_and_dtype() {
+        let spec = &SPECS[1];
+        let p = Path::new("/b/motion_extractor.onnx");
+        let mut ins = [t("img", &[1, 3, 256, 256])];
+        ins[0].dtype = "float16".into();
+        let outs: Vec<TensorDesc> = MOTION_OUTPUTS.iter().map(|(n, d)| t(n, d)).collect();
+        let e = check_signature(spec, p, &ins, &outs).unwrap_err();
+        assert!(matches!(e, BundleError::Dtype { .. }));
+        let e = e.to_string();
+        assert!(
+            e.contains("motion_extractor.onnx")
+                && e.contains("input `img` is float16")
+                && e.contains("fp32 export"),
+            "{e}"
+        );
+        let mut outs = outs;
+        outs[2].dtype = "int64".into();
+        let e = check_signature(spec, p, &[t("img", &[1, 3, 256, 256])], &outs)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("output `roll` is int64"), "{e}");
     }
 
     #[test]

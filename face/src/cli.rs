@@ -83,11 +83,10 @@ pub fn models_check(dir: &Path) -> Result<(Vec<ModelReport>, String, bool)> {
             (None, false) => "absent (optional)",
         };
         text.push_str(&format!("{}: {status} - {}\n", r.file, r.role));
-        for i in &r.inputs {
-            text.push_str(&format!("    in  {i}\n"));
-        }
-        for o in &r.outputs {
-            text.push_str(&format!("    out {o}\n"));
+        for (dir, list) in [("in ", &r.inputs), ("out", &r.outputs)] {
+            for t in list {
+                text.push_str(&format!("    {dir} {t} {}\n", t.dtype));
+            }
         }
         if let Some(e) = &r.error {
             text.push_str(&format!("    error: {e}\n"));
@@ -311,7 +310,7 @@ pub fn run_models(cmd: ModelsCmd) -> Result<()> {
             }
             if !ok {
                 bail!(
-                    "bundle {} does not match LivePortrait's tensor names and shapes",
+                    "bundle {} does not match LivePortrait's tensor names, shapes and element types",
                     dir.display()
                 );
             }

@@ -23,6 +23,14 @@ pub mod source;
 /// image, the face detector file, and the mapping model's contract ([`x2c_model::is_permanent`]).
 pub fn is_permanent(e: &(dyn std::error::Error + 'static)) -> bool {
     use bundle::BundleError;
+    // `WarpError`'s variants are transparent: the error they wrap is not in the `source()`
+    // chain, so look inside.
+    match e.downcast_ref::<liveportrait::WarpError>() {
+        Some(liveportrait::WarpError::Bundle(b)) => return is_permanent(b),
+        Some(liveportrait::WarpError::Detect(d)) => return is_permanent(d),
+        Some(liveportrait::WarpError::Image(i)) => return is_permanent(i),
+        _ => {}
+    }
     x2c_model::is_permanent(e)
         || matches!(
             e.downcast_ref::<BundleError>(),
@@ -30,6 +38,7 @@ pub fn is_permanent(e: &(dyn std::error::Error + 'static)) -> bool {
                 BundleError::NoDir { .. }
                     | BundleError::Missing { .. }
                     | BundleError::Mismatch { .. }
+                    | BundleError::Dtype { .. }
             )
         )
         || matches!(

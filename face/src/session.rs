@@ -25,11 +25,14 @@ impl Default for RunOptions {
     }
 }
 
-/// A tensor of a model's signature: name and declared dims (-1 = dynamic).
+/// A tensor of a model's signature: name, declared dims (-1 = dynamic) and element type.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct TensorDesc {
     pub name: String,
     pub dims: Vec<i64>,
+    /// ONNX's name of the element type: `float32`, `float16`, `int64`, ... (`other` for a
+    /// non-tensor value).
+    pub dtype: String,
 }
 
 impl std::fmt::Display for TensorDesc {
@@ -47,10 +50,19 @@ pub fn fmt_dims(d: &[i64]) -> String {
     format!("[{}]", parts.join(", "))
 }
 
+/// ONNX's name of an element type (`ort`'s `Float32` -> `float32`).
+fn dtype_name(t: ort::value::TensorElementType) -> String {
+    format!("{t:?}").to_ascii_lowercase()
+}
+
 fn desc(list: &[ort::value::Outlet]) -> Vec<TensorDesc> {
     list.iter()
         .map(|o| TensorDesc {
             name: o.name().to_string(),
+            dtype: match o.dtype() {
+                ValueType::Tensor { ty, .. } => dtype_name(*ty),
+                _ => "other".into(),
+            },
             dims: match o.dtype() {
                 v @ ValueType::Tensor { .. } => v
                     .tensor_shape()

@@ -20,6 +20,11 @@ fn repo() -> PathBuf {
 
 /// Writes a small stand-in bundle (optionally with one wrong file) into a fresh temp folder.
 fn make_bundle(tag: &str, wrong: Option<&str>) -> PathBuf {
+    make_bundle_with(tag, wrong.map(|w| ["--wrong", w]))
+}
+
+/// The same with extra generator arguments (`--wrong M`, `--fp16 M`).
+fn make_bundle_with(tag: &str, extra: Option<[&str; 2]>) -> PathBuf {
     let py = repo().join(".x2c/venv/bin/python");
     assert!(
         py.is_file(),
@@ -32,8 +37,8 @@ fn make_bundle(tag: &str, wrong: Option<&str>) -> PathBuf {
     cmd.arg(repo().join("scripts/make_liveportrait_standin.py"))
         .args(["--variant", "small", "--out"])
         .arg(&dir);
-    if let Some(w) = wrong {
-        cmd.args(["--wrong", w]);
+    if let Some(args) = extra {
+        cmd.args(args);
     }
     let out = cmd.output().unwrap();
     assert!(
@@ -59,6 +64,45 @@ fn opts() -> EngineOptions {
         stitching: true,
         crop_smoothing: 0.0,
     }
+}
+
+#[test]
+fn an_fp16_model_is_refused_at_load_and_by_the_check_naming_file_tensor_and_dtype() {
+    // The motion extractor of an fp16 export: the right names and shapes, float16 tensors.
+    let dir = make_bundle_with("fp16", Some(["--fp16", "motion_extractor"]));
+    let e = Bundle::load(&dir, RunOptions::default())
+        .err()
+        .expect("refused");
+    assert!(matches!(e, BundleError::Dtype { .. }), "{e}");
+    let msg = e.to_string();
+    let file = dir.join("motion_extractor.onnx").display().to_string();
+    assert!(
+        msg.contains(&file)
+            && msg.contains("input `img` is float16")
+            && msg.contains("fp32 export"),
+        "{msg}"
+    );
+    // A permanent configuration error: the stage exits 78 and is not restarted, also when it
+    // comes wrapped in the engine's error (as the warp stage gets it).
+    assert!(x2c_face::is_permanent(&e));
+    let wrapped = x2c_face::liveportrait::WarpError::from(e);
+    assert!(x2c_face::is_permanent(&wrapped));
+    let reports = x2c_face::bundle::check_dir(&dir, RunOptions::default()).unwrap();
+    let me = reports
+        .iter()
+        .find(|r| r.file == "motion_extractor.onnx")
+        .unwrap();
+    assert!(
+        me.error.as_deref().is_some_and(|m| m.contains("float16")),
+        "{:?}",
+        me.error
+    );
+    assert_eq!(me.inputs[0].dtype, "float16");
+    assert!(reports
+        .iter()
+        .filter(|r| r.file != "motion_extractor.onnx")
+        .all(|r| r.error.is_none()));
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
