@@ -608,32 +608,9 @@ pub fn run(o: &CollectOptions, stop: impl Fn() -> bool) -> Result<CollectReport>
         resumed_past,
         ..Default::default()
     };
-    let mut pump = |sup: &mut Supervisor, io: &mut Io| -> Result<()> {
-        if let Outcome::StageExited {
-            stage,
-            how,
-            last_err,
-            ..
-        } = sup.supervise(|_| true)
-        {
-            bail!("stage {} {how}: {last_err}", stage.as_str());
-        }
-        io.drain()?;
-        // Sleep on the tick stream: a tick every actuator period.
-        io.ticks.wait(Duration::from_millis(20));
-        Ok(())
-    };
     let result = (|| -> Result<()> {
         if !o.out.join(NEUTRAL_IMAGE).exists() {
-            match take(
-                o,
-                &mut io,
-                &mut sup,
-                &mut pump,
-                &neutral(),
-                &stop,
-                &mut report,
-            )? {
+            match take(o, &mut io, &mut sup, &neutral(), &stop, &mut report)? {
                 Some(Outcome1::Kept { rgb, size, .. }) => {
                     let (w, h) = size;
                     write_atomic(&o.out.join(NEUTRAL_IMAGE), &encode_png(&rgb, w, h)?)?;
@@ -652,9 +629,7 @@ pub fn run(o: &CollectOptions, stop: impl Fn() -> bool) -> Result<CollectReport>
                     continue;
                 }
                 let target = anim.sample(t);
-                let Some(outcome) =
-                    take(o, &mut io, &mut sup, &mut pump, &target, &stop, &mut report)?
-                else {
+                let Some(outcome) = take(o, &mut io, &mut sup, &target, &stop, &mut report)? else {
                     return Ok(()); // stopped
                 };
                 match outcome {
@@ -745,12 +720,29 @@ pub fn run(o: &CollectOptions, stop: impl Fn() -> bool) -> Result<CollectReport>
     Ok(report)
 }
 
+/// One turn of the collector's loop: the supervisor's (a stage that failed for good ends the
+/// collection), then whatever arrived, then a sleep on the tick stream (a tick every actuator
+/// period) up to 20 ms.
+fn pump(sup: &mut Supervisor, io: &mut Io) -> Result<()> {
+    if let Outcome::StageExited {
+        stage,
+        how,
+        last_err,
+        ..
+    } = sup.supervise(|_| true)
+    {
+        bail!("stage {} {how}: {last_err}", stage.as_str());
+    }
+    io.drain()?;
+    io.ticks.wait(Duration::from_millis(20));
+    Ok(())
+}
+
 /// Drives the robot to `target` and takes the first frame after it settled. `None`: stopped.
 fn take(
     o: &CollectOptions,
     io: &mut Io,
     sup: &mut Supervisor,
-    pump: &mut impl FnMut(&mut Supervisor, &mut Io) -> Result<()>,
     target: &[f32; NUM_CONTROLS],
     stop: &impl Fn() -> bool,
     report: &mut CollectReport,

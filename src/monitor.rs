@@ -50,6 +50,8 @@ pub struct MonitorState {
     /// The twin of that tick's command, and the ground truth (synthetic performer), rendered.
     pub twin: Option<Image>,
     pub truth: Option<Image>,
+    /// The newest ground truth of a synthetic performer (rendered as `truth`).
+    pub truth_msg: Option<GroundTruthMsg>,
     /// One sample per second of the last minute, oldest first (the overview's sparklines).
     pub history: VecDeque<HistorySample>,
 }
@@ -180,6 +182,17 @@ impl Feeds {
         &self.bus
     }
 
+    /// Renders the twin (the newest tick's command) and the ground truth into `st`: only for
+    /// the image view, which alone shows them (not on every update, nor for `--json`).
+    pub fn render_images(&self, st: &mut MonitorState) {
+        let mut renderer = self.renderer.borrow_mut();
+        let Some(r) = renderer.as_mut() else { return };
+        st.twin = st.tick.map(|t| render(r, &t.command, &twin_label(&t)));
+        st.truth = st
+            .truth_msg
+            .map(|g| render(r, &g.values, &format!("frame {}", g.seq)));
+    }
+
     /// Takes whatever arrived since the last call.
     pub fn update(&self, st: &mut MonitorState) {
         for (s, rx) in &self.stages {
@@ -199,22 +212,11 @@ impl Feeds {
         if let Ok(Some(p)) = self.preview.latest() {
             st.preview = Some(Box::new(p));
         }
-        let mut renderer = self.renderer.borrow_mut();
         if let Ok(Some(t)) = self.ticks.latest() {
-            if st
-                .tick
-                .is_none_or(|old| old.command != t.command || old.flags != t.flags)
-            {
-                st.twin = renderer
-                    .as_mut()
-                    .map(|r| render(r, &t.command, &twin_label(&t)));
-            }
             st.tick = Some(t);
         }
         if let Ok(Some(g)) = self.truth.latest() {
-            st.truth = renderer
-                .as_mut()
-                .map(|r| render(r, &g.values, &format!("frame {}", g.seq)));
+            st.truth_msg = Some(g);
         }
         st.sample_history(monotonic_ns());
         while let Ok(Some(e)) = self.events.try_recv() {
@@ -809,6 +811,9 @@ pub fn run_tui(pipeline: &str) -> Result<()> {
             }
             while let Ok(m) = swap_rx.try_recv() {
                 st.events.push_back(m);
+            }
+            if st.view == View::Image {
+                feeds.render_images(&mut st);
             }
             terminal.draw(|f| draw(f, &st))?;
             if !event::poll(Duration::from_millis(200))? {

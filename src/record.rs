@@ -355,8 +355,7 @@ pub fn run(
                 let id = source.unwrap_or_default();
                 match camera.get(id) {
                     Some(cam) => {
-                        let cam = cam.clone();
-                        w.frame(t, Some(id.1), Some(&cam), warped.get(id), false)?;
+                        w.frame(t, Some(id.1), Some(cam), warped.get(id), false)?;
                         shown = Some(id);
                         last_frame_ns = Some(t.t_ns);
                     }
@@ -364,9 +363,9 @@ pub fn run(
                 }
             } else if last_frame_ns.is_some_and(|f| t.t_ns >= f + frame_ns) {
                 // No new vector for a frame period: keep the clock going with the command.
-                let cam = shown.and_then(|id| camera.get(id)).cloned();
-                let war = shown.and_then(|id| warped.get(id)).cloned();
-                w.frame(t, shown.map(|s| s.1), cam.as_ref(), war.as_ref(), true)?;
+                let cam = shown.and_then(|id| camera.get(id));
+                let war = shown.and_then(|id| warped.get(id));
+                w.frame(t, shown.map(|s| s.1), cam, war, true)?;
                 last_frame_ns = Some(t.t_ns);
             }
             if t.stale() {

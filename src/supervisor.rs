@@ -527,10 +527,6 @@ impl Supervisor {
         }
     }
 
-    pub fn bus(&self) -> &Bus {
-        &self.plant.bus
-    }
-
     /// Records an event: the log, the in-memory list, and the bus (the monitor's event log).
     pub fn event(&mut self, msg: String) {
         tracing::info!("{msg}");
@@ -545,10 +541,6 @@ impl Supervisor {
     pub fn telemetry(&self, stage: Stage) -> Option<Telemetry> {
         self.pid(stage)
             .and_then(|pid| self.plant.latest.get(&pid).copied())
-    }
-
-    pub fn telemetry_of_pid(&self, pid: u32) -> Option<Telemetry> {
-        self.plant.latest.get(&pid).copied()
     }
 
     /// Pid of the stage's current (newest) process.
@@ -586,7 +578,8 @@ impl Supervisor {
             if let Some(out) = self.step_restarts(now) {
                 return out;
             }
-            if let Some(out) = self.serve_swaps(now) {
+            self.serve_swaps(now);
+            if let Some(out) = self.restart_missing(now) {
                 return out;
             }
             if done(self) {
@@ -737,7 +730,7 @@ impl Supervisor {
     }
 
     /// Takes new swap requests and advances the running swap.
-    fn serve_swaps(&mut self, now: Instant) -> Option<Outcome> {
+    fn serve_swaps(&mut self, now: Instant) {
         let mut finished = Vec::new();
         if let Some(server) = &self.swap_server {
             while let Ok(Some(ticket)) = server.receive() {
@@ -773,22 +766,27 @@ impl Supervisor {
                 }
             }
         }
-        // A failed swap can leave a stage without a process (the old one drained, its
-        // replacement failed): that is a crash, restarted like one.
-        if self.swaps.busy().is_none() {
-            for stage in self.managed.clone() {
-                let restarting = self.restarts.iter().any(|r| r.dead.stage == stage);
-                if self.plant.pid(stage).is_none() && !restarting {
-                    let dead = Exit {
-                        pid: 0,
-                        stage,
-                        how: "was left without a process by a failed swap".into(),
-                        code: None,
-                        last_err: String::new(),
-                    };
-                    if let Some(out) = self.on_crash(dead, now) {
-                        return Some(out);
-                    }
+    }
+
+    /// A failed swap can leave a stage without a process (the old one drained, its
+    /// replacement failed): that is a crash, restarted like one. Every managed stage has a
+    /// process, a restart under way, or a swap that owns it.
+    fn restart_missing(&mut self, now: Instant) -> Option<Outcome> {
+        if self.swaps.busy().is_some() {
+            return None;
+        }
+        for stage in self.managed.clone() {
+            let restarting = self.restarts.iter().any(|r| r.dead.stage == stage);
+            if self.plant.pid(stage).is_none() && !restarting {
+                let dead = Exit {
+                    pid: 0,
+                    stage,
+                    how: "was left without a process by a failed swap".into(),
+                    code: None,
+                    last_err: String::new(),
+                };
+                if let Some(out) = self.on_crash(dead, now) {
+                    return Some(out);
                 }
             }
         }

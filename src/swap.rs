@@ -374,10 +374,11 @@ impl Swap {
                 let old_gone = ops.exited(old).is_some();
                 let handover = match first_seq(ops.telemetry(new)) {
                     Some(first) => first,
-                    None if now > deadline || old_gone => first_seq(ops.telemetry(old))
-                        .and(ops.telemetry(old))
-                        .map(|t| t.last_seq + 1)
-                        .unwrap_or(0),
+                    // No frame came: hand over after the old one's last frame, if it had any.
+                    None if now > deadline || old_gone => ops
+                        .telemetry(old)
+                        .filter(|t| first_seq(Some(*t)).is_some())
+                        .map_or(0, |t| t.last_seq + 1),
                     None => return None,
                 };
                 return self.drain(ops, now, handover);
@@ -644,10 +645,6 @@ impl<T> Desk<T> {
 
     pub fn owns(&self, pid: u32) -> bool {
         self.active.as_ref().is_some_and(|(s, _)| s.owns(pid))
-    }
-
-    pub fn phase(&self) -> Option<Phase> {
-        self.active.as_ref().map(|(s, _)| s.phase())
     }
 
     /// A new request. Refused at once while a swap runs (the running one goes on); else

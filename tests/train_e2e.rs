@@ -658,13 +658,10 @@ fn a_model_trained_on_a_collection_from_the_twin_loads_in_regress_and_beats_mean
     let r = eval_model(&model, &ds, "test", &dir.join("eval.png"), &[]);
     let mae = r["model"]["mae"].as_f64().unwrap();
     let mean = r["baselines"]["mean"]["mae"].as_f64().unwrap();
-    eprintln!(
-        "collected {pairs} pairs; held-out n {}: model MAE {mae:.4} vs MEAN {mean:.4}",
-        r["n"]
-    );
     assert!(
         mae < mean,
-        "model {mae} vs MEAN {mean} on the held-out collection"
+        "collected {pairs} pairs; held-out n {}: model MAE {mae} vs MEAN {mean}",
+        r["n"]
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

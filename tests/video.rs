@@ -17,10 +17,10 @@ fn crop(rgb: &[u8], w: usize, x: usize, y: usize, cw: usize, ch: usize) -> Vec<u
 
 #[test]
 fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_tick() {
-    if !x2c_video::ffmpeg_available() {
-        eprintln!("SKIP: ffmpeg not installed (scripts/setup.sh installs it)");
-        return;
-    }
+    assert!(
+        x2c_video::ffmpeg_available(),
+        "the ffmpeg command is missing: scripts/setup.sh installs it (make test runs it)"
+    );
     let pipeline = unique_pipeline("video");
     let dir = scratch("video");
     let video = dir.join("demo.mp4");
@@ -97,10 +97,10 @@ fn log_seqs(path: &Path) -> Vec<u64> {
 
 #[test]
 fn a_stopped_recorder_never_holds_up_a_lossless_set() {
-    if !x2c_video::ffmpeg_available() {
-        eprintln!("SKIP: ffmpeg not installed (scripts/setup.sh installs it)");
-        return;
-    }
+    assert!(
+        x2c_video::ffmpeg_available(),
+        "the ffmpeg command is missing: scripts/setup.sh installs it (make test runs it)"
+    );
     use std::io::BufRead;
     use std::time::Duration;
     let pipeline = unique_pipeline("recstop");

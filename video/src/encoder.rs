@@ -88,19 +88,6 @@ impl Encoder {
         })
     }
 
-    pub fn width(&self) -> u32 {
-        self.width
-    }
-
-    pub fn height(&self) -> u32 {
-        self.height
-    }
-
-    /// Frames written so far.
-    pub fn frames(&self) -> u64 {
-        self.frames
-    }
-
     fn failure(&self, fallback: String) -> VideoError {
         let lines = self.stderr.lock().map(|s| s.join("; ")).unwrap_or_default();
         VideoError::Ffmpeg {
@@ -211,10 +198,10 @@ mod tests {
 
     #[test]
     fn writes_a_playable_file_with_every_frame() {
-        if !ffmpeg_available() {
-            // No ffmpeg on this machine (scripts/setup.sh installs it): nothing to test.
-            return;
-        }
+        assert!(
+            ffmpeg_available(),
+            "the ffmpeg command is missing: scripts/setup.sh installs it (make test runs it)"
+        );
         let dir = std::env::temp_dir().join(format!("x2c-video-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("t.mp4");

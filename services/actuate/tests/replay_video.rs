@@ -15,10 +15,10 @@ fn panel_diff(a: &[u8], b: &[u8], w: usize) -> f64 {
 
 #[test]
 fn a_replay_through_an_e_stop_is_one_frame_per_tick_frozen_from_the_e_stop_on() {
-    if !x2c_video::ffmpeg_available() {
-        eprintln!("SKIP: ffmpeg not installed (scripts/setup.sh installs it)");
-        return;
-    }
+    assert!(
+        x2c_video::ffmpeg_available(),
+        "the ffmpeg command is missing: scripts/setup.sh installs it (make test runs it)"
+    );
     let dir = std::env::temp_dir().join(format!("x2c-act-video-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();

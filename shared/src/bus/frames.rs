@@ -48,7 +48,6 @@ impl Bus {
             notifier: self.notifier(&service)?,
             svc,
             service,
-            copies: AtomicU64::new(0),
         })
     }
 
@@ -225,13 +224,6 @@ impl FrameSender {
     pub fn attach_recording(&mut self, tap: RecordingTap) {
         self.tap = Some(tap);
     }
-
-    /// Frames copied to the recording channel so far.
-    pub fn recorded(&self) -> u64 {
-        self.tap
-            .as_ref()
-            .map_or(0, |t| t.copies.load(Ordering::Relaxed))
-    }
 }
 
 /// The producer side of a recording side channel (see [`Bus::recording_tap`]).
@@ -246,7 +238,6 @@ pub struct RecordingTap {
     notifier: Notifier<Ipc>,
     svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
     service: String,
-    copies: AtomicU64,
 }
 
 impl RecordingTap {
@@ -271,7 +262,6 @@ impl RecordingTap {
             });
         match sent {
             Ok(()) => {
-                self.copies.fetch_add(1, Ordering::Relaxed);
                 let _ = self.notifier.notify();
             }
             Err(e) => tracing::debug!("recording copy to {}: {e}", self.service),

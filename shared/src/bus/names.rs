@@ -79,6 +79,11 @@ impl ServiceNames {
     pub fn event(data_service: &str) -> String {
         format!("{data_service}/event")
     }
+    /// Event service a request-response server rings after each answer (and once when it
+    /// starts), so a client sleeps on it instead of polling for the response.
+    pub fn answered(rr_service: &str) -> String {
+        format!("{rr_service}/answered")
+    }
     /// Event service on which consumers acknowledge that they connected to a new producer.
     pub fn connected(data_service: &str) -> String {
         format!("{data_service}/connected")

@@ -1,5 +1,11 @@
 //! Request/response: each stage's control channel (drain, resume, handover) and the
 //! supervisor's swap channel.
+//!
+//! iceoryx2's request-response has no wake-up of its own, so each service has a doorbell
+//! (`<service>/answered`, an event service): a server rings it after every answer and once
+//! when it starts; a client opens its listener before it looks for a server or sends, and
+//! sleeps on it (a file descriptor) up to its deadline. Events coalesce and other clients'
+//! answers ring it too, so a client always checks for its own response after a wake-up.
 
 use super::*;
 
@@ -30,12 +36,19 @@ impl Bus {
 
     /// The stage side of its control channel.
     pub fn control_server(&self, stage: Stage) -> Result<ControlServer, BusError> {
+        let name = self.names.control(stage);
         let svc = self.control_service(stage)?;
         let server = svc
             .server_builder()
             .create()
-            .map_err(err("server", &self.names.control(stage)))?;
-        Ok(ControlServer { server, _svc: svc })
+            .map_err(err("server", &name))?;
+        let answered = self.notifier(&ServiceNames::answered(&name))?;
+        let _ = answered.notify();
+        Ok(ControlServer {
+            server,
+            answered,
+            _svc: svc,
+        })
     }
 
     /// Sends one request to a stage and waits up to `timeout` for its answer.
@@ -51,6 +64,7 @@ impl Bus {
             .client_builder()
             .create()
             .map_err(err("client", &name))?;
+        let answered = self.listener(&ServiceNames::answered(&name))?;
         let deadline = Instant::now() + timeout;
         // A stage answers its control channel between messages; it sleeps on its input's event,
         // so poke that event to have it look now rather than at its next frame or timeout.
@@ -65,8 +79,8 @@ impl Bus {
             if let Some(p) = &poke {
                 let _ = p.notify();
             }
-            let round = Instant::now() + Duration::from_millis(25);
-            while Instant::now() < round.min(deadline) {
+            let round = (Instant::now() + Duration::from_millis(25)).min(deadline);
+            loop {
                 while let Some(resp) = pending.receive().map_err(err("response", &name))? {
                     let r = *resp.payload();
                     // With two servers (a swap in progress) only the addressed one counts.
@@ -74,7 +88,11 @@ impl Bus {
                         return Ok(Some(r));
                     }
                 }
-                std::thread::sleep(Duration::from_millis(2));
+                let left = round.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    break;
+                }
+                let _ = answered.timed_wait(|_| {}, left);
             }
         }
         Ok(None)
@@ -107,12 +125,19 @@ impl Bus {
 
     /// The supervisor's side of `x2c swap`.
     pub fn supervisor_server(&self) -> Result<SupervisorServer, BusError> {
+        let name = self.names.supervisor();
         let svc = self.supervisor_service()?;
         let server = svc
             .server_builder()
             .create()
-            .map_err(err("server", &self.names.supervisor()))?;
-        Ok(SupervisorServer { server, _svc: svc })
+            .map_err(err("server", &name))?;
+        let answered = self.notifier(&ServiceNames::answered(&name))?;
+        let _ = answered.notify();
+        Ok(SupervisorServer {
+            server,
+            answered: Rc::new(answered),
+            _svc: svc,
+        })
     }
 
     /// Sends a swap request to the running supervisor and waits up to `timeout` for the answer.
@@ -127,28 +152,40 @@ impl Bus {
             .client_builder()
             .create()
             .map_err(err("client", &name))?;
+        // Before the server check: a server that starts after it still rings this listener.
+        let answered = self.listener(&ServiceNames::answered(&name))?;
+        let wait_until = |until: Instant| {
+            let left = until.saturating_duration_since(Instant::now());
+            if !left.is_zero() {
+                let _ = answered.timed_wait(|_| {}, left);
+            }
+        };
         let connect_deadline = Instant::now() + Duration::from_secs(2);
         while svc.dynamic_config().number_of_servers() == 0 {
-            if Instant::now() > connect_deadline {
+            if Instant::now() >= connect_deadline {
                 return Ok(None);
             }
-            std::thread::sleep(Duration::from_millis(10));
+            wait_until(connect_deadline);
         }
         let pending = client.send_copy(req).map_err(err("request", &name))?;
         let deadline = Instant::now() + timeout;
-        while Instant::now() < deadline {
+        loop {
             if let Some(resp) = pending.receive().map_err(err("response", &name))? {
                 return Ok(Some(*resp.payload()));
             }
-            std::thread::sleep(Duration::from_millis(10));
+            if Instant::now() >= deadline {
+                return Ok(None);
+            }
+            wait_until(deadline);
         }
-        Ok(None)
     }
 }
 
 /// The supervisor side of the swap channel.
 pub struct SupervisorServer {
     server: iceoryx2::port::server::Server<Ipc, SwapRequest, (), SwapResponse, ()>,
+    /// Shared with the tickets: an answer given later rings it too.
+    answered: Rc<Notifier<Ipc>>,
     _svc: iceoryx2::service::port_factory::request_response::PortFactory<
         Ipc,
         SwapRequest,
@@ -164,7 +201,10 @@ impl SupervisorServer {
     /// its own timeout.
     pub fn receive(&self) -> Result<Option<SwapTicket>, BusError> {
         match self.server.receive() {
-            Ok(active) => Ok(active.map(|active| SwapTicket { active })),
+            Ok(active) => Ok(active.map(|active| SwapTicket {
+                active,
+                answered: self.answered.clone(),
+            })),
             Err(e) => Err(BusError::Service {
                 what: "supervisor receive",
                 service: String::new(),
@@ -177,6 +217,7 @@ impl SupervisorServer {
 /// A swap request the supervisor has taken and not yet answered.
 pub struct SwapTicket {
     active: iceoryx2::active_request::ActiveRequest<Ipc, SwapRequest, (), SwapResponse, ()>,
+    answered: Rc<Notifier<Ipc>>,
 }
 
 impl SwapTicket {
@@ -187,12 +228,14 @@ impl SwapTicket {
     /// Sends the answer (a client that has already given up is not an error).
     pub fn answer(self, resp: SwapResponse) {
         let _ = self.active.send_copy(resp);
+        let _ = self.answered.notify();
     }
 }
 
 /// The stage side of the control channel.
 pub struct ControlServer {
     server: iceoryx2::port::server::Server<Ipc, ControlRequest, (), ControlResponse, ()>,
+    answered: Notifier<Ipc>,
     _svc: iceoryx2::service::port_factory::request_response::PortFactory<
         Ipc,
         ControlRequest,
@@ -215,6 +258,7 @@ impl ControlServer {
         })? {
             let resp = handle(active.payload());
             let _ = active.send_copy(resp);
+            let _ = self.answered.notify();
         }
         Ok(())
     }
