@@ -120,7 +120,7 @@ pub fn run(swaps: usize, kills: usize, fps: f64) -> Result<SwapBench> {
         }
         let mut kill_times = Vec::new();
         for _ in 0..kills {
-            let st = crate::status::collect(&pipeline)?;
+            let st = crate::status::collect(&crate::status::Target::single(&pipeline))?;
             let pid = st
                 .stages
                 .get("regress")

@@ -32,6 +32,8 @@ pub struct DemoOptions {
     pub model: Option<PathBuf>,
     /// Also record the side-by-side video (`x2c record`) into this file.
     pub video: Option<PathBuf>,
+    /// `--hosts 2`: vision (capture, warp, regress) and robot (actuate) as two hosts.
+    pub two_hosts: bool,
 }
 
 impl Default for DemoOptions {
@@ -45,12 +47,16 @@ impl Default for DemoOptions {
             mode: "lossless".into(),
             model: None,
             video: None,
+            two_hosts: false,
         }
     }
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct StageReport {
+    /// Its host (`--hosts 2`; absent on one host).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host: Option<String>,
     pub pid: u32,
     pub frames_in: u64,
     pub frames_out: u64,
@@ -126,6 +132,28 @@ pub struct DemoReport {
     /// output (every tick the robot would have got), which the video's twin panel shows.
     pub video: Option<serde_json::Value>,
     pub ticks_log: Option<PathBuf>,
+    /// `--hosts 2`: each host's supervisor, bridge and clock estimate.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hosts: Option<BTreeMap<String, HostReport>>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeReport {
+    pub pid: u32,
+    pub sent: u64,
+    pub received: u64,
+    pub lost: u64,
+    pub dropped: u64,
+    pub rtt_us: u32,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct HostReport {
+    pub supervisor_pid: u32,
+    pub bridge: BridgeReport,
+    /// The other host's clock minus this one's, as this host's bridge estimated it.
+    pub clock_offset_ns: i64,
+    pub clock_uncertainty_ns: u64,
 }
 
 /// `x2c record` as a child of the demo.
@@ -202,7 +230,20 @@ pub fn write_demo_config(o: &DemoOptions) -> Result<PathBuf> {
         "# written by `x2c demo`\n[pipeline]\nname = \"{}\"\nmode = \"{}\"\n\n[capture]\nsource = \"performer\"\nlook = \"robot\"\nfps = {}\nwidth = {}\nheight = {}\nframes = {}\n\n[warp]\nmode = \"passthrough\"\n\n[regress]\nmodel = {:?}\n\n[actuate]\nsink = \"jsonl\"\nlog = {:?}\n",
         o.pipeline, o.mode, o.fps, o.width, o.height, o.frames, model.display().to_string(), dir.join("actuate.jsonl").display().to_string()
     );
-    let text = if o.video.is_some() {
+    let text = if o.two_hosts {
+        let [vision, robot] = free_loopback_ports::<2>()?;
+        let with_host = |t: String, section: &str, host: &str| {
+            t.replacen(&format!("[{section}]\n"), &format!("[{section}]\nhost = \"{host}\"\n"), 1)
+        };
+        let mut t = text;
+        for s in ["capture", "warp", "regress"] {
+            t = with_host(t, s, "vision");
+        }
+        t = with_host(t, "actuate", "robot");
+        format!(
+            "{t}\n# Two hosts on this machine: Zenoh over loopback.\n[hosts.vision]\nzenoh = \"tcp/127.0.0.1:{vision}\"\n\n[hosts.robot]\nzenoh = \"tcp/127.0.0.1:{robot}\"\n"
+        )
+    } else if o.video.is_some() {
         // Every tick the robot would get, to hold the video's twin against.
         format!(
             "{text}link = {:?}\n",
@@ -214,6 +255,19 @@ pub fn write_demo_config(o: &DemoOptions) -> Result<PathBuf> {
     let path = dir.join("demo.toml");
     std::fs::write(&path, text)?;
     Ok(path)
+}
+
+/// `N` loopback TCP ports that were free a moment ago (bound to port 0, then released).
+fn free_loopback_ports<const N: usize>() -> Result<[u16; N]> {
+    let listeners: Vec<std::net::TcpListener> = (0..N)
+        .map(|_| std::net::TcpListener::bind("127.0.0.1:0"))
+        .collect::<std::io::Result<_>>()
+        .context("finding free loopback ports")?;
+    let mut out = [0u16; N];
+    for (o, l) in out.iter_mut().zip(&listeners) {
+        *o = l.local_addr()?.port();
+    }
+    Ok(out)
 }
 
 /// What the actuator's log says about delivery.
@@ -282,7 +336,15 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
         Some(out) => Some(Recorder::start(&o.pipeline, out, o.fps)?),
         None => None,
     };
-    let mut sup = Supervisor::start(&config, true)?;
+    // Two hosts: this process supervises the robot host (actuate, first: the vision host's
+    // regress waits for its consumer across the bridge), a child `x2c up --host vision` the
+    // other.
+    let host = o.two_hosts.then_some("robot");
+    let mut sup = Supervisor::start_on(&config, true, host)?;
+    let mut vision = match host {
+        Some(_) => Some(VisionHost::start(&config)?),
+        None => None,
+    };
     let log_path = sup.config.actuate_log();
     let limit = Duration::from_secs_f64(
         60.0 + if o.fps > 0.0 {
@@ -304,31 +366,47 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
             s.pid(st).is_none() || s.telemetry(st).is_some_and(|t| t.published_ns > mark_ns)
         })
     });
+    // The other host's stages and both bridges, as the robot host's bus has them (its bridge
+    // carries them in), fresh after `mark_ns`.
+    let remote = match &vision {
+        Some(_) => Some(RemoteView::read(&sup.config, mark_ns)?),
+        None => None,
+    };
     let mut stages = BTreeMap::new();
     for st in Stage::ALL {
-        let t = sup.telemetry(st);
+        let t = sup
+            .telemetry(st)
+            .or_else(|| remote.as_ref().and_then(|r| r.stages.get(&st).copied()));
         stages.insert(
             st.as_str().to_string(),
             StageReport {
-                pid: sup.pid(st).unwrap_or(0),
+                host: sup.config.host_of(st).map(str::to_string),
+                pid: t.map(|t| t.pid).unwrap_or(0),
                 frames_in: t.map(|t| t.frames_in).unwrap_or(0),
                 frames_out: t.map(|t| t.frames_out).unwrap_or(0),
                 dropped: t.map(|t| t.dropped).unwrap_or(0),
                 undelivered: t.map(|t| t.undelivered).unwrap_or(0),
                 compute_ms_p50: t.map(|t| t.compute.p50 as f64 / 1000.0).unwrap_or(0.0),
-                rss_bytes: sup
-                    .pid(st)
-                    .map(x2c_shared::runtime::rss_of_pid)
-                    .unwrap_or(0),
+                rss_bytes: match sup.pid(st) {
+                    Some(pid) => x2c_shared::runtime::rss_of_pid(pid),
+                    None => t.map(|t| t.rss_bytes).unwrap_or(0),
+                },
             },
         );
+    }
+    let hosts = match (&remote, &vision) {
+        (Some(r), Some(v)) => Some(r.hosts(std::process::id(), v.pid())),
+        _ => None,
+    };
+    if let Some(v) = vision.take() {
+        v.stop()?;
     }
     // The video ends once the input has been stale a while (the robot easing to neutral).
     let video = match recorder.take() {
         Some(r) => Some(r.finish(Duration::from_secs(30))?),
         None => None,
     };
-    let shm = shm_usage(&o.pipeline);
+    let shm = shm_usage(&sup.config.domain());
     let model_path = sup.config.regress.model.clone();
     sup.stop();
     match outcome {
@@ -343,6 +421,7 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
         } => {
             bail!("stage {} (pid {pid}) {how}: {last_err}", stage.as_str())
         }
+        Outcome::BridgeExited { message, .. } => bail!("{message}"),
     }
     if started.elapsed() > limit {
         bail!("the demo did not finish within {limit:?}");
@@ -387,7 +466,123 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
         video,
         actuate_log: log_path,
         wall_s: started.elapsed().as_secs_f64(),
+        hosts,
     })
+}
+
+/// `x2c up --host vision` as a child of a two-host demo.
+struct VisionHost {
+    child: std::process::Child,
+}
+
+impl VisionHost {
+    fn start(config: &Path) -> Result<VisionHost> {
+        let exe = std::env::current_exe().context("locating the x2c executable")?;
+        let child = std::process::Command::new(exe)
+            .args(["up", "--host", "vision", "--config"])
+            .arg(config)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .context("starting x2c up --host vision")?;
+        Ok(VisionHost { child })
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Stops it as `x2c down` would (its stages in order, then its bridge).
+    fn stop(mut self) -> Result<()> {
+        if self.child.try_wait()?.is_none() {
+            // SAFETY: plain kill(2) of our own child, not yet reaped.
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        }
+        let status = self.child.wait().context("waiting for the vision host")?;
+        if !status.success() {
+            bail!("x2c up --host vision {status}");
+        }
+        Ok(())
+    }
+}
+
+/// What the robot host sees of the vision host: its stages' and both bridges' telemetry.
+struct RemoteView {
+    stages: BTreeMap<Stage, x2c_shared::msg::Telemetry>,
+    bridges: BTreeMap<String, x2c_shared::msg::BridgeTelemetry>,
+}
+
+impl RemoteView {
+    fn read(cfg: &x2c_shared::config::PipelineConfig, after_ns: u64) -> Result<RemoteView> {
+        let bus = x2c_shared::bus::Bus::open_on(
+            &cfg.pipeline.name,
+            cfg.local_host.as_deref(),
+            "x2c-demo-view",
+            cfg.pipeline.mode,
+            Duration::from_secs(1),
+        )?;
+        let hosts = cfg.host_names();
+        let stage_rx: Vec<_> = Stage::ALL
+            .iter()
+            .filter(|&&s| cfg.host_of(s) != cfg.local_host.as_deref())
+            .map(|&s| bus.telemetry_receiver(s).map(|r| (s, r)))
+            .collect::<Result<_, _>>()?;
+        let bridge_rx: Vec<_> = hosts
+            .iter()
+            .map(|h| bus.bridge_telemetry_receiver(h).map(|r| (h.to_string(), r)))
+            .collect::<Result<_, _>>()?;
+        let mut v = RemoteView {
+            stages: BTreeMap::new(),
+            bridges: BTreeMap::new(),
+        };
+        let deadline = Instant::now() + Duration::from_secs(5);
+        let tick = crossbeam_channel::tick(Duration::from_millis(20));
+        while Instant::now() < deadline {
+            for (s, rx) in &stage_rx {
+                while let Ok(Some(t)) = rx.try_recv() {
+                    if t.published_ns > after_ns {
+                        v.stages.insert(*s, t);
+                    }
+                }
+            }
+            for (h, rx) in &bridge_rx {
+                while let Ok(Some(t)) = rx.try_recv() {
+                    if t.published_ns > after_ns {
+                        v.bridges.insert(h.clone(), t);
+                    }
+                }
+            }
+            if v.stages.len() == stage_rx.len() && v.bridges.len() == bridge_rx.len() {
+                break;
+            }
+            let _ = tick.recv();
+        }
+        Ok(v)
+    }
+
+    fn hosts(&self, robot_pid: u32, vision_pid: u32) -> BTreeMap<String, HostReport> {
+        self.bridges
+            .iter()
+            .map(|(h, b)| {
+                (
+                    h.clone(),
+                    HostReport {
+                        supervisor_pid: if h == "robot" { robot_pid } else { vision_pid },
+                        bridge: BridgeReport {
+                            pid: b.pid,
+                            sent: b.sent,
+                            received: b.received,
+                            lost: b.lost,
+                            dropped: b.dropped,
+                            rtt_us: b.rtt_us,
+                        },
+                        clock_offset_ns: b.clock_offset_ns,
+                        clock_uncertainty_ns: b.clock_uncertainty_ns,
+                    },
+                )
+            })
+            .collect()
+    }
 }
 
 pub fn print_human(r: &DemoReport) {
@@ -409,14 +604,31 @@ pub fn print_human(r: &DemoReport) {
     for st in Stage::ALL {
         let s = &r.stages[st.as_str()];
         println!(
-            "{:<8} {:>7} {:>8} {:>8} {:>7} {:>11.3} {:>9.1}",
+            "{:<8} {:>7} {:>8} {:>8} {:>7} {:>11.3} {:>9.1}{}",
             st.as_str(),
             s.pid,
             s.frames_in,
             s.frames_out,
             s.dropped,
             s.compute_ms_p50,
-            s.rss_bytes as f64 / 1e6
+            s.rss_bytes as f64 / 1e6,
+            s.host
+                .as_deref()
+                .map(|h| format!("  on {h}"))
+                .unwrap_or_default()
+        );
+    }
+    for (h, x) in r.hosts.iter().flatten() {
+        println!(
+            "host {h}: supervisor {} bridge {} sent {} received {} lost {} rtt {} us, peer clock offset {:.3} ms +- {:.3} ms",
+            x.supervisor_pid,
+            x.bridge.pid,
+            x.bridge.sent,
+            x.bridge.received,
+            x.bridge.lost,
+            x.bridge.rtt_us,
+            x.clock_offset_ns as f64 / 1e6,
+            x.clock_uncertainty_ns as f64 / 1e6
         );
     }
     println!(

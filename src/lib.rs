@@ -7,6 +7,7 @@ pub mod bench;
 pub mod bench_record;
 pub mod bench_swap;
 pub mod bench_wake;
+pub mod bridge;
 pub mod cleanup;
 pub mod collect;
 pub mod demo;

@@ -39,6 +39,10 @@ enum Cmd {
         /// Pipeline config file (TOML).
         #[arg(long)]
         config: PathBuf,
+        /// On a multi-host config ([hosts]): the host this machine is; starts that host's
+        /// stages and its bridge.
+        #[arg(long)]
+        host: Option<String>,
     },
     /// Stop a running pipeline (its `x2c up` stops the stages in order).
     Down {
@@ -48,6 +52,9 @@ enum Cmd {
         /// The pipeline of this name (default `demo`).
         #[arg(long)]
         pipeline: Option<String>,
+        /// On a multi-host set: this machine's host.
+        #[arg(long)]
+        host: Option<String>,
     },
     /// Show a pipeline's processes, counters, memory and shared memory.
     Status {
@@ -57,6 +64,9 @@ enum Cmd {
         /// The pipeline of this name (default `demo`).
         #[arg(long)]
         pipeline: Option<String>,
+        /// On a multi-host set: this machine's host (all stages and bridges are shown).
+        #[arg(long)]
+        host: Option<String>,
         /// Print one JSON object instead of the table.
         #[arg(long)]
         json: bool,
@@ -85,6 +95,10 @@ enum Cmd {
         /// caption) into this MP4; it ends with the input going stale after the last frame.
         #[arg(long, value_name = "FILE.mp4")]
         video: Option<PathBuf>,
+        /// Run the set as two hosts on this machine (vision: capture, warp, regress; robot:
+        /// actuate), each with its own shared memory and bridge, Zenoh over 127.0.0.1.
+        #[arg(long, value_parser = clap::value_parser!(u32).range(1..=2), conflicts_with = "video")]
+        hosts: Option<u32>,
     },
     /// Collect an X2C dataset from a robot: play animations through the actuator (its safety
     /// envelope), film the robot, keep (image, command sent) pairs once the pose settled.
@@ -144,9 +158,15 @@ enum Cmd {
     },
     /// Watch a running pipeline (terminal UI; `--json` for scripts).
     Monitor {
-        /// The pipeline to watch.
-        #[arg(long, default_value = "demo")]
-        pipeline: String,
+        /// The pipeline to watch (default `demo`).
+        #[arg(long, conflicts_with = "config")]
+        pipeline: Option<String>,
+        /// The pipeline of this config file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// On a multi-host set: this machine's host (all stages and bridges are shown).
+        #[arg(long)]
+        host: Option<String>,
         /// Print one JSON object per second instead of the UI.
         #[arg(long)]
         json: bool,
@@ -288,16 +308,6 @@ enum BenchCmd {
     },
 }
 
-fn pipeline_of(config: Option<PathBuf>, pipeline: Option<String>) -> Result<String> {
-    match (config, pipeline) {
-        (Some(c), _) => Ok(PipelineConfig::load(&c)?.pipeline.name),
-        (None, Some(p)) => {
-            validate_pipeline_name(&p).map_err(anyhow::Error::msg)?;
-            Ok(p)
-        }
-        (None, None) => Ok("demo".into()),
-    }
-}
 
 fn main() {
     x2c_shared::exit::quiet_broken_pipe();
@@ -320,9 +330,14 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::Up { config } => supervisor::up(&config),
-        Cmd::Down { config, pipeline } => {
-            let p = pipeline_of(config, pipeline)?;
+        Cmd::Up { config, host } => supervisor::up(&config, host.as_deref()),
+        Cmd::Down {
+            config,
+            pipeline,
+            host,
+        } => {
+            let t = status::Target::resolve(config.as_deref(), pipeline, host)?;
+            let p = t.domain();
             let pidf = runtime_dir(&p).join("supervisor.pid");
             let Some(pid) = supervisor::read_pid(&pidf).filter(|&p| supervisor::process_alive(p))
             else {
@@ -342,10 +357,11 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Status {
             config,
             pipeline,
+            host,
             json,
         } => {
-            let p = pipeline_of(config, pipeline)?;
-            let s = status::collect(&p)?;
+            let t = status::Target::resolve(config.as_deref(), pipeline, host)?;
+            let s = status::collect(&t)?;
             if json {
                 println!("{}", serde_json::to_string(&s)?);
             } else {
@@ -361,9 +377,11 @@ fn run(cli: Cli) -> Result<()> {
             model,
             json,
             video,
+            hosts,
         } => {
             validate_pipeline_name(&pipeline).map_err(anyhow::Error::msg)?;
             let opts = DemoOptions {
+                two_hosts: hosts == Some(2),
                 pipeline,
                 frames,
                 fps,
@@ -523,14 +541,16 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Models { cmd } => x2c_face::cli::run_models(cmd),
         Cmd::Monitor {
             pipeline,
+            config,
+            host,
             json,
             once,
         } => {
-            validate_pipeline_name(&pipeline).map_err(anyhow::Error::msg)?;
+            let t = status::Target::resolve(config.as_deref(), pipeline, host)?;
             if json {
-                x2c::monitor::run_json(&pipeline, once)
+                x2c::monitor::run_json(&t, once)
             } else {
-                x2c::monitor::run_tui(&pipeline)
+                x2c::monitor::run_tui(&t)
             }
         }
         Cmd::Bench {

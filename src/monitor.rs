@@ -36,6 +36,10 @@ use crate::status::StageStatus;
 #[derive(Debug, Clone, Default)]
 pub struct MonitorState {
     pub pipeline: String,
+    /// This machine's host on a multi-host set ("" otherwise).
+    pub host: String,
+    /// Each host's bridge (multi-host sets).
+    pub bridges: BTreeMap<String, x2c_shared::msg::BridgeTelemetry>,
     pub stages: BTreeMap<Stage, Telemetry>,
     pub actuator: Option<ActuatorTelemetry>,
     pub events: VecDeque<String>,
@@ -136,6 +140,7 @@ const MAX_EVENTS: usize = 200;
 /// The monitor's subscriptions.
 pub struct Feeds {
     bus: Bus,
+    bridges: Vec<(String, Receiver<x2c_shared::msg::BridgeTelemetry>)>,
     stages: Vec<(Stage, Receiver<Telemetry>)>,
     actuator: Receiver<ActuatorTelemetry>,
     events: Receiver<EventMsg>,
@@ -150,9 +155,10 @@ pub struct Feeds {
 const TWIN_PX: u32 = 64;
 
 impl Feeds {
-    pub fn open(pipeline: &str) -> Result<Feeds> {
-        let bus = Bus::open(
-            pipeline,
+    pub fn open(target: &crate::status::Target) -> Result<Feeds> {
+        let bus = Bus::open_on(
+            &target.pipeline,
+            target.host.as_deref(),
             "x2c-monitor",
             DeliveryMode::Lossless,
             Duration::from_secs(1),
@@ -166,8 +172,14 @@ impl Feeds {
         let preview = bus.preview_receiver()?;
         let ticks = bus.tick_receiver()?;
         let truth = bus.advisory_receiver::<GroundTruthMsg>(&bus.names().truth())?;
+        let bridges = target
+            .hosts
+            .iter()
+            .map(|h| bus.bridge_telemetry_receiver(h).map(|r| (h.clone(), r)))
+            .collect::<Result<_, _>>()?;
         Ok(Feeds {
             bus,
+            bridges,
             stages,
             actuator,
             events,
@@ -208,6 +220,11 @@ impl Feeds {
         }
         if let Ok(Some(a)) = self.actuator.latest() {
             st.actuator = Some(a);
+        }
+        for (h, rx) in &self.bridges {
+            if let Ok(Some(b)) = rx.latest() {
+                st.bridges.insert(h.clone(), b);
+            }
         }
         if let Ok(Some(p)) = self.preview.latest() {
             st.preview = Some(Box::new(p));
@@ -260,6 +277,8 @@ pub struct Snapshot {
     pub events: Vec<String>,
     /// The newest preview thumbnail's frame id and size (the pixels are the TUI's).
     pub preview: Option<PreviewSnapshot>,
+    /// Each host's bridge (multi-host sets; empty otherwise).
+    pub bridges: BTreeMap<String, crate::status::BridgeStatus>,
 }
 
 #[derive(Debug, Serialize)]
@@ -293,7 +312,7 @@ pub fn snapshot(st: &MonitorState) -> Snapshot {
     let stages = st
         .stages
         .iter()
-        .map(|(s, t)| (s.as_str().to_string(), StageStatus::from_telemetry(t)))
+        .map(|(s, t)| (s.as_str().to_string(), StageStatus::from_telemetry(t, &st.host)))
         .collect();
     let actuator = st.actuator.map(|a| ActuatorSnapshot {
         estop: a.flags & ACT_ESTOP != 0,
@@ -329,21 +348,30 @@ pub fn snapshot(st: &MonitorState) -> Snapshot {
             width: p.width,
             height: p.height,
         }),
+        bridges: st
+            .bridges
+            .iter()
+            .map(|(h, b)| (h.clone(), crate::status::BridgeStatus::from_telemetry(b)))
+            .collect(),
     }
 }
 
 /// `x2c monitor --json [--once]`: one JSON object per second (or one, then exit).
-pub fn run_json(pipeline: &str, once: bool) -> Result<()> {
-    let feeds = Feeds::open(pipeline)?;
+pub fn run_json(target: &crate::status::Target, once: bool) -> Result<()> {
+    let feeds = Feeds::open(target)?;
     let mut st = MonitorState {
-        pipeline: pipeline.to_string(),
+        pipeline: target.pipeline.clone(),
+        host: target.local_host().to_string(),
         ..Default::default()
     };
     loop {
         let until = Instant::now() + Duration::from_secs(1);
         while Instant::now() < until {
             feeds.update(&mut st);
-            if once && st.stages.len() == Stage::ALL.len() {
+            if once
+                && st.stages.len() == Stage::ALL.len()
+                && st.bridges.len() == target.hosts.len()
+            {
                 break;
             }
             std::thread::sleep(Duration::from_millis(20));
@@ -795,11 +823,12 @@ fn send(feeds: &Feeds, st: &mut MonitorState, stage: Stage, kind: ControlKind, w
 }
 
 /// The interactive TUI.
-pub fn run_tui(pipeline: &str) -> Result<()> {
+pub fn run_tui(target: &crate::status::Target) -> Result<()> {
     use crossterm::event::{self, Event, KeyCode, KeyEventKind};
-    let feeds = Feeds::open(pipeline)?;
+    let feeds = Feeds::open(target)?;
     let mut st = MonitorState {
-        pipeline: pipeline.to_string(),
+        pipeline: target.pipeline.clone(),
+        host: target.local_host().to_string(),
         ..Default::default()
     };
     let mut terminal = ratatui::init();
@@ -835,7 +864,7 @@ pub fn run_tui(pipeline: &str) -> Result<()> {
                     KeyCode::Enter => {
                         let path = std::path::PathBuf::from(st.prompt.take().unwrap_or_default());
                         let tx = swap_tx.clone();
-                        let pipeline = pipeline.to_string();
+                        let pipeline = target.pipeline.clone();
                         st.events
                             .push_back(format!("swap regress -> {} requested", path.display()));
                         std::thread::spawn(move || {

@@ -18,6 +18,8 @@ use crate::supervisor::{process_alive, read_pid};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct StageStatus {
+    /// The host it runs on (empty on a single-host set).
+    pub host: String,
     pub pid: u32,
     pub alive: bool,
     pub state: StageState,
@@ -40,10 +42,23 @@ pub struct StageStatus {
     pub responds: bool,
 }
 
+/// A stage on another host is "alive" while its telemetry keeps coming (its pid means
+/// nothing here).
+const REMOTE_ALIVE_S: f64 = 2.0;
+
 impl StageStatus {
-    pub fn from_telemetry(t: &Telemetry) -> StageStatus {
-        let alive = process_alive(t.pid);
+    /// `local_host`: the host this command runs on ("" on a single-host set).
+    pub fn from_telemetry(t: &Telemetry, local_host: &str) -> StageStatus {
+        let host = read_fixed_str(&t.host);
+        let age_s = x2c_shared::time::monotonic_ns().saturating_sub(t.published_ns) as f64 / 1e9;
+        let local = host == local_host;
+        let alive = if local {
+            process_alive(t.pid)
+        } else {
+            age_s < REMOTE_ALIVE_S
+        };
         StageStatus {
+            host,
             pid: t.pid,
             alive,
             state: t.state(),
@@ -57,10 +72,113 @@ impl StageStatus {
             rate_out_hz: t.rate_out_hz,
             compute_us: t.compute,
             since_capture_us: t.since_capture,
-            rss_bytes: if alive { rss_of_pid(t.pid) } else { 0 },
+            rss_bytes: match (alive, local) {
+                (true, true) => rss_of_pid(t.pid),
+                (true, false) => t.rss_bytes,
+                _ => 0,
+            },
             model_id: read_fixed_str(&t.model_id),
-            age_s: x2c_shared::time::monotonic_ns().saturating_sub(t.published_ns) as f64 / 1e9,
+            age_s,
             responds: false,
+        }
+    }
+}
+
+/// A host's bridge, from its telemetry (its own host's, or carried in by this host's bridge).
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeStatus {
+    pub pid: u32,
+    pub state: StageState,
+    pub peers: u32,
+    pub streams: u32,
+    pub sent: u64,
+    pub received: u64,
+    pub lost: u64,
+    pub dropped: u64,
+    pub foreign: u64,
+    pub unsynced: u64,
+    pub rtt_us: u32,
+    pub clock_offset_ns: i64,
+    /// `None` until the first clock estimate.
+    pub clock_uncertainty_ns: Option<u64>,
+    pub bytes_per_s: f64,
+    pub age_s: f64,
+}
+
+impl BridgeStatus {
+    pub fn from_telemetry(t: &x2c_shared::msg::BridgeTelemetry) -> BridgeStatus {
+        BridgeStatus {
+            pid: t.pid,
+            state: StageState::from_u32(t.state),
+            peers: t.peers,
+            streams: t.streams,
+            sent: t.sent,
+            received: t.received,
+            lost: t.lost,
+            dropped: t.dropped,
+            foreign: t.foreign,
+            unsynced: t.unsynced,
+            rtt_us: t.rtt_us,
+            clock_offset_ns: t.clock_offset_ns,
+            clock_uncertainty_ns: (t.clock_uncertainty_ns != u64::MAX).then_some(t.clock_uncertainty_ns),
+            bytes_per_s: t.bytes_per_s,
+            age_s: x2c_shared::time::monotonic_ns().saturating_sub(t.published_ns) as f64 / 1e9,
+        }
+    }
+}
+
+/// Which host of which pipeline a command looks at.
+#[derive(Debug, Clone, Default)]
+pub struct Target {
+    pub pipeline: String,
+    /// This machine's host on a multi-host set.
+    pub host: Option<String>,
+    /// All hosts of the set (empty on a single-host one).
+    pub hosts: Vec<String>,
+}
+
+impl Target {
+    pub fn single(pipeline: &str) -> Target {
+        Target {
+            pipeline: pipeline.to_string(),
+            ..Default::default()
+        }
+    }
+    pub fn domain(&self) -> String {
+        x2c_shared::bus::domain(&self.pipeline, self.host.as_deref())
+    }
+    pub fn local_host(&self) -> &str {
+        self.host.as_deref().unwrap_or("")
+    }
+    /// From `--config`/`--pipeline` and `--host`: a multi-host config needs `--host`.
+    pub fn resolve(
+        config: Option<&std::path::Path>,
+        pipeline: Option<String>,
+        host: Option<String>,
+    ) -> Result<Target> {
+        match config {
+            Some(c) => {
+                let cfg = x2c_shared::config::PipelineConfig::load(c)?;
+                cfg.check_host(host.as_deref())
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", c.display()))?;
+                Ok(Target {
+                    pipeline: cfg.pipeline.name.clone(),
+                    host,
+                    hosts: cfg.host_names().into_iter().map(str::to_string).collect(),
+                })
+            }
+            None => {
+                let pipeline = pipeline.unwrap_or_else(|| "demo".to_string());
+                x2c_shared::config::validate_pipeline_name(&pipeline).map_err(anyhow::Error::msg)?;
+                if let Some(h) = &host {
+                    x2c_shared::hosts::validate_host_name(h).map_err(anyhow::Error::msg)?;
+                }
+                Ok(Target {
+                    pipeline,
+                    hosts: host.iter().cloned().collect(),
+                    host,
+                })
+            }
         }
     }
 }
@@ -68,6 +186,8 @@ impl StageStatus {
 #[derive(Debug, Clone, Serialize)]
 pub struct Status {
     pub pipeline: String,
+    /// This machine's host on a multi-host set.
+    pub host: Option<String>,
     pub up: bool,
     pub supervisor_pid: Option<u32>,
     pub supervisor_rss_bytes: u64,
@@ -75,6 +195,8 @@ pub struct Status {
     pub stages: BTreeMap<String, StageStatus>,
     pub total_rss_bytes: u64,
     pub shm: ShmUsage,
+    /// Each host's bridge (multi-host sets).
+    pub bridges: BTreeMap<String, BridgeStatus>,
 }
 
 /// Reads the newest telemetry of each stage (waiting up to `wait` for history to arrive).
@@ -96,22 +218,41 @@ pub fn read_telemetry(bus: &Bus, wait: Duration) -> Result<BTreeMap<Stage, Telem
     Ok(out)
 }
 
-pub fn collect(pipeline: &str) -> Result<Status> {
+pub fn collect(target: &Target) -> Result<Status> {
+    let domain = target.domain();
+    let pipeline = target.pipeline.as_str();
     let supervisor_pid =
-        read_pid(&runtime_dir(pipeline).join("supervisor.pid")).filter(|&p| process_alive(p));
-    let node_list: Vec<NodeInfo> = nodes(pipeline);
+        read_pid(&runtime_dir(&domain).join("supervisor.pid")).filter(|&p| process_alive(p));
+    let node_list: Vec<NodeInfo> = nodes(&domain);
     let up = supervisor_pid.is_some();
     let mut stages = BTreeMap::new();
+    let mut bridges = BTreeMap::new();
     if up || node_list.iter().any(|n| n.alive) {
-        let bus = Bus::open(
+        let bus = Bus::open_on(
             pipeline,
+            target.host.as_deref(),
             "x2c-status",
             DeliveryMode::Lossless,
             Duration::from_secs(1),
         )?;
+        for h in &target.hosts {
+            let rx = bus.bridge_telemetry_receiver(h)?;
+            let deadline = Instant::now() + Duration::from_millis(600);
+            loop {
+                if let Ok(Some(t)) = rx.latest() {
+                    bridges.insert(h.clone(), BridgeStatus::from_telemetry(&t));
+                    break;
+                }
+                if Instant::now() > deadline {
+                    break;
+                }
+                rx.wait(Duration::from_millis(50));
+            }
+        }
         for (s, t) in read_telemetry(&bus, Duration::from_millis(600))? {
-            let mut st = StageStatus::from_telemetry(&t);
-            if st.alive {
+            let mut st = StageStatus::from_telemetry(&t, target.local_host());
+            // The control channel is this host's only: a remote stage is seen by telemetry.
+            if st.alive && st.host == target.local_host() {
                 let ping = ControlRequest::new(ControlKind::Ping, t.pid, 0);
                 st.responds = matches!(bus.control_request(s, ping, Duration::from_millis(1000)), Ok(Some(r)) if r.ok == 1 && r.pid == t.pid);
             }
@@ -119,20 +260,27 @@ pub fn collect(pipeline: &str) -> Result<Status> {
         }
     }
     let supervisor_rss_bytes = supervisor_pid.map(rss_of_pid).unwrap_or(0);
-    let total_rss_bytes = supervisor_rss_bytes + stages.values().map(|s| s.rss_bytes).sum::<u64>();
+    let total_rss_bytes = supervisor_rss_bytes
+        + stages
+            .values()
+            .filter(|s| s.host == target.local_host())
+            .map(|s| s.rss_bytes)
+            .sum::<u64>();
     let nodes = node_list
         .into_iter()
         .filter(|n| n.name != "x2c-status")
         .collect();
     Ok(Status {
         pipeline: pipeline.to_string(),
+        host: target.host.clone(),
         up,
         supervisor_pid,
         supervisor_rss_bytes,
         nodes,
         stages,
         total_rss_bytes,
-        shm: shm_usage(pipeline),
+        shm: shm_usage(&domain),
+        bridges,
     })
 }
 
@@ -151,14 +299,15 @@ pub fn print_human(s: &Status) {
     }
     if !s.stages.is_empty() {
         println!(
-            "{:<8} {:>7} {:>5} {:<9} {:>8} {:>8} {:>7} {:>8} {:>9} {:>9}",
-            "stage", "pid", "alive", "state", "in", "out", "dropped", "rate_hz", "p50_us", "rss"
+            "{:<8} {:<10} {:>7} {:>5} {:<9} {:>8} {:>8} {:>7} {:>8} {:>9} {:>9}",
+            "stage", "host", "pid", "alive", "state", "in", "out", "dropped", "rate_hz", "p50_us", "rss"
         );
         for st in Stage::ALL {
             if let Some(x) = s.stages.get(st.as_str()) {
                 println!(
-                    "{:<8} {:>7} {:>5} {:<9} {:>8} {:>8} {:>7} {:>8.1} {:>9} {:>9}",
+                    "{:<8} {:<10} {:>7} {:>5} {:<9} {:>8} {:>8} {:>7} {:>8.1} {:>9} {:>9}",
                     st.as_str(),
+                    if x.host.is_empty() { "-" } else { &x.host },
                     x.pid,
                     if x.alive { "yes" } else { "no" },
                     x.state.as_str(),
@@ -171,6 +320,22 @@ pub fn print_human(s: &Status) {
                 );
             }
         }
+    }
+    for (h, b) in &s.bridges {
+        println!(
+            "bridge {h}: pid {} {} peers {} sent {} received {} lost {} dropped {} rtt {} us clock offset {:.3} ms +- {}",
+            b.pid,
+            b.state.as_str(),
+            b.peers,
+            b.sent,
+            b.received,
+            b.lost,
+            b.dropped,
+            b.rtt_us,
+            b.clock_offset_ns as f64 / 1e6,
+            b.clock_uncertainty_ns
+                .map_or("unknown".to_string(), |u| format!("{:.3} ms", u as f64 / 1e6)),
+        );
     }
     let alive = s.nodes.iter().filter(|n| n.alive).count();
     println!(

@@ -125,6 +125,8 @@ pub enum Outcome {
         permanent: bool,
         why_not_restarted: String,
     },
+    /// This host's bridge exited and could not be restarted.
+    BridgeExited { message: String, permanent: bool },
 }
 
 /// The processes, what they report and how they ended: everything a swap needs
@@ -142,7 +144,11 @@ struct Plant {
     latest: HashMap<u32, Telemetry>,
     telemetry: Vec<Receiver<Telemetry>>,
     bus: Bus,
+    /// The shared-memory domain (the pipeline, plus `@<host>` on a multi-host set).
     pipeline: String,
+    /// This host's name as stages write it into their telemetry: the bridge brings other
+    /// hosts' stages' telemetry too, whose pids may equal ours.
+    host: [u8; x2c_shared::msg::HOST_LEN],
     /// Relay stages' stderr lines into our log.
     echo_stderr: bool,
 }
@@ -163,7 +169,9 @@ impl Plant {
         }
         for rx in &self.telemetry {
             while let Ok(Some(t)) = rx.try_recv() {
-                self.latest.insert(t.pid, t);
+                if t.host == self.host {
+                    self.latest.insert(t.pid, t);
+                }
             }
         }
     }
@@ -353,8 +361,10 @@ pub struct Supervisor {
     event_tx: Sender<EventMsg>,
     ticker: Chan<Instant>,
     swap_ticker: Chan<Instant>,
-    /// The stages this supervisor runs (all four for `x2c up`).
+    /// The stages this supervisor runs (all four for `x2c up`, this host's with `--host`).
     managed: Vec<Stage>,
+    /// This host's bridge on a multi-host set ([`crate::bridge`]).
+    bridge: Option<crate::bridge::Keeper>,
 }
 
 impl Supervisor {
@@ -362,7 +372,13 @@ impl Supervisor {
     /// first, each one only after the previous reported ready. If any stage fails to start,
     /// everything started so far is stopped and the stage's own one-line error is returned.
     pub fn start(config_path: &Path, echo_stderr: bool) -> Result<Supervisor> {
-        Supervisor::start_stages(config_path, echo_stderr, &START_ORDER)
+        Supervisor::start_on(config_path, echo_stderr, None)
+    }
+
+    /// [`Supervisor::start`] for one host of a multi-host set (`x2c up --host`): that host's
+    /// stages, and first its bridge, which must report ready like a stage.
+    pub fn start_on(config_path: &Path, echo_stderr: bool, host: Option<&str>) -> Result<Supervisor> {
+        Supervisor::start_stages_on(config_path, echo_stderr, &START_ORDER, host)
     }
 
     /// Like [`Supervisor::start`], for some of the stages (`x2c collect` runs capture and
@@ -372,8 +388,30 @@ impl Supervisor {
         echo_stderr: bool,
         stages: &[Stage],
     ) -> Result<Supervisor> {
-        let config = PipelineConfig::load(config_path)?;
+        Supervisor::start_stages_on(config_path, echo_stderr, stages, None)
+    }
+
+    fn start_stages_on(
+        config_path: &Path,
+        echo_stderr: bool,
+        stages: &[Stage],
+        host: Option<&str>,
+    ) -> Result<Supervisor> {
+        let mut config = PipelineConfig::load(config_path)?;
+        config
+            .check_host(host)
+            .map_err(|e| exit::ConfigFault::new(format!("{}: {e}", config_path.display())))?;
+        config.local_host = host.map(str::to_string);
+        let stages: Vec<Stage> = match host {
+            Some(h) => {
+                let here = config.stages_on(h);
+                stages.iter().copied().filter(|s| here.contains(s)).collect()
+            }
+            None => stages.to_vec(),
+        };
+        let stages = &stages[..];
         let pipeline = config.pipeline.name.clone();
+        let domain = config.domain();
         x2c_shared::log::record_pipeline(&pipeline);
         let pidf = pid_file(&config);
         if let Some(pid) = read_pid(&pidf) {
@@ -383,10 +421,11 @@ impl Supervisor {
                 );
             }
         }
-        cleanup::reap_dead_nodes(&pipeline);
+        cleanup::reap_dead_nodes(&domain);
         std::fs::create_dir_all(config.runtime_dir()).context("creating the runtime directory")?;
-        let bus = Bus::open(
+        let bus = Bus::open_on(
             &pipeline,
+            host,
             "x2c-supervisor",
             config.pipeline.mode,
             Duration::from_millis(config.pipeline.block_timeout_ms),
@@ -418,7 +457,8 @@ impl Supervisor {
                 latest: HashMap::new(),
                 telemetry,
                 bus,
-                pipeline,
+                pipeline: domain,
+                host: x2c_shared::msg::fixed_str(host.unwrap_or("")),
                 echo_stderr,
             },
             restarts: Vec::new(),
@@ -428,10 +468,24 @@ impl Supervisor {
             ticker: crossbeam_channel::tick(TICK),
             swap_ticker: crossbeam_channel::tick(SWAP_TICK),
             managed: stages.to_vec(),
+            bridge: None,
         };
         // Written only once `sup` exists, so every error path below removes it again (stop()).
         if let Err(e) = std::fs::write(&pidf, std::process::id().to_string()) {
             bail!("writing the pid file {}: {e}", pidf.display());
+        }
+        if let Some(h) = host {
+            // First: the local consumers of remote producers are its, and a local producer's
+            // handshake waits for the remote consumer through it.
+            let started = crate::bridge::Keeper::start(&sup.config, &sup.config_path, h, echo_stderr, &sup.plant.bus)
+                .and_then(|mut k| k.wait_ready(ready_timeout, signalled).map(|()| k));
+            match started {
+                Ok(k) => sup.bridge = Some(k),
+                Err(e) => {
+                    sup.stop();
+                    return Err(e);
+                }
+            }
         }
         for st in START_ORDER.into_iter().filter(|s| stages.contains(s)) {
             let config = sup.stage_configs[st.index()].clone();
@@ -458,10 +512,16 @@ impl Supervisor {
         } else {
             self.ticker.clone()
         };
+        let bridge_exits = self
+            .bridge
+            .as_ref()
+            .map(|b| b.exits().clone())
+            .unwrap_or_else(crossbeam_channel::never);
         select! {
             recv(exits) -> e => if let Ok(e) = e { self.plant.record(e) },
             recv(signals) -> _ => {},
             recv(ticker) -> _ => {},
+            recv(bridge_exits) -> e => if let (Ok(e), Some(b)) = (e, self.bridge.as_mut()) { b.record(e) },
         }
         self.plant.absorb();
     }
@@ -580,6 +640,16 @@ impl Supervisor {
             if let Some(out) = self.step_restarts(now) {
                 return out;
             }
+            if let Some(b) = self.bridge.as_mut() {
+                let restarted = b.step(now);
+                let out = b.outcome();
+                if let Some(msg) = restarted {
+                    self.event(msg);
+                }
+                if let Some(out) = out {
+                    return out;
+                }
+            }
             self.serve_swaps(now);
             if let Some(out) = self.restart_missing(now) {
                 return out;
@@ -671,7 +741,7 @@ impl Supervisor {
                     // What the dead process left (ports, connections) must go before its
                     // successor opens the same services; this also releases producers
                     // blocked on its full buffers.
-                    cleanup::reap_dead_nodes(&self.config.pipeline.name);
+                    cleanup::reap_dead_nodes(&self.config.domain());
                     self.generations[stage.index()] += 1;
                     let config = self.stage_configs[stage.index()].clone();
                     let generation = self.generations[stage.index()];
@@ -807,8 +877,11 @@ impl Supervisor {
                 self.plant.stop(pid, grace_of(st));
             }
         }
+        if let Some(b) = self.bridge.as_mut() {
+            b.stop();
+        }
         self.swap_server = None;
-        cleanup::reap_dead_nodes(&self.config.pipeline.name);
+        cleanup::reap_dead_nodes(&self.config.domain());
         let _ = std::fs::remove_file(pid_file(&self.config));
     }
 }
@@ -885,9 +958,9 @@ pub fn process_alive(pid: u32) -> bool {
 }
 
 /// `x2c up`: start, supervise until a signal or a stage fails for good, stop in order.
-pub fn up(config_path: &Path) -> Result<()> {
+pub fn up(config_path: &Path, host: Option<&str>) -> Result<()> {
     install_signal_handlers();
-    let mut sup = Supervisor::start(config_path, true)?;
+    let mut sup = Supervisor::start_on(config_path, true, host)?;
     let pids: Vec<String> = sup
         .pids()
         .iter()
@@ -915,6 +988,13 @@ pub fn up(config_path: &Path) -> Result<()> {
                 format!(": {last_err}")
             };
             let msg = format!("stage {} (pid {pid}) {how}{detail}; not restarted ({why_not_restarted}); stopped the set", stage.as_str());
+            if permanent {
+                return Err(exit::ConfigFault::new(msg).into());
+            }
+            bail!("{msg}");
+        }
+        Outcome::BridgeExited { message, permanent } => {
+            let msg = format!("{message}; stopped this host's stages");
             if permanent {
                 return Err(exit::ConfigFault::new(msg).into());
             }

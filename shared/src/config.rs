@@ -74,6 +74,9 @@ pub enum PerformerLook {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CaptureSection {
+    /// The `[hosts]` entry this stage runs on (required when `[hosts]` is present).
+    #[serde(default)]
+    pub host: Option<String>,
     pub source: SourceKind,
     /// Target frame rate; 0 = as fast as the pipeline takes them.
     #[serde(deserialize_with = "fps")]
@@ -191,6 +194,9 @@ pub enum ExecutionProvider {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WarpSection {
+    /// The `[hosts]` entry this stage runs on (required when `[hosts]` is present).
+    #[serde(default)]
+    pub host: Option<String>,
     /// Default `passthrough`.
     #[serde(default)]
     pub mode: WarpMode,
@@ -241,6 +247,9 @@ fn default_crop_smoothing() -> f32 {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RegressSection {
+    /// The `[hosts]` entry this stage runs on (required when `[hosts]` is present).
+    #[serde(default)]
+    pub host: Option<String>,
     /// Mapping-network ONNX file carrying an `x2c.contract` (docs/model-contract.md). Absent:
     /// the shipped default (`default_model`), installed into the runtime directory on load.
     #[serde(default)]
@@ -289,6 +298,9 @@ pub enum SinkKind {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActuateSection {
+    /// The `[hosts]` entry this stage runs on (required when `[hosts]` is present).
+    #[serde(default)]
+    pub host: Option<String>,
     /// The log of received vectors (the only kind: `jsonl`, the default).
     #[serde(default)]
     pub sink: SinkKind,
@@ -425,9 +437,18 @@ pub struct PipelineConfig {
     /// How `x2c up` treats a stage that dies (optional; defaults below).
     #[serde(default)]
     pub supervisor: SupervisorSection,
+    /// Optional: the machines of a multi-host set, by name (see [`crate::hosts`]). Absent,
+    /// everything runs on one host and no Zenoh session exists.
+    #[serde(default)]
+    pub hosts: std::collections::BTreeMap<String, crate::hosts::HostEntry>,
     /// The file this was read from (absolute), set by [`PipelineConfig::load`].
     #[serde(skip)]
     pub source_path: Option<PathBuf>,
+    /// The `[hosts]` entry this process runs on, once it knows (a stage from its section, a
+    /// supervisor from `--host`): it picks the runtime directory and the shared-memory
+    /// domain, so two hosts of one set can run on one machine.
+    #[serde(skip)]
+    pub local_host: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -552,6 +573,7 @@ impl PipelineConfig {
                 "key `capture.folder` is required when `capture.source = \"folder\"`".into(),
             ));
         }
+        crate::hosts::validate(&cfg, text).map_err(invalid)?;
         if cfg.regress.threads == 0 || cfg.regress.threads > 64 {
             return Err(invalid(format!(
                 "key `regress.threads` = {} is outside 1..=64",
@@ -561,9 +583,14 @@ impl PipelineConfig {
         Ok(cfg)
     }
 
-    /// Per-pipeline directory for logs and pid files.
+    /// Per-pipeline (per host, on a multi-host set) directory for logs and pid files.
     pub fn runtime_dir(&self) -> PathBuf {
-        runtime_dir(&self.pipeline.name)
+        runtime_dir(&self.domain())
+    }
+
+    /// The shared-memory domain of this process's host ([`crate::bus::domain`]).
+    pub fn domain(&self) -> String {
+        crate::bus::domain(&self.pipeline.name, self.local_host.as_deref())
     }
 
     /// Where the actuator persists its last command and e-stop latch.

@@ -2,11 +2,13 @@
 //! the message layouts, the service names, the bus helpers, the pipeline config, the model
 //! contract and the stage runtime (telemetry, control channel, signals).
 
+pub mod admit;
 pub mod bus;
 pub mod config;
 pub mod contract;
 pub mod default_model;
 pub mod exit;
+pub mod hosts;
 pub mod log;
 pub mod msg;
 pub mod ratelimit;

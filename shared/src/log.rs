@@ -62,6 +62,9 @@ pub fn init(format: Option<LogFormat>) {
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        // Plain text: the supervisor parses its children's lines (and zenoh's dependency
+        // tree turns tracing-subscriber's colours on by default).
+        .with_ansi(false)
         .with_target(false);
     let _ = match format {
         LogFormat::Text => builder.try_init(),

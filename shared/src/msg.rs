@@ -154,6 +154,9 @@ impl FrameHeader {
     }
 }
 
+/// Length of a host name carried in messages (`[hosts]` names are at most this long).
+pub const HOST_LEN: usize = 32;
+
 /// Length of the model id carried in messages and telemetry (UTF-8, NUL padded).
 pub const MODEL_ID_LEN: usize = 48;
 
@@ -265,7 +268,7 @@ pub struct LatencyUs {
 /// What a stage publishes a few times per second on `x2c/<pipeline>/telemetry/<stage>`.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("x2c::Telemetry/v3")]
+#[type_name("x2c::Telemetry/v4")]
 pub struct Telemetry {
     /// [`Stage`] as u32.
     pub stage: u32,
@@ -301,6 +304,9 @@ pub struct Telemetry {
     /// Sequence number of the first frame this process handled (u64::MAX = none yet).
     pub first_seq: u64,
     pub model_id: [u8; MODEL_ID_LEN],
+    /// The host the stage runs on (`[hosts]`; empty on a single-host set): pids collide
+    /// across machines, `(host, pid)` does not.
+    pub host: [u8; HOST_LEN],
 }
 
 impl Telemetry {
@@ -327,6 +333,7 @@ impl Telemetry {
             last_seq: 0,
             first_seq: u64::MAX,
             model_id: [0; MODEL_ID_LEN],
+            host: [0; HOST_LEN],
         }
     }
     pub fn state(&self) -> StageState {
@@ -365,7 +372,7 @@ pub enum ControlKind {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("x2c::ControlRequest/v2")]
+#[type_name("x2c::ControlRequest/v3")]
 pub struct ControlRequest {
     /// A [`ControlKind`] as u32.
     pub kind: u32,
@@ -373,6 +380,8 @@ pub struct ControlRequest {
     /// one stage serve the same control service.
     pub target_pid: u32,
     pub arg: u64,
+    /// The host of `target_pid` (empty = this host): pids collide across machines.
+    pub target_host: [u8; HOST_LEN],
 }
 
 impl ControlRequest {
@@ -381,6 +390,7 @@ impl ControlRequest {
             kind: kind as u32,
             target_pid,
             arg,
+            target_host: [0; HOST_LEN],
         }
     }
 }
@@ -753,4 +763,148 @@ mod tests {
         );
         assert_eq!(ALL_VALID.count_ones(), 30);
     }
+}
+
+/// What a bridge (`x2c-bridge`, one per host of a multi-host set) publishes a few times per
+/// second on `x2c/<pipeline>/@<host>/telemetry/bridge`, and carries to the other hosts.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("x2c::BridgeTelemetry/v1")]
+pub struct BridgeTelemetry {
+    pub host: [u8; HOST_LEN],
+    pub pid: u32,
+    /// [`StageState`] as u32 (`Running` once every peer's clock is known well enough).
+    pub state: u32,
+    pub published_ns: u64,
+    /// Zenoh sessions to other hosts that are up now.
+    pub peers: u32,
+    /// Streams this bridge carries (each direction counts once).
+    pub streams: u32,
+    /// Messages sent to / received from other hosts.
+    pub sent: u64,
+    pub received: u64,
+    pub bytes_sent: u64,
+    pub bytes_received: u64,
+    /// Sequence gaps seen on arrival: messages that left the other host and never came.
+    pub lost: u64,
+    /// Realtime streams: older messages replaced by newer before they could be sent.
+    pub dropped: u64,
+    /// Control vectors from processes other than this host's supervised regress, not sent.
+    pub foreign: u64,
+    /// Messages held back while no peer clock estimate was good enough to translate them.
+    pub unsynced: u64,
+    /// Best round trip to the peer (clock queries), microseconds; 0 = none yet.
+    pub rtt_us: u32,
+    pub _reserved: u32,
+    /// Peer clock minus this host's clock (monotonic ns), and the estimate's uncertainty
+    /// (half the best round trip): stamps from the peer are shifted by `-clock_offset_ns`.
+    pub clock_offset_ns: i64,
+    pub clock_uncertainty_ns: u64,
+    /// Bytes per second sent plus received over the last telemetry period.
+    pub bytes_per_s: f64,
+}
+
+impl BridgeTelemetry {
+    pub fn new(host: &str) -> BridgeTelemetry {
+        BridgeTelemetry {
+            host: fixed_str(host),
+            pid: std::process::id(),
+            state: StageState::Starting as u32,
+            published_ns: 0,
+            peers: 0,
+            streams: 0,
+            sent: 0,
+            received: 0,
+            bytes_sent: 0,
+            bytes_received: 0,
+            lost: 0,
+            dropped: 0,
+            foreign: 0,
+            unsynced: 0,
+            rtt_us: 0,
+            _reserved: 0,
+            clock_offset_ns: 0,
+            clock_uncertainty_ns: u64::MAX,
+            bytes_per_s: 0.0,
+        }
+    }
+}
+
+/// Adds `delta_ns` to a monotonic stamp, keeping 0 ("not stamped") as 0.
+pub fn shift_ns(t_ns: u64, delta_ns: i64) -> u64 {
+    if t_ns == 0 {
+        0
+    } else {
+        t_ns.saturating_add_signed(delta_ns)
+    }
+}
+
+/// Messages that carry monotonic stamps of the host that wrote them. A bridge moves them into
+/// the receiving host's clock: two machines' monotonic clocks do not subtract.
+pub trait Stamped {
+    fn shift_stamps(&mut self, delta_ns: i64);
+}
+
+fn shift_stage_times(stages: &mut [StageTimes; 4], delta_ns: i64) {
+    for st in stages {
+        st.recv_ns = shift_ns(st.recv_ns, delta_ns);
+        st.done_ns = shift_ns(st.done_ns, delta_ns);
+    }
+}
+
+impl Stamped for FrameHeader {
+    fn shift_stamps(&mut self, delta_ns: i64) {
+        self.capture_ns = shift_ns(self.capture_ns, delta_ns);
+        shift_stage_times(&mut self.stages, delta_ns);
+    }
+}
+
+impl Stamped for ControlMsg {
+    fn shift_stamps(&mut self, delta_ns: i64) {
+        self.capture_ns = shift_ns(self.capture_ns, delta_ns);
+        shift_stage_times(&mut self.stages, delta_ns);
+    }
+}
+
+impl Stamped for GroundTruthMsg {
+    fn shift_stamps(&mut self, _delta_ns: i64) {}
+}
+
+impl Stamped for Telemetry {
+    fn shift_stamps(&mut self, delta_ns: i64) {
+        self.published_ns = shift_ns(self.published_ns, delta_ns);
+    }
+}
+
+impl Stamped for ActuatorTelemetry {
+    fn shift_stamps(&mut self, delta_ns: i64) {
+        self.published_ns = shift_ns(self.published_ns, delta_ns);
+    }
+}
+
+impl Stamped for BridgeTelemetry {
+    fn shift_stamps(&mut self, delta_ns: i64) {
+        self.published_ns = shift_ns(self.published_ns, delta_ns);
+    }
+}
+
+/// The bytes of a `#[repr(C)]` message exactly as laid out in shared memory: what a bridge
+/// sends, so any Zenoh client reads it with the documented layout alone.
+pub fn as_bytes<T: ZeroCopySend + Copy>(v: &T) -> &[u8] {
+    // SAFETY: `T` is a `#[repr(C)]` plain-data message (ZeroCopySend: no pointers); its bytes
+    // are read for `size_of::<T>()` while `v` is borrowed. Padding bytes, where a layout has
+    // any, are sent as they are (x2c's layouts pad explicitly with `_reserved`).
+    unsafe { std::slice::from_raw_parts((v as *const T).cast::<u8>(), std::mem::size_of::<T>()) }
+}
+
+/// The inverse of [`as_bytes`]: `None` unless `b` is exactly one `T`. Only for the message
+/// types of this module, whose every bit pattern is a valid value (integers, floats and byte
+/// arrays; enums travel as u32 and are checked where they are read).
+pub fn from_bytes<T: ZeroCopySend + Copy>(b: &[u8]) -> Option<T> {
+    if b.len() != std::mem::size_of::<T>() {
+        return None;
+    }
+    // SAFETY: the length is exactly one `T`; `read_unaligned` takes any alignment; every bit
+    // pattern is a valid `T` for this module's plain-data messages (see above).
+    Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
 }

@@ -215,10 +215,13 @@ impl StageRuntime {
 
     pub fn start(stage: Stage, args: &StageArgs) -> Result<StageRuntime, RuntimeError> {
         install_signal_handlers();
-        let config = PipelineConfig::load(&args.config)?;
+        let mut config = PipelineConfig::load(&args.config)?;
         crate::log::record_pipeline(&config.pipeline.name);
-        let bus = Bus::open(
+        let host = config.host_of(stage).map(str::to_string);
+        config.local_host = host.clone();
+        let bus = Bus::open_on(
             &config.pipeline.name,
+            host.as_deref(),
             stage.binary(),
             config.pipeline.mode,
             Duration::from_millis(config.pipeline.block_timeout_ms),
@@ -229,7 +232,10 @@ impl StageRuntime {
             stage,
             config,
             bus,
-            telemetry: Telemetry::new(stage, args.generation),
+            telemetry: Telemetry {
+                host: crate::msg::fixed_str(host.as_deref().unwrap_or("")),
+                ..Telemetry::new(stage, args.generation)
+            },
             compute: LatencyWindow::new(4096),
             since_capture: LatencyWindow::new(4096),
             overhead: LatencyWindow::new(4096),

@@ -6,7 +6,6 @@
 //! e-stop), driven by one fixed-rate tick loop ([`ticker`]) that the live service, replay, the
 //! jitter bench and the tests share. There is no second path to a link.
 
-pub mod admit;
 pub mod bench;
 pub mod envelope;
 pub mod gate;

@@ -253,8 +253,9 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
 
 fn send_estop(config: &std::path::Path, estop: bool) -> Result<()> {
     let cfg = PipelineConfig::load(config)?;
-    let bus = x2c_shared::bus::Bus::open(
+    let bus = x2c_shared::bus::Bus::open_on(
         &cfg.pipeline.name,
+        cfg.host_of(Stage::Actuate),
         "x2c-actuate-cli",
         cfg.pipeline.mode,
         Duration::from_millis(cfg.pipeline.block_timeout_ms),

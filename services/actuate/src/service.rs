@@ -206,8 +206,8 @@ struct LiveIo<'a> {
     ticks: Option<crate::ticks::TickPublisher>,
     /// The newest vector a command followed: (stream, seq, capture stamp).
     followed: (u64, u64, u64),
-    /// Who may drive the robot ([`crate::admit`]).
-    admission: crate::admit::Admission,
+    /// Who may drive the robot ([`x2c_shared::admit`]).
+    admission: x2c_shared::admit::Admission,
 }
 
 impl LiveIo<'_> {
@@ -436,7 +436,10 @@ struct Standby {
 /// stop first.
 fn wait_in_standby(rt: &mut StageRuntime, rx: &Receiver<ControlMsg>) -> Result<Option<Standby>> {
     rt.set_state(StageState::Ready);
-    let mut admission = crate::admit::Admission::new(rt.supervisor_pid);
+    let mut admission = x2c_shared::admit::Admission::new(
+        rt.supervisor_pid,
+        x2c_shared::admit::controls_publisher(&rt.config),
+    );
     let mut sb = Standby {
         held: Default::default(),
         estop: false,
@@ -604,6 +607,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         idle_margin_ns: 50_000,
     };
     let supervisor_pid = rt.supervisor_pid;
+    let controls_publisher = x2c_shared::admit::controls_publisher(&rt.config);
     let mut io = LiveIo {
         rt,
         rx,
@@ -625,7 +629,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
             }
         },
         followed: (0, u64::MAX, 0),
-        admission: crate::admit::Admission::new(supervisor_pid),
+        admission: x2c_shared::admit::Admission::new(supervisor_pid, controls_publisher),
     };
     let report = ticker::run(
         &mut env,

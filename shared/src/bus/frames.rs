@@ -37,6 +37,8 @@ impl Bus {
     pub fn recording_tap(&self, data: &str, max_bytes: usize) -> Result<RecordingTap, BusError> {
         let svc = self.recording_service(data)?;
         let service = ServiceNames::recording(data);
+        // Before the publisher, so that no recorder's acknowledgement can be missed.
+        let link = self.producer_link(&service)?;
         let publisher = svc
             .publisher_builder()
             .initial_max_slice_len(max_bytes)
@@ -45,9 +47,10 @@ impl Bus {
             .map_err(err("publisher", &service))?;
         Ok(RecordingTap {
             publisher,
-            notifier: self.notifier(&service)?,
+            link,
             svc,
             service,
+            known_subscribers: Cell::new(0),
         })
     }
 
@@ -235,10 +238,16 @@ impl FrameSender {
 /// of the frame service itself could not in lossless mode. BENCHMARKS.md states the cost.
 pub struct RecordingTap {
     publisher: Publisher<Ipc, [u8], FrameHeader>,
-    notifier: Notifier<Ipc>,
+    link: ProducerLink,
     svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
     service: String,
+    /// Recorders this tap has completed the connection handshake with.
+    known_subscribers: Cell<usize>,
 }
+
+/// The longest a stage waits, once per new recorder, for it to connect: the recorder answers
+/// within its own wake-up, so this bounds only a recorder that is itself stuck.
+const RECORDER_CONNECT_WAIT: Duration = Duration::from_millis(250);
 
 impl RecordingTap {
     pub fn subscribed(&self) -> bool {
@@ -247,9 +256,27 @@ impl RecordingTap {
 
     /// Copies one frame to the recorder, if one is subscribed. Best effort: a failure is
     /// logged at debug level and never reaches the frame path.
+    ///
+    /// The first frame after a recorder subscribed first completes the connection handshake
+    /// with it ([`ProducerLink::handshake`], bounded by [`RECORDER_CONNECT_WAIT`]): until the
+    /// recorder has connected, what the tap sends can be dropped silently, and on a loaded
+    /// machine the first frames of a recording went missing that way, uncounted.
     pub fn copy(&self, header: &FrameHeader, pixels: &[u8]) {
-        if !self.subscribed() {
+        let subscribers = self.svc.dynamic_config().number_of_subscribers();
+        if subscribers == 0 {
+            self.known_subscribers.set(0);
             return;
+        }
+        if subscribers > self.known_subscribers.get() {
+            if let Err(e) = self.link.handshake(
+                &self.publisher,
+                subscribers,
+                || self.svc.dynamic_config().number_of_subscribers(),
+                RECORDER_CONNECT_WAIT,
+            ) {
+                tracing::debug!("recording tap {}: {e}", self.service);
+            }
+            self.known_subscribers.set(subscribers);
         }
         let sent = self
             .publisher
@@ -262,7 +289,7 @@ impl RecordingTap {
             });
         match sent {
             Ok(()) => {
-                let _ = self.notifier.notify();
+                let _ = self.link.notify();
             }
             Err(e) => tracing::debug!("recording copy to {}: {e}", self.service),
         }

@@ -110,6 +110,21 @@ impl Bus {
         self.latest_receiver(&self.names.telemetry(stage), 1)
     }
 
+    /// A host's bridge telemetry (its own, or another host's that its bridge carried in).
+    pub fn bridge_telemetry_sender(
+        &self,
+        host: &str,
+    ) -> Result<Sender<crate::msg::BridgeTelemetry>, BusError> {
+        self.latest_sender(&self.names.bridge_telemetry(host), 1)
+    }
+
+    pub fn bridge_telemetry_receiver(
+        &self,
+        host: &str,
+    ) -> Result<Receiver<crate::msg::BridgeTelemetry>, BusError> {
+        self.latest_receiver(&self.names.bridge_telemetry(host), 1)
+    }
+
     /// Actuator telemetry: history 1, never blocks the actuator.
     pub fn actuator_telemetry_sender(&self) -> Result<Sender<ActuatorTelemetry>, BusError> {
         self.latest_sender(&self.names.actuator_telemetry(), 1)

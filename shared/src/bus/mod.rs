@@ -102,7 +102,7 @@ mod rpc;
 pub use frames::{FrameReceiver, FrameSample, FrameSender, RecordingTap};
 use handshake::OwnReceivers;
 pub use messages::{Origin, Receiver, Sender};
-pub use names::{iceoryx_config, shm_prefix, ServiceNames};
+pub use names::{domain, iceoryx_config, shm_prefix, ServiceNames};
 pub use rpc::{ControlServer, SupervisorServer, SwapTicket};
 
 /// One process's connection to a pipeline's bus.
@@ -126,7 +126,19 @@ impl Bus {
         mode: DeliveryMode,
         block_timeout: Duration,
     ) -> Result<Bus, BusError> {
-        let cfg = iceoryx_config(pipeline);
+        Bus::open_on(pipeline, None, node_name, mode, block_timeout)
+    }
+
+    /// [`Bus::open`] on one host of a multi-host set: the host's own shared-memory domain
+    /// ([`domain`]); service names stay the pipeline's.
+    pub fn open_on(
+        pipeline: &str,
+        host: Option<&str>,
+        node_name: &str,
+        mode: DeliveryMode,
+        block_timeout: Duration,
+    ) -> Result<Bus, BusError> {
+        let cfg = iceoryx_config(&domain(pipeline, host));
         let name = NodeName::new(node_name).map_err(err("node name", node_name))?;
         let node = NodeBuilder::new()
             .name(&name)

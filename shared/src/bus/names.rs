@@ -59,6 +59,10 @@ impl ServiceNames {
     pub fn preview(&self) -> String {
         self.topic("preview")
     }
+    /// A bridge's telemetry (`msg::BridgeTelemetry`), one service per host.
+    pub fn bridge_telemetry(&self, host: &str) -> String {
+        self.topic(&format!("@{host}/telemetry/bridge"))
+    }
     /// The supervisor's event log.
     pub fn events(&self) -> String {
         self.topic("events")
@@ -90,17 +94,29 @@ impl ServiceNames {
     }
 }
 
-/// iceoryx2 configuration of a pipeline: its own file prefix under /dev/shm, so that its shared
-/// memory can be accounted (`x2c status`) and cleaned without touching other pipelines.
-pub fn iceoryx_config(pipeline: &str) -> Config {
+/// The shared-memory domain of a pipeline on one host: the pipeline's name, plus `@<host>` on
+/// a multi-host set. `@` cannot occur in pipeline or host names, so two hosts of one set run
+/// on one machine (tests, demos) without seeing each other's objects, and no pipeline's
+/// prefix is another host's.
+pub fn domain(pipeline: &str, host: Option<&str>) -> String {
+    match host {
+        Some(h) => format!("{pipeline}@{h}"),
+        None => pipeline.to_string(),
+    }
+}
+
+/// iceoryx2 configuration of a pipeline's domain (see [`domain`]): its own file prefix under
+/// /dev/shm, so that its shared memory can be accounted (`x2c status`) and cleaned without
+/// touching other pipelines or other hosts.
+pub fn iceoryx_config(domain: &str) -> Config {
     let mut cfg = Config::default();
-    let prefix = shm_prefix(pipeline);
+    let prefix = shm_prefix(domain);
     cfg.global.prefix =
         FileName::new(prefix.as_bytes()).expect("validated pipeline names form valid file names");
     cfg
 }
 
-/// File-name prefix of every shared-memory object of a pipeline.
-pub fn shm_prefix(pipeline: &str) -> String {
-    format!("x2c_{pipeline}_")
+/// File-name prefix of every shared-memory object of a domain (see [`domain`]).
+pub fn shm_prefix(domain: &str) -> String {
+    format!("x2c_{domain}_")
 }

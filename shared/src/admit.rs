@@ -1,4 +1,5 @@
-//! Who may drive the robot. Any process can open the controls service and publish vectors on
+//! Who may drive the robot (the actuator, and a bridge that sends control vectors to another
+//! host's actuator). Any process can open the controls service and publish vectors on
 //! it; under a supervisor (`--supervisor-pid`) the actuator follows only the regress process
 //! that supervisor started - a child of the supervisor running the `x2c-regress` binary, which
 //! in a swap includes the replacement (it publishes only from the handover on) - or the
@@ -10,15 +11,20 @@
 //! ([`x2c_shared::bus::Origin`]); its parent and binary from `/proc`. A verdict is taken once per
 //! publisher port. Run by hand (no supervisor), the actuator follows any publisher, as it always
 //! did: that is how a test or a lab tool drives it directly.
+//!
+//! On a multi-host set whose regress stage runs on another host, the vectors reach the
+//! actuator through this host's bridge, so the admitted child is `x2c-bridge`; the bridge on
+//! the regress host applies the same rule to what it sends (only its supervisor's regress).
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use x2c_shared::bus::Origin;
-use x2c_shared::msg::Stage;
+use crate::bus::Origin;
 
 pub struct Admission {
     supervisor: Option<u32>,
+    /// The binary of the supervisor's child that publishes the vectors.
+    publisher: &'static str,
     verdicts: HashMap<u128, bool>,
 }
 
@@ -36,10 +42,24 @@ pub fn binary_name(pid: u32) -> Option<String> {
     Some(Path::new(&exe).file_name()?.to_string_lossy().into_owned())
 }
 
+/// The supervised binary whose control vectors the actuator follows: `x2c-regress`, or
+/// `x2c-bridge` when regress runs on another host.
+pub fn controls_publisher(cfg: &crate::config::PipelineConfig) -> &'static str {
+    use crate::msg::Stage;
+    if cfg.host_of(Stage::Regress) == cfg.host_of(Stage::Actuate) {
+        Stage::Regress.binary()
+    } else {
+        "x2c-bridge"
+    }
+}
+
 impl Admission {
-    pub fn new(supervisor: Option<u32>) -> Admission {
+    /// Follows `supervisor`'s child running `publisher` (`x2c-regress`, or `x2c-bridge` when
+    /// regress runs on another host), or the supervisor itself; anyone when unsupervised.
+    pub fn new(supervisor: Option<u32>, publisher: &'static str) -> Admission {
         Admission {
             supervisor,
+            publisher,
             verdicts: HashMap::new(),
         }
     }
@@ -53,13 +73,14 @@ impl Admission {
             let ok = origin.pid.is_some_and(|pid| {
                 pid == sup
                     || (parent_pid(pid) == Some(sup)
-                        && binary_name(pid).as_deref() == Some(Stage::Regress.binary()))
+                        && binary_name(pid).as_deref() == Some(self.publisher))
             });
             if !ok {
                 tracing::warn!(
-                    "ignoring control vectors from publisher {:x} (pid {}): not the regress stage supervisor {sup} started",
+                    "ignoring control vectors from publisher {:x} (pid {}): not the {} supervisor {sup} started",
                     origin.port,
-                    origin.pid.map_or("unknown".into(), |p| p.to_string())
+                    origin.pid.map_or("unknown".into(), |p| p.to_string()),
+                    self.publisher
                 );
             }
             ok
@@ -76,13 +97,13 @@ mod tests {
         let me = std::process::id();
         let parent = parent_pid(me).expect("this process has a parent");
         // Standalone: anyone.
-        let mut any = Admission::new(None);
+        let mut any = Admission::new(None, "x2c-regress");
         assert!(any.admits(&Origin {
             port: 1,
             pid: Some(4_000_000)
         }));
         // Supervised by this process: this process itself is admitted (x2c collect) ...
-        let mut sup = Admission::new(Some(me));
+        let mut sup = Admission::new(Some(me), "x2c-regress");
         assert!(sup.admits(&Origin {
             port: 2,
             pid: Some(me)

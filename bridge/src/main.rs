@@ -1,0 +1,18 @@
+//! `x2c-bridge`: see the library docs. A thin main: arguments, logging, the exit code.
+
+use clap::Parser;
+
+fn main() {
+    x2c_shared::exit::quiet_broken_pipe();
+    x2c_shared::log::init(None);
+    let args = x2c_bridge::Args::parse();
+    let span = x2c_shared::log::process_span("bridge", args.generation);
+    let _in_span = span.enter();
+    if let Err(e) = x2c_bridge::run(args) {
+        let code = x2c_shared::exit::code_of(e.chain(), |_| false);
+        if code != x2c_shared::exit::OK {
+            tracing::error!("{e:#}");
+        }
+        std::process::exit(code);
+    }
+}

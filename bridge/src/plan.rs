@@ -1,0 +1,256 @@
+//! What crosses hosts: from the config, the streams whose producer and consumer sit on
+//! different hosts, seen from one host (what it sends, what it receives).
+
+use x2c_shared::bus::ServiceNames;
+use x2c_shared::config::{DeliveryMode, PipelineConfig};
+use x2c_shared::msg::Stage;
+
+/// Largest warped frame: the LivePortrait engine's 512x512 RGB output (passthrough sends the
+/// capture size, which may be larger).
+const WARPED_MIN_BYTES: usize = 512 * 512 * 3;
+
+/// How a data stream's messages look and are delivered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Payload {
+    /// `FrameHeader` bytes, then the pixels; at most `max_bytes` of pixels.
+    Frames { max_bytes: usize },
+    /// `ControlMsg` bytes.
+    Controls,
+    /// `GroundTruthMsg` bytes (advisory: never back-pressures).
+    Truth,
+}
+
+/// How a stream crosses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Delivery {
+    /// Lossless mode: sequence numbers and a credit window between the two bridges; the
+    /// producer feels the remote consumer's back-pressure.
+    Credited,
+    /// Realtime mode: the newest message wins, every older one not sent is counted.
+    Newest,
+    /// Advisory (ground truth): in order, never waited for; what does not fit is counted.
+    Fifo,
+}
+
+/// One data service that crosses hosts.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DataStream {
+    /// The iceoryx2 service name, also its Zenoh key (`x2c/<pipeline>/controls`).
+    pub service: String,
+    pub from: String,
+    pub to: String,
+    pub payload: Payload,
+    pub delivery: Delivery,
+}
+
+/// Latest-only services (telemetry): each host's go to every other host.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Report {
+    Stage(Stage),
+    Actuator,
+    Bridge,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ReportStream {
+    pub report: Report,
+    /// Its service name and Zenoh key.
+    pub service: String,
+    /// The host it describes (and comes from).
+    pub from: String,
+}
+
+/// Everything one host's bridge carries.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub pipeline: String,
+    pub host: String,
+    pub peers: Vec<String>,
+    pub data_out: Vec<DataStream>,
+    pub data_in: Vec<DataStream>,
+    pub reports_out: Vec<ReportStream>,
+    pub reports_in: Vec<ReportStream>,
+}
+
+impl Plan {
+    pub fn new(cfg: &PipelineConfig, host: &str) -> Plan {
+        let names = ServiceNames::new(&cfg.pipeline.name);
+        let place = |s: Stage| cfg.host_of(s).unwrap_or_default().to_string();
+        let c = &cfg.capture;
+        let frame_bytes = c.width as usize * c.height as usize * 3;
+        let flowing = if cfg.pipeline.mode == DeliveryMode::Lossless {
+            Delivery::Credited
+        } else {
+            Delivery::Newest
+        };
+        let all = [
+            (
+                names.frames(),
+                Stage::Capture,
+                Stage::Warp,
+                Payload::Frames {
+                    max_bytes: frame_bytes,
+                },
+                flowing,
+            ),
+            (
+                names.warped(),
+                Stage::Warp,
+                Stage::Regress,
+                Payload::Frames {
+                    max_bytes: frame_bytes.max(WARPED_MIN_BYTES),
+                },
+                flowing,
+            ),
+            (
+                names.controls(),
+                Stage::Regress,
+                Stage::Actuate,
+                Payload::Controls,
+                flowing,
+            ),
+            (
+                names.truth(),
+                Stage::Capture,
+                Stage::Actuate,
+                Payload::Truth,
+                Delivery::Fifo,
+            ),
+        ];
+        let mut data_out = Vec::new();
+        let mut data_in = Vec::new();
+        for (service, p, q, payload, delivery) in all {
+            let (from, to) = (place(p), place(q));
+            if from == to {
+                continue;
+            }
+            let s = DataStream {
+                service,
+                from: from.clone(),
+                to: to.clone(),
+                payload,
+                delivery,
+            };
+            if from == host {
+                data_out.push(s);
+            } else if to == host {
+                data_in.push(s);
+            }
+        }
+        let mut reports_out = Vec::new();
+        let mut reports_in = Vec::new();
+        let mut report = |r: Report, service: String, from: String| {
+            let s = ReportStream {
+                report: r,
+                service,
+                from: from.clone(),
+            };
+            if from == host {
+                reports_out.push(s);
+            } else {
+                reports_in.push(s);
+            }
+        };
+        for st in Stage::ALL {
+            report(Report::Stage(st), names.telemetry(st), place(st));
+        }
+        report(
+            Report::Actuator,
+            names.actuator_telemetry(),
+            place(Stage::Actuate),
+        );
+        let peers: Vec<String> = cfg
+            .host_names()
+            .into_iter()
+            .filter(|h| *h != host)
+            .map(str::to_string)
+            .collect();
+        for h in cfg.host_names() {
+            report(Report::Bridge, names.bridge_telemetry(h), h.to_string());
+        }
+        Plan {
+            pipeline: cfg.pipeline.name.clone(),
+            host: host.to_string(),
+            peers,
+            data_out,
+            data_in,
+            reports_out,
+            reports_in,
+        }
+    }
+
+    /// Where the receiving host's bridge grants credit for a stream:
+    /// `x2c/<pipeline>/@<receiver>/credit/<topic>`.
+    pub fn credit_key(&self, s: &DataStream) -> String {
+        let topic = s.service.rsplit('/').next().unwrap_or_default();
+        format!("x2c/{}/@{}/credit/{topic}", self.pipeline, s.to)
+    }
+
+    /// A host's clock, answered by its bridge: `x2c/<pipeline>/@<host>/clock`.
+    pub fn clock_key(&self, host: &str) -> String {
+        format!("x2c/{}/@{host}/clock", self.pipeline)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    pub(crate) const TWO: &str = r#"
+[pipeline]
+name = "h2"
+mode = "lossless"
+[hosts.vision]
+zenoh = "tcp/127.0.0.1:17447"
+[hosts.robot]
+zenoh = "tcp/127.0.0.1:17448"
+[capture]
+source = "synthetic"
+fps = 30
+host = "vision"
+[warp]
+host = "vision"
+[regress]
+model = "m.onnx"
+host = "vision"
+[actuate]
+host = "robot"
+"#;
+
+    #[test]
+    fn the_vision_host_sends_controls_and_truth_and_receives_the_actuators_reports() {
+        let cfg = PipelineConfig::parse(TWO, Path::new("/t/h2.toml")).expect("config");
+        let v = Plan::new(&cfg, "vision");
+        let out: Vec<&str> = v.data_out.iter().map(|s| s.service.as_str()).collect();
+        assert_eq!(out, vec!["x2c/h2/controls", "x2c/h2/truth"]);
+        assert!(v.data_in.is_empty());
+        assert_eq!(v.peers, vec!["robot"]);
+        assert_eq!(v.credit_key(&v.data_out[0]), "x2c/h2/@robot/credit/controls");
+        let r = Plan::new(&cfg, "robot");
+        assert_eq!(r.data_in.len(), 2);
+        assert_eq!(r.data_in[0].delivery, Delivery::Credited);
+        assert_eq!(r.data_in[1].delivery, Delivery::Fifo);
+        let from_robot: Vec<&str> = r.reports_out.iter().map(|s| s.service.as_str()).collect();
+        assert_eq!(
+            from_robot,
+            vec![
+                "x2c/h2/telemetry/actuate",
+                "x2c/h2/telemetry/commands",
+                "x2c/h2/@robot/telemetry/bridge"
+            ]
+        );
+        assert_eq!(r.reports_in.len(), 4, "3 stages and the vision bridge");
+    }
+
+    #[test]
+    fn frames_cross_when_warp_sits_on_another_host() {
+        let text = TWO.replace("[warp]\nhost = \"vision\"", "[warp]\nhost = \"robot\"");
+        let cfg = PipelineConfig::parse(&text, Path::new("/t/h2.toml")).expect("config");
+        let v = Plan::new(&cfg, "vision");
+        let out: Vec<&str> = v.data_out.iter().map(|s| s.service.as_str()).collect();
+        assert_eq!(out, vec!["x2c/h2/frames", "x2c/h2/truth"]);
+        assert_eq!(v.data_in[0].service, "x2c/h2/warped");
+        assert!(matches!(v.data_out[0].payload, Payload::Frames { max_bytes } if max_bytes == 256 * 256 * 3));
+    }
+}

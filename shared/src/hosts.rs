@@ -1,0 +1,382 @@
+//! The machines of a multi-host set (`[hosts]` in the pipeline config).
+//!
+//! Inside a host nothing changes: iceoryx2 is the transport. Between hosts one bridge process
+//! per host (`x2c-bridge`) carries what crosses over Eclipse Zenoh. This module holds the
+//! config side: each host's Zenoh endpoint, which stage runs where, and the rules an endpoint
+//! must follow before anything is started:
+//!
+//! - `tcp/<ip>:<port>` only on loopback (tests, demos on one machine): plain TCP would let
+//!   anyone on a lab network publish control vectors to the robot or read a person's face;
+//! - `tls/<host>:<port>` anywhere, with the host's certificate and key and the lab's CA
+//!   (mutual TLS: each side proves who it is).
+
+use std::net::IpAddr;
+use std::path::PathBuf;
+
+use serde::Deserialize;
+
+use crate::config::PipelineConfig;
+use crate::msg::{Stage, HOST_LEN};
+
+/// One `[hosts.<name>]` table.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HostEntry {
+    /// The endpoint this host's bridge listens on; the other hosts' bridges connect to it.
+    pub zenoh: String,
+    /// Where the other hosts connect to reach this one, when that is not `zenoh` (a port
+    /// forward, NAT, or a test's relay). Same rules as `zenoh`.
+    #[serde(default)]
+    pub reach: Option<String>,
+    /// Optional Zenoh router to connect to as well, for networks where peers cannot reach
+    /// each other directly.
+    #[serde(default)]
+    pub router: Option<String>,
+    /// PEM files for `tls/` endpoints: the lab's CA, this host's certificate and its key.
+    #[serde(default)]
+    pub tls_ca: Option<PathBuf>,
+    #[serde(default)]
+    pub tls_cert: Option<PathBuf>,
+    #[serde(default)]
+    pub tls_key: Option<PathBuf>,
+}
+
+/// A checked Zenoh endpoint.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Endpoint {
+    pub tls: bool,
+    pub host: String,
+    pub port: u16,
+}
+
+impl std::fmt::Display for Endpoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let proto = if self.tls { "tls" } else { "tcp" };
+        if self.host.contains(':') {
+            write!(f, "{proto}/[{}]:{}", self.host, self.port)
+        } else {
+            write!(f, "{proto}/{}:{}", self.host, self.port)
+        }
+    }
+}
+
+fn is_loopback(host: &str) -> bool {
+    host == "localhost" || host.parse::<IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+/// Parses `tcp/<ip>:<port>` or `tls/<host>:<port>` and applies the loopback rule.
+pub fn parse_endpoint(s: &str) -> Result<Endpoint, String> {
+    let (proto, rest) = s
+        .split_once('/')
+        .ok_or_else(|| format!("{s:?} is not `tcp/<ip>:<port>` or `tls/<host>:<port>`"))?;
+    let tls = match proto {
+        "tcp" => false,
+        "tls" => true,
+        other => {
+            return Err(format!(
+                "{s:?}: transport `{other}` is not supported (tcp on loopback, or tls)"
+            ))
+        }
+    };
+    let (host, port) = rest
+        .rsplit_once(':')
+        .ok_or_else(|| format!("{s:?} has no `:<port>`"))?;
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    let port: u16 = port
+        .parse()
+        .map_err(|_| format!("{s:?}: port `{port}` is not a number in 1..=65535"))?;
+    if port == 0 || host.is_empty() {
+        return Err(format!("{s:?} needs a host and a port in 1..=65535"));
+    }
+    if !tls && !is_loopback(host) {
+        return Err(format!(
+            "{s:?}: plain tcp is accepted on loopback only (127.0.0.1, ::1); across a network use `tls/{host}:{port}` with tls_ca, tls_cert and tls_key, so that nobody else can drive the robot or read the camera"
+        ));
+    }
+    Ok(Endpoint {
+        tls,
+        host: host.to_string(),
+        port,
+    })
+}
+
+/// Checks a host name: it becomes part of Zenoh keys and shared-memory file names.
+pub fn validate_host_name(s: &str) -> Result<(), String> {
+    let ok = !s.is_empty()
+        && s.len() <= HOST_LEN
+        && s.chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-' || c == '_');
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "host name {s:?} must be 1-{HOST_LEN} characters of a-z, 0-9, '-', '_'"
+        ))
+    }
+}
+
+/// Line (1-based) of `key = ...` in `[section]`, else of the `[section]` header itself.
+fn line_of(text: &str, section: &str, key: &str) -> Option<usize> {
+    let mut current = String::new();
+    let mut header = None;
+    for (i, l) in text.lines().enumerate() {
+        let t = l.trim();
+        if t.starts_with('[') && t.ends_with(']') {
+            current = t.trim_matches(|c| c == '[' || c == ']').trim().to_string();
+            if current == section {
+                header = Some(i + 1);
+            }
+            continue;
+        }
+        if current == section
+            && t.split_once('=')
+                .is_some_and(|(k, _)| k.trim().trim_matches('"') == key)
+        {
+            return Some(i + 1);
+        }
+    }
+    header
+}
+
+fn at(text: &str, section: &str, key: &str) -> String {
+    match line_of(text, section, key) {
+        Some(n) => format!("line {n}, key `{section}.{key}`"),
+        None => format!("key `{section}.{key}`"),
+    }
+}
+
+impl PipelineConfig {
+    /// The host a stage runs on (`None` on a single-host set).
+    pub fn host_of(&self, stage: Stage) -> Option<&str> {
+        match stage {
+            Stage::Capture => self.capture.host.as_deref(),
+            Stage::Warp => self.warp.host.as_deref(),
+            Stage::Regress => self.regress.host.as_deref(),
+            Stage::Actuate => self.actuate.host.as_deref(),
+        }
+    }
+
+    pub fn is_multi_host(&self) -> bool {
+        !self.hosts.is_empty()
+    }
+
+    /// The stages on `host`, in data-flow order.
+    pub fn stages_on(&self, host: &str) -> Vec<Stage> {
+        Stage::ALL
+            .into_iter()
+            .filter(|&s| self.host_of(s) == Some(host))
+            .collect()
+    }
+
+    /// The host names, sorted.
+    pub fn host_names(&self) -> Vec<&str> {
+        self.hosts.keys().map(String::as_str).collect()
+    }
+
+    /// Checks that `host` (e.g. `x2c up --host`) fits this config: none on a single-host set,
+    /// one of `[hosts]` on a multi-host one.
+    pub fn check_host(&self, host: Option<&str>) -> Result<(), String> {
+        match (self.is_multi_host(), host) {
+            (false, None) => Ok(()),
+            (false, Some(h)) => Err(format!(
+                "--host {h}: this config has no [hosts] table (everything runs on one host)"
+            )),
+            (true, None) => Err(format!(
+                "this config spreads the stages over several hosts; name this one with --host ({})",
+                self.host_names().join(", ")
+            )),
+            (true, Some(h)) if self.hosts.contains_key(h) => Ok(()),
+            (true, Some(h)) => Err(format!(
+                "--host {h}: no such host in [hosts] ({})",
+                self.host_names().join(", ")
+            )),
+        }
+    }
+
+    /// The checked endpoint `host` listens on.
+    pub fn endpoint_of(&self, host: &str) -> Option<Endpoint> {
+        self.hosts
+            .get(host)
+            .and_then(|h| parse_endpoint(&h.zenoh).ok())
+    }
+
+    /// The checked endpoint other hosts connect to for `host` (`reach`, else `zenoh`).
+    pub fn reach_of(&self, host: &str) -> Option<Endpoint> {
+        let h = self.hosts.get(host)?;
+        parse_endpoint(h.reach.as_deref().unwrap_or(&h.zenoh)).ok()
+    }
+}
+
+/// The `[hosts]` rules, run by [`PipelineConfig::parse`]; errors name the line and the key.
+pub(crate) fn validate(cfg: &PipelineConfig, text: &str) -> Result<(), String> {
+    let section = |s: Stage| s.as_str();
+    if cfg.hosts.is_empty() {
+        for st in Stage::ALL {
+            if let Some(h) = cfg.host_of(st) {
+                return Err(format!(
+                    "{}: host {h:?} is named but the config has no [hosts] table",
+                    at(text, section(st), "host")
+                ));
+            }
+        }
+        return Ok(());
+    }
+    let mut seen = std::collections::HashMap::new();
+    for (name, entry) in &cfg.hosts {
+        let sec = format!("hosts.{name}");
+        validate_host_name(name).map_err(|e| format!("{}: {e}", at(text, &sec, "zenoh")))?;
+        let ep =
+            parse_endpoint(&entry.zenoh).map_err(|e| format!("{}: {e}", at(text, &sec, "zenoh")))?;
+        for (key, v) in [("router", &entry.router), ("reach", &entry.reach)] {
+            if let Some(r) = v {
+                let other = parse_endpoint(r).map_err(|e| format!("{}: {e}", at(text, &sec, key)))?;
+                if other.tls != ep.tls {
+                    return Err(format!(
+                        "{}: {r:?} and `zenoh` = {:?} must use the same transport",
+                        at(text, &sec, key),
+                        entry.zenoh
+                    ));
+                }
+            }
+        }
+        if ep.tls {
+            for (key, v) in [
+                ("tls_ca", &entry.tls_ca),
+                ("tls_cert", &entry.tls_cert),
+                ("tls_key", &entry.tls_key),
+            ] {
+                if v.is_none() {
+                    return Err(format!(
+                        "{}: a tls endpoint needs `{key}` (mutual TLS: the lab's CA, this host's certificate and key)",
+                        at(text, &sec, key)
+                    ));
+                }
+            }
+        }
+        if let Some(other) = seen.insert((ep.host.clone(), ep.port), name) {
+            return Err(format!(
+                "{}: endpoint {} is also host `{other}`'s",
+                at(text, &sec, "zenoh"),
+                entry.zenoh
+            ));
+        }
+    }
+    for st in Stage::ALL {
+        match cfg.host_of(st) {
+            None => {
+                return Err(format!(
+                    "{}: every stage names its host when [hosts] is present ({})",
+                    at(text, section(st), "host"),
+                    cfg.host_names().join(", ")
+                ))
+            }
+            Some(h) if !cfg.hosts.contains_key(h) => {
+                return Err(format!(
+                    "{}: no host {h:?} in [hosts] ({})",
+                    at(text, section(st), "host"),
+                    cfg.host_names().join(", ")
+                ))
+            }
+            Some(_) => {}
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    const TWO: &str = r#"
+[pipeline]
+name = "h2"
+mode = "lossless"
+
+[hosts.vision]
+zenoh = "tcp/127.0.0.1:17447"
+
+[hosts.robot]
+zenoh = "tcp/127.0.0.1:17448"
+
+[capture]
+source = "synthetic"
+fps = 30
+host = "vision"
+
+[warp]
+host = "vision"
+
+[regress]
+model = "m.onnx"
+host = "vision"
+
+[actuate]
+host = "robot"
+"#;
+
+    fn parse(text: &str) -> Result<PipelineConfig, String> {
+        PipelineConfig::parse(text, Path::new("/cfg/h2.toml")).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn two_hosts_parse_and_place_the_stages() {
+        let cfg = parse(TWO).expect("valid");
+        assert_eq!(cfg.host_names(), vec!["robot", "vision"]);
+        assert_eq!(cfg.stages_on("vision"), vec![Stage::Capture, Stage::Warp, Stage::Regress]);
+        assert_eq!(cfg.stages_on("robot"), vec![Stage::Actuate]);
+        assert_eq!(cfg.endpoint_of("robot").expect("ep").port, 17448);
+        assert!(cfg.check_host(None).unwrap_err().contains("robot, vision"));
+        assert!(cfg.check_host(Some("robot")).is_ok());
+        assert!(cfg.check_host(Some("gpu")).unwrap_err().contains("no such host"));
+    }
+
+    #[test]
+    fn a_stage_without_host_an_unknown_host_and_bad_endpoints_are_refused_with_line_and_key() {
+        let no_host = TWO.replace("host = \"robot\"\n", "");
+        let e = parse(&no_host).unwrap_err();
+        assert!(e.contains("/cfg/h2.toml") && e.contains("key `actuate.host`"), "{e}");
+        assert!(e.contains("line 23"), "{e}");
+
+        let unknown = TWO.replace("host = \"robot\"", "host = \"gpu\"");
+        let e = parse(&unknown).unwrap_err();
+        assert!(e.contains("line 24, key `actuate.host`") && e.contains("\"gpu\""), "{e}");
+
+        let bad = TWO.replace("tcp/127.0.0.1:17448", "tcp/127.0.0.1");
+        let e = parse(&bad).unwrap_err();
+        assert!(e.contains("line 10, key `hosts.robot.zenoh`") && e.contains("port"), "{e}");
+
+        let lan = TWO.replace("tcp/127.0.0.1:17448", "tcp/192.168.1.20:17448");
+        let e = parse(&lan).unwrap_err();
+        assert!(e.contains("loopback only"), "{e}");
+
+        let tls = TWO.replace("tcp/127.0.0.1:17448", "tls/robot.lab:17448");
+        let e = parse(&tls).unwrap_err();
+        assert!(e.contains("tls_ca"), "{e}");
+
+        let same = TWO.replace("17448", "17447");
+        assert!(parse(&same).unwrap_err().contains("also host"));
+
+        let stray = r#"
+[pipeline]
+name = "h1"
+mode = "lossless"
+[capture]
+source = "synthetic"
+fps = 30
+host = "vision"
+"#;
+        let e = parse(stray).unwrap_err();
+        assert!(e.contains("line 8, key `capture.host`") && e.contains("no [hosts]"), "{e}");
+    }
+
+    #[test]
+    fn endpoints() {
+        assert!(parse_endpoint("tcp/[::1]:7447").is_ok());
+        assert!(parse_endpoint("tcp/localhost:7447").is_ok());
+        assert!(parse_endpoint("udp/127.0.0.1:7447").is_err());
+        assert!(parse_endpoint("tcp/127.0.0.1:0").is_err());
+        let ep = parse_endpoint("tls/10.0.0.2:7447").expect("tls anywhere");
+        assert_eq!(ep.to_string(), "tls/10.0.0.2:7447");
+    }
+}

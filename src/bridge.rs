@@ -1,0 +1,243 @@
+//! The supervisor's side of a host's bridge (`x2c-bridge`, multi-host sets only): started
+//! before the stages, waited for like a stage, restarted with back-off within the same budget
+//! as a stage (`[supervisor]`), stopped after the stages. A bridge that exits 78 (its config
+//! is wrong) or past its budget ends supervision.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+use crossbeam_channel::Receiver as Chan;
+use x2c_shared::bus::{Bus, Receiver};
+use x2c_shared::config::PipelineConfig;
+use x2c_shared::msg::{BridgeTelemetry, Stage, StageState};
+
+use crate::procs::{Exit, Proc, Procs};
+use crate::supervisor::{bin_dir, Outcome, STOP_GRACE};
+
+/// The bridge's executable.
+pub const BINARY: &str = "x2c-bridge";
+/// Tests: an offset (ns) passed to the bridge as `--clock-offset-ns`, so that it sees its
+/// host's clock shifted (see `x2c_bridge::clock::ClockView`).
+pub const CLOCK_OFFSET_ENV: &str = "X2C_TEST_BRIDGE_CLOCK_OFFSET_NS";
+
+pub struct Keeper {
+    procs: Procs,
+    proc: Option<Proc>,
+    config_path: PathBuf,
+    host: String,
+    echo_stderr: bool,
+    generation: u32,
+    restart_at: Option<Instant>,
+    crashes: Vec<Instant>,
+    max_restarts: u32,
+    restart_window: Duration,
+    backoff: Duration,
+    telemetry: Receiver<BridgeTelemetry>,
+    /// Newest telemetry of the running bridge.
+    pub latest: Option<BridgeTelemetry>,
+    outcome: Option<Outcome>,
+}
+
+impl Keeper {
+    pub fn start(
+        cfg: &PipelineConfig,
+        config_path: &Path,
+        host: &str,
+        echo_stderr: bool,
+        bus: &Bus,
+    ) -> Result<Keeper> {
+        let mut k = Keeper {
+            procs: Procs::new(),
+            proc: None,
+            config_path: config_path.to_path_buf(),
+            host: host.to_string(),
+            echo_stderr,
+            generation: 0,
+            restart_at: None,
+            crashes: Vec::new(),
+            max_restarts: cfg.supervisor.max_restarts,
+            restart_window: Duration::from_secs_f64(cfg.supervisor.restart_window_s.max(0.0)),
+            backoff: Duration::from_millis(cfg.supervisor.restart_backoff_ms),
+            telemetry: bus.bridge_telemetry_receiver(host)?,
+            latest: None,
+            outcome: None,
+        };
+        k.spawn()?;
+        Ok(k)
+    }
+
+    fn spawn(&mut self) -> Result<()> {
+        let bin = bin_dir()?.join(BINARY);
+        let mut args = vec![
+            "--config".to_string(),
+            self.config_path.display().to_string(),
+            "--host".to_string(),
+            self.host.clone(),
+            "--generation".to_string(),
+            self.generation.to_string(),
+            "--supervisor-pid".to_string(),
+            std::process::id().to_string(),
+        ];
+        // Tests only: play a machine whose clock reads differently (the bridge's view alone).
+        if let Ok(ns) = std::env::var(CLOCK_OFFSET_ENV) {
+            args.push(format!("--clock-offset-ns={ns}"));
+        }
+        let echo = self.echo_stderr;
+        let host = self.host.clone();
+        let generation = self.generation;
+        let span: OnceLock<tracing::Span> = OnceLock::new();
+        let on_line = Box::new(move |line: &str| {
+            if !echo {
+                return;
+            }
+            let span = span.get_or_init(|| {
+                tracing::info_span!(parent: None, "process", stage = "bridge", host = %host, generation)
+            });
+            span.in_scope(|| x2c_shared::log::relay(line));
+        });
+        // `Procs` names its children by stage; the bridge has its own `Procs` (and exit
+        // channel), so the stage recorded in its `Exit` is never read.
+        let p = self.procs.spawn(Stage::Actuate, &bin, &args, on_line)?;
+        tracing::debug!(pid = p.pid, generation, "bridge started");
+        self.proc = Some(p);
+        self.latest = None;
+        Ok(())
+    }
+
+    pub fn pid(&self) -> Option<u32> {
+        self.proc.as_ref().map(|p| p.pid)
+    }
+
+    pub fn exits(&self) -> &Chan<Exit> {
+        self.procs.exits()
+    }
+
+    fn absorb(&mut self) {
+        while let Ok(Some(t)) = self.telemetry.try_recv() {
+            if Some(t.pid) == self.pid() {
+                self.latest = Some(t);
+            }
+        }
+    }
+
+    /// A bridge exit: schedule a restart, or end supervision.
+    pub fn record(&mut self, e: Exit) {
+        if Some(e.pid) != self.pid() {
+            return; // one we stopped
+        }
+        self.proc = None;
+        let why = if e.last_err.is_empty() {
+            format!("{BINARY} (pid {}) {}", e.pid, e.how)
+        } else {
+            format!("{BINARY} (pid {}) {}: {}", e.pid, e.how, e.last_err)
+        };
+        if e.permanent() {
+            self.outcome = Some(Outcome::BridgeExited {
+                message: why,
+                permanent: true,
+            });
+            return;
+        }
+        let now = Instant::now();
+        self.crashes
+            .retain(|t| now.duration_since(*t) < self.restart_window);
+        self.crashes.push(now);
+        if self.crashes.len() as u32 > self.max_restarts {
+            self.outcome = Some(Outcome::BridgeExited {
+                message: format!(
+                    "{why}; not restarted ({} exits within {:?})",
+                    self.crashes.len(),
+                    self.restart_window
+                ),
+                permanent: false,
+            });
+            return;
+        }
+        tracing::warn!("{why}; restarting it in {:?}", self.backoff);
+        self.restart_at = Some(now + self.backoff);
+    }
+
+    /// Restarts a bridge whose back-off is over; returns an event line when it did.
+    pub fn step(&mut self, now: Instant) -> Option<String> {
+        self.absorb();
+        let at = self.restart_at?;
+        if now < at {
+            return None;
+        }
+        self.restart_at = None;
+        self.generation += 1;
+        match self.spawn() {
+            Ok(()) => Some(format!(
+                "restarted {BINARY} (generation {}, pid {})",
+                self.generation,
+                self.pid().unwrap_or(0)
+            )),
+            Err(e) => {
+                self.outcome = Some(Outcome::BridgeExited {
+                    message: format!("restarting {BINARY}: {e:#}"),
+                    permanent: false,
+                });
+                None
+            }
+        }
+    }
+
+    pub fn outcome(&mut self) -> Option<Outcome> {
+        self.outcome.take()
+    }
+
+    /// Waits until the bridge has opened its Zenoh session and started its streams (its first
+    /// telemetry), or fails with its own last error line.
+    pub fn wait_ready(&mut self, timeout: Duration, signalled: fn() -> bool) -> Result<()> {
+        let deadline = Instant::now() + timeout;
+        let tick = crossbeam_channel::tick(Duration::from_millis(10));
+        loop {
+            self.absorb();
+            if self
+                .latest
+                .is_some_and(|t| t.state != StageState::Starting as u32)
+            {
+                return Ok(());
+            }
+            let exits = self.procs.exits().clone();
+            crossbeam_channel::select! {
+                recv(exits) -> e => if let Ok(e) = e {
+                    if Some(e.pid) == self.pid() {
+                        if e.permanent() {
+                            return Err(x2c_shared::exit::ConfigFault::new(e.message()).into());
+                        }
+                        bail!("{BINARY} {}: {}", e.how, e.last_err);
+                    }
+                },
+                recv(tick) -> _ => {},
+            }
+            if Instant::now() > deadline {
+                bail!("{BINARY} did not report ready within {timeout:?}");
+            }
+            if signalled() {
+                bail!("interrupted while starting {BINARY}");
+            }
+        }
+    }
+
+    /// SIGTERM, then SIGKILL after the grace period.
+    pub fn stop(&mut self) {
+        self.restart_at = None;
+        let Some(p) = self.proc.take() else { return };
+        p.signal(libc::SIGTERM);
+        let deadline = Instant::now() + STOP_GRACE;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.procs.exits().recv_timeout(left) {
+                Ok(e) if e.pid == p.pid => return,
+                Ok(_) => continue,
+                Err(_) => break,
+            }
+        }
+        tracing::warn!("{BINARY} (pid {}) did not stop within {STOP_GRACE:?}; killing it", p.pid);
+        p.signal(libc::SIGKILL);
+        let _ = self.procs.exits().recv_timeout(Duration::from_secs(5));
+    }
+}

@@ -1,0 +1,309 @@
+//! Two hosts on this machine: each `x2c up --host` has its own shared memory and bridge, and
+//! Zenoh runs over 127.0.0.1 only. These tests start the real binaries.
+
+mod common;
+
+use std::io::{Read, Write};
+use std::net::{Shutdown, TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use common::*;
+
+fn free_ports<const N: usize>() -> [u16; N] {
+    let ls: Vec<TcpListener> = (0..N)
+        .map(|_| TcpListener::bind("127.0.0.1:0").unwrap())
+        .collect();
+    std::array::from_fn(|i| ls[i].local_addr().unwrap().port())
+}
+
+/// A loopback TCP relay in front of a host's Zenoh endpoint that the test can blackhole: while
+/// cut, bytes are read and discarded (the connections stay open, as when a cable is pulled);
+/// healing closes what was open then, so the next connection starts clean.
+struct Relay {
+    port: u16,
+    cut: Arc<AtomicBool>,
+    conns: Arc<Mutex<Vec<TcpStream>>>,
+    passed: Arc<AtomicU64>,
+}
+
+impl Relay {
+    fn start(target: u16) -> Relay {
+        let l = TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = l.local_addr().unwrap().port();
+        let cut = Arc::new(AtomicBool::new(false));
+        let conns = Arc::new(Mutex::new(Vec::new()));
+        let passed = Arc::new(AtomicU64::new(0));
+        let (c, cs, p) = (cut.clone(), conns.clone(), passed.clone());
+        std::thread::spawn(move || {
+            for down in l.incoming().map_while(Result::ok) {
+                let Ok(up) = TcpStream::connect(("127.0.0.1", target)) else {
+                    continue;
+                };
+                cs.lock().unwrap().push(down.try_clone().unwrap());
+                cs.lock().unwrap().push(up.try_clone().unwrap());
+                for (a, b) in [
+                    (down.try_clone().unwrap(), up.try_clone().unwrap()),
+                    (up, down),
+                ] {
+                    let (c, p) = (c.clone(), p.clone());
+                    std::thread::spawn(move || pump(a, b, &c, &p));
+                }
+            }
+        });
+        Relay {
+            port,
+            cut,
+            conns,
+            passed,
+        }
+    }
+
+    fn cut(&self) {
+        self.cut.store(true, Ordering::SeqCst);
+    }
+
+    fn heal(&self) {
+        self.cut.store(false, Ordering::SeqCst);
+        for c in self.conns.lock().unwrap().drain(..) {
+            let _ = c.shutdown(Shutdown::Both);
+        }
+    }
+}
+
+fn pump(mut from: TcpStream, mut to: TcpStream, cut: &AtomicBool, passed: &AtomicU64) {
+    let mut buf = vec![0u8; 64 * 1024];
+    loop {
+        let n = match from.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => n,
+        };
+        if cut.load(Ordering::SeqCst) {
+            continue; // blackholed
+        }
+        if to.write_all(&buf[..n]).is_err() {
+            break;
+        }
+        passed.fetch_add(n as u64, Ordering::Relaxed);
+    }
+    let _ = from.shutdown(Shutdown::Both);
+    let _ = to.shutdown(Shutdown::Both);
+}
+
+struct TwoHosts {
+    dir: PathBuf,
+    pipeline: String,
+    config: PathBuf,
+}
+
+/// A two-host config: vision (capture, warp, regress) and robot (actuate). `reach` routes each
+/// host's incoming connections through the given ports (relays), if any.
+fn two_hosts(name: &str, mode: &str, frames: u64, fps: f64, reach: Option<[u16; 2]>, listen: [u16; 2], extra: &str) -> TwoHosts {
+    let dir = scratch(name);
+    let pipeline = unique_pipeline(name);
+    let reach_line = |i: usize| {
+        reach
+            .map(|r| format!("reach = \"tcp/127.0.0.1:{}\"\n", r[i]))
+            .unwrap_or_default()
+    };
+    let text = format!(
+        r#"[pipeline]
+name = "{pipeline}"
+mode = "{mode}"
+block_timeout_ms = 1000
+
+[hosts.vision]
+zenoh = "tcp/127.0.0.1:{}"
+{}
+[hosts.robot]
+zenoh = "tcp/127.0.0.1:{}"
+{}
+[capture]
+host = "vision"
+source = "synthetic"
+fps = {fps}
+width = 96
+height = 96
+frames = {frames}
+
+[warp]
+host = "vision"
+mode = "passthrough"
+
+[regress]
+host = "vision"
+model = {:?}
+
+[actuate]
+host = "robot"
+sink = "jsonl"
+log = {:?}
+link = {:?}
+{extra}
+"#,
+        listen[0],
+        reach_line(0),
+        listen[1],
+        reach_line(1),
+        repo().join("models/x2c-untrained-tiny.onnx").display().to_string(),
+        dir.join("actuate.jsonl").display().to_string(),
+        format!("jsonl:{}", dir.join("ticks.jsonl").display()),
+    );
+    let config = dir.join("two.toml");
+    std::fs::write(&config, text).unwrap();
+    TwoHosts {
+        dir,
+        pipeline,
+        config,
+    }
+}
+
+fn up(cfg: &Path, host: &str, env: &[(&str, String)]) -> KillOnDrop {
+    let mut c = x2c();
+    c.args(["up", "--host", host, "--config"])
+        .arg(cfg)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null());
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    KillOnDrop(c.spawn().unwrap())
+}
+
+fn down_host(cfg: &Path, host: &str, up: &mut std::process::Child) {
+    let out = x2c()
+        .args(["down", "--host", host, "--config"])
+        .arg(cfg)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(up.wait().unwrap().success());
+}
+
+fn status(cfg: &Path, host: &str) -> serde_json::Value {
+    let out = x2c()
+        .args(["status", "--json", "--host", host, "--config"])
+        .arg(cfg)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn a_multi_host_config_needs_a_host_and_the_stages_name_theirs() {
+    let [a, b] = free_ports::<2>();
+    let t = two_hosts("hosts-refuse", "lossless", 10, 30.0, None, [a, b], "");
+    let out = x2c().args(["up", "--config"]).arg(&t.config).output().unwrap();
+    assert_eq!(out.status.code(), Some(78), "{}", String::from_utf8_lossy(&out.stderr));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--host") && err.contains("robot, vision"), "{err}");
+
+    let out = x2c()
+        .args(["up", "--host", "gpu", "--config"])
+        .arg(&t.config)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(78));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no such host"));
+
+    let text = std::fs::read_to_string(&t.config).unwrap();
+    let lan = t.dir.join("lan.toml");
+    std::fs::write(&lan, text.replace(&format!("tcp/127.0.0.1:{b}"), "tcp/10.1.2.3:7447")).unwrap();
+    let out = x2c().args(["up", "--host", "robot", "--config"]).arg(&lan).output().unwrap();
+    assert_eq!(out.status.code(), Some(78));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("key `hosts.robot.zenoh`") && err.contains("loopback only"), "{err}");
+}
+
+#[test]
+fn the_two_host_demo_is_lossless_in_order_with_two_bridges() {
+    let pipeline = &unique_pipeline("demo-hosts");
+    let mut cmd = x2c();
+    cmd.args(["demo", "--hosts", "2", "--frames", "150", "--pipeline", pipeline, "--json"]);
+    let out = run_with_timeout(cmd, Duration::from_secs(240));
+    assert!(out.status.success(), "demo failed: {}", String::from_utf8_lossy(&out.stderr));
+    let r = last_json_line(&out);
+    assert_eq!(r["frames_captured"], 150, "{r}");
+    assert_eq!(r["controls_actuated"], 150, "{r}");
+    assert_eq!(r["lost"], 0);
+    assert_eq!(r["duplicates"], 0);
+    assert_eq!(r["in_order"], true);
+    for (s, h) in [("capture", "vision"), ("warp", "vision"), ("regress", "vision"), ("actuate", "robot")] {
+        assert_eq!(r["stages"][s]["host"], h, "{s}");
+        assert_ne!(r["stages"][s]["pid"], 0, "{s}");
+    }
+    let hosts = r["hosts"].as_object().expect("hosts");
+    assert_eq!(hosts.len(), 2, "{r}");
+    let v = &r["hosts"]["vision"];
+    let b = &r["hosts"]["robot"];
+    assert_ne!(v["bridge"]["pid"], b["bridge"]["pid"]);
+    assert_ne!(v["supervisor_pid"], b["supervisor_pid"]);
+    // 150 control vectors (and ground truth) left the vision host and arrived on the robot.
+    assert!(v["bridge"]["sent"].as_u64().unwrap() >= 150, "{v}");
+    assert!(b["bridge"]["received"].as_u64().unwrap() >= 150, "{b}");
+    assert_eq!(b["bridge"]["lost"], 0);
+    assert!(b["clock_uncertainty_ns"].as_u64().unwrap() <= 2_000_000, "{b}");
+    assert!(r["latency_ms"]["p50"].as_f64().unwrap() > 0.0);
+    for h in ["vision", "robot"] {
+        let left = stale_shm(&format!("{pipeline}@{h}"));
+        assert!(left.is_empty(), "{h}: {left:?}");
+    }
+}
+
+/// The vision host's bridge sees its clock 5 s ahead (only the bridge's view: the stages and
+/// the actuator's tick loop keep the real clock). Its stamps must be translated on the way, or
+/// every vector would arrive 5 s "from the future" and be refused.
+#[test]
+fn a_clock_offset_of_seconds_between_the_hosts_is_translated_away() {
+    let [a, b] = free_ports::<2>();
+    let t = two_hosts("hosts-clock", "lossless", 60, 20.0, None, [a, b], "");
+    let mut robot = up(&t.config, "robot", &[]);
+    let mut vision = up(
+        &t.config,
+        "vision",
+        &[("X2C_TEST_BRIDGE_CLOCK_OFFSET_NS", "5000000000".into())],
+    );
+    let log = t.dir.join("actuate.jsonl");
+    assert!(
+        wait_until(Duration::from_secs(90), || log_lines(&log).len() >= 60),
+        "60 vectors did not arrive: {}",
+        log_lines(&log).len()
+    );
+    // Both monitors see all four stages with their hosts, and both bridges.
+    let out = x2c()
+        .args(["monitor", "--json", "--once", "--host", "robot", "--config"])
+        .arg(&t.config)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for (s, h) in [("capture", "vision"), ("warp", "vision"), ("regress", "vision"), ("actuate", "robot")] {
+        assert_eq!(m["stages"][s]["host"], h, "{s}: {m}");
+    }
+    let robot_bridge = &m["bridges"]["robot"];
+    assert!(m["bridges"]["vision"]["pid"].as_u64().unwrap() > 0, "{m}");
+    // The robot's bridge estimates the vision clock 5 s ahead, to well inside a ms.
+    let off = robot_bridge["clock_offset_ns"].as_i64().unwrap();
+    assert!((off - 5_000_000_000).abs() < 2_000_000, "offset {off}: {m}");
+
+    let lines = log_lines(&log);
+    let refused: Vec<_> = lines.iter().filter(|l| l["commanded"] != true).collect();
+    assert!(refused.is_empty(), "{} vectors refused, e.g. {}", refused.len(), refused[0]);
+    let mut lat: Vec<u64> = lines.iter().map(|l| l["latency_us"].as_u64().unwrap()).collect();
+    lat.sort_unstable();
+    let p50 = lat[lat.len() / 2];
+    // Single-host latency is a few ms here; a 5 s mistranslation would show as seconds.
+    assert!(p50 < 100_000, "latency p50 {p50} us");
+    let st = status(&t.config, "vision");
+    assert_eq!(st["stages"]["actuate"]["host"], "robot", "{st}");
+    down_host(&t.config, "vision", &mut vision);
+    down_host(&t.config, "robot", &mut robot);
+    for h in ["vision", "robot"] {
+        let left = stale_shm(&format!("{}@{h}", t.pipeline));
+        assert!(left.is_empty(), "{h}: {left:?}");
+    }
+}
