@@ -307,3 +307,129 @@ fn a_clock_offset_of_seconds_between_the_hosts_is_translated_away() {
         assert!(left.is_empty(), "{h}: {left:?}");
     }
 }
+
+/// One tick of a `jsonl:` link: time (ms, the robot host's monotonic clock), flags, command.
+fn ticks(path: &Path) -> Vec<(f64, u64, Vec<f64>)> {
+    let names: Vec<&str> = x2c_shared::schema::names().collect();
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|v| {
+            let cmd = names.iter().map(|n| v["controls"][*n].as_f64().unwrap()).collect();
+            (v["t_ms"].as_f64().unwrap(), v["flags"].as_u64().unwrap(), cmd)
+        })
+        .collect()
+}
+
+fn pids_and_generations(t: &TwoHosts) -> Vec<(String, u64, u64)> {
+    let mut out = Vec::new();
+    for (host, stages) in [("vision", &["capture", "warp", "regress"][..]), ("robot", &["actuate"][..])] {
+        let st = status(&t.config, host);
+        for s in stages {
+            let x = &st["stages"][s];
+            out.push((s.to_string(), x["pid"].as_u64().unwrap(), x["generation"].as_u64().unwrap()));
+        }
+    }
+    out
+}
+
+/// The network between the hosts is cut mid-stream by blackholing the relays that carry it
+/// (no process is killed): the robot eases to neutral through its envelope; when the relays
+/// pass traffic again new vectors reach the actuator and no stage was restarted.
+#[test]
+fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_returns() {
+    const STALE_MS: f64 = 300.0;
+    let [a, b] = free_ports::<2>();
+    let (ra, rb) = (Relay::start(a), Relay::start(b));
+    let t = two_hosts(
+        "hosts-cut",
+        "realtime",
+        1_000_000,
+        20.0,
+        Some([ra.port, rb.port]),
+        [a, b],
+        &format!("stale_timeout_ms = {STALE_MS}\n"),
+    );
+    let mut robot = up(&t.config, "robot", &[]);
+    let mut vision = up(&t.config, "vision", &[]);
+    let log = t.dir.join("actuate.jsonl");
+    let link = t.dir.join("ticks.jsonl");
+    assert!(
+        wait_until(Duration::from_secs(90), || log_lines(&log).len() >= 40),
+        "vectors did not arrive"
+    );
+    let before = pids_and_generations(&t);
+    assert!(ra.passed.load(Ordering::Relaxed) + rb.passed.load(Ordering::Relaxed) > 0, "traffic bypassed the relays");
+
+    ra.cut();
+    rb.cut();
+    let cut_ms = x2c_shared::time::monotonic_ns() as f64 / 1e6;
+    let neutral: Vec<f64> = x2c_actuate::profile::Profile::default_profile()
+        .neutral()
+        .to_vec();
+    let at_neutral = |c: &[f64]| c.iter().zip(&neutral).all(|(x, n)| (x - n).abs() < 1e-6);
+    assert!(
+        wait_until(Duration::from_secs(30), || ticks(&link)
+            .iter()
+            .any(|(t, f, c)| *t > cut_ms && f & 2 != 0 && at_neutral(c))),
+        "the robot did not reach neutral while cut off"
+    );
+    // Long enough for the link lease to expire: the Zenoh session is gone, not just quiet.
+    assert!(
+        wait_until(Duration::from_secs(30), || status(&t.config, "robot")["bridges"]["robot"]["peers"] == 0),
+        "the robot's bridge never noticed the partition"
+    );
+    let healed_ns = x2c_shared::time::monotonic_ns();
+    ra.heal();
+    rb.heal();
+    assert!(
+        wait_until(Duration::from_secs(90), || log_lines(&log)
+            .iter()
+            .any(|l| l["recv_ns"].as_u64().unwrap() > healed_ns)),
+        "no control vector reached the actuator after the network returned"
+    );
+    assert_eq!(pids_and_generations(&t), before, "a stage was restarted");
+
+    // Easing: the first stale tick comes within the stale timeout plus one tick (20 ms at
+    // 50 Hz) of the last vector received before the cut.
+    let last_rx_ms = log_lines(&log)
+        .iter()
+        .map(|l| l["recv_ns"].as_u64().unwrap())
+        .filter(|&r| r < healed_ns)
+        .max()
+        .unwrap() as f64
+        / 1e6;
+    let all = ticks(&link);
+    let first_stale = all
+        .iter()
+        .find(|(t, f, _)| *t > last_rx_ms && f & 2 != 0)
+        .expect("a stale tick")
+        .0;
+    assert!(
+        first_stale - last_rx_ms <= STALE_MS + 20.0 + 1.0,
+        "easing started {:.1} ms after the last vector",
+        first_stale - last_rx_ms
+    );
+    // Every command, all run long, inside the envelope: the safety range and the velocity limit.
+    let profile = x2c_actuate::profile::Profile::default_profile();
+    for w in all.windows(2) {
+        let ((t0, _, c0), (t1, _, c1)) = (&w[0], &w[1]);
+        let dt_s = (t1 - t0) / 1e3;
+        for (i, l) in profile.limits.iter().enumerate() {
+            assert!(
+                c1[i] >= l.safe_min - 1e-6 && c1[i] <= l.safe_max + 1e-6,
+                "{} = {} outside [{}, {}]",
+                l.name,
+                c1[i],
+                l.safe_min,
+                l.safe_max
+            );
+            let v = (c1[i] - c0[i]).abs() / dt_s.max(1e-6);
+            assert!(v <= l.max_velocity * 1.001 + 1e-6, "{} moved at {v}/s, limit {}", l.name, l.max_velocity);
+        }
+    }
+    down_host(&t.config, "vision", &mut vision);
+    down_host(&t.config, "robot", &mut robot);
+}
