@@ -236,7 +236,10 @@ impl Keeper {
                 Err(_) => break,
             }
         }
-        tracing::warn!("{BINARY} (pid {}) did not stop within {STOP_GRACE:?}; killing it", p.pid);
+        tracing::warn!(
+            "{BINARY} (pid {}) did not stop within {STOP_GRACE:?}; killing it",
+            p.pid
+        );
         p.signal(libc::SIGKILL);
         let _ = self.procs.exits().recv_timeout(Duration::from_secs(5));
     }

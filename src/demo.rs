@@ -233,7 +233,11 @@ pub fn write_demo_config(o: &DemoOptions) -> Result<PathBuf> {
     let text = if o.two_hosts {
         let [vision, robot] = free_loopback_ports::<2>()?;
         let with_host = |t: String, section: &str, host: &str| {
-            t.replacen(&format!("[{section}]\n"), &format!("[{section}]\nhost = \"{host}\"\n"), 1)
+            t.replacen(
+                &format!("[{section}]\n"),
+                &format!("[{section}]\nhost = \"{host}\"\n"),
+                1,
+            )
         };
         let mut t = text;
         for s in ["capture", "warp", "regress"] {

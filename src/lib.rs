@@ -4,6 +4,7 @@
 //! `shared/`.
 
 pub mod bench;
+pub mod bench_hosts;
 pub mod bench_record;
 pub mod bench_swap;
 pub mod bench_wake;

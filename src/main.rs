@@ -285,6 +285,25 @@ enum BenchCmd {
         #[arg(long, default_value_t = 30.0)]
         fps: f64,
     },
+    /// Crossing hosts: control vectors and 512x512 frames across two bridges (Zenoh on
+    /// loopback) vs within one host, and 512x512 at a fixed rate across, lossless.
+    Hosts {
+        /// Control vectors (and, separately, frames) sent one at a time per path.
+        #[arg(long, default_value_t = 200)]
+        messages: usize,
+        /// Frames sent one at a time per path.
+        #[arg(long, default_value_t = 100)]
+        frames: usize,
+        /// Frames of the fixed-rate run.
+        #[arg(long, default_value_t = 300)]
+        rate_frames: u64,
+        /// Rate of the fixed-rate run.
+        #[arg(long, default_value_t = 30.0)]
+        fps: f64,
+        /// Print the result as one JSON object as the last line.
+        #[arg(long)]
+        json: bool,
+    },
     /// One-way frame latency between two processes: x2c's bus vs a Unix domain socket.
     Bus {
         /// Frames of the flat-out runs.
@@ -307,7 +326,6 @@ enum BenchCmd {
         json: bool,
     },
 }
-
 
 fn main() {
     x2c_shared::exit::quiet_broken_pipe();
@@ -351,7 +369,10 @@ fn run(cli: Cli) -> Result<()> {
             if !gone {
                 bail!("supervisor {pid} of `{p}` did not stop within 30 s");
             }
-            println!("pipeline `{p}` stopped");
+            match &t.host {
+                Some(h) => println!("pipeline `{}` stopped on host {h}", t.pipeline),
+                None => println!("pipeline `{p}` stopped"),
+            }
             Ok(())
         }
         Cmd::Status {
@@ -552,6 +573,23 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 x2c::monitor::run_tui(&t)
             }
+        }
+        Cmd::Bench {
+            what:
+                BenchCmd::Hosts {
+                    messages,
+                    frames,
+                    rate_frames,
+                    fps,
+                    json,
+                },
+        } => {
+            let b = x2c::bench_hosts::run(messages, frames, rate_frames, fps)?;
+            x2c::bench_hosts::print_table(&b);
+            if json {
+                println!("{}", serde_json::to_string(&b)?);
+            }
+            Ok(())
         }
         Cmd::Bench {
             what: BenchCmd::Record { frames, json },

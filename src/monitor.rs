@@ -312,7 +312,12 @@ pub fn snapshot(st: &MonitorState) -> Snapshot {
     let stages = st
         .stages
         .iter()
-        .map(|(s, t)| (s.as_str().to_string(), StageStatus::from_telemetry(t, &st.host)))
+        .map(|(s, t)| {
+            (
+                s.as_str().to_string(),
+                StageStatus::from_telemetry(t, &st.host),
+            )
+        })
         .collect();
     let actuator = st.actuator.map(|a| ActuatorSnapshot {
         estop: a.flags & ACT_ESTOP != 0,
@@ -368,9 +373,7 @@ pub fn run_json(target: &crate::status::Target, once: bool) -> Result<()> {
         let until = Instant::now() + Duration::from_secs(1);
         while Instant::now() < until {
             feeds.update(&mut st);
-            if once
-                && st.stages.len() == Stage::ALL.len()
-                && st.bridges.len() == target.hosts.len()
+            if once && st.stages.len() == Stage::ALL.len() && st.bridges.len() == target.hosts.len()
             {
                 break;
             }

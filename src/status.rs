@@ -120,7 +120,8 @@ impl BridgeStatus {
             unsynced: t.unsynced,
             rtt_us: t.rtt_us,
             clock_offset_ns: t.clock_offset_ns,
-            clock_uncertainty_ns: (t.clock_uncertainty_ns != u64::MAX).then_some(t.clock_uncertainty_ns),
+            clock_uncertainty_ns: (t.clock_uncertainty_ns != u64::MAX)
+                .then_some(t.clock_uncertainty_ns),
             bytes_per_s: t.bytes_per_s,
             age_s: x2c_shared::time::monotonic_ns().saturating_sub(t.published_ns) as f64 / 1e9,
         }
@@ -169,7 +170,8 @@ impl Target {
             }
             None => {
                 let pipeline = pipeline.unwrap_or_else(|| "demo".to_string());
-                x2c_shared::config::validate_pipeline_name(&pipeline).map_err(anyhow::Error::msg)?;
+                x2c_shared::config::validate_pipeline_name(&pipeline)
+                    .map_err(anyhow::Error::msg)?;
                 if let Some(h) = &host {
                     x2c_shared::hosts::validate_host_name(h).map_err(anyhow::Error::msg)?;
                 }
@@ -300,7 +302,17 @@ pub fn print_human(s: &Status) {
     if !s.stages.is_empty() {
         println!(
             "{:<8} {:<10} {:>7} {:>5} {:<9} {:>8} {:>8} {:>7} {:>8} {:>9} {:>9}",
-            "stage", "host", "pid", "alive", "state", "in", "out", "dropped", "rate_hz", "p50_us", "rss"
+            "stage",
+            "host",
+            "pid",
+            "alive",
+            "state",
+            "in",
+            "out",
+            "dropped",
+            "rate_hz",
+            "p50_us",
+            "rss"
         );
         for st in Stage::ALL {
             if let Some(x) = s.stages.get(st.as_str()) {

@@ -377,7 +377,11 @@ impl Supervisor {
 
     /// [`Supervisor::start`] for one host of a multi-host set (`x2c up --host`): that host's
     /// stages, and first its bridge, which must report ready like a stage.
-    pub fn start_on(config_path: &Path, echo_stderr: bool, host: Option<&str>) -> Result<Supervisor> {
+    pub fn start_on(
+        config_path: &Path,
+        echo_stderr: bool,
+        host: Option<&str>,
+    ) -> Result<Supervisor> {
         Supervisor::start_stages_on(config_path, echo_stderr, &START_ORDER, host)
     }
 
@@ -405,7 +409,11 @@ impl Supervisor {
         let stages: Vec<Stage> = match host {
             Some(h) => {
                 let here = config.stages_on(h);
-                stages.iter().copied().filter(|s| here.contains(s)).collect()
+                stages
+                    .iter()
+                    .copied()
+                    .filter(|s| here.contains(s))
+                    .collect()
             }
             None => stages.to_vec(),
         };
@@ -477,8 +485,14 @@ impl Supervisor {
         if let Some(h) = host {
             // First: the local consumers of remote producers are its, and a local producer's
             // handshake waits for the remote consumer through it.
-            let started = crate::bridge::Keeper::start(&sup.config, &sup.config_path, h, echo_stderr, &sup.plant.bus)
-                .and_then(|mut k| k.wait_ready(ready_timeout, signalled).map(|()| k));
+            let started = crate::bridge::Keeper::start(
+                &sup.config,
+                &sup.config_path,
+                h,
+                echo_stderr,
+                &sup.plant.bus,
+            )
+            .and_then(|mut k| k.wait_ready(ready_timeout, signalled).map(|()| k));
             match started {
                 Ok(k) => sup.bridge = Some(k),
                 Err(e) => {

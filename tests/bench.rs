@@ -4,7 +4,8 @@
 
 mod common;
 
-use common::x2c;
+use common::{last_json_line, run_with_timeout, x2c};
+use std::time::Duration;
 
 fn last_json(out: &std::process::Output) -> serde_json::Value {
     assert!(
@@ -146,4 +147,43 @@ fn bench_record_measures_the_three_producers() {
     assert_eq!(rows[0]["recorded"], 0);
     assert_eq!(rows[1]["recorded"], 0);
     assert_eq!(rows[2]["recorded"], 20);
+}
+
+/// `x2c bench hosts` runs end to end (two real bridges on loopback): every row is there and
+/// the fixed-rate run is lossless. No thresholds on the times.
+#[test]
+fn bench_hosts_runs_and_its_fixed_rate_run_is_lossless() {
+    let out = run_with_timeout(
+        {
+            let mut c = x2c();
+            c.args([
+                "bench",
+                "hosts",
+                "--messages",
+                "10",
+                "--frames",
+                "5",
+                "--rate-frames",
+                "30",
+                "--json",
+            ]);
+            c
+        },
+        Duration::from_secs(240),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r = last_json_line(&out);
+    let rows = r["latency"].as_array().expect("latency rows");
+    assert_eq!(rows.len(), 4, "{r}");
+    for row in rows {
+        assert!(row["count"].as_u64().unwrap() > 0, "{row}");
+        assert!(row["p50_us"].as_f64().unwrap() > 0.0, "{row}");
+    }
+    assert_eq!(r["rate"]["frames"], 30);
+    assert_eq!(r["rate"]["received"], 30);
+    assert_eq!(r["rate"]["lost"], 0);
 }

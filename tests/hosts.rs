@@ -101,7 +101,15 @@ struct TwoHosts {
 
 /// A two-host config: vision (capture, warp, regress) and robot (actuate). `reach` routes each
 /// host's incoming connections through the given ports (relays), if any.
-fn two_hosts(name: &str, mode: &str, frames: u64, fps: f64, reach: Option<[u16; 2]>, listen: [u16; 2], extra: &str) -> TwoHosts {
+fn two_hosts(
+    name: &str,
+    mode: &str,
+    frames: u64,
+    fps: f64,
+    reach: Option<[u16; 2]>,
+    listen: [u16; 2],
+    extra: &str,
+) -> TwoHosts {
     let dir = scratch(name);
     let pipeline = unique_pipeline(name);
     let reach_line = |i: usize| {
@@ -148,7 +156,10 @@ link = {:?}
         reach_line(0),
         listen[1],
         reach_line(1),
-        repo().join("models/x2c-untrained-tiny.onnx").display().to_string(),
+        repo()
+            .join("models/x2c-untrained-tiny.onnx")
+            .display()
+            .to_string(),
         dir.join("actuate.jsonl").display().to_string(),
         format!("jsonl:{}", dir.join("ticks.jsonl").display()),
     );
@@ -179,7 +190,11 @@ fn down_host(cfg: &Path, host: &str, up: &mut std::process::Child) {
         .arg(cfg)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(up.wait().unwrap().success());
 }
 
@@ -189,7 +204,11 @@ fn status(cfg: &Path, host: &str) -> serde_json::Value {
         .arg(cfg)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
@@ -197,10 +216,22 @@ fn status(cfg: &Path, host: &str) -> serde_json::Value {
 fn a_multi_host_config_needs_a_host_and_the_stages_name_theirs() {
     let [a, b] = free_ports::<2>();
     let t = two_hosts("hosts-refuse", "lossless", 10, 30.0, None, [a, b], "");
-    let out = x2c().args(["up", "--config"]).arg(&t.config).output().unwrap();
-    assert_eq!(out.status.code(), Some(78), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = x2c()
+        .args(["up", "--config"])
+        .arg(&t.config)
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(78),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--host") && err.contains("robot, vision"), "{err}");
+    assert!(
+        err.contains("--host") && err.contains("robot, vision"),
+        "{err}"
+    );
 
     let out = x2c()
         .args(["up", "--host", "gpu", "--config"])
@@ -212,27 +243,56 @@ fn a_multi_host_config_needs_a_host_and_the_stages_name_theirs() {
 
     let text = std::fs::read_to_string(&t.config).unwrap();
     let lan = t.dir.join("lan.toml");
-    std::fs::write(&lan, text.replace(&format!("tcp/127.0.0.1:{b}"), "tcp/10.1.2.3:7447")).unwrap();
-    let out = x2c().args(["up", "--host", "robot", "--config"]).arg(&lan).output().unwrap();
+    std::fs::write(
+        &lan,
+        text.replace(&format!("tcp/127.0.0.1:{b}"), "tcp/10.1.2.3:7447"),
+    )
+    .unwrap();
+    let out = x2c()
+        .args(["up", "--host", "robot", "--config"])
+        .arg(&lan)
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(78));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("key `hosts.robot.zenoh`") && err.contains("loopback only"), "{err}");
+    assert!(
+        err.contains("key `hosts.robot.zenoh`") && err.contains("loopback only"),
+        "{err}"
+    );
 }
 
 #[test]
 fn the_two_host_demo_is_lossless_in_order_with_two_bridges() {
     let pipeline = &unique_pipeline("demo-hosts");
     let mut cmd = x2c();
-    cmd.args(["demo", "--hosts", "2", "--frames", "150", "--pipeline", pipeline, "--json"]);
+    cmd.args([
+        "demo",
+        "--hosts",
+        "2",
+        "--frames",
+        "150",
+        "--pipeline",
+        pipeline,
+        "--json",
+    ]);
     let out = run_with_timeout(cmd, Duration::from_secs(240));
-    assert!(out.status.success(), "demo failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "demo failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let r = last_json_line(&out);
     assert_eq!(r["frames_captured"], 150, "{r}");
     assert_eq!(r["controls_actuated"], 150, "{r}");
     assert_eq!(r["lost"], 0);
     assert_eq!(r["duplicates"], 0);
     assert_eq!(r["in_order"], true);
-    for (s, h) in [("capture", "vision"), ("warp", "vision"), ("regress", "vision"), ("actuate", "robot")] {
+    for (s, h) in [
+        ("capture", "vision"),
+        ("warp", "vision"),
+        ("regress", "vision"),
+        ("actuate", "robot"),
+    ] {
         assert_eq!(r["stages"][s]["host"], h, "{s}");
         assert_ne!(r["stages"][s]["pid"], 0, "{s}");
     }
@@ -246,7 +306,10 @@ fn the_two_host_demo_is_lossless_in_order_with_two_bridges() {
     assert!(v["bridge"]["sent"].as_u64().unwrap() >= 150, "{v}");
     assert!(b["bridge"]["received"].as_u64().unwrap() >= 150, "{b}");
     assert_eq!(b["bridge"]["lost"], 0);
-    assert!(b["clock_uncertainty_ns"].as_u64().unwrap() <= 2_000_000, "{b}");
+    assert!(
+        b["clock_uncertainty_ns"].as_u64().unwrap() <= 2_000_000,
+        "{b}"
+    );
     assert!(r["latency_ms"]["p50"].as_f64().unwrap() > 0.0);
     for h in ["vision", "robot"] {
         let left = stale_shm(&format!("{pipeline}@{h}"));
@@ -279,9 +342,18 @@ fn a_clock_offset_of_seconds_between_the_hosts_is_translated_away() {
         .arg(&t.config)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    for (s, h) in [("capture", "vision"), ("warp", "vision"), ("regress", "vision"), ("actuate", "robot")] {
+    for (s, h) in [
+        ("capture", "vision"),
+        ("warp", "vision"),
+        ("regress", "vision"),
+        ("actuate", "robot"),
+    ] {
         assert_eq!(m["stages"][s]["host"], h, "{s}: {m}");
     }
     let robot_bridge = &m["bridges"]["robot"];
@@ -292,8 +364,16 @@ fn a_clock_offset_of_seconds_between_the_hosts_is_translated_away() {
 
     let lines = log_lines(&log);
     let refused: Vec<_> = lines.iter().filter(|l| l["commanded"] != true).collect();
-    assert!(refused.is_empty(), "{} vectors refused, e.g. {}", refused.len(), refused[0]);
-    let mut lat: Vec<u64> = lines.iter().map(|l| l["latency_us"].as_u64().unwrap()).collect();
+    assert!(
+        refused.is_empty(),
+        "{} vectors refused, e.g. {}",
+        refused.len(),
+        refused[0]
+    );
+    let mut lat: Vec<u64> = lines
+        .iter()
+        .map(|l| l["latency_us"].as_u64().unwrap())
+        .collect();
     lat.sort_unstable();
     let p50 = lat[lat.len() / 2];
     // Single-host latency is a few ms here; a 5 s mistranslation would show as seconds.
@@ -317,19 +397,33 @@ fn ticks(path: &Path) -> Vec<(f64, u64, Vec<f64>)> {
     text.lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
         .map(|v| {
-            let cmd = names.iter().map(|n| v["controls"][*n].as_f64().unwrap()).collect();
-            (v["t_ms"].as_f64().unwrap(), v["flags"].as_u64().unwrap(), cmd)
+            let cmd = names
+                .iter()
+                .map(|n| v["controls"][*n].as_f64().unwrap())
+                .collect();
+            (
+                v["t_ms"].as_f64().unwrap(),
+                v["flags"].as_u64().unwrap(),
+                cmd,
+            )
         })
         .collect()
 }
 
 fn pids_and_generations(t: &TwoHosts) -> Vec<(String, u64, u64)> {
     let mut out = Vec::new();
-    for (host, stages) in [("vision", &["capture", "warp", "regress"][..]), ("robot", &["actuate"][..])] {
+    for (host, stages) in [
+        ("vision", &["capture", "warp", "regress"][..]),
+        ("robot", &["actuate"][..]),
+    ] {
         let st = status(&t.config, host);
         for s in stages {
             let x = &st["stages"][s];
-            out.push((s.to_string(), x["pid"].as_u64().unwrap(), x["generation"].as_u64().unwrap()));
+            out.push((
+                s.to_string(),
+                x["pid"].as_u64().unwrap(),
+                x["generation"].as_u64().unwrap(),
+            ));
         }
     }
     out
@@ -361,7 +455,10 @@ fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_r
         "vectors did not arrive"
     );
     let before = pids_and_generations(&t);
-    assert!(ra.passed.load(Ordering::Relaxed) + rb.passed.load(Ordering::Relaxed) > 0, "traffic bypassed the relays");
+    assert!(
+        ra.passed.load(Ordering::Relaxed) + rb.passed.load(Ordering::Relaxed) > 0,
+        "traffic bypassed the relays"
+    );
 
     ra.cut();
     rb.cut();
@@ -378,7 +475,9 @@ fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_r
     );
     // Long enough for the link lease to expire: the Zenoh session is gone, not just quiet.
     assert!(
-        wait_until(Duration::from_secs(30), || status(&t.config, "robot")["bridges"]["robot"]["peers"] == 0),
+        wait_until(Duration::from_secs(30), || status(&t.config, "robot")
+            ["bridges"]["robot"]["peers"]
+            == 0),
         "the robot's bridge never noticed the partition"
     );
     let healed_ns = x2c_shared::time::monotonic_ns();
@@ -427,7 +526,12 @@ fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_r
                 l.safe_max
             );
             let v = (c1[i] - c0[i]).abs() / dt_s.max(1e-6);
-            assert!(v <= l.max_velocity * 1.001 + 1e-6, "{} moved at {v}/s, limit {}", l.name, l.max_velocity);
+            assert!(
+                v <= l.max_velocity * 1.001 + 1e-6,
+                "{} moved at {v}/s, limit {}",
+                l.name,
+                l.max_velocity
+            );
         }
     }
     down_host(&t.config, "vision", &mut vision);

@@ -124,7 +124,7 @@ mod tests {
     fn the_shortest_round_trip_wins_and_the_offset_is_exact_for_symmetric_legs() {
         let c = Clocks::default();
         let offset = 5_000_000_000i64; // the peer reads 5 s more
-        // A slow round trip with asymmetric legs (3 ms out, 1 ms back) ...
+                                       // A slow round trip with asymmetric legs (3 ms out, 1 ms back) ...
         c.add("robot", 1_000_000, (1_003_000 + offset) as u64, 1_004_000);
         let e = c.estimate("robot", 1_004_000).expect("estimate");
         assert_eq!(e.offset_ns, offset + 1_000_000, "off by half the asymmetry");

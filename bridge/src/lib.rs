@@ -43,7 +43,11 @@ const TELEMETRY_PERIOD: Duration = Duration::from_millis(250);
 const LEASE_MS: u64 = 3000;
 
 #[derive(Debug, clap::Parser)]
-#[command(name = "x2c-bridge", version, about = "Carries the services that cross hosts over Zenoh")]
+#[command(
+    name = "x2c-bridge",
+    version,
+    about = "Carries the services that cross hosts over Zenoh"
+)]
 pub struct Args {
     /// The pipeline config (with a [hosts] table).
     #[arg(long)]
@@ -90,7 +94,11 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
             .map_err(|e| anyhow::anyhow!("zenoh config {k}: {e}"))
     };
     set(&mut z, "mode", "peer".into())?;
-    set(&mut z, "listen/endpoints", serde_json::json!([me.to_string()]))?;
+    set(
+        &mut z,
+        "listen/endpoints",
+        serde_json::json!([me.to_string()]),
+    )?;
     set(&mut z, "connect/endpoints", serde_json::json!(connect))?;
     set(&mut z, "scouting/multicast/enabled", false.into())?;
     set(&mut z, "scouting/gossip/enabled", false.into())?;
@@ -102,11 +110,31 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
                 .unwrap_or_default()
                 .into()
         };
-        set(&mut z, "transport/link/tls/root_ca_certificate", path(&entry.tls_ca))?;
-        set(&mut z, "transport/link/tls/listen_certificate", path(&entry.tls_cert))?;
-        set(&mut z, "transport/link/tls/listen_private_key", path(&entry.tls_key))?;
-        set(&mut z, "transport/link/tls/connect_certificate", path(&entry.tls_cert))?;
-        set(&mut z, "transport/link/tls/connect_private_key", path(&entry.tls_key))?;
+        set(
+            &mut z,
+            "transport/link/tls/root_ca_certificate",
+            path(&entry.tls_ca),
+        )?;
+        set(
+            &mut z,
+            "transport/link/tls/listen_certificate",
+            path(&entry.tls_cert),
+        )?;
+        set(
+            &mut z,
+            "transport/link/tls/listen_private_key",
+            path(&entry.tls_key),
+        )?;
+        set(
+            &mut z,
+            "transport/link/tls/connect_certificate",
+            path(&entry.tls_cert),
+        )?;
+        set(
+            &mut z,
+            "transport/link/tls/connect_private_key",
+            path(&entry.tls_key),
+        )?;
         set(&mut z, "transport/link/tls/enable_mtls", true.into())?;
     }
     Ok(z)
@@ -235,7 +263,12 @@ pub fn run(args: Args) -> Result<()> {
         let now = Instant::now();
         if now >= next_clock {
             let synced = ask_clocks(&session, &plan, &clocks, view);
-            next_clock = now + if synced { CLOCK_PERIOD } else { CLOCK_PERIOD_FAST };
+            next_clock = now
+                + if synced {
+                    CLOCK_PERIOD
+                } else {
+                    CLOCK_PERIOD_FAST
+                };
         }
         if now >= next_tel {
             next_tel = now + TELEMETRY_PERIOD;
@@ -280,7 +313,12 @@ pub fn run(args: Args) -> Result<()> {
 
 /// Asks every peer's clock (the replies arrive on Zenoh's threads); true once every peer's
 /// estimate is good enough to translate stamps.
-fn ask_clocks(session: &zenoh::Session, plan: &Plan, clocks: &Arc<Clocks>, view: ClockView) -> bool {
+fn ask_clocks(
+    session: &zenoh::Session,
+    plan: &Plan,
+    clocks: &Arc<Clocks>,
+    view: ClockView,
+) -> bool {
     let mut all = true;
     for peer in &plan.peers {
         let t0 = view.now_ns();
@@ -344,7 +382,9 @@ fn fill(
             tel.clock_offset_ns = e.offset_ns;
             tel.clock_uncertainty_ns = e.uncertainty_ns;
             tel.rtt_us = (e.rtt_ns / 1000) as u32;
-            tel.state = if e.uncertainty_ns <= SYNC_UNCERTAINTY_NS && tel.peers as usize >= plan.peers.len() {
+            tel.state = if e.uncertainty_ns <= SYNC_UNCERTAINTY_NS
+                && tel.peers as usize >= plan.peers.len()
+            {
                 StageState::Running as u32
             } else {
                 StageState::Ready as u32

@@ -226,7 +226,10 @@ host = "robot"
         assert_eq!(out, vec!["x2c/h2/controls", "x2c/h2/truth"]);
         assert!(v.data_in.is_empty());
         assert_eq!(v.peers, vec!["robot"]);
-        assert_eq!(v.credit_key(&v.data_out[0]), "x2c/h2/@robot/credit/controls");
+        assert_eq!(
+            v.credit_key(&v.data_out[0]),
+            "x2c/h2/@robot/credit/controls"
+        );
         let r = Plan::new(&cfg, "robot");
         assert_eq!(r.data_in.len(), 2);
         assert_eq!(r.data_in[0].delivery, Delivery::Credited);
@@ -251,6 +254,8 @@ host = "robot"
         let out: Vec<&str> = v.data_out.iter().map(|s| s.service.as_str()).collect();
         assert_eq!(out, vec!["x2c/h2/frames", "x2c/h2/truth"]);
         assert_eq!(v.data_in[0].service, "x2c/h2/warped");
-        assert!(matches!(v.data_out[0].payload, Payload::Frames { max_bytes } if max_bytes == 256 * 256 * 3));
+        assert!(
+            matches!(v.data_out[0].payload, Payload::Frames { max_bytes } if max_bytes == 256 * 256 * 3)
+        );
     }
 }

@@ -51,7 +51,10 @@ pub struct Stats {
 }
 
 /// The message types a bridge reads and writes on iceoryx2.
-pub trait Msg: iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + Copy + Stamped + 'static {}
+pub trait Msg:
+    iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + Copy + Stamped + 'static
+{
+}
 impl<T: iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + Copy + Stamped + 'static> Msg for T {}
 
 fn add(c: &AtomicU64, n: u64) {
@@ -132,7 +135,10 @@ impl Grants {
     /// Newest seq of `epoch` the receiver has, and how long ago it last spoke.
     fn acked(&self, epoch: u64) -> (u64, Option<Duration>) {
         let (acked, age) = match self.credit.lock().ok().and_then(|c| *c) {
-            Some((c, at)) => (if c.epoch == epoch { c.acked } else { 0 }, Some(at.elapsed())),
+            Some((c, at)) => (
+                if c.epoch == epoch { c.acked } else { 0 },
+                Some(at.elapsed()),
+            ),
             None => (0, None),
         };
         (acked.max(self.forgiven.load(Ordering::Relaxed)), age)
@@ -175,7 +181,9 @@ impl Source {
                 Source::Frames(rx) => rx.try_recv()?.map(|sample| {
                     let mut h = *sample.user_header();
                     h.shift_stamps(inject_ns);
-                    let mut b = Vec::with_capacity(std::mem::size_of::<FrameHeader>() + sample.payload().len());
+                    let mut b = Vec::with_capacity(
+                        std::mem::size_of::<FrameHeader>() + sample.payload().len(),
+                    );
                     b.extend_from_slice(as_bytes(&h));
                     // The copy out of shared memory into the buffer Zenoh sends.
                     b.extend_from_slice(sample.payload());
@@ -291,7 +299,11 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             }
             stuck_since = None;
         }
-        match source.take(s.delivery == Delivery::Newest, ctx.view.inject_ns, &ctx.stats)? {
+        match source.take(
+            s.delivery == Delivery::Newest,
+            ctx.view.inject_ns,
+            &ctx.stats,
+        )? {
             Some(bytes) => {
                 seq += 1;
                 let meta = Meta {
@@ -318,6 +330,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
 // Receiving side
 
 /// Publishes what arrived to the local consumer.
+#[allow(clippy::large_enum_variant)] // one per stream thread, made once
 enum Sink {
     Frames(FrameSender),
     Controls(Sender<ControlMsg>),
@@ -396,7 +409,10 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
         .session
         .declare_subscriber(s.service.clone())
         .callback(move |sample| {
-            let Some(meta) = sample.attachment().and_then(|a| Meta::decode(&a.to_bytes())) else {
+            let Some(meta) = sample
+                .attachment()
+                .and_then(|a| Meta::decode(&a.to_bytes()))
+            else {
                 return;
             };
             let bytes = sample.payload().to_bytes().into_owned();
@@ -483,10 +499,7 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
 // ---------------------------------------------------------------------------------------
 // Reports (telemetry): latest only, both ways
 
-fn latest_bytes<T: Stamped + Msg>(
-    rx: &Receiver<T>,
-    inject_ns: i64,
-) -> Option<Vec<u8>> {
+fn latest_bytes<T: Stamped + Msg>(rx: &Receiver<T>, inject_ns: i64) -> Option<Vec<u8>> {
     let mut m = rx.latest().ok().flatten()?;
     m.shift_stamps(inject_ns);
     Some(as_bytes(&m).to_vec())
@@ -600,11 +613,7 @@ pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> 
     Ok(())
 }
 
-fn deliver_latest<T: Stamped + Msg>(
-    out: &Sender<T>,
-    b: &[u8],
-    delta_ns: i64,
-) -> bool {
+fn deliver_latest<T: Stamped + Msg>(out: &Sender<T>, b: &[u8], delta_ns: i64) -> bool {
     match from_bytes::<T>(b) {
         Some(mut m) => {
             m.shift_stamps(delta_ns);

@@ -76,6 +76,19 @@ impl Credit {
 mod tests {
     use super::*;
 
+    /// docs/protocol.md ("Across hosts") states these sizes to third-party Zenoh readers.
+    #[test]
+    fn the_documented_payload_sizes_hold() {
+        use x2c_shared::msg::{ControlMsg, FrameHeader, GroundTruthMsg};
+        assert_eq!(std::mem::size_of::<ControlMsg>(), 264);
+        assert_eq!(std::mem::size_of::<FrameHeader>(), 112);
+        assert_eq!(std::mem::size_of::<GroundTruthMsg>(), 136);
+        let doc = include_str!("../../docs/protocol.md");
+        assert!(
+            doc.contains("`ControlMsg` (264 bytes)") && doc.contains("`FrameHeader` (112 bytes")
+        );
+    }
+
     #[test]
     fn round_trips_and_refuses_other_lengths() {
         let m = Meta {

@@ -225,11 +225,12 @@ pub(crate) fn validate(cfg: &PipelineConfig, text: &str) -> Result<(), String> {
     for (name, entry) in &cfg.hosts {
         let sec = format!("hosts.{name}");
         validate_host_name(name).map_err(|e| format!("{}: {e}", at(text, &sec, "zenoh")))?;
-        let ep =
-            parse_endpoint(&entry.zenoh).map_err(|e| format!("{}: {e}", at(text, &sec, "zenoh")))?;
+        let ep = parse_endpoint(&entry.zenoh)
+            .map_err(|e| format!("{}: {e}", at(text, &sec, "zenoh")))?;
         for (key, v) in [("router", &entry.router), ("reach", &entry.reach)] {
             if let Some(r) = v {
-                let other = parse_endpoint(r).map_err(|e| format!("{}: {e}", at(text, &sec, key)))?;
+                let other =
+                    parse_endpoint(r).map_err(|e| format!("{}: {e}", at(text, &sec, key)))?;
                 if other.tls != ep.tls {
                     return Err(format!(
                         "{}: {r:?} and `zenoh` = {:?} must use the same transport",
@@ -323,28 +324,43 @@ host = "robot"
     fn two_hosts_parse_and_place_the_stages() {
         let cfg = parse(TWO).expect("valid");
         assert_eq!(cfg.host_names(), vec!["robot", "vision"]);
-        assert_eq!(cfg.stages_on("vision"), vec![Stage::Capture, Stage::Warp, Stage::Regress]);
+        assert_eq!(
+            cfg.stages_on("vision"),
+            vec![Stage::Capture, Stage::Warp, Stage::Regress]
+        );
         assert_eq!(cfg.stages_on("robot"), vec![Stage::Actuate]);
         assert_eq!(cfg.endpoint_of("robot").expect("ep").port, 17448);
         assert!(cfg.check_host(None).unwrap_err().contains("robot, vision"));
         assert!(cfg.check_host(Some("robot")).is_ok());
-        assert!(cfg.check_host(Some("gpu")).unwrap_err().contains("no such host"));
+        assert!(cfg
+            .check_host(Some("gpu"))
+            .unwrap_err()
+            .contains("no such host"));
     }
 
     #[test]
     fn a_stage_without_host_an_unknown_host_and_bad_endpoints_are_refused_with_line_and_key() {
         let no_host = TWO.replace("host = \"robot\"\n", "");
         let e = parse(&no_host).unwrap_err();
-        assert!(e.contains("/cfg/h2.toml") && e.contains("key `actuate.host`"), "{e}");
+        assert!(
+            e.contains("/cfg/h2.toml") && e.contains("key `actuate.host`"),
+            "{e}"
+        );
         assert!(e.contains("line 23"), "{e}");
 
         let unknown = TWO.replace("host = \"robot\"", "host = \"gpu\"");
         let e = parse(&unknown).unwrap_err();
-        assert!(e.contains("line 24, key `actuate.host`") && e.contains("\"gpu\""), "{e}");
+        assert!(
+            e.contains("line 24, key `actuate.host`") && e.contains("\"gpu\""),
+            "{e}"
+        );
 
         let bad = TWO.replace("tcp/127.0.0.1:17448", "tcp/127.0.0.1");
         let e = parse(&bad).unwrap_err();
-        assert!(e.contains("line 10, key `hosts.robot.zenoh`") && e.contains("port"), "{e}");
+        assert!(
+            e.contains("line 10, key `hosts.robot.zenoh`") && e.contains("port"),
+            "{e}"
+        );
 
         let lan = TWO.replace("tcp/127.0.0.1:17448", "tcp/192.168.1.20:17448");
         let e = parse(&lan).unwrap_err();
@@ -367,7 +383,10 @@ fps = 30
 host = "vision"
 "#;
         let e = parse(stray).unwrap_err();
-        assert!(e.contains("line 8, key `capture.host`") && e.contains("no [hosts]"), "{e}");
+        assert!(
+            e.contains("line 8, key `capture.host`") && e.contains("no [hosts]"),
+            "{e}"
+        );
     }
 
     #[test]
