@@ -537,3 +537,203 @@ fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_r
     down_host(&t.config, "vision", &mut vision);
     down_host(&t.config, "robot", &mut robot);
 }
+
+/// A lab CA and certificates signed by it (common name = identity, SAN 127.0.0.1), made with
+/// the `openssl` command as docs/multi-host.md says.
+fn make_certs(dir: &Path, names: &[&str]) {
+    let sh = |args: &[&str]| {
+        let out = std::process::Command::new("openssl")
+            .args(args)
+            .current_dir(dir)
+            .output()
+            .expect("openssl");
+        assert!(
+            out.status.success(),
+            "openssl {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    sh(&[
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=x2c-lab-ca",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
+    ]);
+    std::fs::write(
+        dir.join("leaf.ext"),
+        "subjectAltName=IP:127.0.0.1,DNS:localhost\nextendedKeyUsage=serverAuth,clientAuth\nbasicConstraints=CA:FALSE\n",
+    )
+    .unwrap();
+    for n in names {
+        let (key, csr, pem) = (format!("{n}.key"), format!("{n}.csr"), format!("{n}.pem"));
+        sh(&[
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            &key,
+            "-out",
+            &csr,
+            "-subj",
+            &format!("/CN={n}"),
+        ]);
+        sh(&[
+            "x509",
+            "-req",
+            "-in",
+            &csr,
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-out",
+            &pem,
+            "-days",
+            "2",
+            "-extfile",
+            "leaf.ext",
+        ]);
+    }
+}
+
+fn probe(args: &[&str]) -> serde_json::Value {
+    let bin = Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-probe");
+    let mut c = std::process::Command::new(bin);
+    c.args(args);
+    let out = run_with_timeout(c, Duration::from_secs(60));
+    last_json_line(&out)
+}
+
+/// TLS endpoints with mutual authentication and access control: a client without a
+/// certificate cannot connect; one whose certificate the lab's CA signed but whose identity is
+/// not a host of the set connects, yet can neither get a control vector to the actuator nor
+/// read a frame. A host's own identity can (so the refusals are the access control's).
+#[test]
+fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
+    let [a, b] = free_ports::<2>();
+    let dir = scratch("hosts-tls");
+    make_certs(&dir, &["vision", "robot", "intruder"]);
+    let pipeline = unique_pipeline("hosts-tls");
+    let tls =
+        |h: &str| format!("tls_ca = \"ca.pem\"\ntls_cert = \"{h}.pem\"\ntls_key = \"{h}.key\"\n");
+    let text = format!(
+        "[pipeline]\nname = \"{pipeline}\"\nmode = \"realtime\"\n\n[hosts.vision]\nzenoh = \"tls/127.0.0.1:{a}\"\n{}\n[hosts.robot]\nzenoh = \"tls/127.0.0.1:{b}\"\n{}\n\
+         [capture]\nhost = \"vision\"\nsource = \"synthetic\"\nfps = 20\nwidth = 64\nheight = 64\n\n[warp]\nhost = \"robot\"\nmode = \"passthrough\"\n\n\
+         [regress]\nhost = \"vision\"\nmodel = {:?}\n\n[actuate]\nhost = \"robot\"\nsink = \"jsonl\"\nlog = {:?}\n",
+        tls("vision"),
+        tls("robot"),
+        repo().join("models/x2c-untrained-tiny.onnx").display().to_string(),
+        dir.join("actuate.jsonl").display().to_string(),
+    );
+    let cfg = dir.join("tls.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let mut robot = up(&cfg, "robot", &[]);
+    let mut vision = up(&cfg, "vision", &[]);
+    let log = dir.join("actuate.jsonl");
+    assert!(
+        wait_until(Duration::from_secs(90), || log_lines(&log).len() >= 20),
+        "the set did not run over TLS"
+    );
+    let ca = dir.join("ca.pem").display().to_string();
+    let cert = |n: &str| {
+        (
+            dir.join(format!("{n}.pem")).display().to_string(),
+            dir.join(format!("{n}.key")).display().to_string(),
+        )
+    };
+    let (vision_ep, robot_ep) = (format!("tls/127.0.0.1:{a}"), format!("tls/127.0.0.1:{b}"));
+    let frames = format!("x2c/{pipeline}/frames");
+    let controls = format!("x2c/{pipeline}/controls");
+
+    // No certificate: no session.
+    let r = probe(&[
+        "--connect",
+        &robot_ep,
+        "--ca",
+        &ca,
+        "--put",
+        &controls,
+        "--for-ms",
+        "500",
+    ]);
+    assert_eq!(r["connected"], false, "{r}");
+
+    // A certificate of the lab's CA, not a host of the set: connected, but nothing gets through.
+    let (ic, ik) = cert("intruder");
+    let r = probe(&[
+        "--connect",
+        &robot_ep,
+        "--ca",
+        &ca,
+        "--cert",
+        &ic,
+        "--key",
+        &ik,
+        "--put",
+        &controls,
+        "--count",
+        "40",
+        "--for-ms",
+        "2000",
+    ]);
+    assert_eq!(r["connected"], true, "{r}");
+    assert_eq!(r["put"], 40, "{r}");
+    let r = probe(&[
+        "--connect",
+        &vision_ep,
+        "--ca",
+        &ca,
+        "--cert",
+        &ic,
+        "--key",
+        &ik,
+        "--sub",
+        &frames,
+        "--for-ms",
+        "2000",
+    ]);
+    assert_eq!(r["connected"], true, "{r}");
+    assert_eq!(r["received"], 0, "the intruder read frames: {r}");
+    let hostile = log_lines(&log)
+        .iter()
+        .filter(|l| l["stream_id"] == 0xBAD)
+        .count();
+    assert_eq!(hostile, 0, "hostile vectors reached the actuator");
+
+    // The same probe with a host's identity does read frames: the refusal above is the access
+    // control's, not the probe's.
+    let (vc, vk) = cert("vision");
+    let r = probe(&[
+        "--connect",
+        &vision_ep,
+        "--ca",
+        &ca,
+        "--cert",
+        &vc,
+        "--key",
+        &vk,
+        "--sub",
+        &frames,
+        "--for-ms",
+        "2000",
+    ]);
+    assert!(r["received"].as_u64().unwrap_or(0) > 0, "{r}");
+
+    down_host(&cfg, "vision", &mut vision);
+    down_host(&cfg, "robot", &mut robot);
+}

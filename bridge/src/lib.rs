@@ -136,8 +136,67 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
             path(&entry.tls_key),
         )?;
         set(&mut z, "transport/link/tls/enable_mtls", true.into())?;
+        set(&mut z, "access_control", access_control(cfg))?;
     }
     Ok(z)
+}
+
+/// Zenoh access control for a TLS set: everything is denied but what the hosts of `[hosts]`
+/// (a certificate whose common name is the host's name, signed by the lab's CA) do on this
+/// pipeline's keys, and, for `monitors` (common names of read-only identities), subscribing to
+/// telemetry. `@<host>` chunks are verbatim in Zenoh (no wildcard matches them), so each
+/// host's own keys are listed.
+pub fn access_control(cfg: &PipelineConfig) -> serde_json::Value {
+    let p = &cfg.pipeline.name;
+    let hosts = cfg.host_names();
+    let mut keys = vec![format!("x2c/{p}/**")];
+    keys.extend(hosts.iter().map(|h| format!("x2c/{p}/@{h}/**")));
+    let mut telemetry = vec![format!("x2c/{p}/telemetry/**")];
+    telemetry.extend(hosts.iter().map(|h| format!("x2c/{p}/@{h}/telemetry/**")));
+    let monitors: Vec<String> = cfg
+        .hosts
+        .values()
+        .flat_map(|h| h.monitors.iter().cloned())
+        .collect();
+    let mut rules = vec![serde_json::json!({
+        "id": "hosts",
+        "messages": ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                     "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+        "flows": ["egress", "ingress"],
+        "permission": "allow",
+        "key_exprs": keys,
+    })];
+    let mut subjects = vec![serde_json::json!({"id": "hosts", "cert_common_names": hosts})];
+    let mut policies = vec![serde_json::json!({"rules": ["hosts"], "subjects": ["hosts"]})];
+    if !monitors.is_empty() {
+        // A monitor may ask for telemetry and be sent it; it may not publish anything.
+        rules.push(serde_json::json!({
+            "id": "monitor-subscribes",
+            "messages": ["declare_subscriber"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": telemetry.clone(),
+        }));
+        rules.push(serde_json::json!({
+            "id": "monitor-receives",
+            "messages": ["put"],
+            "flows": ["egress"],
+            "permission": "allow",
+            "key_exprs": telemetry,
+        }));
+        subjects.push(serde_json::json!({"id": "monitors", "cert_common_names": monitors}));
+        policies.push(serde_json::json!({
+            "rules": ["monitor-subscribes", "monitor-receives"],
+            "subjects": ["monitors"]
+        }));
+    }
+    serde_json::json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    })
 }
 
 /// Runs the bridge until SIGTERM/SIGINT.

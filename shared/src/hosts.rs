@@ -39,6 +39,10 @@ pub struct HostEntry {
     pub tls_cert: Option<PathBuf>,
     #[serde(default)]
     pub tls_key: Option<PathBuf>,
+    /// TLS sets: common names of read-only identities (monitoring tools) that may subscribe
+    /// to telemetry through this host's bridge, and nothing else.
+    #[serde(default)]
+    pub monitors: Vec<String>,
 }
 
 /// A checked Zenoh endpoint.
