@@ -188,6 +188,13 @@ enum Cmd {
         /// The running pipeline (default: the new config's, else `demo`).
         #[arg(long)]
         pipeline: Option<String>,
+        /// A multi-host set: its config (with [hosts]). A stage on another host than
+        /// `--host` is swapped by that host's supervisor, through its bridge.
+        #[arg(long, requires = "host")]
+        set: Option<PathBuf>,
+        /// With --set: the host this machine is.
+        #[arg(long)]
+        host: Option<String>,
     },
     /// Benchmarks.
     Bench {
@@ -542,19 +549,34 @@ fn run(cli: Cli) -> Result<()> {
             model,
             new_config,
             pipeline,
+            set,
+            host,
         } => {
             let st = stage;
-            let p = match (&pipeline, &new_config) {
-                (Some(p), _) => p.clone(),
-                (None, Some(c)) => PipelineConfig::load(c)?.pipeline.name,
-                (None, None) => "demo".into(),
+            let set = match &set {
+                Some(c) => {
+                    let cfg = PipelineConfig::load(c)?;
+                    cfg.check_host(host.as_deref())
+                        .map_err(|e| anyhow::anyhow!("{}: {e}", c.display()))?;
+                    Some(cfg)
+                }
+                None => None,
+            };
+            let p = match (&pipeline, &new_config, &set) {
+                (Some(p), _, _) => p.clone(),
+                (None, _, Some(cfg)) => cfg.pipeline.name.clone(),
+                (None, Some(c), None) => PipelineConfig::load(c)?.pipeline.name,
+                (None, None, None) => "demo".into(),
             };
             let (kind, path) = match (model, new_config) {
                 (Some(m), _) => (x2c_shared::msg::SwapKind::Model, m),
                 (None, Some(c)) => (x2c_shared::msg::SwapKind::Config, c),
                 (None, None) => bail!("give --model FILE or --config FILE"),
             };
-            let r = x2c::swap::request(&p, st, kind, &path)?;
+            let r = match (&set, host.as_deref()) {
+                (Some(cfg), Some(here)) => x2c::swap::request_on(cfg, here, st, kind, &path)?,
+                _ => x2c::swap::request(&p, st, kind, &path)?,
+            };
             println!("{}", x2c_shared::msg::read_fixed_str(&r.message));
             Ok(())
         }

@@ -738,24 +738,62 @@ pub fn requested(req: &SwapRequest) -> Result<(Stage, SwapKind, PathBuf)> {
     Ok((stage, kind, path))
 }
 
-/// Client side: asks the running `x2c up` of `pipeline` to swap `stage`.
-pub fn request(pipeline: &str, stage: Stage, kind: SwapKind, path: &Path) -> Result<SwapResponse> {
+fn swap_request_of(stage: Stage, kind: SwapKind, path: &Path) -> Result<SwapRequest> {
     let path = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
     let p = path.display().to_string();
     if p.len() >= x2c_shared::msg::SWAP_PATH_LEN {
         bail!("path too long ({} bytes)", p.len());
     }
+    Ok(SwapRequest {
+        stage: stage as u32,
+        kind: kind as u32,
+        path: fixed_str(&p),
+    })
+}
+
+/// Client side on a multi-host set: the supervisor of the stage's host swaps it. A stage on
+/// this host (`here`) is asked over this host's bus; one on another host through that host's
+/// bridge (`x2c_bridge::swap`). The path is read on the stage's host: the model file must be
+/// there (an absolute path, or one relative to where that host's `x2c up` runs).
+pub fn request_on(
+    cfg: &x2c_shared::config::PipelineConfig,
+    here: &str,
+    stage: Stage,
+    kind: SwapKind,
+    path: &Path,
+) -> Result<SwapResponse> {
+    let there = cfg
+        .host_of(stage)
+        .context("the set's config places no stage")?;
+    let req = swap_request_of(stage, kind, path)?;
+    let r = if there == here {
+        let bus = Bus::open_on(
+            &cfg.pipeline.name,
+            Some(here),
+            "x2c-swap",
+            x2c_shared::config::DeliveryMode::Lossless,
+            Duration::from_secs(1),
+        )?;
+        bus.swap_request(req, Duration::from_secs(180))?
+            .with_context(|| format!("no answer from the supervisor of host {here} (is it up?)"))?
+    } else {
+        x2c_bridge::swap::request(cfg, here, there, req)?
+    };
+    if r.ok != 1 {
+        bail!("swap refused: {}", read_fixed_str(&r.message));
+    }
+    Ok(r)
+}
+
+/// Client side: asks the running `x2c up` of `pipeline` to swap `stage`.
+pub fn request(pipeline: &str, stage: Stage, kind: SwapKind, path: &Path) -> Result<SwapResponse> {
     let bus = Bus::open(
         pipeline,
         "x2c-swap",
         x2c_shared::config::DeliveryMode::Lossless,
         Duration::from_secs(1),
     )?;
-    let req = SwapRequest {
-        stage: stage as u32,
-        kind: kind as u32,
-        path: fixed_str(&p),
-    };
+    let req = swap_request_of(stage, kind, path)?;
     match bus.swap_request(req, Duration::from_secs(180))? {
         None => bail!("no answer from the supervisor of pipeline `{pipeline}` (is it up?)"),
         Some(r) if r.ok == 1 => Ok(r),

@@ -737,3 +737,58 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
     down_host(&cfg, "vision", &mut vision);
     down_host(&cfg, "robot", &mut robot);
 }
+
+/// `x2c swap regress` typed on the robot host swaps regress on the vision host, make before
+/// break, lossless: every control vector reaches the actuator exactly once, in order, and the
+/// model changes mid-stream.
+#[test]
+fn a_swap_of_regress_typed_on_the_robot_host_is_lossless_across_hosts() {
+    const N: usize = 200;
+    let [a, b] = free_ports::<2>();
+    let t = two_hosts("hosts-swap", "lossless", N as u64, 20.0, None, [a, b], "");
+    let mut robot = up(&t.config, "robot", &[]);
+    let mut vision = up(&t.config, "vision", &[]);
+    let log = t.dir.join("actuate.jsonl");
+    assert!(
+        wait_until(Duration::from_secs(90), || log_lines(&log).len() >= 30),
+        "vectors did not arrive"
+    );
+    let out = x2c()
+        .args(["swap", "regress", "--host", "robot", "--model"])
+        .arg(repo().join("models/x2c-default.onnx"))
+        .arg("--set")
+        .arg(&t.config)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "swap: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        wait_until(Duration::from_secs(120), || log_lines(&log).len() >= N),
+        "only {} of {N} vectors arrived",
+        log_lines(&log).len()
+    );
+    let lines = log_lines(&log);
+    let seqs: Vec<u64> = lines.iter().map(|l| l["seq"].as_u64().unwrap()).collect();
+    assert_eq!(
+        seqs,
+        (0..N as u64).collect::<Vec<_>>(),
+        "every seq once, in order"
+    );
+    let mut models: Vec<&str> = lines
+        .iter()
+        .map(|l| l["model_id"].as_str().unwrap())
+        .collect();
+    models.dedup();
+    assert_eq!(
+        models.len(),
+        2,
+        "the model changed once mid-stream: {models:?}"
+    );
+    let st = status(&t.config, "vision");
+    assert_eq!(st["stages"]["regress"]["generation"], 1, "{st}");
+    down_host(&t.config, "vision", &mut vision);
+    down_host(&t.config, "robot", &mut robot);
+}

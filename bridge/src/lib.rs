@@ -14,6 +14,7 @@
 pub mod clock;
 pub mod plan;
 pub mod streams;
+pub mod swap;
 pub mod wire;
 
 use std::path::PathBuf;
@@ -294,6 +295,35 @@ pub fn run(args: Args) -> Result<()> {
     threads.push(spawn(
         "in reports".into(),
         Box::new(move || streams::receive_reports(c, r)),
+    )?);
+    // Swap requests typed on another host for this host's stages.
+    let (swap_tx, swap_rx) = crossbeam_channel::bounded::<zenoh::query::Query>(4);
+    let _swaps = session
+        .declare_queryable(swap::key(&plan.pipeline, &plan.host))
+        .callback(move |q| {
+            if let Err(e) = swap_tx.try_send(q) {
+                let _ = e
+                    .into_inner()
+                    .reply_err("busy: another swap request is queued")
+                    .wait();
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let c = ctx.clone();
+    threads.push(spawn(
+        "swap requests".into(),
+        Box::new(move || {
+            let bus = Bus::open_on(
+                &c.plan.pipeline,
+                Some(&c.plan.host),
+                "x2c-bridge-swap",
+                c.mode,
+                c.block_timeout,
+            )?;
+            swap::serve(&bus, swap_rx, &|| c.stop.load(Ordering::Relaxed));
+            Ok(())
+        }),
     )?);
 
     let bus = Bus::open_on(
