@@ -12,6 +12,7 @@ pub mod bridge;
 pub mod cleanup;
 pub mod collect;
 pub mod demo;
+pub mod estop;
 pub mod monitor;
 pub mod procs;
 pub mod record;

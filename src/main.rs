@@ -196,6 +196,20 @@ enum Cmd {
         #[arg(long)]
         host: Option<String>,
     },
+    /// Latch (or with --reset clear) the actuator's e-stop, on this host or, on a multi-host
+    /// set, through the robot host's bridge; acknowledged end to end. The robot host's own
+    /// `x2c-actuate --estop` is the one to rely on.
+    Estop {
+        /// The pipeline config (with [hosts] on a multi-host set).
+        #[arg(long)]
+        config: PathBuf,
+        /// On a multi-host set: the host this machine is.
+        #[arg(long)]
+        host: Option<String>,
+        /// Clear a latched e-stop instead.
+        #[arg(long)]
+        reset: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -580,6 +594,11 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", x2c_shared::msg::read_fixed_str(&r.message));
             Ok(())
         }
+        Cmd::Estop {
+            config,
+            host,
+            reset,
+        } => x2c::estop::run(&config, host.as_deref(), reset),
         Cmd::Face { cmd } => x2c_face::cli::run_face(cmd),
         Cmd::Models { cmd } => x2c_face::cli::run_models(cmd),
         Cmd::Monitor {

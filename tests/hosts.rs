@@ -789,6 +789,43 @@ fn a_swap_of_regress_typed_on_the_robot_host_is_lossless_across_hosts() {
     );
     let st = status(&t.config, "vision");
     assert_eq!(st["stages"]["regress"]["generation"], 1, "{st}");
-    down_host(&t.config, "vision", &mut vision);
+
+    // An e-stop typed on the vision host latches the robot host's actuator, acknowledged end
+    // to end; once the robot host is gone it reports "not delivered".
+    let estop = |extra: &[&str]| {
+        let mut c = x2c();
+        c.args(["estop", "--host", "vision", "--config"])
+            .arg(&t.config)
+            .args(extra);
+        run_with_timeout(c, Duration::from_secs(60))
+    };
+    let out = estop(&[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("accepted by the actuator"));
+    assert!(
+        wait_until(Duration::from_secs(10), || {
+            let o = x2c()
+                .args(["monitor", "--json", "--once", "--host", "robot", "--config"])
+                .arg(&t.config)
+                .output()
+                .unwrap();
+            serde_json::from_slice::<serde_json::Value>(&o.stdout)
+                .is_ok_and(|m| m["actuator"]["estop"] == true)
+        }),
+        "the actuator did not latch"
+    );
+    assert!(estop(&["--reset"]).status.success());
     down_host(&t.config, "robot", &mut robot);
+    let out = estop(&[]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("NOT delivered"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    down_host(&t.config, "vision", &mut vision);
 }

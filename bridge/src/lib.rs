@@ -310,6 +310,43 @@ pub fn run(args: Args) -> Result<()> {
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    // Control requests (e-stop, reset, calibrate) for this host's stages from other hosts.
+    let (ctl_tx, ctl_rx) =
+        crossbeam_channel::bounded::<(x2c_shared::msg::Stage, zenoh::query::Query)>(16);
+    let mut _controls = Vec::new();
+    for st in cfg.stages_on(&plan.host) {
+        let tx = ctl_tx.clone();
+        _controls.push(
+            session
+                .declare_queryable(swap::control_key(&plan.pipeline, &plan.host, st))
+                .callback(move |q| {
+                    if let Err(e) = tx.try_send((st, q)) {
+                        let _ = e
+                            .into_inner()
+                            .1
+                            .reply_err("busy: too many queued requests")
+                            .wait();
+                    }
+                })
+                .wait()
+                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?,
+        );
+    }
+    let c = ctx.clone();
+    threads.push(spawn(
+        "control requests".into(),
+        Box::new(move || {
+            let bus = Bus::open_on(
+                &c.plan.pipeline,
+                Some(&c.plan.host),
+                "x2c-bridge-control",
+                c.mode,
+                c.block_timeout,
+            )?;
+            swap::serve_control(&bus, ctl_rx, &|| c.stop.load(Ordering::Relaxed));
+            Ok(())
+        }),
+    )?);
     let c = ctx.clone();
     threads.push(spawn(
         "swap requests".into(),

@@ -1,3 +1,6 @@
+//! Requests across hosts: a stage's control channel (e-stop, reset, calibrate) and the
+//! supervisor's swap channel.
+//!
 //! Swap requests across hosts. `x2c swap` typed on one host for a stage that runs on another
 //! asks that host's bridge (`x2c/<pipeline>/@<host>/control/supervisor`, a Zenoh queryable),
 //! which hands the request to its own supervisor over iceoryx2 and answers with the
@@ -61,9 +64,71 @@ pub fn request(
     stage_host: &str,
     req: SwapRequest,
 ) -> Result<SwapResponse> {
+    let b = ask(
+        cfg,
+        from_host,
+        stage_host,
+        key(&cfg.pipeline.name, stage_host),
+        as_bytes(&req).to_vec(),
+        SWAP_TIMEOUT,
+    )?;
+    from_bytes::<SwapResponse>(&b).context("a malformed swap response")
+}
+
+/// A stage's control channel on another host: `x2c/<pipeline>/@<host>/control/<stage>`.
+pub fn control_key(pipeline: &str, host: &str, stage: x2c_shared::msg::Stage) -> String {
+    format!("x2c/{pipeline}/@{host}/control/{}", stage.as_str())
+}
+
+/// How long a relayed control request may take: the stage answers between messages.
+pub const CONTROL_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// The bridge's side of relayed control requests: asks the local stage, answers with its
+/// response (an error reply when it did not answer: the caller reports "not delivered").
+pub fn serve_control(
+    bus: &Bus,
+    queries: crossbeam_channel::Receiver<(x2c_shared::msg::Stage, zenoh::query::Query)>,
+    stop: &dyn Fn() -> bool,
+) {
+    use x2c_shared::msg::ControlRequest;
+    while !stop() {
+        let Ok((stage, q)) = queries.recv_timeout(Duration::from_millis(100)) else {
+            continue;
+        };
+        let req = q
+            .payload()
+            .and_then(|p| from_bytes::<ControlRequest>(&p.to_bytes()));
+        let sent = match req.map(|r| bus.control_request(stage, r, CONTROL_TIMEOUT)) {
+            Some(Ok(Some(resp))) => q
+                .reply(q.key_expr().clone(), as_bytes(&resp).to_vec())
+                .wait(),
+            Some(Ok(None)) => q
+                .reply_err(format!(
+                    "the {} stage did not answer within {CONTROL_TIMEOUT:?}",
+                    stage.as_str()
+                ))
+                .wait(),
+            Some(Err(e)) => q.reply_err(e.to_string()).wait(),
+            None => q.reply_err("not a ControlRequest").wait(),
+        };
+        if let Err(e) = sent {
+            tracing::warn!("answering a control request: {e}");
+        }
+    }
+}
+
+/// One query to another host's bridge, with this host's identity; the reply's bytes.
+fn ask(
+    cfg: &PipelineConfig,
+    from_host: &str,
+    to_host: &str,
+    key: String,
+    payload: Vec<u8>,
+    timeout: Duration,
+) -> Result<Vec<u8>> {
     let ep = cfg
-        .reach_of(stage_host)
-        .with_context(|| format!("host {stage_host}: no endpoint"))?;
+        .reach_of(to_host)
+        .with_context(|| format!("host {to_host}: no endpoint"))?;
     let mut z = crate::zenoh_config(cfg, from_host)?;
     let set = |z: &mut zenoh::Config, k: &str, v: serde_json::Value| {
         z.insert_json5(k, &v.to_string())
@@ -76,28 +141,53 @@ pub fn request(
         "connect/endpoints",
         serde_json::json!([ep.to_string()]),
     )?;
+    set(
+        &mut z,
+        "connect/timeout_ms",
+        serde_json::json!(timeout.as_millis() as u64),
+    )?;
     let session = zenoh::open(z)
         .wait()
-        .map_err(|e| anyhow::anyhow!("connecting to host {stage_host} ({ep}): {e}"))?;
+        .map_err(|e| anyhow::anyhow!("connecting to host {to_host} ({ep}): {e}"))?;
     let replies = session
-        .get(key(&cfg.pipeline.name, stage_host))
-        .payload(as_bytes(&req).to_vec())
-        .timeout(SWAP_TIMEOUT)
+        .get(key)
+        .payload(payload)
+        .timeout(timeout)
         .wait()
-        .map_err(|e| anyhow::anyhow!("asking host {stage_host}: {e}"))?;
-    let reply = replies
-        .recv_timeout(SWAP_TIMEOUT)
-        .map_err(|e| anyhow::anyhow!("no answer from host {stage_host}: {e}"))?
-        .with_context(|| {
-            format!("no answer from host {stage_host}'s bridge within {SWAP_TIMEOUT:?}")
-        })?;
+        .map_err(|e| anyhow::anyhow!("asking host {to_host}: {e}"))?;
+    let reply = replies.recv_timeout(timeout + Duration::from_secs(1));
     let _ = session.close().wait();
+    let reply = reply
+        .map_err(|e| anyhow::anyhow!("no answer from host {to_host}: {e}"))?
+        .with_context(|| format!("no answer from host {to_host}'s bridge within {timeout:?}"))?;
     match reply.result() {
-        Ok(sample) => from_bytes::<SwapResponse>(&sample.payload().to_bytes())
-            .context("a malformed swap response"),
+        Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
         Err(e) => bail!(
-            "host {stage_host}: {}",
+            "host {to_host}: {}",
             String::from_utf8_lossy(&e.payload().to_bytes())
         ),
     }
+}
+
+/// A control request to a stage on another host, acknowledged end to end: `Ok` carries the
+/// stage's own response; any failure (no session, no bridge, the stage silent) is an error,
+/// so the caller can say the request was not delivered.
+pub fn control_request(
+    cfg: &PipelineConfig,
+    from_host: &str,
+    stage: x2c_shared::msg::Stage,
+    req: x2c_shared::msg::ControlRequest,
+) -> Result<x2c_shared::msg::ControlResponse> {
+    let to = cfg
+        .host_of(stage)
+        .context("the set's config places no stage")?;
+    let b = ask(
+        cfg,
+        from_host,
+        to,
+        control_key(&cfg.pipeline.name, to, stage),
+        as_bytes(&req).to_vec(),
+        CONTROL_TIMEOUT + Duration::from_secs(2),
+    )?;
+    from_bytes(&b).context("a malformed control response")
 }

@@ -1,0 +1,57 @@
+//! `x2c estop [--reset]`: the actuator's e-stop from any host of the set. On the actuator's
+//! host it is a control request on the local bus; from another host it goes through the
+//! actuator host's bridge and comes back with the actuator's own answer. Anything short of
+//! that answer is reported as "not delivered", with the advice to use the robot host's e-stop.
+
+use std::path::Path;
+use std::time::Duration;
+
+use anyhow::{bail, Result};
+use x2c_shared::bus::Bus;
+use x2c_shared::config::PipelineConfig;
+use x2c_shared::msg::{ControlKind, ControlRequest, Stage};
+
+pub fn run(config: &Path, host: Option<&str>, reset: bool) -> Result<()> {
+    let cfg = PipelineConfig::load(config)?;
+    cfg.check_host(host)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", config.display()))?;
+    let what = if reset { "reset" } else { "e-stop" };
+    let req = ControlRequest::new(
+        if reset {
+            ControlKind::Reset
+        } else {
+            ControlKind::EStop
+        },
+        0,
+        0,
+    );
+    let there = cfg.host_of(Stage::Actuate);
+    let answer = if there == host {
+        let bus = Bus::open_on(
+            &cfg.pipeline.name,
+            host,
+            "x2c-estop",
+            cfg.pipeline.mode,
+            Duration::from_millis(cfg.pipeline.block_timeout_ms),
+        )?;
+        bus.control_request(Stage::Actuate, req, Duration::from_secs(3))
+            .map_err(anyhow::Error::from)
+            .and_then(|r| {
+                r.ok_or_else(|| anyhow::anyhow!("the actuator did not answer within 3 s"))
+            })
+    } else {
+        x2c_bridge::swap::control_request(&cfg, host.unwrap_or_default(), Stage::Actuate, req)
+    };
+    let on = there.map(|h| format!(" on host {h}")).unwrap_or_default();
+    match answer {
+        Ok(r) if r.ok == 1 => {
+            println!("{what} accepted by the actuator (pid {}){on}", r.pid);
+            Ok(())
+        }
+        Ok(r) => bail!("the actuator (pid {}){on} refused the {what}", r.pid),
+        Err(e) if reset => bail!("reset not delivered: {e:#}"),
+        Err(e) => bail!(
+            "e-stop NOT delivered: {e:#} - THE E-STOP IS NOT LATCHED; use the robot host's own e-stop (`x2c-actuate --config C --estop` there) or cut the robot's power"
+        ),
+    }
+}
