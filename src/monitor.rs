@@ -420,7 +420,13 @@ fn stage_rows(st: &MonitorState) -> Vec<Row<'static>> {
         .iter()
         .map(|s| match st.stages.get(s) {
             Some(t) => {
-                let alive = crate::supervisor::process_alive(t.pid);
+                let host = read_fixed_str(&t.host);
+                // A stage of another host: its pid is that machine's; its telemetry says it lives.
+                let alive = if host == st.host {
+                    crate::supervisor::process_alive(t.pid)
+                } else {
+                    monotonic_ns().saturating_sub(t.published_ns) < 2_000_000_000
+                };
                 let state = if alive { t.state().as_str() } else { "dead" };
                 let style = if !alive {
                     Style::default().fg(Color::Red)
@@ -429,6 +435,11 @@ fn stage_rows(st: &MonitorState) -> Vec<Row<'static>> {
                 };
                 Row::new(vec![
                     Cell::from(s.as_str()),
+                    Cell::from(if host.is_empty() {
+                        "-".to_string()
+                    } else {
+                        host
+                    }),
                     Cell::from(t.pid.to_string()),
                     Cell::from(state),
                     Cell::from(format!("{:.1}", t.rate_out_hz)),
@@ -444,8 +455,25 @@ fn stage_rows(st: &MonitorState) -> Vec<Row<'static>> {
             None => Row::new(vec![
                 Cell::from(s.as_str()),
                 Cell::from("-"),
+                Cell::from("-"),
                 Cell::from("no telemetry"),
             ]),
+        })
+        .collect()
+}
+
+/// Each bridge in a few words (multi-host sets): peers, round trip, clock offset, lost.
+fn bridges_line(st: &MonitorState) -> String {
+    st.bridges
+        .iter()
+        .map(|(h, b)| {
+            format!(
+                " | bridge {h}: {} peer(s), rtt {} us, clock {:+.3} ms, lost {}",
+                b.peers,
+                b.rtt_us,
+                b.clock_offset_ns as f64 / 1e6,
+                b.lost
+            )
         })
         .collect()
 }
@@ -463,9 +491,11 @@ pub fn draw(f: &mut Frame, st: &MonitorState) {
         ])
         .split(area);
     let header = [
-        "stage", "pid", "state", "fps", "p50 ms", "p99 ms", "out", "drops", "restarts", "model",
+        "stage", "host", "pid", "state", "fps", "p50 ms", "p99 ms", "out", "drops", "restarts",
+        "model",
     ];
     let widths = [
+        Constraint::Length(8),
         Constraint::Length(8),
         Constraint::Length(8),
         Constraint::Length(9),
@@ -479,11 +509,11 @@ pub fn draw(f: &mut Frame, st: &MonitorState) {
     ];
     let table = Table::new(stage_rows(st), widths)
         .header(Row::new(header.to_vec()).style(Style::default().add_modifier(Modifier::BOLD)))
-        .block(
-            Block::default()
-                .borders(Borders::ALL)
-                .title(format!(" x2c monitor - pipeline {} ", st.pipeline)),
-        );
+        .block(Block::default().borders(Borders::ALL).title(format!(
+            " x2c monitor - pipeline {}{} ",
+            st.pipeline,
+            bridges_line(st)
+        )));
     f.render_widget(table, rows[0]);
     f.render_widget(
         Paragraph::new(status_line(st))
