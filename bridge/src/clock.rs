@@ -124,11 +124,14 @@ mod tests {
     fn the_shortest_round_trip_wins_and_the_offset_is_exact_for_symmetric_legs() {
         let c = Clocks::default();
         let offset = 5_000_000_000i64; // the peer reads 5 s more
-                                       // A slow round trip with asymmetric legs (3 ms out, 1 ms back) ...
+                                       // A slower round trip with asymmetric legs (3 us out, 1 us back) ...
         c.add("robot", 1_000_000, (1_003_000 + offset) as u64, 1_004_000);
         let e = c.estimate("robot", 1_004_000).expect("estimate");
-        assert_eq!(e.offset_ns, offset + 1_000_000, "off by half the asymmetry");
-        assert_eq!(e.uncertainty_ns, 2_000_000);
+        assert_eq!(e.offset_ns, offset + 1_000, "off by half the asymmetry");
+        assert_eq!(
+            e.uncertainty_ns, 2_000,
+            "half the round trip bounds the error"
+        );
         // ... then a fast symmetric one: it wins.
         c.add("robot", 2_000_000, (2_000_100 + offset) as u64, 2_000_200);
         let e = c.estimate("robot", 2_000_200).expect("estimate");

@@ -252,10 +252,13 @@ host = "robot"
         let cfg = PipelineConfig::parse(&text, Path::new("/t/h2.toml")).expect("config");
         let v = Plan::new(&cfg, "vision");
         let out: Vec<&str> = v.data_out.iter().map(|s| s.service.as_str()).collect();
-        assert_eq!(out, vec!["x2c/h2/frames", "x2c/h2/truth"]);
+        assert_eq!(
+            out,
+            vec!["x2c/h2/frames", "x2c/h2/controls", "x2c/h2/truth"]
+        );
         assert_eq!(v.data_in[0].service, "x2c/h2/warped");
         assert!(
-            matches!(v.data_out[0].payload, Payload::Frames { max_bytes } if max_bytes == 256 * 256 * 3)
+            matches!(v.data_out[0].payload, Payload::Frames { max_bytes } if max_bytes == 512 * 512 * 3)
         );
     }
 }
