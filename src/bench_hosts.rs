@@ -220,6 +220,38 @@ fn connect(
     Ok(())
 }
 
+/// The two latency rows of one path: `messages` control vectors, then `frames` frames, each
+/// sent only once the previous one arrived.
+fn one_at_a_time(
+    path: &str,
+    (ctl_tx, ctl_rx, frame_tx, frame_rx): (
+        &Sender<ControlMsg>,
+        &Receiver<ControlMsg>,
+        &FrameSender,
+        &FrameReceiver,
+    ),
+    messages: usize,
+    frames: usize,
+) -> Result<[LatencyRow; 2]> {
+    let mut ns = Vec::new();
+    for i in 0..messages {
+        ctl_tx.send(control(i as u64))?;
+        ns.push(recv_control(ctl_rx)?);
+    }
+    let controls = row(
+        "control vector",
+        path,
+        std::mem::size_of::<ControlMsg>(),
+        ns,
+    );
+    let mut ns = Vec::new();
+    for i in 0..frames {
+        frame(frame_tx, i as u64)?;
+        ns.push(recv_frame(frame_rx)?.1);
+    }
+    Ok([controls, row("512x512 frame", path, BYTES, ns)])
+}
+
 pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result<HostsBench> {
     let pipeline = format!("bench-hosts-{}", std::process::id());
     let config = write_config(&pipeline)?;
@@ -241,23 +273,8 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
         let ctl_tx = one.sender::<ControlMsg>(&names.controls())?;
         let frame_tx = one.frame_sender(&names.frames(), BYTES)?;
         connect(&ctl_tx, &frame_tx, &ctl_rx, &frame_rx)?;
-        let mut ns = Vec::new();
-        for i in 0..messages {
-            ctl_tx.send(control(i as u64))?;
-            ns.push(recv_control(&ctl_rx)?);
-        }
-        latency.push(row(
-            "control vector",
-            "one host (iceoryx2)",
-            std::mem::size_of::<ControlMsg>(),
-            ns,
-        ));
-        let mut ns = Vec::new();
-        for i in 0..frames {
-            frame(&frame_tx, i as u64)?;
-            ns.push(recv_frame(&frame_rx)?.1);
-        }
-        latency.push(row("512x512 frame", "one host (iceoryx2)", BYTES, ns));
+        let io = (&ctl_tx, &ctl_rx, &frame_tx, &frame_rx);
+        latency.extend(one_at_a_time("one host (iceoryx2)", io, messages, frames)?);
     }
 
     // Across the bridges: the consumers on host b first (their bridge waits for them).
@@ -281,28 +298,13 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
     let ctl_tx = bus_a.sender::<ControlMsg>(&names.controls())?;
     let frame_tx = bus_a.frame_sender(&names.frames(), BYTES)?;
     connect(&ctl_tx, &frame_tx, &ctl_rx, &frame_rx)?;
-    let mut ns = Vec::new();
-    for i in 0..messages {
-        ctl_tx.send(control(i as u64))?;
-        ns.push(recv_control(&ctl_rx)?);
-    }
-    latency.push(row(
-        "control vector",
+    let io = (&ctl_tx, &ctl_rx, &frame_tx, &frame_rx);
+    latency.extend(one_at_a_time(
         "across the bridges (Zenoh, loopback)",
-        std::mem::size_of::<ControlMsg>(),
-        ns,
-    ));
-    let mut ns = Vec::new();
-    for i in 0..frames {
-        frame(&frame_tx, i as u64)?;
-        ns.push(recv_frame(&frame_rx)?.1);
-    }
-    latency.push(row(
-        "512x512 frame",
-        "across the bridges (Zenoh, loopback)",
-        BYTES,
-        ns,
-    ));
+        io,
+        messages,
+        frames,
+    )?);
 
     // A fixed rate, lossless: the producer sends on its schedule, the consumer drains.
     let period = Duration::from_secs_f64(1.0 / fps.max(1.0));

@@ -410,6 +410,39 @@ fn ticks(path: &Path) -> Vec<(f64, u64, Vec<f64>)> {
         .collect()
 }
 
+struct Limit {
+    name: String,
+    min: f64,
+    max: f64,
+    neutral: f64,
+    max_velocity: f64,
+}
+
+/// The actuator's effective limits (`x2c-actuate --print-profile`), canonical order: the
+/// envelope every command must stay inside.
+fn effective_profile() -> Vec<Limit> {
+    let bin = Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate");
+    let out = std::process::Command::new(bin)
+        .arg("--print-profile")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    x2c_shared::schema::names()
+        .map(|n| {
+            let l = &v[n];
+            let f = |k: &str| l[k].as_f64().unwrap();
+            Limit {
+                name: n.to_string(),
+                min: f("min"),
+                max: f("max"),
+                neutral: f("neutral"),
+                max_velocity: f("max_velocity"),
+            }
+        })
+        .collect()
+}
+
 fn pids_and_generations(t: &TwoHosts) -> Vec<(String, u64, u64)> {
     let mut out = Vec::new();
     for (host, stages) in [
@@ -463,9 +496,8 @@ fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_r
     ra.cut();
     rb.cut();
     let cut_ms = x2c_shared::time::monotonic_ns() as f64 / 1e6;
-    let neutral: Vec<f64> = x2c_actuate::profile::Profile::default_profile()
-        .neutral()
-        .to_vec();
+    let profile = effective_profile();
+    let neutral: Vec<f64> = profile.iter().map(|l| l.neutral).collect();
     let at_neutral = |c: &[f64]| c.iter().zip(&neutral).all(|(x, n)| (x - n).abs() < 1e-6);
     assert!(
         wait_until(Duration::from_secs(30), || ticks(&link)
@@ -512,18 +544,17 @@ fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_r
         first_stale - last_rx_ms
     );
     // Every command, all run long, inside the envelope: the safety range and the velocity limit.
-    let profile = x2c_actuate::profile::Profile::default_profile();
     for w in all.windows(2) {
         let ((t0, _, c0), (t1, _, c1)) = (&w[0], &w[1]);
         let dt_s = (t1 - t0) / 1e3;
-        for (i, l) in profile.limits.iter().enumerate() {
+        for (i, l) in profile.iter().enumerate() {
             assert!(
-                c1[i] >= l.safe_min - 1e-6 && c1[i] <= l.safe_max + 1e-6,
+                c1[i] >= l.min - 1e-6 && c1[i] <= l.max + 1e-6,
                 "{} = {} outside [{}, {}]",
                 l.name,
                 c1[i],
-                l.safe_min,
-                l.safe_max
+                l.min,
+                l.max
             );
             let v = (c1[i] - c0[i]).abs() / dt_s.max(1e-6);
             assert!(
@@ -539,7 +570,7 @@ fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_r
 }
 
 /// A lab CA and certificates signed by it (common name = identity, SAN 127.0.0.1), made with
-/// the `openssl` command as docs/multi-host.md says.
+/// the `openssl` commands of the README ("Two machines").
 fn make_certs(dir: &Path, names: &[&str]) {
     let sh = |args: &[&str]| {
         let out = std::process::Command::new("openssl")

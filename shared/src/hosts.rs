@@ -350,12 +350,12 @@ host = "robot"
             e.contains("/cfg/h2.toml") && e.contains("key `actuate.host`"),
             "{e}"
         );
-        assert!(e.contains("line 23"), "{e}");
+        assert!(e.contains("line 24"), "the [actuate] header: {e}");
 
         let unknown = TWO.replace("host = \"robot\"", "host = \"gpu\"");
         let e = parse(&unknown).unwrap_err();
         assert!(
-            e.contains("line 24, key `actuate.host`") && e.contains("\"gpu\""),
+            e.contains("line 25, key `actuate.host`") && e.contains("\"gpu\""),
             "{e}"
         );
 
