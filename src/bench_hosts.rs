@@ -135,12 +135,7 @@ fn row(message: &str, path: &str, bytes: usize, mut ns: Vec<u64>) -> LatencyRow 
 fn write_config(pipeline: &str) -> Result<PathBuf> {
     let dir = x2c_shared::config::runtime_dir(pipeline);
     std::fs::create_dir_all(&dir)?;
-    let ports: Vec<u16> = (0..2)
-        .map(|_| std::net::TcpListener::bind("127.0.0.1:0"))
-        .collect::<std::io::Result<Vec<_>>>()?
-        .iter()
-        .map(|l| l.local_addr().map(|a| a.port()))
-        .collect::<std::io::Result<_>>()?;
+    let ports = crate::demo::free_loopback_ports::<2>()?;
     let text = format!(
         "# written by `x2c bench hosts`\n[pipeline]\nname = \"{pipeline}\"\nmode = \"lossless\"\n\n[hosts.a]\nzenoh = \"tcp/127.0.0.1:{}\"\n\n[hosts.b]\nzenoh = \"tcp/127.0.0.1:{}\"\n\n[capture]\nhost = \"a\"\nsource = \"synthetic\"\nfps = 30\nwidth = {W}\nheight = {H}\n\n[warp]\nhost = \"b\"\n\n[regress]\nhost = \"a\"\nmodel = \"unused.onnx\"\n\n[actuate]\nhost = \"b\"\n",
         ports[0], ports[1]

@@ -262,7 +262,7 @@ pub fn write_demo_config(o: &DemoOptions) -> Result<PathBuf> {
 }
 
 /// `N` loopback TCP ports that were free a moment ago (bound to port 0, then released).
-fn free_loopback_ports<const N: usize>() -> Result<[u16; N]> {
+pub fn free_loopback_ports<const N: usize>() -> Result<[u16; N]> {
     let listeners: Vec<std::net::TcpListener> = (0..N)
         .map(|_| std::net::TcpListener::bind("127.0.0.1:0"))
         .collect::<std::io::Result<_>>()

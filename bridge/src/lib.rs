@@ -69,6 +69,12 @@ pub struct Args {
     pub clock_offset_ns: i64,
 }
 
+/// Sets one key of a Zenoh configuration from a JSON value.
+pub fn set(z: &mut zenoh::Config, key: &str, value: serde_json::Value) -> Result<()> {
+    z.insert_json5(key, &value.to_string())
+        .map_err(|e| anyhow::anyhow!("zenoh config {key}: {e}"))
+}
+
 /// The Zenoh configuration of `host`'s session (see the module docs).
 pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
     let entry = cfg
@@ -89,11 +95,6 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
         connect.push(r.clone());
     }
     let mut z = zenoh::Config::default();
-    let json = |v: &serde_json::Value| v.to_string();
-    let set = |z: &mut zenoh::Config, k: &str, v: serde_json::Value| {
-        z.insert_json5(k, &json(&v))
-            .map_err(|e| anyhow::anyhow!("zenoh config {k}: {e}"))
-    };
     set(&mut z, "mode", "peer".into())?;
     set(
         &mut z,

@@ -130,10 +130,7 @@ fn ask(
         .reach_of(to_host)
         .with_context(|| format!("host {to_host}: no endpoint"))?;
     let mut z = crate::zenoh_config(cfg, from_host)?;
-    let set = |z: &mut zenoh::Config, k: &str, v: serde_json::Value| {
-        z.insert_json5(k, &v.to_string())
-            .map_err(|e| anyhow::anyhow!("zenoh config {k}: {e}"))
-    };
+    let set = crate::set;
     set(&mut z, "mode", "client".into())?;
     set(&mut z, "listen/endpoints", serde_json::json!([]))?;
     set(

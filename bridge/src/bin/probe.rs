@@ -41,10 +41,7 @@ struct Args {
 
 fn config(a: &Args) -> anyhow::Result<zenoh::Config> {
     let mut z = zenoh::Config::default();
-    let set = |z: &mut zenoh::Config, k: &str, v: serde_json::Value| {
-        z.insert_json5(k, &v.to_string())
-            .map_err(|e| anyhow::anyhow!("zenoh config {k}: {e}"))
-    };
+    let set = x2c_bridge::set;
     set(&mut z, "mode", "client".into())?;
     set(&mut z, "connect/endpoints", serde_json::json!([a.connect]))?;
     set(&mut z, "scouting/multicast/enabled", false.into())?;
