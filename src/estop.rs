@@ -24,7 +24,8 @@ pub fn run(config: &Path, host: Option<&str>, reset: bool) -> Result<()> {
         },
         0,
         0,
-    );
+    )
+    .on_host(cfg.host_of(Stage::Actuate));
     let there = cfg.host_of(Stage::Actuate);
     let answer = if there == host {
         let bus = Bus::open_on(

@@ -143,7 +143,9 @@ pub struct Feeds {
     bridges: Vec<(String, Receiver<x2c_shared::msg::BridgeTelemetry>)>,
     stages: Vec<(Stage, Receiver<Telemetry>)>,
     actuator: Receiver<ActuatorTelemetry>,
-    events: Receiver<EventMsg>,
+    /// This host's supervisor's events and, on a multi-host set, each other host's as its
+    /// bridge delivers them (stamps in this host's clock), with the host they come from.
+    events: Vec<(Option<String>, Receiver<EventMsg>)>,
     preview: Receiver<PreviewMsg>,
     ticks: Receiver<TickMsg>,
     truth: Receiver<GroundTruthMsg>,
@@ -168,7 +170,14 @@ impl Feeds {
             .map(|&s| bus.telemetry_receiver(s).map(|r| (s, r)))
             .collect::<Result<_, _>>()?;
         let actuator = bus.actuator_telemetry_receiver()?;
-        let events = bus.event_receiver()?;
+        let mut events = vec![(target.host.clone(), bus.event_receiver()?)];
+        for h in target
+            .hosts
+            .iter()
+            .filter(|h| Some(*h) != target.host.as_ref())
+        {
+            events.push((Some(h.clone()), bus.host_event_receiver(h)?));
+        }
         let preview = bus.preview_receiver()?;
         let ticks = bus.tick_receiver()?;
         let truth = bus.advisory_receiver::<GroundTruthMsg>(&bus.names().truth())?;
@@ -236,8 +245,20 @@ impl Feeds {
             st.truth_msg = Some(g);
         }
         st.sample_history(monotonic_ns());
-        while let Ok(Some(e)) = self.events.try_recv() {
-            st.events.push_back(read_fixed_str(&e.text));
+        // Every host's new events, merged in time order (each host's are in order already).
+        let mut new = Vec::new();
+        for (host, rx) in &self.events {
+            while let Ok(Some(e)) = rx.try_recv() {
+                let text = read_fixed_str(&e.text);
+                new.push(match host {
+                    Some(h) => (e.t_ns, format!("[{h}] {text}")),
+                    None => (e.t_ns, text),
+                });
+            }
+        }
+        new.sort_by_key(|(t_ns, _)| *t_ns);
+        for (_, text) in new {
+            st.events.push_back(text);
             if st.events.len() > MAX_EVENTS {
                 st.events.pop_front();
             }
@@ -279,6 +300,18 @@ pub struct Snapshot {
     pub preview: Option<PreviewSnapshot>,
     /// Each host's bridge (multi-host sets; empty otherwise).
     pub bridges: BTreeMap<String, crate::status::BridgeStatus>,
+    /// The actuator's newest tick (what the twin shows), from whichever host it runs on.
+    pub tick: Option<TickSnapshot>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct TickSnapshot {
+    pub tick: u64,
+    pub pid: u32,
+    /// The control vector the command follows (`None`: none yet).
+    pub last_seq: Option<u64>,
+    pub stale: bool,
+    pub estop: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -358,6 +391,13 @@ pub fn snapshot(st: &MonitorState) -> Snapshot {
             .iter()
             .map(|(h, b)| (h.clone(), crate::status::BridgeStatus::from_telemetry(b)))
             .collect(),
+        tick: st.tick.map(|t| TickSnapshot {
+            tick: t.tick,
+            pid: t.pid,
+            last_seq: t.source().map(|(_, seq)| seq),
+            stale: t.stale(),
+            estop: t.estop(),
+        }),
     }
 }
 
@@ -837,20 +877,36 @@ fn draw_events(f: &mut Frame, st: &MonitorState, area: Rect) {
     );
 }
 
-fn send(feeds: &Feeds, st: &mut MonitorState, stage: Stage, kind: ControlKind, what: &str) {
+fn send(
+    target: &crate::status::Target,
+    feeds: &Feeds,
+    st: &mut MonitorState,
+    stage: Stage,
+    kind: ControlKind,
+    what: &str,
+) {
     let pid = st.stages.get(&stage).map(|t| t.pid).unwrap_or(0);
-    let r = feeds.bus().control_request(
-        stage,
-        ControlRequest::new(kind, pid, 0),
-        Duration::from_millis(500),
-    );
+    let there = target.config.as_ref().and_then(|c| c.host_of(stage));
+    let req = ControlRequest::new(kind, pid, 0).on_host(there.or(target.host.as_deref()));
+    let r = match (&target.config, there) {
+        // A stage on another host: its control channel is that host's; its bridge relays.
+        (Some(cfg), Some(h)) if Some(h) != target.host.as_deref() => {
+            x2c_bridge::swap::control_request(cfg, target.local_host(), stage, req)
+                .map(Some)
+                .map_err(|e| format!("{e:#}"))
+        }
+        _ => feeds
+            .bus()
+            .control_request(stage, req, Duration::from_millis(500))
+            .map_err(|e| e.to_string()),
+    };
     let msg = match r {
         Ok(Some(r)) if r.ok == 1 => {
             format!("{what}: accepted by {} (pid {})", stage.as_str(), r.pid)
         }
         Ok(Some(_)) => format!("{what}: refused by {}", stage.as_str()),
         Ok(None) => format!("{what}: no answer from {}", stage.as_str()),
-        Err(e) => format!("{what}: {e}"),
+        Err(e) => format!("{what} NOT delivered: {e}"),
     };
     st.events.push_back(msg);
 }
@@ -925,6 +981,7 @@ pub fn run_tui(target: &crate::status::Target) -> Result<()> {
                 KeyCode::Char('2') => st.view = View::Events,
                 KeyCode::Char('3') | KeyCode::Char('i') => st.view = View::Image,
                 KeyCode::Char('c') => send(
+                    target,
                     &feeds,
                     &mut st,
                     Stage::Warp,
@@ -932,15 +989,21 @@ pub fn run_tui(target: &crate::status::Target) -> Result<()> {
                     "calibrate",
                 ),
                 KeyCode::Char('e') => send(
+                    target,
                     &feeds,
                     &mut st,
                     Stage::Actuate,
                     ControlKind::EStop,
                     "e-stop",
                 ),
-                KeyCode::Char('r') => {
-                    send(&feeds, &mut st, Stage::Actuate, ControlKind::Reset, "reset")
-                }
+                KeyCode::Char('r') => send(
+                    target,
+                    &feeds,
+                    &mut st,
+                    Stage::Actuate,
+                    ControlKind::Reset,
+                    "reset",
+                ),
                 KeyCode::Char('s') => st.prompt = Some(String::new()),
                 _ => {}
             }

@@ -136,6 +136,9 @@ pub struct Target {
     pub host: Option<String>,
     /// All hosts of the set (empty on a single-host one).
     pub hosts: Vec<String>,
+    /// The set's config, when given: where each stage runs, so a request for a stage on
+    /// another host goes through that host's bridge.
+    pub config: Option<Box<x2c_shared::config::PipelineConfig>>,
 }
 
 impl Target {
@@ -166,6 +169,7 @@ impl Target {
                     pipeline: cfg.pipeline.name.clone(),
                     host,
                     hosts: cfg.host_names().into_iter().map(str::to_string).collect(),
+                    config: Some(Box::new(cfg)),
                 })
             }
             None => {
@@ -179,6 +183,7 @@ impl Target {
                     pipeline,
                     hosts: host.iter().cloned().collect(),
                     host,
+                    config: None,
                 })
             }
         }
@@ -255,7 +260,8 @@ pub fn collect(target: &Target) -> Result<Status> {
             let mut st = StageStatus::from_telemetry(&t, target.local_host());
             // The control channel is this host's only: a remote stage is seen by telemetry.
             if st.alive && st.host == target.local_host() {
-                let ping = ControlRequest::new(ControlKind::Ping, t.pid, 0);
+                let ping = ControlRequest::new(ControlKind::Ping, t.pid, 0)
+                    .on_host(target.host.as_deref());
                 st.responds = matches!(bus.control_request(s, ping, Duration::from_millis(1000)), Ok(Some(r)) if r.ok == 1 && r.pid == t.pid);
             }
             stages.insert(s.as_str().to_string(), st);

@@ -513,6 +513,12 @@ impl Supervisor {
             }
         }
         sup.plant.unexpected.clear();
+        let pids: Vec<String> = sup
+            .pids()
+            .iter()
+            .map(|(stage, pid)| format!("{}={pid}", stage.as_str()))
+            .collect();
+        sup.event(format!("started {}", pids.join(" ")));
         Ok(sup)
     }
 
@@ -534,7 +540,7 @@ impl Supervisor {
         select! {
             recv(exits) -> e => if let Ok(e) = e { self.plant.record(e) },
             recv(signals) -> _ => {},
-            recv(ticker) -> _ => {},
+            recv(ticker) -> _ => self.event_tx.offer_history(),
             recv(bridge_exits) -> e => if let (Ok(e), Some(b)) = (e, self.bridge.as_mut()) { b.record(e) },
         }
         self.plant.absorb();

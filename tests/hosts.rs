@@ -380,6 +380,44 @@ fn a_clock_offset_of_seconds_between_the_hosts_is_translated_away() {
     assert!(p50 < 100_000, "latency p50 {p50} us");
     let st = status(&t.config, "vision");
     assert_eq!(st["stages"]["actuate"]["host"], "robot", "{st}");
+
+    // What the monitor shows besides telemetry crosses too, in either direction: on the
+    // vision host the robot's per-tick stream (the twin) and its supervisor's events; on the
+    // robot host the regress stage's preview and the vision supervisor's events.
+    let monitor = |host: &str| {
+        let o = x2c()
+            .args(["monitor", "--json", "--once", "--host", host, "--config"])
+            .arg(&t.config)
+            .output()
+            .unwrap();
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap_or_default()
+    };
+    let actuate_pid = st["stages"]["actuate"]["pid"].clone();
+    let has_event_of = |m: &serde_json::Value, host: &str| {
+        m["events"].as_array().is_some_and(|e| {
+            e.iter().any(|e| {
+                e.as_str()
+                    .is_some_and(|e| e.starts_with(&format!("[{host}] ")))
+            })
+        })
+    };
+    let mut seen = serde_json::Value::Null;
+    assert!(
+        wait_until(Duration::from_secs(30), || {
+            seen = monitor("vision");
+            seen["tick"]["pid"] == actuate_pid
+                && seen["tick"]["last_seq"].as_u64().is_some()
+                && has_event_of(&seen, "robot")
+        }),
+        "the vision host's monitor lacks the robot's ticks or events: {seen}"
+    );
+    assert!(
+        wait_until(Duration::from_secs(30), || {
+            seen = monitor("robot");
+            seen["preview"]["seq"].as_u64().is_some() && has_event_of(&seen, "vision")
+        }),
+        "the robot host's monitor lacks the preview or the vision host's events: {seen}"
+    );
     down_host(&t.config, "vision", &mut vision);
     down_host(&t.config, "robot", &mut robot);
     for h in ["vision", "robot"] {

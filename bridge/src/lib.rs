@@ -291,6 +291,13 @@ pub fn run(args: Args) -> Result<()> {
         "out reports".into(),
         Box::new(move || streams::send_reports(c, r)),
     )?);
+    for s in plan.reports_out.iter().filter(|s| s.report.every_message()) {
+        let (c, s) = (ctx.clone(), s.clone());
+        threads.push(spawn(
+            format!("out {}", s.service),
+            Box::new(move || streams::send_feed(c, s)),
+        )?);
+    }
     let c = ctx.clone();
     let r = plan.reports_in.clone();
     threads.push(spawn(

@@ -43,18 +43,36 @@ pub struct DataStream {
     pub delivery: Delivery,
 }
 
-/// Latest-only services (telemetry): each host's go to every other host.
+/// What the monitoring side of a set reads, from the host that writes it to every other host.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Report {
+    /// A stage's telemetry (latest only).
     Stage(Stage),
+    /// The actuator's command telemetry (latest only).
     Actuator,
+    /// A bridge's telemetry (latest only).
     Bridge,
+    /// The regress stage's thumbnail for the monitor's image view (latest only).
+    Preview,
+    /// The actuator's per-tick command stream: every tick, in order (the twin, recorders).
+    Ticks,
+    /// A supervisor's event log: every event, in order, delivered on this host under
+    /// [`ServiceNames::events_of`] its host, never into this host's own log.
+    Events,
+}
+
+impl Report {
+    /// Every message counts (in order, drops counted) rather than only the newest.
+    pub fn every_message(self) -> bool {
+        matches!(self, Report::Ticks | Report::Events)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ReportStream {
     pub report: Report,
-    /// Its service name and Zenoh key.
+    /// Its Zenoh key, and its service name on the receiving hosts (`x2c/<p>/telemetry/warp`,
+    /// `x2c/<p>/@vision/events`).
     pub service: String,
     /// The host it describes (and comes from).
     pub from: String,
@@ -159,6 +177,8 @@ impl Plan {
             names.actuator_telemetry(),
             place(Stage::Actuate),
         );
+        report(Report::Ticks, names.ticks(), place(Stage::Actuate));
+        report(Report::Preview, names.preview(), place(Stage::Regress));
         let peers: Vec<String> = cfg
             .host_names()
             .into_iter()
@@ -167,6 +187,7 @@ impl Plan {
             .collect();
         for h in cfg.host_names() {
             report(Report::Bridge, names.bridge_telemetry(h), h.to_string());
+            report(Report::Events, names.events_of(h), h.to_string());
         }
         Plan {
             pipeline: cfg.pipeline.name.clone(),
@@ -240,10 +261,30 @@ host = "robot"
             vec![
                 "x2c/h2/telemetry/actuate",
                 "x2c/h2/telemetry/commands",
-                "x2c/h2/@robot/telemetry/bridge"
+                "x2c/h2/ticks",
+                "x2c/h2/@robot/telemetry/bridge",
+                "x2c/h2/@robot/events"
             ]
         );
-        assert_eq!(r.reports_in.len(), 4, "3 stages and the vision bridge");
+        let to_robot: Vec<&str> = r.reports_in.iter().map(|s| s.service.as_str()).collect();
+        assert_eq!(
+            to_robot,
+            vec![
+                "x2c/h2/telemetry/capture",
+                "x2c/h2/telemetry/warp",
+                "x2c/h2/telemetry/regress",
+                "x2c/h2/preview",
+                "x2c/h2/@vision/telemetry/bridge",
+                "x2c/h2/@vision/events"
+            ],
+            "3 stages, the preview, the vision bridge and its supervisor's events"
+        );
+        // No echo: nothing a host receives is among what it sends.
+        for h in [&v, &r] {
+            for i in &h.reports_in {
+                assert!(h.reports_out.iter().all(|o| o.service != i.service));
+            }
+        }
     }
 
     #[test]

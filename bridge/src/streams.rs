@@ -19,8 +19,8 @@ use x2c_shared::admit::Admission;
 use x2c_shared::bus::{Bus, FrameReceiver, FrameSender, Receiver, Sender};
 use x2c_shared::config::DeliveryMode;
 use x2c_shared::msg::{
-    as_bytes, from_bytes, ActuatorTelemetry, BridgeTelemetry, ControlMsg, FrameHeader,
-    GroundTruthMsg, Stamped, Telemetry,
+    as_bytes, from_bytes, ActuatorTelemetry, BridgeTelemetry, ControlMsg, EventMsg, FrameHeader,
+    GroundTruthMsg, PreviewMsg, Stamped, Telemetry, TickMsg,
 };
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
@@ -497,7 +497,13 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
 }
 
 // ---------------------------------------------------------------------------------------
-// Reports (telemetry): latest only, both ways
+// Reports (telemetry, preview, ticks, events): from the host that writes them to every other
+
+/// A latest-only report unchanged for this long is sent again anyway, for a late subscriber
+/// (and the event log's recent events, likewise).
+const REPEAT_UNCHANGED: Duration = Duration::from_secs(1);
+/// Events a host that joins late still gets (the event log's history on iceoryx2).
+const EVENT_HISTORY: usize = 16;
 
 fn latest_bytes<T: Stamped + Msg>(rx: &Receiver<T>, inject_ns: i64) -> Option<Vec<u8>> {
     let mut m = rx.latest().ok().flatten()?;
@@ -505,13 +511,45 @@ fn latest_bytes<T: Stamped + Msg>(rx: &Receiver<T>, inject_ns: i64) -> Option<Ve
     Some(as_bytes(&m).to_vec())
 }
 
-/// Sends this host's telemetry (its stages', the actuator's, its bridge's) to the other hosts
-/// ten times a second: newest only, never waited for.
+fn report_publisher(
+    ctx: &Ctx,
+    s: &ReportStream,
+    cc: CongestionControl,
+) -> Result<zenoh::pubsub::Publisher<'static>> {
+    ctx.session
+        .declare_publisher(s.service.clone())
+        .priority(Priority::Data)
+        .congestion_control(cc)
+        .wait()
+        .map_err(zerr)
+}
+
+fn put_report(ctx: &Ctx, p: &zenoh::pubsub::Publisher<'static>, b: Vec<u8>) {
+    let n = b.len() as u64;
+    let meta = Meta {
+        epoch: ctx.epoch,
+        seq: 0,
+        sent_ns: ctx.view.now_ns(),
+    };
+    if p.put(b).attachment(meta.encode()).wait().is_ok() {
+        add(&ctx.stats.bytes_sent, n);
+    }
+}
+
+/// Sends this host's latest-only reports (its stages' telemetry, the actuator's, its
+/// bridge's, the preview) to the other hosts ten times a second, each only when it changed
+/// (or a second went by): newest only, never waited for.
 pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
     let bus = ctx.bus("out-reports")?;
     type Read = Box<dyn Fn() -> Option<Vec<u8>>>;
-    let mut reads: Vec<(zenoh::pubsub::Publisher<'static>, Read)> = Vec::new();
-    for s in streams {
+    struct Out {
+        publisher: zenoh::pubsub::Publisher<'static>,
+        read: Read,
+        last: Vec<u8>,
+        last_sent: Option<Instant>,
+    }
+    let mut outs: Vec<Out> = Vec::new();
+    for s in streams.iter().filter(|s| !s.report.every_message()) {
         let inject = ctx.view.inject_ns;
         let read: Read = match s.report {
             Report::Stage(st) => {
@@ -526,57 +564,155 @@ pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
                 let rx = bus.bridge_telemetry_receiver(&s.from)?;
                 Box::new(move || latest_bytes::<BridgeTelemetry>(&rx, inject))
             }
+            Report::Preview => {
+                let rx = bus.preview_receiver()?;
+                Box::new(move || latest_bytes::<PreviewMsg>(&rx, inject))
+            }
+            Report::Ticks | Report::Events => unreachable!("filtered above"),
         };
-        let p = ctx
-            .session
-            .declare_publisher(s.service.clone())
-            .priority(Priority::Data)
-            .congestion_control(CongestionControl::Drop)
-            .wait()
-            .map_err(zerr)?;
-        reads.push((p, read));
+        outs.push(Out {
+            publisher: report_publisher(&ctx, s, CongestionControl::Drop)?,
+            read,
+            last: Vec::new(),
+            last_sent: None,
+        });
     }
     let tick = crossbeam_channel::tick(Duration::from_millis(100));
     while !ctx.stopped() {
         let _ = tick.recv_timeout(HEARTBEAT);
-        for (p, read) in &reads {
-            if let Some(b) = read() {
-                let n = b.len() as u64;
-                let meta = Meta {
-                    epoch: ctx.epoch,
-                    seq: 0,
-                    sent_ns: ctx.view.now_ns(),
-                };
-                if p.put(b).attachment(meta.encode()).wait().is_ok() {
-                    add(&ctx.stats.bytes_sent, n);
-                }
+        for o in &mut outs {
+            let due = o.last_sent.is_none_or(|t| t.elapsed() >= REPEAT_UNCHANGED);
+            // `None`: nothing new since the last read (the producer is quiet or gone); the
+            // newest is still what a late reader should see.
+            let fresh = (o.read)().filter(|b| *b != o.last);
+            if fresh.is_none() && !(due && !o.last.is_empty()) {
+                continue;
             }
+            if let Some(b) = fresh {
+                o.last = b;
+            }
+            put_report(&ctx, &o.publisher, o.last.clone());
+            o.last_sent = Some(Instant::now());
         }
     }
     Ok(())
 }
 
-/// Publishes the other hosts' telemetry on this host's bus, stamps in this host's clock, so
-/// `x2c status` and `x2c monitor` on any host see every stage and every bridge.
+/// Sends every message of one of this host's in-order reports (the ticks, the supervisor's
+/// events) as it is written, woken by its iceoryx2 event. Reliable and blocking under
+/// congestion: its own thread, so it holds up nothing else.
+pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
+    let bus = ctx.bus(&format!("out-{}", topic(&s.service)))?;
+    let publisher = report_publisher(&ctx, &s, CongestionControl::Block)?;
+    let inject = ctx.view.inject_ns;
+    fn drain<T: Msg>(
+        ctx: &Ctx,
+        p: &zenoh::pubsub::Publisher<'static>,
+        rx: &Receiver<T>,
+        inject: i64,
+    ) {
+        while let Ok(Some(mut m)) = rx.try_recv() {
+            m.shift_stamps(inject);
+            put_report(ctx, p, as_bytes(&m).to_vec());
+        }
+    }
+    match s.report {
+        Report::Ticks => {
+            let rx = bus.tick_receiver()?;
+            while !ctx.stopped() {
+                drain::<TickMsg>(&ctx, &publisher, &rx, inject);
+                rx.wait(HEARTBEAT);
+            }
+        }
+        Report::Events => {
+            // Zenoh keeps no history: a host that joins (or rejoins) later would miss what
+            // happened before. The log's last 16 events go again every second; receivers
+            // deliver each event once (by its stamp).
+            let rx = bus.event_receiver()?;
+            let mut recent: std::collections::VecDeque<Vec<u8>> = Default::default();
+            let mut repeated = Instant::now();
+            while !ctx.stopped() {
+                while let Ok(Some(mut m)) = rx.try_recv() {
+                    m.shift_stamps(inject);
+                    let b = as_bytes(&m).to_vec();
+                    put_report(&ctx, &publisher, b.clone());
+                    if recent.len() == EVENT_HISTORY {
+                        recent.pop_front();
+                    }
+                    recent.push_back(b);
+                }
+                if repeated.elapsed() >= REPEAT_UNCHANGED {
+                    recent
+                        .iter()
+                        .for_each(|b| put_report(&ctx, &publisher, b.clone()));
+                    repeated = Instant::now();
+                }
+                rx.wait(HEARTBEAT);
+            }
+        }
+        other => anyhow::bail!("{other:?} is a latest-only report, not a feed"),
+    }
+    Ok(())
+}
+
+/// Publishes the other hosts' reports on this host's bus, stamps in this host's clock, so
+/// `x2c status` and `x2c monitor` on any host see every stage, every bridge, the twin and
+/// every host's events.
 pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
     let bus = ctx.bus("in-reports")?;
-    type Publish = Box<dyn Fn(&[u8], i64) -> bool>;
-    let (tx, rx) = bounded::<(usize, Vec<u8>)>(64);
+    type Publish = Box<dyn FnMut(&[u8], i64) -> bool>;
+    let (tx, rx) = bounded::<(usize, Vec<u8>)>(256);
     let mut publish: Vec<(String, Publish)> = Vec::new();
     let mut subs = Vec::new();
+    // What arrives here may come rarely (events, a finished run's last preview): hand each
+    // service's history to its late readers (the monitor) now and then.
+    let mut offers: Vec<Box<dyn Fn()>> = Vec::new();
+    let mut offered = Instant::now();
+    fn with_offer<T: Msg>(
+        out: Sender<T>,
+        offers: &mut Vec<Box<dyn Fn()>>,
+    ) -> std::rc::Rc<Sender<T>> {
+        let out = std::rc::Rc::new(out);
+        let o = out.clone();
+        offers.push(Box::new(move || o.offer_history()));
+        out
+    }
     for (i, s) in streams.into_iter().enumerate() {
         let p: Publish = match s.report {
             Report::Stage(st) => {
-                let out = bus.telemetry_sender(st)?;
+                let out = with_offer(bus.telemetry_sender(st)?, &mut offers);
                 Box::new(move |b, d| deliver_latest::<Telemetry>(&out, b, d))
             }
             Report::Actuator => {
-                let out = bus.actuator_telemetry_sender()?;
+                let out = with_offer(bus.actuator_telemetry_sender()?, &mut offers);
                 Box::new(move |b, d| deliver_latest::<ActuatorTelemetry>(&out, b, d))
             }
             Report::Bridge => {
-                let out = bus.bridge_telemetry_sender(&s.from)?;
+                let out = with_offer(bus.bridge_telemetry_sender(&s.from)?, &mut offers);
                 Box::new(move |b, d| deliver_latest::<BridgeTelemetry>(&out, b, d))
+            }
+            Report::Preview => {
+                let out = with_offer(bus.preview_sender()?, &mut offers);
+                Box::new(move |b, d| deliver_latest::<PreviewMsg>(&out, b, d))
+            }
+            Report::Ticks => {
+                let out = with_offer(bus.tick_sender()?, &mut offers);
+                Box::new(move |b, d| deliver_latest::<TickMsg>(&out, b, d))
+            }
+            Report::Events => {
+                let out = with_offer(bus.host_event_sender(&s.from)?, &mut offers);
+                // A restarted sending bridge replays its host's last 16 events (the log's
+                // history), and every bridge repeats them for late joiners: deliver each
+                // event once, by its stamp in the sender's clock.
+                let mut newest_ns = 0u64;
+                Box::new(move |b, d| match from_bytes::<EventMsg>(b) {
+                    Some(e) if e.t_ns <= newest_ns => true,
+                    Some(e) => {
+                        newest_ns = e.t_ns;
+                        deliver_latest::<EventMsg>(&out, b, d)
+                    }
+                    None => false,
+                })
             }
         };
         let tx = tx.clone();
@@ -587,7 +723,9 @@ pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> 
                 .callback(move |sample| {
                     let b = sample.payload().to_bytes().into_owned();
                     add(&stats.bytes_received, b.len() as u64);
-                    let _ = tx.try_send((i, b));
+                    if tx.try_send((i, b)).is_err() {
+                        add(&stats.dropped, 1);
+                    }
                 })
                 .wait()
                 .map_err(zerr)?,
@@ -596,12 +734,16 @@ pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> 
     }
     drop(tx);
     while !ctx.stopped() {
+        if offered.elapsed() >= HEARTBEAT {
+            offers.iter().for_each(|o| o());
+            offered = Instant::now();
+        }
         let (i, b) = match rx.recv_timeout(HEARTBEAT) {
             Ok(m) => m,
             Err(RecvTimeoutError::Timeout) => continue,
             Err(RecvTimeoutError::Disconnected) => break,
         };
-        let (from, p) = &publish[i];
+        let (from, p) = &mut publish[i];
         match ctx.clocks.delta_for(from, &ctx.view) {
             Some(d) => {
                 p(&b, d);

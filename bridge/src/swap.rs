@@ -178,6 +178,7 @@ pub fn control_request(
     let to = cfg
         .host_of(stage)
         .context("the set's config places no stage")?;
+    let req = req.on_host(Some(to));
     let b = ask(
         cfg,
         from_host,

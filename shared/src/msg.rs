@@ -393,6 +393,14 @@ impl ControlRequest {
             target_host: [0; HOST_LEN],
         }
     }
+
+    /// Addressed to the stages of `host` only (`None`: whichever host's bus carries it). A
+    /// stage of another host refuses it: a request relayed to the wrong machine must never
+    /// act on a process that merely shares the pid.
+    pub fn on_host(mut self, host: Option<&str>) -> ControlRequest {
+        self.target_host = fixed_str(host.unwrap_or_default());
+        self
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
@@ -879,6 +887,25 @@ impl Stamped for Telemetry {
 impl Stamped for ActuatorTelemetry {
     fn shift_stamps(&mut self, delta_ns: i64) {
         self.published_ns = shift_ns(self.published_ns, delta_ns);
+    }
+}
+
+impl Stamped for PreviewMsg {
+    fn shift_stamps(&mut self, delta_ns: i64) {
+        self.capture_ns = shift_ns(self.capture_ns, delta_ns);
+    }
+}
+
+impl Stamped for TickMsg {
+    fn shift_stamps(&mut self, delta_ns: i64) {
+        self.t_ns = shift_ns(self.t_ns, delta_ns);
+        self.capture_ns = shift_ns(self.capture_ns, delta_ns);
+    }
+}
+
+impl Stamped for EventMsg {
+    fn shift_stamps(&mut self, delta_ns: i64) {
+        self.t_ns = shift_ns(self.t_ns, delta_ns);
     }
 }
 

@@ -181,6 +181,15 @@ impl Bus {
         self.latest_receiver(&self.names.events(), 16)
     }
 
+    /// Another host's event log on this host (its bridge writes it; `x2c monitor` reads it).
+    pub fn host_event_sender(&self, host: &str) -> Result<Sender<EventMsg>, BusError> {
+        self.latest_sender(&self.names.events_of(host), 16)
+    }
+
+    pub fn host_event_receiver(&self, host: &str) -> Result<Receiver<EventMsg>, BusError> {
+        self.latest_receiver(&self.names.events_of(host), 16)
+    }
+
     fn make_sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
         &self,
         svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
@@ -262,6 +271,15 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
             .send_copy(value)
             .map_err(err("send", &self.link.service))?;
         self.link.notify()
+    }
+    /// Hands the history to receivers that connected since the last send. iceoryx2 delivers
+    /// a service's history only when the publisher next looks at its connections (a send or
+    /// this), so a producer that writes rarely (the event log) calls it now and then for a
+    /// late reader to see the past at once.
+    pub fn offer_history(&self) {
+        if self.publisher.update_connections().is_ok() {
+            let _ = self.link.notify();
+        }
     }
     /// As [`FrameSender::wait_for_consumers`].
     pub fn wait_for_consumers(&self, n: usize, timeout: Duration) -> Result<(), BusError> {

@@ -109,6 +109,8 @@ pub use rpc::{ControlServer, SupervisorServer, SwapTicket};
 pub struct Bus {
     node: Node<Ipc>,
     names: ServiceNames,
+    /// The host of a multi-host set this bus belongs to (`None` on a single-host set).
+    host: Option<String>,
     mode: DeliveryMode,
     block_timeout: Duration,
     /// This process's receivers, so that a producer of the same process that waits for its
@@ -149,6 +151,7 @@ impl Bus {
         Ok(Bus {
             node,
             names: ServiceNames::new(pipeline),
+            host: host.map(str::to_string),
             mode,
             block_timeout,
             own_receivers: Rc::new(OwnReceivers::default()),
@@ -157,6 +160,10 @@ impl Bus {
 
     pub fn names(&self) -> &ServiceNames {
         &self.names
+    }
+    /// This bus's host on a multi-host set.
+    pub fn host(&self) -> Option<&str> {
+        self.host.as_deref()
     }
     pub fn mode(&self) -> DeliveryMode {
         self.mode

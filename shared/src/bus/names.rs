@@ -67,6 +67,12 @@ impl ServiceNames {
     pub fn events(&self) -> String {
         self.topic("events")
     }
+    /// Another host's supervisor's event log, as its bridge delivers it on this host (and its
+    /// Zenoh key): a separate service from this host's own, so a bridge never sends back what
+    /// it received.
+    pub fn events_of(&self, host: &str) -> String {
+        self.topic(&format!("@{host}/events"))
+    }
     /// The data service a stage sleeps on (None for capture, which has no input).
     pub fn input_of(&self, stage: Stage) -> Option<String> {
         match stage {

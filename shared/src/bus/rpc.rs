@@ -47,6 +47,7 @@ impl Bus {
         Ok(ControlServer {
             server,
             answered,
+            host: crate::msg::fixed_str(self.host().unwrap_or_default()),
             _svc: svc,
         })
     }
@@ -236,6 +237,9 @@ impl SwapTicket {
 pub struct ControlServer {
     server: iceoryx2::port::server::Server<Ipc, ControlRequest, (), ControlResponse, ()>,
     answered: Notifier<Ipc>,
+    /// This stage's host (all zero on a single-host set): requests for another host's
+    /// stages are refused.
+    host: [u8; crate::msg::HOST_LEN],
     _svc: iceoryx2::service::port_factory::request_response::PortFactory<
         Ipc,
         ControlRequest,
@@ -256,7 +260,25 @@ impl ControlServer {
             service: String::new(),
             detail: format!("{e:?}"),
         })? {
-            let resp = handle(active.payload());
+            let req = active.payload();
+            let resp = if req.target_host[0] != 0 && req.target_host != self.host {
+                // Meant for a stage of another host (a relay gone wrong): refuse without
+                // acting, whatever the pid says.
+                tracing::warn!(
+                    "refused a control request for host {:?} (this is host {:?})",
+                    crate::msg::read_fixed_str(&req.target_host),
+                    crate::msg::read_fixed_str(&self.host)
+                );
+                ControlResponse {
+                    ok: 0,
+                    state: 0,
+                    pid: std::process::id(),
+                    _reserved: 0,
+                    last_seq: 0,
+                }
+            } else {
+                handle(req)
+            };
             let _ = active.send_copy(resp);
             let _ = self.answered.notify();
         }
