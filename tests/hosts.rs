@@ -696,12 +696,12 @@ fn probe(args: &[&str]) -> serde_json::Value {
 fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
     let [a, b] = free_ports::<2>();
     let dir = scratch("hosts-tls");
-    make_certs(&dir, &["vision", "robot", "intruder"]);
+    make_certs(&dir, &["vision", "robot", "intruder", "lab-monitor"]);
     let pipeline = unique_pipeline("hosts-tls");
     let tls =
         |h: &str| format!("tls_ca = \"ca.pem\"\ntls_cert = \"{h}.pem\"\ntls_key = \"{h}.key\"\n");
     let text = format!(
-        "[pipeline]\nname = \"{pipeline}\"\nmode = \"realtime\"\n\n[hosts.vision]\nzenoh = \"tls/127.0.0.1:{a}\"\n{}\n[hosts.robot]\nzenoh = \"tls/127.0.0.1:{b}\"\n{}\n\
+        "[pipeline]\nname = \"{pipeline}\"\nmode = \"realtime\"\n\n[hosts.vision]\nzenoh = \"tls/127.0.0.1:{a}\"\n{}\n[hosts.robot]\nzenoh = \"tls/127.0.0.1:{b}\"\nmonitors = [\"lab-monitor\"]\n{}\n\
          [capture]\nhost = \"vision\"\nsource = \"synthetic\"\nfps = 20\nwidth = 64\nheight = 64\n\n[warp]\nhost = \"robot\"\nmode = \"passthrough\"\n\n\
          [regress]\nhost = \"vision\"\nmodel = {:?}\n\n[actuate]\nhost = \"robot\"\nsink = \"jsonl\"\nlog = {:?}\n",
         tls("vision"),
@@ -802,6 +802,43 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
         "2000",
     ]);
     assert!(r["received"].as_u64().unwrap_or(0) > 0, "{r}");
+
+    // The read-only monitoring identity reads telemetry, and nothing else: no frames, and its
+    // control vectors move nothing.
+    let (mc, mk) = cert("lab-monitor");
+    let as_monitor = |ep: &str, what: &[&str]| {
+        let mut a = vec!["--connect", ep, "--ca", &ca, "--cert", &mc, "--key", &mk];
+        a.extend_from_slice(what);
+        probe(&a)
+    };
+    let actuator_telemetry = format!("x2c/{pipeline}/telemetry/actuate");
+    let r = as_monitor(
+        &robot_ep,
+        &["--sub", &actuator_telemetry, "--for-ms", "2000"],
+    );
+    assert!(
+        r["received"].as_u64().unwrap_or(0) > 0,
+        "the monitor read no telemetry: {r}"
+    );
+    let r = as_monitor(&vision_ep, &["--sub", &frames, "--for-ms", "2000"]);
+    assert_eq!(r["connected"], true, "{r}");
+    assert_eq!(r["received"], 0, "the monitor read frames: {r}");
+    let r = as_monitor(
+        &robot_ep,
+        &["--put", &controls, "--count", "40", "--for-ms", "2000"],
+    );
+    assert_eq!(r["put"], 40, "{r}");
+    let lines_now = log_lines(&log).len();
+    assert!(
+        wait_until(Duration::from_secs(30), || log_lines(&log).len()
+            > lines_now + 10),
+        "the set stopped"
+    );
+    let hostile = log_lines(&log)
+        .iter()
+        .filter(|l| l["stream_id"] == 0xBAD)
+        .count();
+    assert_eq!(hostile, 0, "the monitor's vectors reached the actuator");
 
     down_host(&cfg, "vision", &mut vision);
     down_host(&cfg, "robot", &mut robot);

@@ -146,15 +146,18 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
 /// Zenoh access control for a TLS set: everything is denied but what the hosts of `[hosts]`
 /// (a certificate whose common name is the host's name, signed by the lab's CA) do on this
 /// pipeline's keys, and, for `monitors` (common names of read-only identities), subscribing to
-/// telemetry. `@<host>` chunks are verbatim in Zenoh (no wildcard matches them), so each
+/// telemetry, ticks and events. `@<host>` chunks are verbatim in Zenoh (no wildcard matches them), so each
 /// host's own keys are listed.
 pub fn access_control(cfg: &PipelineConfig) -> serde_json::Value {
     let p = &cfg.pipeline.name;
     let hosts = cfg.host_names();
     let mut keys = vec![format!("x2c/{p}/**")];
     keys.extend(hosts.iter().map(|h| format!("x2c/{p}/@{h}/**")));
-    let mut telemetry = vec![format!("x2c/{p}/telemetry/**")];
+    // What a monitor may read: telemetry, the per-tick commands and the event logs; never
+    // frames or the preview (in passthrough mode both show the person's face).
+    let mut telemetry = vec![format!("x2c/{p}/telemetry/**"), format!("x2c/{p}/ticks")];
     telemetry.extend(hosts.iter().map(|h| format!("x2c/{p}/@{h}/telemetry/**")));
+    telemetry.extend(hosts.iter().map(|h| format!("x2c/{p}/@{h}/events")));
     let monitors: Vec<String> = cfg
         .hosts
         .values()
