@@ -79,14 +79,25 @@ mod tests {
     /// docs/protocol.md ("Across hosts") states these sizes to third-party Zenoh readers.
     #[test]
     fn the_documented_payload_sizes_hold() {
-        use x2c_shared::msg::{ControlMsg, FrameHeader, GroundTruthMsg};
-        assert_eq!(std::mem::size_of::<ControlMsg>(), 264);
-        assert_eq!(std::mem::size_of::<FrameHeader>(), 112);
-        assert_eq!(std::mem::size_of::<GroundTruthMsg>(), 136);
+        use std::mem::size_of;
+        use x2c_shared::msg::{
+            ControlMsg, EventMsg, FrameHeader, GroundTruthMsg, PreviewMsg, TickMsg,
+        };
         let doc = include_str!("../../docs/protocol.md");
-        assert!(
-            doc.contains("`ControlMsg` (264 bytes)") && doc.contains("`FrameHeader` (112 bytes")
-        );
+        for (name, size, stated) in [
+            ("ControlMsg", size_of::<ControlMsg>(), 264),
+            ("FrameHeader", size_of::<FrameHeader>(), 112),
+            ("GroundTruthMsg", size_of::<GroundTruthMsg>(), 136),
+            ("PreviewMsg", size_of::<PreviewMsg>(), 12320),
+            ("TickMsg", size_of::<TickMsg>(), 168),
+            ("EventMsg", size_of::<EventMsg>(), 248),
+        ] {
+            assert_eq!(size, stated, "{name}");
+            assert!(
+                doc.contains(&format!("`{name}` ({stated} bytes")),
+                "docs/protocol.md does not state {name}'s {stated} bytes"
+            );
+        }
     }
 
     #[test]
