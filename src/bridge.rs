@@ -11,9 +11,9 @@ use anyhow::{bail, Result};
 use crossbeam_channel::Receiver as Chan;
 use x2c_shared::bus::{Bus, Receiver};
 use x2c_shared::config::PipelineConfig;
-use x2c_shared::msg::{BridgeTelemetry, Stage, StageState};
+use x2c_shared::msg::{BridgeTelemetry, StageState};
 
-use crate::procs::{Exit, Proc, Procs};
+use crate::procs::{Bridge, Exit, Proc, Procs};
 use crate::supervisor::{bin_dir, Outcome, STOP_GRACE};
 
 /// The bridge's executable.
@@ -23,8 +23,8 @@ pub const BINARY: &str = "x2c-bridge";
 pub const CLOCK_OFFSET_ENV: &str = "X2C_TEST_BRIDGE_CLOCK_OFFSET_NS";
 
 pub struct Keeper {
-    procs: Procs,
-    proc: Option<Proc>,
+    procs: Procs<Bridge>,
+    proc: Option<Proc<Bridge>>,
     config_path: PathBuf,
     host: String,
     echo_stderr: bool,
@@ -97,9 +97,7 @@ impl Keeper {
             });
             span.in_scope(|| x2c_shared::log::relay(line));
         });
-        // `Procs` names its children by stage; the bridge has its own `Procs` (and exit
-        // channel), so the stage recorded in its `Exit` is never read.
-        let p = self.procs.spawn(Stage::Actuate, &bin, &args, on_line)?;
+        let p = self.procs.spawn(Bridge, &bin, &args, on_line)?;
         tracing::debug!(pid = p.pid, generation, "bridge started");
         self.proc = Some(p);
         self.latest = None;
@@ -110,7 +108,7 @@ impl Keeper {
         self.proc.as_ref().map(|p| p.pid)
     }
 
-    pub fn exits(&self) -> &Chan<Exit> {
+    pub fn exits(&self) -> &Chan<Exit<Bridge>> {
         self.procs.exits()
     }
 
@@ -123,7 +121,7 @@ impl Keeper {
     }
 
     /// A bridge exit: schedule a restart, or end supervision.
-    pub fn record(&mut self, e: Exit) {
+    pub fn record(&mut self, e: Exit<Bridge>) {
         if Some(e.pid) != self.pid() {
             return; // one we stopped
         }

@@ -31,11 +31,34 @@ use x2c_shared::msg::Stage;
 /// Longest wait for an exited child's stderr to reach end of file.
 const STDERR_EOF_WAIT: Duration = Duration::from_millis(500);
 
+/// What a child is: a pipeline stage, or (multi-host) a bridge, each supervised through its
+/// own [`Procs`].
+pub trait ChildKind: Copy + Send + std::fmt::Debug + 'static {
+    /// Its program's name, for "x2c-warp was killed by signal 9".
+    fn binary(&self) -> &'static str;
+}
+
+impl ChildKind for Stage {
+    fn binary(&self) -> &'static str {
+        Stage::binary(*self)
+    }
+}
+
+/// The one bridge process of a host (`x2c-bridge`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Bridge;
+
+impl ChildKind for Bridge {
+    fn binary(&self) -> &'static str {
+        "x2c-bridge"
+    }
+}
+
 /// A child that has exited, with everything known about why.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Exit {
+pub struct Exit<K = Stage> {
     pub pid: u32,
-    pub stage: Stage,
+    pub stage: K,
     /// "exited with status 1", "was killed by signal 9 (SIGKILL)".
     pub how: String,
     /// Its exit code; `None` when a signal ended it.
@@ -44,7 +67,7 @@ pub struct Exit {
     pub last_err: String,
 }
 
-impl Exit {
+impl<K: ChildKind> Exit<K> {
     /// It exited 78: a permanent configuration error that no restart can fix.
     pub fn permanent(&self) -> bool {
         self.code == Some(exit::CONFIG)
@@ -77,14 +100,14 @@ pub fn describe(status: ExitStatus) -> String {
 
 /// A running child.
 #[derive(Debug)]
-pub struct Proc {
-    pub stage: Stage,
+pub struct Proc<K = Stage> {
+    pub stage: K,
     pub pid: u32,
     /// `None` only where the kernel has no pidfd_open (before Linux 5.3); then plain kill(2).
     pidfd: Option<OwnedFd>,
 }
 
-impl Proc {
+impl<K> Proc<K> {
     /// Sends `sig`. A child that has already exited is not an error (ESRCH is ignored).
     pub fn signal(&self, sig: libc::c_int) {
         match &self.pidfd {
@@ -161,36 +184,36 @@ pub fn wait_gone(pid: u32, timeout: Duration) -> std::io::Result<bool> {
 pub type LineSink = Box<dyn Fn(&str) + Send + 'static>;
 
 /// Starts children and reports their exits on one channel.
-pub struct Procs {
-    exits_tx: Sender<Exit>,
-    exits_rx: Receiver<Exit>,
+pub struct Procs<K = Stage> {
+    exits_tx: Sender<Exit<K>>,
+    exits_rx: Receiver<Exit<K>>,
 }
 
-impl Default for Procs {
+impl<K: ChildKind> Default for Procs<K> {
     fn default() -> Self {
         Self::new()
     }
 }
 
-impl Procs {
-    pub fn new() -> Procs {
+impl<K: ChildKind> Procs<K> {
+    pub fn new() -> Procs<K> {
         let (exits_tx, exits_rx) = crossbeam_channel::unbounded();
         Procs { exits_tx, exits_rx }
     }
 
     /// Every child's [`Exit`], once each, in the order they happened.
-    pub fn exits(&self) -> &Receiver<Exit> {
+    pub fn exits(&self) -> &Receiver<Exit<K>> {
         &self.exits_rx
     }
 
     /// Starts `bin args...` as a child of kind `stage`; `on_line` sees each stderr line.
     pub fn spawn(
         &self,
-        stage: Stage,
+        stage: K,
         bin: &Path,
         args: &[String],
         on_line: LineSink,
-    ) -> Result<Proc> {
+    ) -> Result<Proc<K>> {
         let mut cmd = Command::new(bin);
         cmd.args(args)
             .stdin(Stdio::null())
