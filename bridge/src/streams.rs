@@ -585,7 +585,8 @@ pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
             // `None`: nothing new since the last read (the producer is quiet or gone); the
             // newest is still what a late reader should see.
             let fresh = (o.read)().filter(|b| *b != o.last);
-            if fresh.is_none() && !(due && !o.last.is_empty()) {
+            let repeat = due && !o.last.is_empty();
+            if fresh.is_none() && !repeat {
                 continue;
             }
             if let Some(b) = fresh {
