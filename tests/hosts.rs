@@ -378,6 +378,11 @@ fn a_clock_offset_of_seconds_between_the_hosts_is_translated_away() {
     let p50 = lat[lat.len() / 2];
     // Single-host latency is a few ms here; a 5 s mistranslation would show as seconds.
     assert!(p50 < 100_000, "latency p50 {p50} us");
+    println!(
+        "clock: robot bridge's offset estimate {off} ns; {} vectors, 0 refused; latency p50 {p50} us, p99 {} us",
+        lat.len(),
+        lat[lat.len() * 99 / 100]
+    );
     let st = status(&t.config, "vision");
     assert_eq!(st["stages"]["actuate"]["host"], "robot", "{st}");
 
@@ -603,6 +608,13 @@ fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_r
             );
         }
     }
+    // The measured figures, for a closing note (`cargo test --test hosts -- --nocapture`).
+    println!(
+        "partition: last vector -> first stale tick {:.1} ms (bound {:.0}); {} ticks inside the envelope; pids and generations unchanged: {before:?}",
+        first_stale - last_rx_ms,
+        STALE_MS + 21.0,
+        all.len()
+    );
     down_host(&t.config, "vision", &mut vision);
     down_host(&t.config, "robot", &mut robot);
 }
