@@ -887,9 +887,10 @@ fn send(
 ) {
     let pid = st.stages.get(&stage).map(|t| t.pid).unwrap_or(0);
     let there = target.config.as_ref().and_then(|c| c.host_of(stage));
-    let req = ControlRequest::new(kind, pid, 0).on_host(there.or(target.host.as_deref()));
+    let req = ControlRequest::new(kind, pid, 0).on_host(target.host.as_deref());
     let r = match (&target.config, there) {
-        // A stage on another host: its control channel is that host's; its bridge relays.
+        // A stage on another host: its control channel is that host's; its bridge relays
+        // (and addresses the request to that host).
         (Some(cfg), Some(h)) if Some(h) != target.host.as_deref() => {
             x2c_bridge::swap::control_request(cfg, target.local_host(), stage, req)
                 .map(Some)

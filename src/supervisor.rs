@@ -513,12 +513,8 @@ impl Supervisor {
             }
         }
         sup.plant.unexpected.clear();
-        let pids: Vec<String> = sup
-            .pids()
-            .iter()
-            .map(|(stage, pid)| format!("{}={pid}", stage.as_str()))
-            .collect();
-        sup.event(format!("started {}", pids.join(" ")));
+        let running = sup.running();
+        sup.event(format!("started {running}"));
         Ok(sup)
     }
 
@@ -633,6 +629,16 @@ impl Supervisor {
     /// `stage=pid` of every running process.
     pub fn pids(&self) -> Vec<(Stage, u32)> {
         self.plant.live.iter().map(|p| (p.stage, p.pid)).collect()
+    }
+
+    /// [`Supervisor::pids`] as one line: `actuate=12 regress=15 ...`.
+    pub fn running(&self) -> String {
+        let pids: Vec<String> = self
+            .pids()
+            .iter()
+            .map(|(stage, pid)| format!("{}={pid}", stage.as_str()))
+            .collect();
+        pids.join(" ")
     }
 
     /// Watches the stages until `done` says so, a signal arrives, or a stage exits for good.
@@ -981,15 +987,10 @@ pub fn process_alive(pid: u32) -> bool {
 pub fn up(config_path: &Path, host: Option<&str>) -> Result<()> {
     install_signal_handlers();
     let mut sup = Supervisor::start_on(config_path, true, host)?;
-    let pids: Vec<String> = sup
-        .pids()
-        .iter()
-        .map(|(stage, pid)| format!("{}={pid}", stage.as_str()))
-        .collect();
     tracing::info!(
         "pipeline `{}` running ({}); Ctrl-C stops it",
         sup.config.pipeline.name,
-        pids.join(" ")
+        sup.running()
     );
     let outcome = sup.supervise(|_| false);
     sup.stop();

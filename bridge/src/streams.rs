@@ -606,22 +606,26 @@ pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
     let bus = ctx.bus(&format!("out-{}", topic(&s.service)))?;
     let publisher = report_publisher(&ctx, &s, CongestionControl::Block)?;
     let inject = ctx.view.inject_ns;
+    /// Sends everything `rx` holds; `keep` sees each message's bytes first.
     fn drain<T: Msg>(
         ctx: &Ctx,
         p: &zenoh::pubsub::Publisher<'static>,
         rx: &Receiver<T>,
         inject: i64,
+        mut keep: impl FnMut(&[u8]),
     ) {
         while let Ok(Some(mut m)) = rx.try_recv() {
             m.shift_stamps(inject);
-            put_report(ctx, p, as_bytes(&m).to_vec());
+            let b = as_bytes(&m).to_vec();
+            keep(&b);
+            put_report(ctx, p, b);
         }
     }
     match s.report {
         Report::Ticks => {
             let rx = bus.tick_receiver()?;
             while !ctx.stopped() {
-                drain::<TickMsg>(&ctx, &publisher, &rx, inject);
+                drain::<TickMsg>(&ctx, &publisher, &rx, inject, |_| {});
                 rx.wait(HEARTBEAT);
             }
         }
@@ -633,15 +637,12 @@ pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
             let mut recent: std::collections::VecDeque<Vec<u8>> = Default::default();
             let mut repeated = Instant::now();
             while !ctx.stopped() {
-                while let Ok(Some(mut m)) = rx.try_recv() {
-                    m.shift_stamps(inject);
-                    let b = as_bytes(&m).to_vec();
-                    put_report(&ctx, &publisher, b.clone());
+                drain::<EventMsg>(&ctx, &publisher, &rx, inject, |b| {
                     if recent.len() == EVENT_HISTORY {
                         recent.pop_front();
                     }
-                    recent.push_back(b);
-                }
+                    recent.push_back(b.to_vec());
+                });
                 if repeated.elapsed() >= REPEAT_UNCHANGED {
                     recent
                         .iter()
