@@ -21,6 +21,9 @@ pub const BINARY: &str = "x2c-bridge";
 /// Tests: an offset (ns) passed to the bridge as `--clock-offset-ns`, so that it sees its
 /// host's clock shifted (see `x2c_bridge::clock::ClockView`).
 pub const CLOCK_OFFSET_ENV: &str = "X2C_TEST_BRIDGE_CLOCK_OFFSET_NS";
+/// Tests: `STEP_NS@AFTER_MS`, passed as `--clock-step-ns`/`--clock-step-after-ms`: the
+/// bridge's view of its clock jumps mid-run (a suspend, a VM pause).
+pub const CLOCK_STEP_ENV: &str = "X2C_TEST_BRIDGE_CLOCK_STEP";
 
 pub struct Keeper {
     procs: Procs<Bridge>,
@@ -83,6 +86,14 @@ impl Keeper {
         // Tests only: play a machine whose clock reads differently (the bridge's view alone).
         if let Ok(ns) = std::env::var(CLOCK_OFFSET_ENV) {
             args.push(format!("--clock-offset-ns={ns}"));
+        }
+        if let Some((ns, ms)) = std::env::var(CLOCK_STEP_ENV)
+            .ok()
+            .as_deref()
+            .and_then(|v| v.split_once('@'))
+        {
+            args.push(format!("--clock-step-ns={ns}"));
+            args.push(format!("--clock-step-after-ms={ms}"));
         }
         let echo = self.echo_stderr;
         let host = self.host.clone();

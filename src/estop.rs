@@ -1,10 +1,12 @@
 //! `x2c estop [--reset]`: the actuator's e-stop from any host of the set. On the actuator's
-//! host it is a control request on the local bus; from another host it goes through the
-//! actuator host's bridge and comes back with the actuator's own answer. Anything short of
-//! that answer is reported as "not delivered", with the advice to use the robot host's e-stop.
+//! host it is a control request on the local bus; from another host it goes to this host's
+//! bridge (its own queue: never behind a calibrate or a swap), which forwards it and hands
+//! back the actuator's own answer. Anything short of that answer is reported as "NOT
+//! delivered", at once when this host's bridge does not take it within 500 ms. A reset is
+//! only taken on the actuator's host, where a person can see the robot.
 
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
 use x2c_shared::bus::Bus;
@@ -16,17 +18,14 @@ pub fn run(config: &Path, host: Option<&str>, reset: bool) -> Result<()> {
     cfg.check_host(host)
         .map_err(|e| anyhow::anyhow!("{}: {e}", config.display()))?;
     let what = if reset { "reset" } else { "e-stop" };
-    let req = ControlRequest::new(
-        if reset {
-            ControlKind::Reset
-        } else {
-            ControlKind::EStop
-        },
-        0,
-        0,
-    )
-    .on_host(cfg.host_of(Stage::Actuate));
+    let kind = if reset {
+        ControlKind::Reset
+    } else {
+        ControlKind::EStop
+    };
     let there = cfg.host_of(Stage::Actuate);
+    let req = ControlRequest::new(kind, 0, 0).on_host(there);
+    let started = Instant::now();
     let answer = if there == host {
         let bus = Bus::open_on(
             &cfg.pipeline.name,
@@ -41,12 +40,13 @@ pub fn run(config: &Path, host: Option<&str>, reset: bool) -> Result<()> {
                 r.ok_or_else(|| anyhow::anyhow!("the actuator did not answer within 3 s"))
             })
     } else {
-        x2c_bridge::swap::control_request(&cfg, host.unwrap_or_default(), Stage::Actuate, req)
+        crate::relay::control(&cfg, host.unwrap_or_default(), Stage::Actuate, req)
     };
+    let ms = started.elapsed().as_secs_f64() * 1e3;
     let on = there.map(|h| format!(" on host {h}")).unwrap_or_default();
     match answer {
         Ok(r) if r.ok == 1 => {
-            println!("{what} accepted by the actuator (pid {}){on}", r.pid);
+            println!("{what} accepted by the actuator (pid {}){on} in {ms:.1} ms", r.pid);
             Ok(())
         }
         Ok(r) => bail!("the actuator (pid {}){on} refused the {what}", r.pid),

@@ -16,6 +16,7 @@ pub mod estop;
 pub mod monitor;
 pub mod procs;
 pub mod record;
+pub mod relay;
 pub mod status;
 pub mod supervisor;
 pub mod swap;

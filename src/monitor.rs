@@ -146,6 +146,8 @@ pub struct Feeds {
     /// This host's supervisor's events and, on a multi-host set, each other host's as its
     /// bridge delivers them (stamps in this host's clock), with the host they come from.
     events: Vec<(Option<String>, Receiver<EventMsg>)>,
+    /// Each event once: a restarted bridge replays its peer's recent events.
+    seen_events: std::cell::RefCell<x2c_shared::msg::EventDedup>,
     preview: Receiver<PreviewMsg>,
     ticks: Receiver<TickMsg>,
     truth: Receiver<GroundTruthMsg>,
@@ -192,6 +194,7 @@ impl Feeds {
             stages,
             actuator,
             events,
+            seen_events: Default::default(),
             preview,
             ticks,
             truth,
@@ -249,6 +252,9 @@ impl Feeds {
         let mut new = Vec::new();
         for (host, rx) in &self.events {
             while let Ok(Some(e)) = rx.try_recv() {
+                if !self.seen_events.borrow_mut().fresh(&e) {
+                    continue;
+                }
                 let text = read_fixed_str(&e.text);
                 new.push(match host {
                     Some(h) => (e.t_ns, format!("[{h}] {text}")),
@@ -892,7 +898,7 @@ fn send(
         // A stage on another host: its control channel is that host's; its bridge relays
         // (and addresses the request to that host).
         (Some(cfg), Some(h)) if Some(h) != target.host.as_deref() => {
-            x2c_bridge::swap::control_request(cfg, target.local_host(), stage, req)
+            crate::relay::control(cfg, target.local_host(), stage, req)
                 .map(Some)
                 .map_err(|e| format!("{e:#}"))
         }

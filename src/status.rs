@@ -97,6 +97,17 @@ pub struct BridgeStatus {
     pub dropped: u64,
     pub foreign: u64,
     pub unsynced: u64,
+    /// Received messages this host's bus did not take (never acknowledged: resent).
+    pub undelivered: u64,
+    pub duplicates: u64,
+    pub resent: u64,
+    /// Messages of a second sending bridge refused while the first was alive.
+    pub refused_epochs: u64,
+    /// Realtime: older messages replaced by newer before delivery.
+    pub overwritten: u64,
+    /// Connections refused at connect (no or a wrong credential).
+    pub refused_peers: u32,
+    pub clock_steps: u32,
     pub rtt_us: u32,
     pub clock_offset_ns: i64,
     /// `None` until the first clock estimate.
@@ -118,6 +129,13 @@ impl BridgeStatus {
             dropped: t.dropped,
             foreign: t.foreign,
             unsynced: t.unsynced,
+            undelivered: t.undelivered,
+            duplicates: t.duplicates,
+            resent: t.resent,
+            refused_epochs: t.refused_epochs,
+            overwritten: t.overwritten,
+            refused_peers: t.refused_peers,
+            clock_steps: t.clock_steps,
             rtt_us: t.rtt_us,
             clock_offset_ns: t.clock_offset_ns,
             clock_uncertainty_ns: (t.clock_uncertainty_ns != u64::MAX)
@@ -341,7 +359,7 @@ pub fn print_human(s: &Status) {
     }
     for (h, b) in &s.bridges {
         println!(
-            "bridge {h}: pid {} {} peers {} sent {} received {} lost {} dropped {} rtt {} us clock offset {:.3} ms +- {}",
+            "bridge {h}: pid {} {} peers {} sent {} received {} lost {} dropped {} undelivered {} resent {} duplicates {} refused peers {} rtt {} us clock offset {:.3} ms +- {}",
             b.pid,
             b.state.as_str(),
             b.peers,
@@ -349,6 +367,10 @@ pub fn print_human(s: &Status) {
             b.received,
             b.lost,
             b.dropped,
+            b.undelivered,
+            b.resent,
+            b.duplicates,
+            b.refused_peers,
             b.rtt_us,
             b.clock_offset_ns as f64 / 1e6,
             b.clock_uncertainty_ns

@@ -359,6 +359,9 @@ pub struct Supervisor {
     swaps: Desk<SwapTicket>,
     swap_server: Option<SupervisorServer>,
     event_tx: Sender<EventMsg>,
+    /// This boot and this run: with each event's index, its name on every host
+    /// (`EventMsg::key`).
+    event_log: ([u8; 16], u64),
     ticker: Chan<Instant>,
     swap_ticker: Chan<Instant>,
     /// The stages this supervisor runs (all four for `x2c up`, this host's with `--host`).
@@ -473,6 +476,10 @@ impl Supervisor {
             swaps: Desk::default(),
             swap_server,
             event_tx,
+            event_log: (
+                x2c_shared::time::boot_id(),
+                x2c_shared::time::monotonic_ns(),
+            ),
             ticker: crossbeam_channel::tick(TICK),
             swap_ticker: crossbeam_channel::tick(SWAP_TICK),
             managed: stages.to_vec(),
@@ -608,11 +615,14 @@ impl Supervisor {
     /// Records an event: the log, the in-memory list, and the bus (the monitor's event log).
     pub fn event(&mut self, msg: String) {
         tracing::info!("{msg}");
+        self.events.push(msg);
         let _ = self.event_tx.send(EventMsg {
             t_ns: x2c_shared::time::monotonic_ns(),
-            text: fixed_str(&msg),
+            boot: self.event_log.0,
+            log_id: self.event_log.1,
+            index: self.events.len() as u64,
+            text: fixed_str(self.events.last().map(String::as_str).unwrap_or_default()),
         });
-        self.events.push(msg);
     }
 
     /// Newest telemetry of the stage's current process.

@@ -753,7 +753,7 @@ fn swap_request_of(stage: Stage, kind: SwapKind, path: &Path) -> Result<SwapRequ
 
 /// Client side on a multi-host set: the supervisor of the stage's host swaps it. A stage on
 /// this host (`here`) is asked over this host's bus; one on another host through that host's
-/// bridge (`x2c_bridge::swap`). The path is read on the stage's host: the model file must be
+/// bridge (`crate::relay::swap`). The path is read on the stage's host: the model file must be
 /// there (an absolute path, or one relative to where that host's `x2c up` runs).
 pub fn request_on(
     cfg: &x2c_shared::config::PipelineConfig,
@@ -777,7 +777,7 @@ pub fn request_on(
         bus.swap_request(req, Duration::from_secs(180))?
             .with_context(|| format!("no answer from the supervisor of host {here} (is it up?)"))?
     } else {
-        x2c_bridge::swap::request(cfg, here, there, req)?
+        crate::relay::swap(cfg, here, req)?
     };
     if r.ok != 1 {
         bail!("swap refused: {}", read_fixed_str(&r.message));

@@ -2,6 +2,8 @@
 //! Zenoh runs over 127.0.0.1 only. These tests start the real binaries.
 
 mod common;
+#[path = "hosts/trust.rs"]
+mod trust;
 
 use std::io::{Read, Write};
 use std::net::{Shutdown, TcpListener, TcpStream};
@@ -796,9 +798,9 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
         .count();
     assert_eq!(hostile, 0, "hostile vectors reached the actuator");
 
-    // The same probe with a host's identity does read frames: the refusal above is the access
-    // control's, not the probe's.
-    let (vc, vk) = cert("vision");
+    // The same probe with the identity of the host that consumes frames (warp runs on the
+    // robot) does read them: the refusal above is the access control's, not the probe's.
+    let (vc, vk) = cert("robot");
     let r = probe(&[
         "--connect",
         &vision_ep,
@@ -936,7 +938,16 @@ fn a_swap_of_regress_typed_on_the_robot_host_is_lossless_across_hosts() {
         }),
         "the actuator did not latch"
     );
-    assert!(estop(&["--reset"]).status.success());
+    // A reset is only taken at the robot, where a person can see it.
+    let refused = estop(&["--reset"]);
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("reset only on host robot"));
+    let mut c = x2c();
+    c.args(["estop", "--reset", "--host", "robot", "--config"])
+        .arg(&t.config);
+    assert!(run_with_timeout(c, Duration::from_secs(60))
+        .status
+        .success());
     down_host(&t.config, "robot", &mut robot);
     let out = estop(&[]);
     assert!(!out.status.success());

@@ -91,3 +91,72 @@ fn the_command_depends_on_no_service_crate() {
     let bad: Vec<_> = root.2.iter().filter(|d| is_service(&d.1)).collect();
     assert!(bad.is_empty(), "x2c depends on service crates: {bad:?}");
 }
+
+/// The `x2c` command sends cross-host requests through its host's bridge over the bus, so it
+/// links no Zenoh (nor tokio, rustls): only `x2c-bridge` does. Walks the resolved graph of
+/// normal and build dependencies.
+#[test]
+fn the_command_has_no_path_to_zenoh() {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = std::process::Command::new(cargo)
+        .args([
+            "metadata",
+            "--format-version",
+            "1",
+            "--offline",
+            "--filter-platform",
+        ])
+        .arg(format!("{}-unknown-linux-gnu", std::env::consts::ARCH))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("cargo metadata runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let meta: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let nodes = meta["resolve"]["nodes"].as_array().expect("resolve graph");
+    let name_of = |id: &str| {
+        meta["packages"]
+            .as_array()
+            .and_then(|ps| ps.iter().find(|p| p["id"] == id))
+            .and_then(|p| p["name"].as_str())
+            .unwrap_or_default()
+            .to_string()
+    };
+    let root = meta["packages"]
+        .as_array()
+        .and_then(|ps| ps.iter().find(|p| p["name"] == "x2c"))
+        .and_then(|p| p["id"].as_str())
+        .expect("the x2c package")
+        .to_string();
+    // Breadth first, remembering how each package was reached.
+    let mut via: std::collections::HashMap<String, String> = Default::default();
+    let mut queue = std::collections::VecDeque::from([root.clone()]);
+    while let Some(id) = queue.pop_front() {
+        let node = nodes.iter().find(|n| n["id"] == id.as_str()).expect("node");
+        for dep in node["deps"].as_array().into_iter().flatten() {
+            let runtime = dep["dep_kinds"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .any(|k| k["kind"].is_null() || k["kind"] == "build");
+            let pkg = dep["pkg"].as_str().unwrap_or_default().to_string();
+            if runtime && pkg != root && !via.contains_key(&pkg) {
+                via.insert(pkg.clone(), id.clone());
+                queue.push_back(pkg);
+            }
+        }
+    }
+    if let Some(z) = via.keys().find(|id| name_of(id) == "zenoh") {
+        let mut path = vec![name_of(z)];
+        let mut at = z.clone();
+        while let Some(parent) = via.get(&at) {
+            path.push(name_of(parent));
+            at = parent.clone();
+        }
+        path.reverse();
+        panic!("x2c reaches zenoh: {}", path.join(" -> "));
+    }
+}

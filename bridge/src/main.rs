@@ -4,11 +4,13 @@ use clap::Parser;
 
 fn main() {
     x2c_shared::exit::quiet_broken_pipe();
-    x2c_shared::log::init(None);
+    // Zenoh reports refused connections only in its log: this layer counts them.
+    let refusals = x2c_bridge::session::Refusals::default();
+    x2c_shared::log::init_with(None, refusals.layer());
     let args = x2c_bridge::Args::parse();
     let span = x2c_shared::log::process_span("bridge", args.generation);
     let _in_span = span.enter();
-    if let Err(e) = x2c_bridge::run(args) {
+    if let Err(e) = x2c_bridge::run(args, refusals) {
         let code = x2c_shared::exit::code_of(e.chain(), |_| false);
         if code != x2c_shared::exit::OK {
             tracing::error!("{e:#}");

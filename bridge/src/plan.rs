@@ -84,6 +84,8 @@ pub struct Plan {
     pub pipeline: String,
     pub host: String,
     pub peers: Vec<String>,
+    /// Where each stage runs.
+    pub stage_hosts: Vec<(Stage, String)>,
     pub data_out: Vec<DataStream>,
     pub data_in: Vec<DataStream>,
     pub reports_out: Vec<ReportStream>,
@@ -193,6 +195,7 @@ impl Plan {
             pipeline: cfg.pipeline.name.clone(),
             host: host.to_string(),
             peers,
+            stage_hosts: Stage::ALL.iter().map(|&s| (s, place(s))).collect(),
             data_out,
             data_in,
             reports_out,
@@ -200,21 +203,41 @@ impl Plan {
         }
     }
 
-    /// Where the receiving host's bridge grants credit for a stream:
-    /// `x2c/<pipeline>/@<receiver>/credit/<topic>`.
-    pub fn credit_key(&self, s: &DataStream) -> String {
-        let topic = s.service.rsplit('/').next().unwrap_or_default();
-        format!("x2c/{}/@{}/credit/{topic}", self.pipeline, s.to)
+    /// The pipeline's names (every key of the plan comes from them).
+    pub fn names(&self) -> ServiceNames {
+        ServiceNames::new(&self.pipeline)
     }
 
-    /// A host's clock, answered by its bridge: `x2c/<pipeline>/@<host>/clock`.
+    /// Where the receiving host's bridge grants credit for a stream.
+    pub fn credit_key(&self, s: &DataStream) -> String {
+        self.names().credit(&s.to, &s.service)
+    }
+
+    /// A host's clock, answered by its bridge.
     pub fn clock_key(&self, host: &str) -> String {
-        format!("x2c/{}/@{host}/clock", self.pipeline)
+        self.names().clock(host)
+    }
+
+    /// The host a stage runs on.
+    pub fn host_of(&self, stage: Stage) -> Option<&str> {
+        self.stage_hosts
+            .iter()
+            .find(|(s, _)| *s == stage)
+            .map(|(_, h)| h.as_str())
+    }
+
+    /// This host's stages, in data-flow order.
+    pub fn stages_here(&self) -> Vec<Stage> {
+        self.stage_hosts
+            .iter()
+            .filter(|(_, h)| *h == self.host)
+            .map(|(s, _)| *s)
+            .collect()
     }
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use std::path::Path;
 

@@ -33,6 +33,11 @@ pub struct PipelineSection {
     /// consumer can cause.
     #[serde(default = "default_block_timeout_ms")]
     pub block_timeout_ms: u64,
+    /// Multi-host sets on loopback (`tcp/` endpoints): the folder where the bridges keep the
+    /// set's TLS identities, made on the first start (mode 0700, keys 0600; see
+    /// `x2c_bridge::credentials`). Default: `<config file stem>.credentials` beside the config.
+    #[serde(default)]
+    pub credentials: Option<PathBuf>,
 }
 
 fn default_block_timeout_ms() -> u64 {
@@ -599,6 +604,23 @@ impl PipelineConfig {
             .state_file
             .clone()
             .unwrap_or_else(|| self.runtime_dir().join("actuate.state"))
+    }
+
+    /// Where a loopback multi-host set keeps its generated identities (see
+    /// [`PipelineSection::credentials`]).
+    pub fn credentials_dir(&self) -> PathBuf {
+        let stem = self
+            .source_path
+            .as_deref()
+            .and_then(Path::file_stem)
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| self.pipeline.name.clone());
+        let p = self
+            .pipeline
+            .credentials
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("{stem}.credentials")));
+        self.base_dir().join(p)
     }
 
     /// The directory relative paths of this config are anchored at.

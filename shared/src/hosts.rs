@@ -28,8 +28,10 @@ pub struct HostEntry {
     /// forward, NAT, or a test's relay). Same rules as `zenoh`.
     #[serde(default)]
     pub reach: Option<String>,
-    /// Optional Zenoh router to connect to as well, for networks where peers cannot reach
-    /// each other directly.
+    /// Refused (kept so that an old config gets a reason, not "unknown field"): a router
+    /// relays every host's traffic under its own single identity, so the access control could
+    /// no longer tell which host may publish or answer what. Hosts connect directly; `reach`
+    /// covers port forwards and NAT.
     #[serde(default)]
     pub router: Option<String>,
     /// PEM files for `tls/` endpoints: the lab's CA, this host's certificate and its key.
@@ -39,8 +41,9 @@ pub struct HostEntry {
     pub tls_cert: Option<PathBuf>,
     #[serde(default)]
     pub tls_key: Option<PathBuf>,
-    /// TLS sets: common names of read-only identities (monitoring tools) that may subscribe
-    /// to telemetry through this host's bridge, and nothing else.
+    /// Read-only identities (monitoring tools; certificate common names on a TLS set, made by
+    /// x2c with the set's credentials on loopback) that may subscribe to telemetry, ticks and
+    /// events through this host's bridge, and nothing else. A monitor never has a host's name.
     #[serde(default)]
     pub monitors: Vec<String>,
 }
@@ -102,6 +105,15 @@ pub fn parse_endpoint(s: &str) -> Result<Endpoint, String> {
         host: host.to_string(),
         port,
     })
+}
+
+/// Why a reset is refused anywhere but on the actuator's host: a reset sets the robot moving
+/// again, and only a person who can see it may decide that. The e-stop itself is taken from
+/// any host.
+pub fn reset_refusal(robot_host: &str) -> String {
+    format!(
+        "reset only on host {robot_host}, where a person can see the robot: run `x2c estop --reset --host {robot_host}` there"
+    )
 }
 
 /// Checks a host name: it becomes part of Zenoh keys and shared-memory file names.
@@ -226,12 +238,35 @@ pub(crate) fn validate(cfg: &PipelineConfig, text: &str) -> Result<(), String> {
         return Ok(());
     }
     let mut seen = std::collections::HashMap::new();
+    let mut transport = None;
     for (name, entry) in &cfg.hosts {
         let sec = format!("hosts.{name}");
         validate_host_name(name).map_err(|e| format!("{}: {e}", at(text, &sec, "zenoh")))?;
         let ep = parse_endpoint(&entry.zenoh)
             .map_err(|e| format!("{}: {e}", at(text, &sec, "zenoh")))?;
-        for (key, v) in [("router", &entry.router), ("reach", &entry.reach)] {
+        if *transport.get_or_insert(ep.tls) != ep.tls {
+            return Err(format!(
+                "{}: every host of a set uses the same transport (all `tcp/` on loopback, or all `tls/`)",
+                at(text, &sec, "zenoh")
+            ));
+        }
+        if entry.router.is_some() {
+            return Err(format!(
+                "{}: routers are not supported: a router relays every host's traffic under one identity, so the access control could no longer tell which host may do what; connect the hosts directly (`reach` for a port forward)",
+                at(text, &sec, "router")
+            ));
+        }
+        for m in &entry.monitors {
+            validate_host_name(m)
+                .map_err(|e| format!("{}: monitor: {e}", at(text, &sec, "monitors")))?;
+            if cfg.hosts.contains_key(m) {
+                return Err(format!(
+                    "{}: monitor {m:?} has the name of a host: a monitor only reads, and an identity has one set of rights",
+                    at(text, &sec, "monitors")
+                ));
+            }
+        }
+        for (key, v) in [("reach", &entry.reach)] {
             if let Some(r) = v {
                 let other =
                     parse_endpoint(r).map_err(|e| format!("{}: {e}", at(text, &sec, key)))?;
@@ -376,6 +411,32 @@ host = "robot"
 
         let same = TWO.replace("17448", "17447");
         assert!(parse(&same).unwrap_err().contains("also host"));
+
+        let routed = TWO.replace(
+            "zenoh = \"tcp/127.0.0.1:17448\"",
+            "zenoh = \"tcp/127.0.0.1:17448\"\nrouter = \"tcp/127.0.0.1:7447\"",
+        );
+        let e = parse(&routed).unwrap_err();
+        assert!(
+            e.contains("line 11, key `hosts.robot.router`") && e.contains("one identity"),
+            "{e}"
+        );
+
+        let impostor = TWO.replace(
+            "zenoh = \"tcp/127.0.0.1:17448\"",
+            "zenoh = \"tcp/127.0.0.1:17448\"\nmonitors = [\"vision\"]",
+        );
+        let e = parse(&impostor).unwrap_err();
+        assert!(
+            e.contains("key `hosts.robot.monitors`") && e.contains("name of a host"),
+            "{e}"
+        );
+
+        let mixed = TWO.replace(
+            "tcp/127.0.0.1:17448",
+            "tls/127.0.0.1:17448\ntls_ca = \"ca.pem\"\ntls_cert = \"r.pem\"\ntls_key = \"r.key\"",
+        );
+        assert!(parse(&mixed).unwrap_err().contains("same transport"));
 
         let stray = r#"
 [pipeline]

@@ -50,6 +50,17 @@ pub fn format() -> LogFormat {
 /// Installs the subscriber once per process; `format` None = from the environment. Also
 /// exports the choice in `X2C_LOG_FORMAT`, so processes started from here log alike.
 pub fn init(format: Option<LogFormat>) {
+    init_with(format, tracing_subscriber::layer::Identity::new());
+}
+
+/// [`init`] with one more layer beside the log, which sees every event whatever `RUST_LOG`
+/// says (its own filter decides): the bridge counts the connections Zenoh refuses this way,
+/// since Zenoh reports them in its log alone.
+pub fn init_with<L>(format: Option<LogFormat>, extra: L)
+where
+    L: tracing_subscriber::Layer<tracing_subscriber::Registry> + Send + Sync + 'static,
+{
+    use tracing_subscriber::prelude::*;
     let format = format.unwrap_or_else(LogFormat::from_env);
     if FORMAT.set(format).is_err() {
         return;
@@ -59,19 +70,22 @@ pub fn init(format: Option<LogFormat>) {
     std::env::set_var(FORMAT_ENV, format.as_str());
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    let registry = tracing_subscriber::registry().with(extra);
+    // Plain text: the supervisor parses its children's lines (and zenoh's dependency tree
+    // turns tracing-subscriber's colours on by default).
+    let text = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
-        // Plain text: the supervisor parses its children's lines (and zenoh's dependency
-        // tree turns tracing-subscriber's colours on by default).
         .with_ansi(false)
         .with_target(false);
     let _ = match format {
-        LogFormat::Text => builder.try_init(),
-        LogFormat::Json => builder
-            .json()
-            .with_current_span(true)
-            .with_span_list(false)
+        LogFormat::Text => registry.with(text.with_filter(filter)).try_init(),
+        LogFormat::Json => registry
+            .with(
+                text.json()
+                    .with_current_span(true)
+                    .with_span_list(false)
+                    .with_filter(filter),
+            )
             .try_init(),
     };
 }

@@ -459,6 +459,146 @@ pub struct SwapResponse {
     pub message: [u8; SWAP_MESSAGE_LEN],
 }
 
+/// A request that a command of one host (`x2c estop`, the monitor's keys) hands to its own
+/// host's bridge for a stage of another host (`x2c/<p>/relay/estop`, `.../relay/control`); the
+/// request's `target_host` names the stage's host. The command needs no session of its own:
+/// the running bridge's authenticated session carries it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("x2c::RelayControl/v1")]
+pub struct RelayControl {
+    /// Names this request: a command sends it again until its bridge has it (iceoryx2 may
+    /// drop a request to a server that has not connected to the client yet), and the bridge
+    /// acts on each id once.
+    pub id: u64,
+    /// [`Stage`] as u32.
+    pub stage: u32,
+    pub _reserved: u32,
+    pub req: ControlRequest,
+}
+
+/// A swap request a command hands to its host's bridge for a stage of another host
+/// (`x2c/<p>/relay/swap`).
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("x2c::RelaySwap/v1")]
+pub struct RelaySwap {
+    /// As [`RelayControl::id`].
+    pub id: u64,
+    pub req: SwapRequest,
+}
+
+/// The requests a relay service carries: each has an id, acted on once.
+pub trait RelayRequest: Copy {
+    fn id(&self) -> u64;
+}
+
+impl RelayRequest for RelayControl {
+    fn id(&self) -> u64 {
+        self.id
+    }
+}
+
+impl RelayRequest for RelaySwap {
+    fn id(&self) -> u64 {
+        self.id
+    }
+}
+
+/// [`RelayControlAnswer::phase`] / [`RelaySwapAnswer::phase`]: the bridge's relay thread has
+/// the request (sent at once, so a command that hears nothing within 500 ms knows that the
+/// request went nowhere).
+pub const RELAY_TAKEN: u32 = 1;
+/// The final answer: the remote stage's (or supervisor's) own response, or why not.
+pub const RELAY_DONE: u32 = 2;
+/// Capacity of a relay answer's message.
+pub const RELAY_MESSAGE_LEN: usize = 240;
+
+/// A bridge's answers to a [`RelayControl`]: [`RELAY_TAKEN`], then [`RELAY_DONE`].
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("x2c::RelayControlAnswer/v1")]
+pub struct RelayControlAnswer {
+    pub phase: u32,
+    /// 1 = `resp` is the stage's own answer; 0 = not delivered (see `message`).
+    pub delivered: u32,
+    pub resp: ControlResponse,
+    pub message: [u8; RELAY_MESSAGE_LEN],
+}
+
+/// A bridge's answers to a relayed [`SwapRequest`] (`x2c/<p>/relay/swap`): [`RELAY_TAKEN`],
+/// then [`RELAY_DONE`] with the other host's supervisor's response (`delivered = 1`), or
+/// `delivered = 0` and the reason in `resp.message`.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("x2c::RelaySwapAnswer/v1")]
+pub struct RelaySwapAnswer {
+    pub phase: u32,
+    pub delivered: u32,
+    pub resp: SwapResponse,
+}
+
+/// The answers a relay service carries: a phase and whether the far end answered.
+pub trait RelayAnswer: Copy {
+    fn phase(&self) -> u32;
+    /// The answer of a relay thread that could not deliver: `why`.
+    fn not_delivered(why: &str) -> Self;
+    /// The relay thread has the request.
+    fn taken() -> Self;
+}
+
+impl RelayAnswer for RelayControlAnswer {
+    fn phase(&self) -> u32 {
+        self.phase
+    }
+    fn not_delivered(why: &str) -> Self {
+        RelayControlAnswer {
+            phase: RELAY_DONE,
+            delivered: 0,
+            resp: ControlResponse {
+                ok: 0,
+                state: 0,
+                pid: 0,
+                _reserved: 0,
+                last_seq: 0,
+            },
+            message: fixed_str(why),
+        }
+    }
+    fn taken() -> Self {
+        RelayControlAnswer {
+            phase: RELAY_TAKEN,
+            ..Self::not_delivered("")
+        }
+    }
+}
+
+impl RelayAnswer for RelaySwapAnswer {
+    fn phase(&self) -> u32 {
+        self.phase
+    }
+    fn not_delivered(why: &str) -> Self {
+        RelaySwapAnswer {
+            phase: RELAY_DONE,
+            delivered: 0,
+            resp: SwapResponse {
+                ok: 0,
+                old_pid: 0,
+                new_pid: 0,
+                generation: 0,
+                handover_seq: 0,
+                message: fixed_str(why),
+            },
+        }
+    }
+    fn taken() -> Self {
+        RelaySwapAnswer {
+            phase: RELAY_TAKEN,
+            ..Self::not_delivered("")
+        }
+    }
+}
+
 /// Actuator status bits of [`ActuatorTelemetry::flags`].
 pub const ACT_ESTOP: u32 = 1;
 /// Input is stale: the robot is being eased to (or holds) neutral.
@@ -568,12 +708,59 @@ pub const EVENT_TEXT_LEN: usize = 240;
 
 /// Something the supervisor did or saw (a restart, a swap, a stage exit), on
 /// `x2c/<pipeline>/events` (history 16) for the monitor's event log.
+///
+/// `(boot, log_id, index)` names an event wherever it travels: a bridge repeats recent events
+/// for hosts that join late and replays them when it restarts, and a reader delivers each
+/// once ([`EventDedup`]). Time stamps cannot serve: a rebooted host's monotonic clock starts
+/// again near 0, so its new events would look older than the ones before.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("x2c::EventMsg/v1")]
+#[type_name("x2c::EventMsg/v2")]
 pub struct EventMsg {
     pub t_ns: u64,
+    /// The writing host's boot (`/proc/sys/kernel/random/boot_id`, 16 bytes).
+    pub boot: [u8; 16],
+    /// The writing supervisor's run: its start on the host's monotonic clock.
+    pub log_id: u64,
+    /// 1, 2, 3 ... within the run.
+    pub index: u64,
     pub text: [u8; EVENT_TEXT_LEN],
+}
+
+impl EventMsg {
+    /// Where the event stands: its log and its place in that log.
+    pub fn key(&self) -> ([u8; 16], u64, u64) {
+        (self.boot, self.log_id, self.index)
+    }
+}
+
+/// Delivers each event once, whatever repeats it (a bridge's once-a-second repeat, a restarted
+/// bridge's replay of the log's history): per log (`boot`, `log_id`) the highest index seen.
+/// A few logs are remembered (a host that restarted its supervisor, or rebooted, starts a new
+/// one; a late repeat of the old one is still recognised).
+#[derive(Debug, Default)]
+pub struct EventDedup {
+    logs: std::collections::VecDeque<(([u8; 16], u64), u64)>,
+}
+
+impl EventDedup {
+    const LOGS: usize = 8;
+
+    /// True the first time this event is offered.
+    pub fn fresh(&mut self, e: &EventMsg) -> bool {
+        let (boot, log, index) = e.key();
+        if let Some(i) = self.logs.iter().position(|(k, _)| *k == (boot, log)) {
+            let (k, newest) = self.logs.remove(i).unwrap_or(((boot, log), 0));
+            let fresh = index > newest;
+            self.logs.push_back((k, newest.max(index)));
+            return fresh;
+        }
+        if self.logs.len() == Self::LOGS {
+            self.logs.pop_front();
+        }
+        self.logs.push_back(((boot, log), index));
+        true
+    }
 }
 
 /// Longest side of the monitor's preview thumbnail, pixels.
@@ -777,7 +964,7 @@ mod tests {
 /// second on `x2c/<pipeline>/@<host>/telemetry/bridge`, and carries to the other hosts.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("x2c::BridgeTelemetry/v1")]
+#[type_name("x2c::BridgeTelemetry/v2")]
 pub struct BridgeTelemetry {
     pub host: [u8; HOST_LEN],
     pub pid: u32,
@@ -803,13 +990,30 @@ pub struct BridgeTelemetry {
     pub unsynced: u64,
     /// Best round trip to the peer (clock queries), microseconds; 0 = none yet.
     pub rtt_us: u32,
-    pub _reserved: u32,
+    /// Connections refused at connect (no credential, a wrong one, not TLS at all).
+    pub refused_peers: u32,
     /// Peer clock minus this host's clock (monotonic ns), and the estimate's uncertainty
     /// (half the best round trip): stamps from the peer are shifted by `-clock_offset_ns`.
     pub clock_offset_ns: i64,
     pub clock_uncertainty_ns: u64,
     /// Bytes per second sent plus received over the last telemetry period.
     pub bytes_per_s: f64,
+    /// Received messages this host's own bus did not take (its consumer stayed full past
+    /// `block_timeout_ms`, or none was connected): never acknowledged, so the sender keeps
+    /// and resends them.
+    pub undelivered: u64,
+    /// Messages that arrived twice (resent after a reconnect) and were dropped.
+    pub duplicates: u64,
+    /// Messages resent after a reconnect, a restart of the receiving bridge or a gap.
+    pub resent: u64,
+    /// Messages of a second sending bridge refused while the first one was alive.
+    pub refused_epochs: u64,
+    /// Realtime: a newer message replaced one not yet delivered (the newest is kept).
+    pub overwritten: u64,
+    /// Clock steps detected (a peer's clock jumped: suspend, VM pause): the estimate was
+    /// restarted and stamped data held meanwhile.
+    pub clock_steps: u32,
+    pub _reserved: u32,
 }
 
 impl BridgeTelemetry {
@@ -830,10 +1034,17 @@ impl BridgeTelemetry {
             foreign: 0,
             unsynced: 0,
             rtt_us: 0,
-            _reserved: 0,
+            refused_peers: 0,
             clock_offset_ns: 0,
             clock_uncertainty_ns: u64::MAX,
             bytes_per_s: 0.0,
+            undelivered: 0,
+            duplicates: 0,
+            resent: 0,
+            refused_epochs: 0,
+            overwritten: 0,
+            clock_steps: 0,
+            _reserved: 0,
         }
     }
 }

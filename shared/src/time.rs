@@ -25,6 +25,30 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// Tests: plays a rebooted host (16 bytes as 32 hex digits), for this process and its
+/// children.
+pub const BOOT_ID_ENV: &str = "X2C_TEST_BOOT_ID";
+
+/// This boot of this machine: `/proc/sys/kernel/random/boot_id` (a UUID the kernel makes at
+/// every boot) as 16 bytes; all zero where it cannot be read. Monotonic stamps are only
+/// comparable within one boot, so whatever names an event across reboots carries this.
+pub fn boot_id() -> [u8; 16] {
+    let text = std::env::var(BOOT_ID_ENV)
+        .ok()
+        .or_else(|| std::fs::read_to_string("/proc/sys/kernel/random/boot_id").ok())
+        .unwrap_or_default();
+    let hex: Vec<u8> = text
+        .bytes()
+        .filter(u8::is_ascii_hexdigit)
+        .map(|c| (c as char).to_digit(16).unwrap_or(0) as u8)
+        .collect();
+    let mut out = [0u8; 16];
+    for (i, pair) in hex.chunks(2).take(16).enumerate() {
+        out[i] = pair[0] << 4 | pair.get(1).copied().unwrap_or(0);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -32,5 +56,12 @@ mod tests {
         let a = super::monotonic_ns();
         let b = super::monotonic_ns();
         assert!(b >= a && a > 0);
+    }
+
+    #[test]
+    fn the_boot_id_is_read_and_stable() {
+        let a = super::boot_id();
+        assert_ne!(a, [0; 16], "/proc/sys/kernel/random/boot_id");
+        assert_eq!(a, super::boot_id());
     }
 }

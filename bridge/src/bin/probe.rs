@@ -1,8 +1,11 @@
-//! `x2c-probe`: connects to a set's Zenoh endpoint as a client, the way any machine on the lab
-//! network could, and reports what it could do: publish control vectors (`--put`) or receive
-//! what the set carries (`--sub`). With `--cert`/`--key` it presents a certificate; without, it
-//! has none. The bridges' TLS and access control must turn both away unless the identity is
-//! one of the set's hosts. Prints one JSON object.
+//! `x2c-probe`: connects to a set's Zenoh endpoint as a client, the way any process on the
+//! robot's PC or the lab network could, and reports what it could do: publish (`--put`),
+//! receive (`--sub`), answer queries for a key (`--queryable`) or ask one (`--get`). Whatever
+//! it sends is marked (a control vector of stream id 0xBAD, every value out of range), and
+//! whatever it receives is counted, marked or not. With `--cert`/`--key` (or `--identity NAME
+//! --config C`: that identity's files) it presents a certificate; without, it has none;
+//! `tcp/` speaks plain TCP. The bridges' TLS and access control must turn it away unless the
+//! identity may do what it tries. Prints one JSON object.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -15,7 +18,7 @@ use zenoh::Wait;
 #[derive(Debug, Parser)]
 #[command(name = "x2c-probe")]
 struct Args {
-    /// The endpoint to connect to (`tls/127.0.0.1:17448`).
+    /// The endpoint to connect to (`tls/127.0.0.1:17448`; `tcp/...` for plain TCP).
     #[arg(long)]
     connect: String,
     /// The CA to trust the server with.
@@ -26,28 +29,55 @@ struct Args {
     cert: Option<PathBuf>,
     #[arg(long)]
     key: Option<PathBuf>,
-    /// Publish this many hostile control vectors on this key (stream id 0xBAD).
+    /// Present this identity of the set instead (a host or a monitor; with --config).
+    #[arg(long, requires = "config")]
+    identity: Option<String>,
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Trust the set's CA (from --config) without presenting any certificate.
+    #[arg(long, requires = "config")]
+    set_ca: bool,
+    /// Publish this many marked control vectors on this key, with the documented attachment.
     #[arg(long)]
     put: Option<String>,
     #[arg(long, default_value_t = 50)]
     count: u32,
-    /// Subscribe to this key and count what arrives.
+    /// Subscribe to this key and count what arrives (and what of it is marked).
     #[arg(long)]
     sub: Option<String>,
-    /// How long to listen (and to spread the puts over).
+    /// Declare a queryable on this key that answers with a marked reply.
+    #[arg(long)]
+    queryable: Option<String>,
+    /// Query this key `count` times and count the replies (and the marked ones).
+    #[arg(long)]
+    get: Option<String>,
+    /// How long to listen (and to spread the puts and queries over).
     #[arg(long, default_value_t = 2000)]
     for_ms: u64,
 }
 
 fn config(a: &Args) -> anyhow::Result<zenoh::Config> {
     let mut z = zenoh::Config::default();
-    let set = x2c_bridge::set;
+    let set = x2c_bridge::session::set;
     set(&mut z, "mode", "client".into())?;
     set(&mut z, "connect/endpoints", serde_json::json!([a.connect]))?;
     set(&mut z, "scouting/multicast/enabled", false.into())?;
     set(&mut z, "scouting/gossip/enabled", false.into())?;
+    let cfg = match &a.config {
+        Some(c) => Some(x2c_shared::config::PipelineConfig::load(c)?),
+        None => None,
+    };
+    if let (Some(name), Some(cfg)) = (&a.identity, &cfg) {
+        let id = x2c_bridge::session::identity_of(cfg, name)?;
+        x2c_bridge::session::set_tls(&mut z, &id)?;
+        return Ok(z);
+    }
     let s = |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string());
-    if let Some(ca) = s(&a.ca) {
+    let ca = match (&cfg, a.set_ca) {
+        (Some(cfg), true) => Some(cfg.credentials_dir().join("ca.pem").display().to_string()),
+        _ => s(&a.ca),
+    };
+    if let Some(ca) = ca {
         set(&mut z, "transport/link/tls/root_ca_certificate", ca.into())?;
     }
     if let (Some(c), Some(k)) = (s(&a.cert), s(&a.key)) {
@@ -68,37 +98,75 @@ fn main() {
     println!("{report}");
 }
 
+/// Whether a payload is one this probe (or another) sent: it starts with stream id 0xBAD.
+fn marked(b: &[u8]) -> bool {
+    b.len() >= 8 && b[..8] == 0xBADu64.to_le_bytes()
+}
+
 fn run(a: &Args) -> anyhow::Result<serde_json::Value> {
     let session = zenoh::open(config(a)?)
         .wait()
         .map_err(|e| anyhow::anyhow!("connecting to {}: {e}", a.connect))?;
-    let received = Arc::new(AtomicU64::new(0));
-    let r = received.clone();
+    let counter = || Arc::new(AtomicU64::new(0));
+    let (received, marked_in, queries) = (counter(), counter(), counter());
+    let (r, m) = (received.clone(), marked_in.clone());
     let _sub = match &a.sub {
         Some(k) => Some(
             session
                 .declare_subscriber(k.clone())
-                .callback(move |_| {
+                .callback(move |s| {
                     r.fetch_add(1, Ordering::Relaxed);
+                    if marked(&s.payload().to_bytes()) {
+                        m.fetch_add(1, Ordering::Relaxed);
+                    }
                 })
                 .wait()
                 .map_err(|e| anyhow::anyhow!("subscribing: {e}"))?,
         ),
         None => None,
     };
-    let mut put = 0u32;
+    let q = queries.clone();
+    let _queryable = match &a.queryable {
+        Some(k) => Some(
+            session
+                .declare_queryable(k.clone())
+                .callback(move |query| {
+                    q.fetch_add(1, Ordering::Relaxed);
+                    let _ = query
+                        .reply(
+                            query.key_expr().clone(),
+                            x2c_shared::msg::as_bytes(&hostile(0)).to_vec(),
+                        )
+                        .wait();
+                })
+                .wait()
+                .map_err(|e| anyhow::anyhow!("declaring a queryable: {e}"))?,
+        ),
+        None => None,
+    };
+    let (mut put, mut replies, mut marked_replies) = (0u32, 0u64, 0u64);
     let gap = Duration::from_millis(a.for_ms / u64::from(a.count.max(1)));
     let tick = crossbeam_channel::tick(gap.max(Duration::from_millis(1)));
     let start = std::time::Instant::now();
-    let want = if a.put.is_some() { a.count } else { 0 };
-    while put < want || start.elapsed() < Duration::from_millis(a.for_ms) {
+    let want = if a.put.is_some() || a.get.is_some() {
+        a.count
+    } else {
+        0
+    };
+    let mut sent = 0u32;
+    while sent < want || start.elapsed() < Duration::from_millis(a.for_ms) {
         let _ = tick.recv();
-        if let (Some(k), true) = (&a.put, put < want) {
+        if sent >= want {
+            continue;
+        }
+        sent += 1;
+        if let Some(k) = &a.put {
             let m = hostile(u64::from(put));
             let meta = x2c_bridge::wire::Meta {
                 epoch: 0xBAD,
                 seq: u64::from(put) + 1,
-                sent_ns: 0,
+                oldest: 1,
+                sent_ns: x2c_shared::time::monotonic_ns(),
             };
             if session
                 .put(k.clone(), x2c_shared::msg::as_bytes(&m).to_vec())
@@ -109,14 +177,36 @@ fn run(a: &Args) -> anyhow::Result<serde_json::Value> {
                 put += 1;
             }
         }
+        if let Some(k) = &a.get {
+            if let Ok(rx) = session
+                .get(k.clone())
+                .consolidation(zenoh::query::ConsolidationMode::None)
+                .timeout(gap.max(Duration::from_millis(200)))
+                .wait()
+            {
+                while let Ok(reply) = rx.recv() {
+                    replies += 1;
+                    if reply
+                        .result()
+                        .is_ok_and(|s| marked(&s.payload().to_bytes()))
+                    {
+                        marked_replies += 1;
+                    }
+                }
+            }
+        }
     }
     let peers =
         session.info().routers_zid().wait().count() + session.info().peers_zid().wait().count();
     let out = serde_json::json!({
-        "connected": true,
+        "connected": peers > 0,
         "peers": peers,
         "put": put,
         "received": received.load(Ordering::Relaxed),
+        "marked": marked_in.load(Ordering::Relaxed),
+        "queries": queries.load(Ordering::Relaxed),
+        "replies": replies,
+        "marked_replies": marked_replies,
     });
     let _ = session.close().wait();
     Ok(out)

@@ -183,6 +183,17 @@ impl FrameSender {
         len: usize,
         fill: impl FnOnce(&mut FrameHeader, &mut [u8]),
     ) -> Result<(), BusError> {
+        self.send_with_counted(len, fill).map(|_| ())
+    }
+
+    /// [`FrameSender::send_with`], returning how many consumers took the frame (0: none was
+    /// connected, or each stayed full past the bounded wait): a bridge acknowledges a frame to
+    /// the other host only when its local consumer has it.
+    pub fn send_with_counted(
+        &self,
+        len: usize,
+        fill: impl FnOnce(&mut FrameHeader, &mut [u8]),
+    ) -> Result<usize, BusError> {
         if len > self.max_bytes {
             return Err(BusError::FrameTooLarge {
                 requested: len,
@@ -214,8 +225,9 @@ impl FrameSender {
         if let Some(tap) = &self.tap {
             tap.copy(sample.user_header(), sample.payload());
         }
-        sample.send().map_err(err("send", &self.link.service))?;
-        self.link.notify()
+        let n = sample.send().map_err(err("send", &self.link.service))?;
+        self.link.notify()?;
+        Ok(n)
     }
 
     /// Messages a consumer did not take within the bounded wait.

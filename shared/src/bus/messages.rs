@@ -267,10 +267,17 @@ pub struct Sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
 
 impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
     pub fn send(&self, value: T) -> Result<(), BusError> {
-        self.publisher
+        self.send_counted(value).map(|_| ())
+    }
+    /// [`Sender::send`], returning how many consumers took the message (0: none connected, or
+    /// each stayed full past the bounded wait).
+    pub fn send_counted(&self, value: T) -> Result<usize, BusError> {
+        let n = self
+            .publisher
             .send_copy(value)
             .map_err(err("send", &self.link.service))?;
-        self.link.notify()
+        self.link.notify()?;
+        Ok(n)
     }
     /// Hands the history to receivers that connected since the last send. iceoryx2 delivers
     /// a service's history only when the publisher next looks at its connections (a send or

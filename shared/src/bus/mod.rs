@@ -13,7 +13,8 @@
 //! Files: `names` (service names, the only place they are spelled), `handshake` (the
 //! connection handshake that makes lossless delivery lossless from the first message),
 //! `frames` (frame services, written and read in place), `messages` (fixed-size messages),
-//! `rpc` (request/response: stage control and the supervisor's swap channel).
+//! `rpc` (request/response: stage control and the supervisor's swap channel), `relay` (requests
+//! a command hands to its host's bridge for another host).
 
 use std::cell::{Cell, RefCell};
 use std::rc::{Rc, Weak};
@@ -97,12 +98,14 @@ mod frames;
 mod handshake;
 mod messages;
 mod names;
+mod relay;
 mod rpc;
 
 pub use frames::{FrameReceiver, FrameSample, FrameSender, RecordingTap};
 use handshake::OwnReceivers;
 pub use messages::{Origin, Receiver, Sender};
-pub use names::{domain, iceoryx_config, shm_prefix, ServiceNames};
+pub use names::{domain, iceoryx_config, shm_prefix, RelayKind, ServiceNames};
+pub use relay::{relay_id, RelayOutcome, RelayServer, RelayTicket, RELAY_IN_FLIGHT};
 pub use rpc::{ControlServer, SupervisorServer, SwapTicket};
 
 /// One process's connection to a pipeline's bus.

@@ -86,6 +86,57 @@ impl ServiceNames {
     pub fn supervisor(&self) -> String {
         self.topic("control/supervisor")
     }
+
+    // Across hosts. A `@<host>` chunk is verbatim in Zenoh (no wildcard matches it), so these
+    // keys can only be reached by naming the host: the access control lists them one by one.
+
+    /// Where the bridge of `to` (the receiving host) grants credit for a data service that
+    /// crosses to it: `x2c/<p>/@<to>/credit/<topic>`.
+    pub fn credit(&self, to: &str, data_service: &str) -> String {
+        let topic = data_service.rsplit('/').next().unwrap_or_default();
+        self.topic(&format!("@{to}/credit/{topic}"))
+    }
+    /// A host's clock, answered by its bridge: `x2c/<p>/@<host>/clock`.
+    pub fn clock(&self, host: &str) -> String {
+        self.topic(&format!("@{host}/clock"))
+    }
+    /// A stage's control channel as another host reaches it through the stage host's bridge:
+    /// `x2c/<p>/@<host>/control/<stage>`.
+    pub fn remote_control(&self, host: &str, stage: Stage) -> String {
+        self.topic(&format!("@{host}/control/{}", stage.as_str()))
+    }
+    /// A host's supervisor (swap requests) as another host reaches it:
+    /// `x2c/<p>/@<host>/control/supervisor`.
+    pub fn remote_supervisor(&self, host: &str) -> String {
+        self.topic(&format!("@{host}/control/supervisor"))
+    }
+    /// The liveliness token of one run of a host's bridge (`epoch` in hex): present while that
+    /// bridge's session to this one is up.
+    pub fn alive(&self, host: &str, epoch: u64) -> String {
+        self.topic(&format!("@{host}/alive/{epoch:016x}"))
+    }
+    /// Every liveliness token of a host's bridges (a wildcard inside the host's own keys).
+    pub fn alive_any(&self, host: &str) -> String {
+        self.topic(&format!("@{host}/alive/*"))
+    }
+    /// The epoch of an [`ServiceNames::alive`] key, if it is one of `host`'s.
+    pub fn alive_epoch(&self, host: &str, key: &str) -> Option<u64> {
+        let prefix = self.topic(&format!("@{host}/alive/"));
+        u64::from_str_radix(key.strip_prefix(&prefix)?, 16).ok()
+    }
+
+    /// The request-response services by which a command of this host (`x2c estop`, `x2c swap
+    /// --set`, the monitor's keys) hands a request for another host's stage to this host's
+    /// bridge, which forwards it on its own session. E-stops have a service (and a thread in
+    /// the bridge) of their own, so they never wait behind a calibrate or a swap.
+    pub fn relay(&self, kind: RelayKind) -> String {
+        self.topic(&format!("relay/{}", kind.as_str()))
+    }
+    /// Event service a request-response client rings after each request, so that its server
+    /// (a bridge's relay thread) sleeps on it instead of polling.
+    pub fn requested(rr_service: &str) -> String {
+        format!("{rr_service}/requested")
+    }
     pub fn event(data_service: &str) -> String {
         format!("{data_service}/event")
     }
@@ -97,6 +148,27 @@ impl ServiceNames {
     /// Event service on which consumers acknowledge that they connected to a new producer.
     pub fn connected(data_service: &str) -> String {
         format!("{data_service}/connected")
+    }
+}
+
+/// The queues of cross-host requests (see [`ServiceNames::relay`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RelayKind {
+    /// E-stops only: never behind anything else.
+    EStop,
+    /// Reset and calibrate.
+    Control,
+    /// Swap requests for another host's supervisor.
+    Swap,
+}
+
+impl RelayKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RelayKind::EStop => "estop",
+            RelayKind::Control => "control",
+            RelayKind::Swap => "swap",
+        }
     }
 }
 

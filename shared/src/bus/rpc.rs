@@ -29,7 +29,7 @@ impl Bus {
             .service_builder(&sname)
             .request_response::<ControlRequest, ControlResponse>()
             .max_servers(2)
-            .max_clients(4)
+            .max_clients(8)
             .open_or_create()
             .map_err(err("control service", &name))
     }

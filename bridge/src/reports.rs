@@ -1,0 +1,306 @@
+//! Reports (telemetry, preview, ticks, events): from the host that writes them to every
+//! other host, so `x2c status` and `x2c monitor` on any host see the whole set. Latest-only
+//! reports go when they change (and at least once a second, for late readers); the ticks and
+//! the event log go message by message, in order, each on a thread of its own.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use crossbeam_channel::{bounded, RecvTimeoutError};
+use x2c_shared::bus::{Receiver, Sender};
+use x2c_shared::msg::{
+    as_bytes, from_bytes, ActuatorTelemetry, BridgeTelemetry, EventDedup, EventMsg, PreviewMsg,
+    Stamped, Telemetry, TickMsg,
+};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Wait;
+
+use crate::clock::Clocks;
+use crate::plan::{Report, ReportStream};
+use crate::streams::{add, topic, zerr, Ctx, HEARTBEAT};
+use crate::wire::Meta;
+
+/// The message types a bridge reads and writes on iceoryx2.
+pub trait Msg:
+    iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + Copy + Stamped + 'static
+{
+}
+impl<T: iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + Copy + Stamped + 'static> Msg for T {}
+
+/// A latest-only report unchanged for this long is sent again anyway, for a late subscriber
+/// (and the event log's recent events, likewise).
+const REPEAT_UNCHANGED: Duration = Duration::from_secs(1);
+/// Events a host that joins late still gets (the event log's history on iceoryx2).
+const EVENT_HISTORY: usize = 16;
+
+fn latest_bytes<T: Stamped + Msg>(rx: &Receiver<T>, view_ns: i64) -> Option<Vec<u8>> {
+    let mut m = rx.latest().ok().flatten()?;
+    m.shift_stamps(view_ns);
+    Some(as_bytes(&m).to_vec())
+}
+
+fn report_publisher(
+    ctx: &Ctx,
+    s: &ReportStream,
+    cc: CongestionControl,
+) -> Result<zenoh::pubsub::Publisher<'static>> {
+    ctx.session
+        .declare_publisher(s.service.clone())
+        .priority(Priority::Data)
+        .congestion_control(cc)
+        .wait()
+        .map_err(zerr)
+}
+
+fn put_report(ctx: &Ctx, p: &zenoh::pubsub::Publisher<'static>, b: Vec<u8>) {
+    let n = b.len() as u64;
+    let meta = Meta {
+        epoch: ctx.epoch,
+        seq: 0,
+        oldest: 0,
+        sent_ns: ctx.view.now_ns(),
+    };
+    if p.put(b).attachment(meta.encode()).wait().is_ok() {
+        add(&ctx.stats.bytes_sent, n);
+    }
+}
+
+/// Sends this host's latest-only reports (its stages' telemetry, the actuator's, its
+/// bridge's, the preview) to the other hosts ten times a second, each only when it changed
+/// (or a second went by): newest only, never waited for.
+pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
+    let bus = ctx.bus("out-reports")?;
+    type Read = Box<dyn Fn() -> Option<Vec<u8>>>;
+    struct Out {
+        publisher: zenoh::pubsub::Publisher<'static>,
+        read: Read,
+        last: Vec<u8>,
+        last_sent: Option<Instant>,
+    }
+    let mut outs: Vec<Out> = Vec::new();
+    for s in streams.iter().filter(|s| !s.report.every_message()) {
+        let view = ctx.view;
+        let read: Read = match s.report {
+            Report::Stage(st) => {
+                let rx = bus.telemetry_receiver(st)?;
+                Box::new(move || latest_bytes::<Telemetry>(&rx, view.offset_ns()))
+            }
+            Report::Actuator => {
+                let rx = bus.actuator_telemetry_receiver()?;
+                Box::new(move || latest_bytes::<ActuatorTelemetry>(&rx, view.offset_ns()))
+            }
+            Report::Bridge => {
+                let rx = bus.bridge_telemetry_receiver(&s.from)?;
+                Box::new(move || latest_bytes::<BridgeTelemetry>(&rx, view.offset_ns()))
+            }
+            Report::Preview => {
+                let rx = bus.preview_receiver()?;
+                Box::new(move || latest_bytes::<PreviewMsg>(&rx, view.offset_ns()))
+            }
+            Report::Ticks | Report::Events => unreachable!("filtered above"),
+        };
+        outs.push(Out {
+            publisher: report_publisher(&ctx, s, CongestionControl::Drop)?,
+            read,
+            last: Vec::new(),
+            last_sent: None,
+        });
+    }
+    let tick = crossbeam_channel::tick(Duration::from_millis(100));
+    while !ctx.stopped() {
+        let _ = tick.recv_timeout(HEARTBEAT);
+        for o in &mut outs {
+            let due = o.last_sent.is_none_or(|t| t.elapsed() >= REPEAT_UNCHANGED);
+            // `None`: nothing new since the last read (the producer is quiet or gone); the
+            // newest is still what a late reader should see.
+            let fresh = (o.read)().filter(|b| *b != o.last);
+            let repeat = due && !o.last.is_empty();
+            if fresh.is_none() && !repeat {
+                continue;
+            }
+            if let Some(b) = fresh {
+                o.last = b;
+            }
+            put_report(&ctx, &o.publisher, o.last.clone());
+            o.last_sent = Some(Instant::now());
+        }
+    }
+    Ok(())
+}
+
+/// Sends every message of one of this host's in-order reports (the ticks, the supervisor's
+/// events) as it is written, woken by its iceoryx2 event. Reliable and blocking under
+/// congestion: its own thread, so it holds up nothing else.
+pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
+    let bus = ctx.bus(&format!("out-{}", topic(&s.service)))?;
+    let publisher = report_publisher(&ctx, &s, CongestionControl::Block)?;
+    /// Sends everything `rx` holds; `keep` sees each message's bytes first.
+    fn drain<T: Msg>(
+        ctx: &Ctx,
+        p: &zenoh::pubsub::Publisher<'static>,
+        rx: &Receiver<T>,
+        mut keep: impl FnMut(&[u8]),
+    ) {
+        while let Ok(Some(mut m)) = rx.try_recv() {
+            m.shift_stamps(ctx.view.offset_ns());
+            let b = as_bytes(&m).to_vec();
+            keep(&b);
+            put_report(ctx, p, b);
+        }
+    }
+    match s.report {
+        Report::Ticks => {
+            let rx = bus.tick_receiver()?;
+            while !ctx.stopped() {
+                drain::<TickMsg>(&ctx, &publisher, &rx, |_| {});
+                rx.wait(HEARTBEAT);
+            }
+        }
+        Report::Events => {
+            // Zenoh keeps no history: a host that joins (or rejoins) later would miss what
+            // happened before. The log's last 16 events go again every second; receivers
+            // deliver each event once (by its log and index, `EventDedup`).
+            let rx = bus.event_receiver()?;
+            let mut recent: std::collections::VecDeque<Vec<u8>> = Default::default();
+            let mut repeated = Instant::now();
+            while !ctx.stopped() {
+                drain::<EventMsg>(&ctx, &publisher, &rx, |b| {
+                    if recent.len() == EVENT_HISTORY {
+                        recent.pop_front();
+                    }
+                    recent.push_back(b.to_vec());
+                });
+                if repeated.elapsed() >= REPEAT_UNCHANGED {
+                    recent
+                        .iter()
+                        .for_each(|b| put_report(&ctx, &publisher, b.clone()));
+                    repeated = Instant::now();
+                }
+                rx.wait(HEARTBEAT);
+            }
+        }
+        other => anyhow::bail!("{other:?} is a latest-only report, not a feed"),
+    }
+    Ok(())
+}
+
+/// Publishes the other hosts' reports on this host's bus, stamps in this host's clock, so
+/// `x2c status` and `x2c monitor` on any host see every stage, every bridge, the twin and
+/// every host's events.
+pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
+    let bus = ctx.bus("in-reports")?;
+    type Publish = Box<dyn FnMut(&[u8], i64) -> bool>;
+    let (tx, rx) = bounded::<(usize, u64, Vec<u8>)>(256);
+    let mut publish: Vec<(String, Publish)> = Vec::new();
+    let mut subs = Vec::new();
+    // What arrives here may come rarely (events, a finished run's last preview): hand each
+    // service's history to its late readers (the monitor) now and then.
+    let mut offers: Vec<Box<dyn Fn()>> = Vec::new();
+    let mut offered = Instant::now();
+    fn with_offer<T: Msg>(
+        out: Sender<T>,
+        offers: &mut Vec<Box<dyn Fn()>>,
+    ) -> std::rc::Rc<Sender<T>> {
+        let out = std::rc::Rc::new(out);
+        let o = out.clone();
+        offers.push(Box::new(move || o.offer_history()));
+        out
+    }
+    for (i, s) in streams.into_iter().enumerate() {
+        let p: Publish = match s.report {
+            Report::Stage(st) => {
+                let out = with_offer(bus.telemetry_sender(st)?, &mut offers);
+                Box::new(move |b, d| deliver_latest::<Telemetry>(&out, b, d))
+            }
+            Report::Actuator => {
+                let out = with_offer(bus.actuator_telemetry_sender()?, &mut offers);
+                Box::new(move |b, d| deliver_latest::<ActuatorTelemetry>(&out, b, d))
+            }
+            Report::Bridge => {
+                let out = with_offer(bus.bridge_telemetry_sender(&s.from)?, &mut offers);
+                Box::new(move |b, d| deliver_latest::<BridgeTelemetry>(&out, b, d))
+            }
+            Report::Preview => {
+                let out = with_offer(bus.preview_sender()?, &mut offers);
+                Box::new(move |b, d| deliver_latest::<PreviewMsg>(&out, b, d))
+            }
+            Report::Ticks => {
+                let out = with_offer(bus.tick_sender()?, &mut offers);
+                Box::new(move |b, d| deliver_latest::<TickMsg>(&out, b, d))
+            }
+            Report::Events => {
+                let out = with_offer(bus.host_event_sender(&s.from)?, &mut offers);
+                // A restarted sending bridge replays its host's last 16 events (the log's
+                // history), and every bridge repeats them for late joiners: deliver each
+                // event once, by its log (boot, supervisor run) and index - not by its stamp,
+                // which starts again near 0 on a rebooted host.
+                let mut seen = EventDedup::default();
+                Box::new(move |b, d| match from_bytes::<EventMsg>(b) {
+                    Some(e) if !seen.fresh(&e) => true,
+                    Some(_) => deliver_latest::<EventMsg>(&out, b, d),
+                    None => false,
+                })
+            }
+        };
+        let tx = tx.clone();
+        let stats = ctx.stats.clone();
+        subs.push(
+            ctx.session
+                .declare_subscriber(s.service.clone())
+                .callback(move |sample| {
+                    let Some(meta) = sample
+                        .attachment()
+                        .and_then(|a| Meta::decode(&a.to_bytes()))
+                    else {
+                        return;
+                    };
+                    let b = sample.payload().to_bytes().into_owned();
+                    add(&stats.bytes_received, b.len() as u64);
+                    if tx.try_send((i, meta.sent_ns, b)).is_err() {
+                        add(&stats.dropped, 1);
+                    }
+                })
+                .wait()
+                .map_err(zerr)?,
+        );
+        publish.push((s.from, p));
+    }
+    drop(tx);
+    while !ctx.stopped() {
+        if offered.elapsed() >= HEARTBEAT {
+            offers.iter().for_each(|o| o());
+            offered = Instant::now();
+        }
+        let (i, sent_ns, b) = match rx.recv_timeout(HEARTBEAT) {
+            Ok(m) => m,
+            Err(RecvTimeoutError::Timeout) => continue,
+            Err(RecvTimeoutError::Disconnected) => break,
+        };
+        let (from, p) = &mut publish[i];
+        match ctx.clocks.delta_for(from, &ctx.view) {
+            // Reports are newest-only or repeated: one that does not fit the estimate (a
+            // clock step) is dropped rather than mistranslated, and the clock checked now.
+            Some(d) if Clocks::plausible(sent_ns, d, x2c_shared::time::monotonic_ns()) => {
+                p(&b, d);
+            }
+            Some(_) => {
+                ctx.clocks.want();
+                add(&ctx.stats.unsynced, 1);
+            }
+            None => add(&ctx.stats.unsynced, 1),
+        }
+    }
+    drop(subs);
+    Ok(())
+}
+
+fn deliver_latest<T: Stamped + Msg>(out: &Sender<T>, b: &[u8], delta_ns: i64) -> bool {
+    match from_bytes::<T>(b) {
+        Some(mut m) => {
+            m.shift_stamps(delta_ns);
+            out.send(m).is_ok()
+        }
+        None => false,
+    }
+}

@@ -1,0 +1,243 @@
+//! The Zenoh session of a host's bridge: endpoints, mutual TLS, the access control, sizes and
+//! the lease; and the count of connections Zenoh refused.
+//!
+//! Each host's bridge listens on its own `[hosts]` endpoint and connects to every other
+//! host's (`reach` when set); multicast and gossip scouting are off, so only configured
+//! endpoints are ever used. Every endpoint is TLS with mutual authentication: `tls/` with the
+//! lab's certificates, `tcp/` (loopback only) with identities x2c makes for the set
+//! (`credentials`). Zenoh retries a lost connection with back-off by itself.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result};
+use x2c_shared::config::PipelineConfig;
+use x2c_shared::hosts::Endpoint;
+
+use crate::plan::{Payload, Plan};
+
+/// Zenoh link lease: a silent peer (cable pulled, host dead) is declared gone after this, and
+/// its reconnection starts.
+pub const LEASE_MS: u64 = 3000;
+/// Room for Zenoh's own framing and our attachment beside the largest payload.
+const MESSAGE_OVERHEAD: usize = 4096;
+
+/// Sets one key of a Zenoh configuration from a JSON value.
+pub fn set(z: &mut zenoh::Config, key: &str, value: serde_json::Value) -> Result<()> {
+    z.insert_json5(key, &value.to_string())
+        .map_err(|e| anyhow::anyhow!("zenoh config {key}: {e}"))
+}
+
+/// The Zenoh locator of an endpoint: always TLS (see the module docs).
+pub fn locator(ep: &Endpoint) -> String {
+    Endpoint {
+        tls: true,
+        ..ep.clone()
+    }
+    .to_string()
+}
+
+/// Where `name`'s TLS identity is: the lab's files for a `tls/` set, the set's generated
+/// ones for a loopback set (made now if missing).
+pub fn identity_of(cfg: &PipelineConfig, name: &str) -> Result<crate::credentials::Identity> {
+    let tls = cfg
+        .host_names()
+        .iter()
+        .any(|h| cfg.endpoint_of(h).is_some_and(|e| e.tls));
+    if !tls {
+        return Ok(crate::credentials::identity(cfg, name)?);
+    }
+    let entry = cfg.hosts.get(name).with_context(|| {
+        format!(
+            "{name} is not a host of the set: on a tls/ set a monitor brings the lab's certificate"
+        )
+    })?;
+    let path = |p: &Option<PathBuf>| {
+        p.as_ref()
+            .map(|p| cfg.base_dir().join(p))
+            .unwrap_or_default()
+    };
+    Ok(crate::credentials::Identity {
+        ca: path(&entry.tls_ca),
+        cert: path(&entry.tls_cert),
+        key: path(&entry.tls_key),
+    })
+}
+
+/// The largest message any stream of the set carries, plus room for Zenoh's framing: what a
+/// bridge accepts from a link (Zenoh's default is 1 GiB).
+pub fn max_message_size(cfg: &PipelineConfig) -> usize {
+    let largest_payload = cfg
+        .host_names()
+        .iter()
+        .flat_map(|h| Plan::new(cfg, h).data_out)
+        .map(|s| match s.payload {
+            Payload::Frames { max_bytes } => {
+                max_bytes + std::mem::size_of::<x2c_shared::msg::FrameHeader>()
+            }
+            _ => 0,
+        })
+        .max()
+        .unwrap_or(0)
+        .max(std::mem::size_of::<x2c_shared::msg::PreviewMsg>());
+    largest_payload + MESSAGE_OVERHEAD
+}
+
+/// The TLS part of a session's config for `id`.
+pub fn set_tls(z: &mut zenoh::Config, id: &crate::credentials::Identity) -> Result<()> {
+    let s = |p: &PathBuf| serde_json::Value::from(p.display().to_string());
+    set(z, "transport/link/tls/root_ca_certificate", s(&id.ca))?;
+    set(z, "transport/link/tls/listen_certificate", s(&id.cert))?;
+    set(z, "transport/link/tls/listen_private_key", s(&id.key))?;
+    set(z, "transport/link/tls/connect_certificate", s(&id.cert))?;
+    set(z, "transport/link/tls/connect_private_key", s(&id.key))?;
+    set(z, "transport/link/tls/enable_mtls", true.into())
+}
+
+/// The Zenoh configuration of `host`'s session (see the module docs).
+pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
+    let me = cfg
+        .endpoint_of(host)
+        .with_context(|| format!("host {host}: no such host, or a bad endpoint"))?;
+    let connect: Vec<String> = cfg
+        .host_names()
+        .into_iter()
+        .filter(|h| *h != host)
+        .filter_map(|h| cfg.reach_of(h))
+        .map(|e| locator(&e))
+        .collect();
+    let mut z = zenoh::Config::default();
+    set(&mut z, "mode", "peer".into())?;
+    set(
+        &mut z,
+        "listen/endpoints",
+        serde_json::json!([locator(&me)]),
+    )?;
+    set(&mut z, "connect/endpoints", serde_json::json!(connect))?;
+    set(&mut z, "scouting/multicast/enabled", false.into())?;
+    set(&mut z, "scouting/gossip/enabled", false.into())?;
+    set(&mut z, "transport/link/tx/lease", LEASE_MS.into())?;
+    set(
+        &mut z,
+        "transport/link/rx/max_message_size",
+        max_message_size(cfg).into(),
+    )?;
+    set_tls(&mut z, &identity_of(cfg, host)?)?;
+    set(&mut z, "access_control", crate::acl::access_control(cfg))?;
+    Ok(z)
+}
+
+/// Counts the connections Zenoh refused at connect. Zenoh says so only in its log (the TLS
+/// acceptor's warning; the session handshake's error line), so this layer of the bridge's
+/// `tracing` subscriber reads those events, whatever `RUST_LOG` lets through to stderr.
+#[derive(Clone, Default)]
+pub struct Refusals {
+    pub count: Arc<AtomicU32>,
+    pub last: Arc<Mutex<String>>,
+}
+
+impl Refusals {
+    pub fn count(&self) -> u32 {
+        self.count.load(Ordering::Relaxed)
+    }
+    /// Why the newest one was refused.
+    pub fn last(&self) -> String {
+        self.last.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+}
+
+struct Message(String);
+
+impl tracing::field::Visit for Message {
+    fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
+        if field.name() == "message" {
+            self.0 = format!("{value:?}");
+        }
+    }
+}
+
+impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for Refusals {
+    fn on_event(
+        &self,
+        event: &tracing::Event<'_>,
+        _ctx: tracing_subscriber::layer::Context<'_, S>,
+    ) {
+        let mut m = Message(String::new());
+        event.record(&mut m);
+        // The TLS acceptor logs a failed handshake with advice about file limits that does
+        // not apply; only the reason is kept.
+        let why = m.0.split(". Hint:").next().unwrap_or_default().to_string();
+        let tls_accept = event.metadata().target().starts_with("zenoh_link_tls")
+            && m.0.contains("Hint: increase the system open file limit");
+        // After TLS, Zenoh's own handshake: its failures are errors (a duplicate link between
+        // two peers that dial each other is only a debug line, and no refusal).
+        let handshake = event
+            .metadata()
+            .target()
+            .starts_with("zenoh_transport::unicast::establishment::accept")
+            && *event.metadata().level() == tracing::Level::ERROR;
+        if tls_accept || handshake {
+            self.count.fetch_add(1, Ordering::Relaxed);
+            if let Ok(mut l) = self.last.lock() {
+                *l = why;
+            }
+        }
+    }
+}
+
+impl Refusals {
+    /// This counter as a layer with its own filter (it must not decide for the log's layer).
+    pub fn layer(
+        &self,
+    ) -> impl tracing_subscriber::Layer<tracing_subscriber::Registry> + Send + Sync + 'static {
+        use tracing_subscriber::Layer;
+        self.clone()
+            .with_filter(tracing_subscriber::filter::filter_fn(|m| refusal_site(m)))
+    }
+}
+
+fn refusal_site(meta: &tracing::Metadata<'_>) -> bool {
+    let t = meta.target();
+    (t.starts_with("zenoh_link_tls") && *meta.level() <= tracing::Level::WARN)
+        || (t.starts_with("zenoh_transport::unicast::establishment::accept")
+            && *meta.level() == tracing::Level::ERROR)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    #[test]
+    fn a_loopback_set_is_tls_with_its_own_identities_and_bounded_messages() {
+        let dir = std::env::temp_dir().join(format!("x2c-session-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let cfg =
+            PipelineConfig::parse(crate::plan::tests::TWO, &dir.join("h2.toml")).expect("config");
+        let mut cfg = cfg;
+        cfg.source_path = Some(dir.join("h2.toml"));
+        let z = zenoh_config(&cfg, "robot").expect("config");
+        let listen = z.get_json("listen/endpoints").expect("listen");
+        assert!(listen.contains("tls/127.0.0.1:17448"), "{listen}");
+        let connect = z.get_json("connect/endpoints").expect("connect");
+        assert!(connect.contains("tls/127.0.0.1:17447"), "{connect}");
+        assert!(dir.join("h2.credentials/robot.key").exists());
+        let max: usize = z
+            .get_json("transport/link/rx/max_message_size")
+            .expect("max")
+            .parse()
+            .expect("number");
+        // Control vectors cross here, no frames: the preview is the largest report.
+        assert_eq!(
+            max,
+            std::mem::size_of::<x2c_shared::msg::PreviewMsg>() + 4096
+        );
+        let acl = z
+            .get_json("access_control/default_permission")
+            .expect("acl");
+        assert!(acl.contains("deny"));
+        let _ = Path::new("");
+    }
+}
