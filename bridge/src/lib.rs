@@ -7,7 +7,8 @@
 //! connections), `credentials` (the identities of a loopback set), `acl` (the access control
 //! generated from the plan), `plan` (what crosses, from the config), `wire` (attachment and
 //! credit layouts), `credit` (the lossless protocol, a pure state machine), `clock` (peer
-//! clock offsets and steps), `streams` (the data threads), `reports` (telemetry, preview,
+//! clock offsets and steps), `streams` (what the data threads share), `send` and `receive`
+//! (the data threads' two sides), `reports` (telemetry, preview,
 //! ticks, events), `requests` (e-stops, control requests and swaps across hosts, both ways).
 
 pub mod acl;
@@ -15,8 +16,10 @@ pub mod clock;
 pub mod credentials;
 pub mod credit;
 pub mod plan;
+pub mod receive;
 pub mod reports;
 pub mod requests;
+pub mod send;
 pub mod session;
 pub mod streams;
 pub mod wire;

@@ -313,6 +313,8 @@ pub fn incoming(ctx: &Ctx) -> Result<Incoming> {
 /// Answers queued control requests by asking the local stage (one queue: e-stops, or the
 /// rest), until `stop`.
 pub fn serve_control(bus: &Bus, queries: &Chan<(Stage, Query)>, stop: &dyn Fn() -> bool) {
+    // One client per stage, made on first use and kept: an e-stop pays no port set-up.
+    let mut clients: Vec<(Stage, x2c_shared::bus::ControlClient)> = Vec::new();
     while !stop() {
         let Ok((stage, q)) = queries.recv_timeout(Duration::from_millis(100)) else {
             continue;
@@ -320,7 +322,21 @@ pub fn serve_control(bus: &Bus, queries: &Chan<(Stage, Query)>, stop: &dyn Fn() 
         let req = q
             .payload()
             .and_then(|p| from_bytes::<ControlRequest>(&p.to_bytes()));
-        let sent = match req.map(|r| bus.control_request(stage, r, CONTROL_TIMEOUT)) {
+        let at = match clients.iter().position(|(s, _)| *s == stage) {
+            Some(at) => at,
+            None => match bus.control_client(stage) {
+                Ok(c) => {
+                    clients.push((stage, c));
+                    clients.len() - 1
+                }
+                Err(e) => {
+                    let _ = q.reply_err(e.to_string()).wait();
+                    continue;
+                }
+            },
+        };
+        let client = &clients[at].1;
+        let sent = match req.map(|r| client.request(r, CONTROL_TIMEOUT)) {
             Some(Ok(Some(resp))) => q
                 .reply(q.key_expr().clone(), as_bytes(&resp).to_vec())
                 .wait(),

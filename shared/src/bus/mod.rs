@@ -106,7 +106,7 @@ use handshake::OwnReceivers;
 pub use messages::{Origin, Receiver, Sender};
 pub use names::{domain, iceoryx_config, shm_prefix, RelayKind, ServiceNames};
 pub use relay::{relay_id, RelayOutcome, RelayServer, RelayTicket, RELAY_IN_FLIGHT};
-pub use rpc::{ControlServer, SupervisorServer, SwapTicket};
+pub use rpc::{ControlClient, ControlServer, SupervisorServer, SwapTicket};
 
 /// One process's connection to a pipeline's bus.
 pub struct Bus {

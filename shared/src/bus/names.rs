@@ -132,11 +132,7 @@ impl ServiceNames {
     pub fn relay(&self, kind: RelayKind) -> String {
         self.topic(&format!("relay/{}", kind.as_str()))
     }
-    /// Event service a request-response client rings after each request, so that its server
-    /// (a bridge's relay thread) sleeps on it instead of polling.
-    pub fn requested(rr_service: &str) -> String {
-        format!("{rr_service}/requested")
-    }
+
     pub fn event(data_service: &str) -> String {
         format!("{data_service}/event")
     }

@@ -8,9 +8,13 @@
 //! hears nothing within its take deadline (500 ms for an e-stop) knows at once that the request
 //! went nowhere: no bridge, or a bridge that is stuck.
 //!
-//! Doorbells: a client rings `<service>/requested` after sending (the bridge's relay thread
-//! sleeps on it); the server rings `<service>/answered` after each answer, like the other
-//! request-response services (`rpc`).
+//! Waking the bridge: a command is a new process, and measured here the notification of a
+//! fresh iceoryx2 notifier often did not wake the bridge's listener (the request then waited
+//! for the listener's timeout), and making the client's ports and doorbells took 15-45 ms of
+//! an e-stop's budget on a loaded machine. So the bridge's relay thread sleeps on a Unix
+//! datagram socket of its own in the host's runtime directory (`relay-<kind>.sock`, mode
+//! 0600: only this user's processes can ring it), which a command rings after sending; and a
+//! command looks for its answers every millisecond instead of sleeping on a listener.
 //!
 //! Resends: iceoryx2 drops a request that reaches a server before the server has connected
 //! to the client (it has nowhere to answer), so a client sends its request again every
@@ -21,6 +25,8 @@ use crate::msg::{RelayAnswer, RelayRequest, RELAY_DONE, RELAY_TAKEN};
 
 use super::*;
 
+/// How often a client looks for its answers.
+const POLL: Duration = Duration::from_millis(1);
 /// How often a client sends its request again until the bridge has it.
 pub const RESEND: Duration = Duration::from_millis(10);
 /// Ids a bridge's relay thread remembers, to act on each once.
@@ -33,7 +39,7 @@ pub fn relay_id() -> u64 {
 }
 
 /// Requests one client may have in flight on a relay service.
-pub const RELAY_IN_FLIGHT: usize = 128;
+pub const RELAY_IN_FLIGHT: usize = 64;
 /// Commands that may wait on one relay service at once.
 pub const RELAY_CLIENTS: usize = 32;
 
@@ -52,35 +58,10 @@ pub enum RelayOutcome<A> {
 }
 
 impl Bus {
-    /// A relay's doorbells: every waiting client listens on `answered` (up to
-    /// [`RELAY_CLIENTS`] at once), every client rings `requested`.
-    fn relay_doorbell(
-        &self,
-        name: &str,
-    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
-        let sname = ServiceName::new(name).map_err(err("service name", name))?;
-        self.node
-            .service_builder(&sname)
-            .event()
-            .max_notifiers(RELAY_CLIENTS + 1)
-            .max_listeners(RELAY_CLIENTS + 1)
-            .max_nodes(RELAY_CLIENTS + 8)
-            .open_or_create()
-            .map_err(err("event service", name))
-    }
-
-    fn relay_notifier(&self, name: &str) -> Result<Notifier<Ipc>, BusError> {
-        self.relay_doorbell(name)?
-            .notifier_builder()
-            .create()
-            .map_err(err("notifier", name))
-    }
-
-    fn relay_listener(&self, name: &str) -> Result<Listener<Ipc>, BusError> {
-        self.relay_doorbell(name)?
-            .listener_builder()
-            .create()
-            .map_err(err("listener", name))
+    /// Where this host's relay thread of `kind` is rung.
+    fn relay_bell(&self, kind: RelayKind) -> std::path::PathBuf {
+        crate::config::runtime_dir(&domain(self.names.pipeline(), self.host()))
+            .join(format!("relay-{}.sock", kind.as_str()))
     }
 
     fn relay_service<Req, Ans>(&self, kind: RelayKind) -> Result<RelayFactory<Req, Ans>, BusError>
@@ -114,12 +95,14 @@ impl Bus {
             .server_builder()
             .create()
             .map_err(err("server", &name))?;
-        let answered = self.relay_notifier(&ServiceNames::answered(&name))?;
-        let _ = answered.notify();
+        let bell = Bell::bind(&self.relay_bell(kind)).map_err(|e| BusError::Service {
+            what: "relay doorbell",
+            service: name.clone(),
+            detail: e.to_string(),
+        })?;
         Ok(RelayServer {
             server,
-            answered,
-            requested: self.relay_listener(&ServiceNames::requested(&name))?,
+            bell,
             name,
             seen: RefCell::new(std::collections::VecDeque::with_capacity(SEEN_IDS)),
             _svc: svc,
@@ -145,21 +128,18 @@ impl Bus {
             .client_builder()
             .create()
             .map_err(err("client", &name))?;
-        // Before the server check: a server that starts after it still rings this listener.
-        let answered = self.relay_listener(&ServiceNames::answered(&name))?;
-        let requested = self.relay_notifier(&ServiceNames::requested(&name))?;
+        let bell = self.relay_bell(kind);
+        // Nonblocking: a stopped bridge's full socket must never hold a command (an e-stop
+        // says "NOT delivered" instead).
+        let ring = std::os::unix::net::UnixDatagram::unbound()
+            .ok()
+            .filter(|r| r.set_nonblocking(true).is_ok());
         let take_deadline = Instant::now() + take;
-        let wait_until = |until: Instant| {
-            let left = until.saturating_duration_since(Instant::now());
-            if !left.is_zero() {
-                let _ = answered.timed_wait(|_| {}, left);
-            }
-        };
         while svc.dynamic_config().number_of_servers() == 0 {
             if Instant::now() >= take_deadline {
                 return Ok(RelayOutcome::NotTaken);
             }
-            wait_until(take_deadline);
+            std::thread::sleep(POLL);
         }
         let mut pending = Vec::new();
         let mut deadline = take_deadline;
@@ -168,7 +148,9 @@ impl Bus {
         loop {
             if !taken && Instant::now() >= resend_at && pending.len() < RELAY_IN_FLIGHT {
                 pending.push(client.send_copy(req).map_err(err("request", &name))?);
-                let _ = requested.notify();
+                if let Some(r) = &ring {
+                    let _ = r.send_to(b"!", &bell);
+                }
                 resend_at = Instant::now() + RESEND;
             }
             for p in &pending {
@@ -191,11 +173,8 @@ impl Bus {
                     RelayOutcome::NotTaken
                 });
             }
-            wait_until(if taken {
-                deadline
-            } else {
-                resend_at.min(deadline)
-            });
+            // Polling for at most an answer's time: cheaper than making a listener.
+            std::thread::sleep(POLL);
         }
     }
 }
@@ -207,8 +186,7 @@ where
     Ans: ZeroCopySend + std::fmt::Debug + Copy + 'static,
 {
     server: iceoryx2::port::server::Server<Ipc, Req, (), Ans, ()>,
-    answered: Notifier<Ipc>,
-    requested: Listener<Ipc>,
+    bell: Bell,
     name: String,
     /// Ids already taken: a resent copy is answered "taken" and dropped.
     seen: RefCell<std::collections::VecDeque<u64>>,
@@ -251,7 +229,6 @@ where
                 return Ok(None);
             };
             let _ = active.send_copy(Ans::taken());
-            let _ = self.answered.notify();
             let id = active.payload().id();
             let mut seen = self.seen.borrow_mut();
             if seen.contains(&id) {
@@ -268,11 +245,48 @@ where
     /// Sends the final answer (a client that has given up is not an error).
     pub fn finish(&self, ticket: RelayTicket<Req, Ans>, answer: Ans) {
         let _ = ticket.active.send_copy(answer);
-        let _ = self.answered.notify();
     }
 
     /// Sleeps until a client rings or `timeout` passes.
     pub fn wait(&self, timeout: Duration) {
-        let _ = self.requested.timed_wait(|_| {}, timeout);
+        self.bell.wait(timeout);
+    }
+}
+
+/// A relay thread's doorbell: a nonblocking Unix datagram socket, bound at a path only this
+/// user may write to (see the module docs).
+struct Bell {
+    sock: std::os::unix::net::UnixDatagram,
+}
+
+impl Bell {
+    fn bind(path: &std::path::Path) -> std::io::Result<Bell> {
+        use std::os::unix::fs::PermissionsExt;
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        // A bridge that died left its socket file: this host has one bridge per set.
+        let _ = std::fs::remove_file(path);
+        let sock = std::os::unix::net::UnixDatagram::bind(path)?;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600))?;
+        sock.set_nonblocking(true)?;
+        Ok(Bell { sock })
+    }
+
+    /// Sleeps until rung or `timeout` passes, then takes every ring.
+    fn wait(&self, timeout: Duration) {
+        use std::os::fd::AsRawFd;
+        let mut pfd = libc::pollfd {
+            fd: self.sock.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ms = timeout.as_millis().min(i32::MAX as u128) as i32;
+        // SAFETY: one valid pollfd of a socket this struct owns, for the duration of the call.
+        let r = unsafe { libc::poll(&mut pfd, 1, ms) };
+        if r > 0 {
+            let mut b = [0u8; 16];
+            while self.sock.recv(&mut b).is_ok() {}
+        }
     }
 }

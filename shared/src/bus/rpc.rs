@@ -59,30 +59,68 @@ impl Bus {
         req: ControlRequest,
         timeout: Duration,
     ) -> Result<Option<ControlResponse>, BusError> {
+        self.control_client(stage)?.request(req, timeout)
+    }
+
+    /// A client of a stage's control channel, for a caller that asks often (a bridge's
+    /// e-stop thread): making the ports once saves their cost on every request.
+    pub fn control_client(&self, stage: Stage) -> Result<ControlClient, BusError> {
         let name = self.names.control(stage);
         let svc = self.control_service(stage)?;
         let client = svc
             .client_builder()
             .create()
             .map_err(err("client", &name))?;
-        let answered = self.listener(&ServiceNames::answered(&name))?;
-        let deadline = Instant::now() + timeout;
         // A stage answers its control channel between messages; it sleeps on its input's event,
         // so poke that event to have it look now rather than at its next frame or timeout.
         let poke = match self.names.input_of(stage) {
             Some(input) => Some(self.notifier(&input)?),
             None => None,
         };
+        Ok(ControlClient {
+            answered: self.listener(&ServiceNames::answered(&name))?,
+            client,
+            poke,
+            name,
+            _svc: svc,
+        })
+    }
+}
+
+/// A client of one stage's control channel (see [`Bus::control_client`]).
+pub struct ControlClient {
+    client: iceoryx2::port::client::Client<Ipc, ControlRequest, (), ControlResponse, ()>,
+    answered: Listener<Ipc>,
+    poke: Option<Notifier<Ipc>>,
+    name: String,
+    _svc: iceoryx2::service::port_factory::request_response::PortFactory<
+        Ipc,
+        ControlRequest,
+        (),
+        ControlResponse,
+        (),
+    >,
+}
+
+impl ControlClient {
+    /// Sends one request and waits up to `timeout` for the stage's answer.
+    pub fn request(
+        &self,
+        req: ControlRequest,
+        timeout: Duration,
+    ) -> Result<Option<ControlResponse>, BusError> {
+        let name = &self.name;
+        let deadline = Instant::now() + timeout;
         // The server connects lazily too: resend until it has seen us or time runs out
         // (every request kind is idempotent).
         while Instant::now() < deadline {
-            let pending = client.send_copy(req).map_err(err("request", &name))?;
-            if let Some(p) = &poke {
+            let pending = self.client.send_copy(req).map_err(err("request", name))?;
+            if let Some(p) = &self.poke {
                 let _ = p.notify();
             }
             let round = (Instant::now() + Duration::from_millis(25)).min(deadline);
             loop {
-                while let Some(resp) = pending.receive().map_err(err("response", &name))? {
+                while let Some(resp) = pending.receive().map_err(err("response", name))? {
                     let r = *resp.payload();
                     // With two servers (a swap in progress) only the addressed one counts.
                     if req.target_pid == 0 || r.pid == req.target_pid {
@@ -93,7 +131,7 @@ impl Bus {
                 if left.is_zero() {
                     break;
                 }
-                let _ = answered.timed_wait(|_| {}, left);
+                let _ = self.answered.timed_wait(|_| {}, left);
             }
         }
         Ok(None)
