@@ -309,7 +309,7 @@ fn the_two_host_demo_is_lossless_in_order_with_two_bridges() {
     assert!(b["bridge"]["received"].as_u64().unwrap() >= 150, "{b}");
     assert_eq!(b["bridge"]["lost"], 0);
     assert!(
-        b["clock_uncertainty_ns"].as_u64().unwrap() <= 2_000_000,
+        b["clock_uncertainty_ns"].as_u64().unwrap() <= 5_000_000,
         "{b}"
     );
     assert!(r["latency_ms"]["p50"].as_f64().unwrap() > 0.0);

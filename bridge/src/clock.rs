@@ -10,8 +10,8 @@
 //! estimate's is impossible for clocks that only drift: the history is flushed, and the
 //! estimate is unusable ([`Clocks::delta_for`] says none, so stamped data waits) until
 //! [`SETTLE_SAMPLES`] new samples agree. A receiver that sees a message whose send stamp
-//! does not fit the estimate ([`Clocks::plausible`]) asks for a fresh sample before it
-//! translates anything.
+//! does not fit the estimate ([`Clocks::judge`]) asks for a fresh sample: one "from the
+//! future" waits for it before anything is translated.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Condvar, Mutex};
@@ -24,16 +24,32 @@ const SAMPLES: usize = 32;
 /// The drift allowed between two hosts' monotonic clocks: each may be slewed by NTP up to
 /// 500 ppm, in opposite directions.
 pub const DRIFT_PPM: u64 = 1000;
-/// Stamped data is forwarded only while the estimate is this good: well inside the
-/// actuator's 20 ms future window, so no translated stamp is ever taken for a future one.
-pub const SYNC_UNCERTAINTY_NS: u64 = 2_000_000;
+/// Stamped data is forwarded only while the estimate is this good: a quarter of the actuator's
+/// 20 ms future window, so no translated stamp is ever taken for a future one. (2 ms was too
+/// tight with the 1000 ppm drift bound: on a loaded 2-core machine clock round trips of 5-10 ms
+/// are common, and the estimate then went bad for seconds, stalling lossless streams.)
+pub const SYNC_UNCERTAINTY_NS: u64 = 5_000_000;
 /// Samples that must agree after a step before the estimate is used again.
 pub const SETTLE_SAMPLES: usize = 3;
 /// Slack for rounding when two intervals are compared.
 const STEP_SLACK_NS: u64 = 50_000;
 /// A message sent longer ago than this (in translated time) makes the receiver check the
-/// clock first: it was delayed, or the peer's clock stepped back.
+/// clock: it was delayed, or the peer's clock stepped back.
 pub const MAX_TRANSIT_NS: u64 = 250_000_000;
+
+/// How a message's send stamp fits the clock estimate ([`Clocks::judge`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fit {
+    Fits,
+    /// Sent "after now": impossible unless the peer's clock stepped forward. Held (lossless)
+    /// or dropped until a fresh sample decides; never translated with this estimate.
+    Future,
+    /// Sent longer ago than [`MAX_TRANSIT_NS`]: queueing (a loaded host, a short cut) or a
+    /// step back - the two cannot be told apart by the stamp. Delivered (a step back makes
+    /// it look older, which the actuator's age check refuses, never actuates), and a fresh
+    /// sample is asked for at once so a step is found within one round trip.
+    Late,
+}
 
 /// This bridge's view of its host's clock: CLOCK_MONOTONIC plus an offset that tests inject
 /// (`--clock-offset-ns`) to play a machine whose clock reads differently, and a step that
@@ -181,11 +197,16 @@ impl Clocks {
         (e.uncertainty_ns <= SYNC_UNCERTAINTY_NS).then(|| -e.offset_ns - view.offset_ns())
     }
 
-    /// Whether a message `peer` sent at its `sent_ns` fits `delta_ns` (the current estimate):
-    /// translated, it must lie between [`MAX_TRANSIT_NS`] ago and now (plus the uncertainty).
-    pub fn plausible(sent_ns: u64, delta_ns: i64, now_real_ns: u64) -> bool {
+    /// How a message `peer` sent at its `sent_ns` fits `delta_ns` (the current estimate).
+    pub fn judge(sent_ns: u64, delta_ns: i64, now_real_ns: u64) -> Fit {
         let t = shift_ns(sent_ns, delta_ns);
-        t <= now_real_ns + SYNC_UNCERTAINTY_NS && t + MAX_TRANSIT_NS >= now_real_ns
+        if t > now_real_ns + SYNC_UNCERTAINTY_NS {
+            Fit::Future
+        } else if t + MAX_TRANSIT_NS < now_real_ns {
+            Fit::Late
+        } else {
+            Fit::Fits
+        }
     }
 
     /// [`Clocks::delta_for`], waiting up to `timeout` for an estimate to become good enough.
@@ -229,16 +250,16 @@ impl Clocks {
         self.wanted_cv.notify_all();
     }
 
-    /// The clock loop's sleep: until `timeout` passes or a receiver wants a sample.
-    pub fn sleep_unless_wanted(&self, timeout: Duration) {
+    /// The clock loop's sleep: until `timeout` passes or a receiver wants a sample (true).
+    pub fn sleep_unless_wanted(&self, timeout: Duration) -> bool {
         let Ok(guard) = self.wanted.lock() else {
-            return;
+            return false;
         };
         let mut w = match self.wanted_cv.wait_timeout_while(guard, timeout, |w| !*w) {
             Ok((w, _)) => w,
-            Err(_) => return,
+            Err(_) => return false,
         };
-        *w = false;
+        std::mem::take(&mut *w)
     }
 }
 
@@ -289,7 +310,7 @@ mod tests {
         let c = Clocks::default();
         let view = ClockView::default();
         let now = view.now_ns();
-        c.add("robot", now, now, now + 10_000_000); // 10 ms round trip
+        c.add("robot", now, now, now + 12_000_000); // 12 ms round trip: 6 ms uncertain
         assert!(c.delta_for("robot", &view).is_none());
         let c = Clocks::default();
         c.add("robot", 1_000, 1_000, 1_100);
@@ -328,13 +349,21 @@ mod tests {
     }
 
     #[test]
-    fn a_message_sent_out_of_the_estimates_reach_is_not_plausible() {
+    fn a_message_from_the_future_or_long_ago_does_not_fit() {
         let now = 100_000_000_000u64;
         let d = -5_000_000_000i64; // the peer reads 5 s ahead
-        assert!(Clocks::plausible(now + 5_000_000_000 - 1_000_000, d, now));
-        assert!(!Clocks::plausible(now + 7_000_000_000, d, now), "2 s ahead");
-        assert!(
-            !Clocks::plausible(now + 3_000_000_000, d, now),
+        assert_eq!(
+            Clocks::judge(now + 5_000_000_000 - 1_000_000, d, now),
+            Fit::Fits
+        );
+        assert_eq!(
+            Clocks::judge(now + 7_000_000_000, d, now),
+            Fit::Future,
+            "2 s ahead"
+        );
+        assert_eq!(
+            Clocks::judge(now + 3_000_000_000, d, now),
+            Fit::Late,
             "2 s behind"
         );
     }

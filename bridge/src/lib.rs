@@ -275,6 +275,7 @@ fn supervise(
     let mut tel = BridgeTelemetry::new(&plan.host);
     tel.streams = (plan.data_out.len() + plan.data_in.len()) as u32;
     let mut next_clock = Instant::now();
+    let mut asked_at = Instant::now();
     let mut next_tel = Instant::now();
     let mut last_bytes = 0u64;
     let mut last_tel_at = Instant::now();
@@ -291,6 +292,7 @@ fn supervise(
         let now = Instant::now();
         if now >= next_clock {
             let synced = ask_clocks(ctx);
+            asked_at = now;
             next_clock = now
                 + if synced {
                     CLOCK_PERIOD
@@ -325,7 +327,10 @@ fn supervise(
             .min(next_tel)
             .saturating_duration_since(Instant::now())
             .min(Duration::from_millis(50));
-        ctx.clocks.sleep_unless_wanted(left);
+        if ctx.clocks.sleep_unless_wanted(left) {
+            // A receiver doubts the estimate: ask now, but not more often than the fast period.
+            next_clock = next_clock.min(asked_at + CLOCK_PERIOD_FAST);
+        }
         match done.try_recv() {
             Ok((name, Err(e))) => {
                 failed = Some(e.context(format!("stream {name}")));

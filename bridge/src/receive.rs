@@ -12,7 +12,7 @@ use zenoh::bytes::ZBytes;
 use zenoh::qos::Priority;
 use zenoh::Wait;
 
-use crate::clock::Clocks;
+use crate::clock::{Clocks, Fit};
 use crate::credit::{self, Header, Verdict};
 use crate::plan::{DataStream, Delivery, Payload};
 use crate::streams::{add, topic, zerr, Ctx, Stats, HEARTBEAT};
@@ -187,7 +187,8 @@ fn now() -> u64 {
 }
 
 /// The clock shift for a message of `from` sent at `sent_ns`, waiting while the estimate is
-/// not good enough or the message does not fit it (a step): a fresh sample decides.
+/// not good enough or the message comes "from the future" (a step forward): a fresh sample
+/// decides. A message that looks old is delivered; the clock is checked at once.
 fn hold_for_clock(ctx: &Ctx, from: &str, sent_ns: u64, mut idle: impl FnMut()) -> Option<i64> {
     let mut checked = false;
     loop {
@@ -199,14 +200,21 @@ fn hold_for_clock(ctx: &Ctx, from: &str, sent_ns: u64, mut idle: impl FnMut()) -
             idle();
             continue;
         };
-        if checked || Clocks::plausible(sent_ns, d, now()) {
-            return Some(d);
+        match Clocks::judge(sent_ns, d, now()) {
+            Fit::Fits => return Some(d),
+            Fit::Late => {
+                ctx.clocks.want();
+                return Some(d);
+            }
+            Fit::Future if checked => return Some(d),
+            Fit::Future => {
+                // If the fresh sample reveals a step, the estimate is none until it settles
+                // and the loop waits for it.
+                let n = ctx.clocks.added(from);
+                ctx.clocks.wait_fresh(from, n, Duration::from_millis(500));
+                checked = true;
+            }
         }
-        // It does not fit: delayed, or the peer's clock stepped. A fresh sample tells; if
-        // it reveals a step, the estimate is none until it settles and the loop waits.
-        let n = ctx.clocks.added(from);
-        ctx.clocks.wait_fresh(from, n, Duration::from_millis(500));
-        checked = true;
     }
 }
 
@@ -330,6 +338,11 @@ fn receive_uncredited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>)
                 add(&ctx.stats.refused_epochs, 1);
                 continue;
             }
+            // Ground truth is advisory: what it loses in transit is dropped, as what does not
+            // fit its queue; `lost` counts the data streams' losses.
+            credit::Admit::Same if meta.seq > next && s.delivery == Delivery::Fifo => {
+                add(&ctx.stats.dropped, meta.seq - next)
+            }
             credit::Admit::Same if meta.seq > next => add(&ctx.stats.lost, meta.seq - next),
             _ => {}
         }
@@ -338,11 +351,15 @@ fn receive_uncredited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>)
             add(&ctx.stats.unsynced, 1);
             continue;
         };
-        if !Clocks::plausible(meta.sent_ns, d, now()) {
-            // Dropped, not mistranslated; the clock loop checks at once.
-            ctx.clocks.want();
-            add(&ctx.stats.unsynced, 1);
-            continue;
+        match Clocks::judge(meta.sent_ns, d, now()) {
+            Fit::Fits => {}
+            Fit::Late => ctx.clocks.want(),
+            Fit::Future => {
+                // Dropped, not mistranslated; the clock loop checks at once.
+                ctx.clocks.want();
+                add(&ctx.stats.unsynced, 1);
+                continue;
+            }
         }
         match sink.deliver(&bytes.to_bytes(), d)? {
             Taken::Yes => add(&ctx.stats.received, 1),

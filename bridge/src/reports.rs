@@ -16,7 +16,7 @@ use x2c_shared::msg::{
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
 
-use crate::clock::Clocks;
+use crate::clock::{Clocks, Fit};
 use crate::plan::{Report, ReportStream};
 use crate::streams::{add, topic, zerr, Ctx, HEARTBEAT};
 use crate::wire::Meta;
@@ -279,15 +279,21 @@ pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> 
         };
         let (from, p) = &mut publish[i];
         match ctx.clocks.delta_for(from, &ctx.view) {
-            // Reports are newest-only or repeated: one that does not fit the estimate (a
-            // clock step) is dropped rather than mistranslated, and the clock checked now.
-            Some(d) if Clocks::plausible(sent_ns, d, x2c_shared::time::monotonic_ns()) => {
-                p(&b, d);
-            }
-            Some(_) => {
-                ctx.clocks.want();
-                add(&ctx.stats.unsynced, 1);
-            }
+            // Reports are newest-only or repeated: one "from the future" (a clock step) is
+            // dropped rather than mistranslated, and the clock checked now.
+            Some(d) => match Clocks::judge(sent_ns, d, x2c_shared::time::monotonic_ns()) {
+                Fit::Fits => {
+                    p(&b, d);
+                }
+                Fit::Late => {
+                    ctx.clocks.want();
+                    p(&b, d);
+                }
+                Fit::Future => {
+                    ctx.clocks.want();
+                    add(&ctx.stats.unsynced, 1);
+                }
+            },
             None => add(&ctx.stats.unsynced, 1),
         }
     }
