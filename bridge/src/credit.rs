@@ -17,6 +17,12 @@
 //!   current sender is alive - its liveliness token is up, or it was heard within
 //!   [`SENDER_SILENT_NS`] - and replaces it once it is gone.
 //!
+//! - A message the receiver has not acknowledged [`RTO_NS`] after it was sent, while the
+//!   receiver keeps granting (it is alive and idle: a receiver busy delivering sends no
+//!   grants), is sent again: Zenoh can lose a message without any of the signs above, e.g. on
+//!   one of two links that two peers dialling each other made at once, closed as a duplicate
+//!   (seen here once in 23 starts: the stream then waited for a message that never came).
+//!
 //! Nothing is ever given up: a cut of any length ends with the resend, and a producer that
 //! cannot wait that long counts its own undelivered messages (`block_timeout_ms`).
 
@@ -26,6 +32,9 @@ use std::collections::{BTreeSet, VecDeque};
 pub const WINDOW: usize = 4;
 /// A rewind the sender has not answered within this long is asked for again.
 pub const REASK_NS: u64 = 200_000_000;
+/// A message unacknowledged this long after it was sent, while grants keep coming, is resent
+/// (three of the receiver's 100 ms heartbeats).
+pub const RTO_NS: u64 = 300_000_000;
 /// A sender whose liveliness token is gone and that has not been heard for this long is
 /// taken for dead, even if the token's removal never arrived.
 pub const SENDER_SILENT_NS: u64 = 3_000_000_000;
@@ -59,7 +68,8 @@ pub struct Header {
 pub struct Sender<T> {
     epoch: u64,
     next_seq: u64,
-    unacked: VecDeque<(u64, T)>,
+    /// (seq, when last sent, the message).
+    unacked: VecDeque<(u64, u64, T)>,
     peer: Option<Grant>,
     /// The next seq to resend, while a resend is under way.
     resend_from: Option<u64>,
@@ -94,13 +104,14 @@ impl<T> Sender<T> {
     }
 
     fn oldest(&self) -> u64 {
-        self.unacked.front().map_or(self.next_seq, |(s, _)| *s)
+        self.unacked.front().map_or(self.next_seq, |(s, _, _)| *s)
     }
 
-    /// Takes a grant: drops what it acknowledges and starts a resend when the receiver asks.
-    pub fn on_grant(&mut self, g: Grant) {
+    /// Takes a grant: drops what it acknowledges and starts a resend when the receiver asks,
+    /// or when the oldest message has gone unacknowledged for [`RTO_NS`].
+    pub fn on_grant(&mut self, g: Grant, now_ns: u64) {
         if g.sender == self.epoch {
-            while self.unacked.front().is_some_and(|(s, _)| *s <= g.acked) {
+            while self.unacked.front().is_some_and(|(s, _, _)| *s <= g.acked) {
                 self.unacked.pop_front();
             }
         }
@@ -108,7 +119,11 @@ impl<T> Sender<T> {
             None => true,
             Some(p) => p.receiver != g.receiver || p.rewinds != g.rewinds || (g.ready && !p.ready),
         };
-        if asks && g.ready && !self.unacked.is_empty() {
+        let overdue = self
+            .unacked
+            .front()
+            .is_some_and(|(_, sent, _)| now_ns.saturating_sub(*sent) >= RTO_NS);
+        if (asks || overdue) && g.ready && !self.unacked.is_empty() && self.resend_from.is_none() {
             self.resend_from = Some(self.oldest());
         }
         self.peer = Some(g);
@@ -120,10 +135,10 @@ impl<T> Sender<T> {
     }
 
     /// Numbers a new message and keeps it until it is acknowledged.
-    pub fn push(&mut self, msg: T) -> Header {
+    pub fn push(&mut self, msg: T, now_ns: u64) -> Header {
         let seq = self.next_seq;
         self.next_seq += 1;
-        self.unacked.push_back((seq, msg));
+        self.unacked.push_back((seq, now_ns, msg));
         Header {
             epoch: self.epoch,
             seq,
@@ -132,17 +147,18 @@ impl<T> Sender<T> {
     }
 
     /// The next message to send again, while a resend is under way (and the receiver ready).
-    pub fn next_resend(&mut self) -> Option<(Header, &T)> {
+    pub fn next_resend(&mut self, now_ns: u64) -> Option<(Header, &T)> {
         if !self.ready() {
             return None;
         }
         let from = self.resend_from?;
         let oldest = self.oldest();
-        let Some((seq, msg)) = self.unacked.iter().find(|(s, _)| *s >= from) else {
+        let Some((seq, sent, msg)) = self.unacked.iter_mut().find(|(s, _, _)| *s >= from) else {
             self.resend_from = None;
             return None;
         };
-        self.resend_from = Some(seq + 1);
+        *sent = now_ns;
+        self.resend_from = Some(*seq + 1);
         self.resent += 1;
         Some((
             Header {
@@ -386,7 +402,7 @@ mod tests {
             p
         }
         fn grant(&mut self) {
-            self.tx.on_grant(self.rx.grant());
+            self.tx.on_grant(self.rx.grant(), self.now);
         }
         /// The producer offers `v`: sent if the window allows (resends first).
         fn offer(&mut self, v: u32) -> bool {
@@ -394,12 +410,12 @@ mod tests {
             if !self.tx.can_take() {
                 return false;
             }
-            let h = self.tx.push(v);
+            let h = self.tx.push(v, self.now);
             self.wire.push_back((h, v));
             true
         }
         fn flush_resends(&mut self) {
-            while let Some((h, v)) = self.tx.next_resend() {
+            while let Some((h, v)) = self.tx.next_resend(self.now) {
                 let v = *v;
                 self.wire.push_back((h, v));
             }
@@ -506,7 +522,7 @@ mod tests {
         p.wire.clear();
         p.rx.tick(p.now + REASK_NS); // no rewind open: the tick asks nothing
         p.grant();
-        assert!(p.tx.next_resend().is_none());
+        assert!(p.tx.next_resend(p.now).is_none());
         p.rx.on_token(11, false, p.now);
         p.rx.on_token(11, true, p.now);
         p.grant();
@@ -583,9 +599,9 @@ mod tests {
         let mut p = Pair::new();
         p.stream(0..3);
         let mut other: Sender<u32> = Sender::new(22);
-        other.on_grant(p.rx.grant());
+        other.on_grant(p.rx.grant(), p.now);
         p.rx.on_token(22, true, p.now);
-        let h = other.push(99);
+        let h = other.push(99, p.now);
         assert_eq!(p.rx.on_message(h, p.now), Verdict::Refused);
         assert_eq!(p.rx.refused, 1);
         // The first sender's bridge dies: its token goes.
@@ -596,9 +612,25 @@ mod tests {
         assert_eq!(p.rx.grant().sender, 22);
         // And the first, were it to speak again, is now the stranger.
         let mut p2 = Sender::<u32>::new(11);
-        p2.on_grant(p.rx.grant());
-        let stale = p2.push(7);
+        p2.on_grant(p.rx.grant(), p.now);
+        let stale = p2.push(7, p.now);
         assert_eq!(p.rx.on_message(stale, p.now), Verdict::Refused);
+    }
+
+    #[test]
+    fn a_message_lost_without_any_sign_is_resent_once_overdue() {
+        let mut p = Pair::new();
+        p.stream(0..3);
+        p.offer(3);
+        p.wire.clear(); // vanished; no gap follows, no token bounces
+        p.now += RTO_NS / 2;
+        p.grant(); // a heartbeat: not yet overdue
+        assert!(p.tx.next_resend(p.now).is_none());
+        p.now += RTO_NS / 2;
+        p.grant();
+        p.run();
+        assert_eq!(p.got, vec![0, 1, 2, 3]);
+        assert_eq!(p.tx.resent, 1);
     }
 
     #[test]

@@ -145,7 +145,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     let mut state = credit::Sender::<ZBytes>::new(ctx.epoch);
     let take_grant = |state: &mut credit::Sender<ZBytes>| {
         if let Some(g) = grants.newest.lock().ok().and_then(|mut g| g.take()) {
-            state.on_grant(g);
+            state.on_grant(g, x2c_shared::time::monotonic_ns());
         }
     };
     if credited {
@@ -182,7 +182,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     while !ctx.stopped() {
         if credited {
             take_grant(&mut state);
-            while let Some((h, b)) = state.next_resend() {
+            while let Some((h, b)) = state.next_resend(x2c_shared::time::monotonic_ns()) {
                 let b = b.clone();
                 put(b, h)?;
                 add(&ctx.stats.resent, 1);
@@ -203,7 +203,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
         };
         let bytes = ZBytes::from(bytes);
         let h = if credited {
-            state.push(bytes.clone())
+            state.push(bytes.clone(), x2c_shared::time::monotonic_ns())
         } else {
             seq += 1;
             Header {
