@@ -433,10 +433,11 @@ host = "robot"
         );
 
         let mixed = TWO.replace(
-            "tcp/127.0.0.1:17448",
-            "tls/127.0.0.1:17448\ntls_ca = \"ca.pem\"\ntls_cert = \"r.pem\"\ntls_key = \"r.key\"",
+            "\"tcp/127.0.0.1:17448\"",
+            "\"tls/127.0.0.1:17448\"\ntls_ca = \"ca.pem\"\ntls_cert = \"r.pem\"\ntls_key = \"r.key\"",
         );
-        assert!(parse(&mixed).unwrap_err().contains("same transport"));
+        let e = parse(&mixed).unwrap_err();
+        assert!(e.contains("same transport"), "{e}");
 
         let stray = r#"
 [pipeline]
