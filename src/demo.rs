@@ -231,6 +231,8 @@ pub fn write_demo_config(o: &DemoOptions) -> Result<PathBuf> {
         o.pipeline, o.mode, o.fps, o.width, o.height, o.frames, model.display().to_string(), dir.join("actuate.jsonl").display().to_string()
     );
     let text = if o.two_hosts {
+        // Each demo run makes its set's logins afresh (the folder is the demo's, like its log).
+        let _ = std::fs::remove_dir_all(dir.join("demo.credentials"));
         let [vision, robot] = free_loopback_ports::<2>()?;
         let with_host = |t: String, section: &str, host: &str| {
             t.replacen(

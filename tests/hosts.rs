@@ -174,12 +174,15 @@ link = {:?}
     }
 }
 
+/// `x2c up --host` of one host; its log goes to `<host>.log` beside the config (what a
+/// failed test leaves to read).
 fn up(cfg: &Path, host: &str, env: &[(&str, String)]) -> KillOnDrop {
+    let log = std::fs::File::create(cfg.with_file_name(format!("{host}.log"))).unwrap();
     let mut c = x2c();
     c.args(["up", "--host", host, "--config"])
         .arg(cfg)
         .stdout(Stdio::null())
-        .stderr(Stdio::null());
+        .stderr(log);
     for (k, v) in env {
         c.env(k, v);
     }

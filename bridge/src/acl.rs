@@ -13,8 +13,14 @@
 //! reply's replier nor a sample's publisher, so these rules are also the origin check: every
 //! key has exactly one identity that may put it or reply on it (a unit test holds that), so
 //! what arrives on a key came from that identity.
+//!
+//! Who an identity is: on a `tls/` set its certificate's common name; on a loopback set the
+//! user name it logged in with when it dialled this node, or - for a peer this node dials,
+//! which logs in nowhere - the Zenoh id derived from that peer's password (`credentials`).
 
 use std::collections::BTreeSet;
+
+use anyhow::Result;
 
 use x2c_shared::bus::ServiceNames;
 use x2c_shared::config::PipelineConfig;
@@ -103,12 +109,26 @@ pub fn monitors(cfg: &PipelineConfig) -> Vec<String> {
     m
 }
 
-/// The `access_control` section of every bridge's Zenoh config.
-pub fn access_control(cfg: &PipelineConfig) -> serde_json::Value {
+/// How this node recognises an identity (see the module docs).
+fn subjects_of(cfg: &PipelineConfig, me: &str, name: &str) -> Result<Vec<serde_json::Value>> {
+    if crate::session::is_tls(cfg) {
+        return Ok(vec![
+            serde_json::json!({"id": name, "cert_common_names": [name]}),
+        ]);
+    }
+    if crate::session::dials(cfg, me, name) {
+        let login = crate::credentials::login(cfg, name)?;
+        return Ok(vec![serde_json::json!({"id": name, "zids": [login.zid()]})]);
+    }
+    Ok(vec![serde_json::json!({"id": name, "usernames": [name]})])
+}
+
+/// The `access_control` section of host `me`'s Zenoh config.
+pub fn access_control(cfg: &PipelineConfig, me: &str) -> Result<serde_json::Value> {
     let mut rules = Vec::new();
     let mut subjects = Vec::new();
     let mut policies = Vec::new();
-    let mut add = |name: &str, r: &Rights| {
+    let mut add = |name: &str, r: &Rights| -> Result<()> {
         let mut ids = Vec::new();
         for (flow, msg, keys) in grants(r) {
             if keys.is_empty() {
@@ -124,23 +144,24 @@ pub fn access_control(cfg: &PipelineConfig) -> serde_json::Value {
             }));
             ids.push(id);
         }
-        subjects.push(serde_json::json!({"id": name, "cert_common_names": [name]}));
+        subjects.extend(subjects_of(cfg, me, name)?);
         policies.push(serde_json::json!({"rules": ids, "subjects": [name]}));
+        Ok(())
     };
-    for h in cfg.host_names() {
-        add(h, &host_rights(cfg, h));
+    for h in cfg.host_names().into_iter().filter(|h| *h != me) {
+        add(h, &host_rights(cfg, h))?;
     }
     let m = monitor_rights(cfg);
     for name in monitors(cfg) {
-        add(&name, &m);
+        add(&name, &m)?;
     }
-    serde_json::json!({
+    Ok(serde_json::json!({
         "enabled": true,
         "default_permission": "deny",
         "rules": rules,
         "subjects": subjects,
         "policies": policies,
-    })
+    }))
 }
 
 /// (flow, message, keys) of one identity's rights, both directions.
@@ -174,6 +195,12 @@ mod tests {
     use std::path::Path;
 
     fn cfg(warp_on: &str) -> PipelineConfig {
+        static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let dir =
+            std::env::temp_dir().join(format!("x2c-acl-{warp_on}-{}-{n}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
         let text = crate::plan::tests::TWO
             .replace(
                 "[warp]\nhost = \"vision\"",
@@ -183,7 +210,9 @@ mod tests {
                 "zenoh = \"tcp/127.0.0.1:17448\"",
                 "zenoh = \"tcp/127.0.0.1:17448\"\nmonitors = [\"lab-monitor\"]",
             );
-        PipelineConfig::parse(&text, Path::new("/t/h2.toml")).expect("config")
+        let mut c = PipelineConfig::parse(&text, &dir.join("h2.toml")).expect("config");
+        c.source_path = Some(dir.join("h2.toml"));
+        c
     }
 
     #[test]
@@ -250,14 +279,32 @@ mod tests {
                 "{k}"
             );
         }
-        let acl = access_control(&c);
-        let subjects: Vec<&str> = acl["subjects"]
+        let acl = access_control(&c, "robot").expect("acl");
+        let subjects: Vec<&serde_json::Value> = acl["subjects"]
             .as_array()
             .expect("subjects")
             .iter()
+            .collect();
+        let ids: Vec<&str> = subjects
+            .iter()
             .map(|s| s["id"].as_str().unwrap_or_default())
             .collect();
-        assert_eq!(subjects, vec!["robot", "vision", "lab-monitor"]);
+        assert_eq!(
+            ids,
+            vec!["vision", "lab-monitor"],
+            "the peers and the monitor, not itself"
+        );
+        // The robot dials the vision host (it sorts first): it knows it by its Zenoh id; the
+        // monitor dials the robot and logs in.
+        assert!(
+            subjects[0]["zids"][0]
+                .as_str()
+                .is_some_and(|z| z.len() == 32),
+            "{acl}"
+        );
+        assert_eq!(subjects[1]["usernames"][0], "lab-monitor");
+        let vision = access_control(&c, "vision").expect("acl");
+        assert_eq!(vision["subjects"][0]["usernames"][0], "robot", "{vision}");
         assert_eq!(acl["default_permission"], "deny");
     }
 }

@@ -79,8 +79,8 @@ pub struct Args {
     /// ... this long after the start (a suspend, a VM pause).
     #[arg(long, default_value_t = 0, hide = true)]
     pub clock_step_after_ms: u64,
-    /// Print the TLS identity files of NAME (a host or a monitor of the set) and exit: what a
-    /// monitoring tool presents (a loopback set's are made now if missing).
+    /// Print where the identity NAME (a host or a monitor of the set) is and exit: what a
+    /// monitoring tool presents (a loopback set's logins are made now if missing).
     #[arg(long, value_name = "NAME")]
     pub identity: Option<String>,
 }
@@ -100,10 +100,16 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
     if let Some(name) = &args.identity {
         let id =
             session::identity_of(&cfg, name).map_err(|e| ConfigFault::new(format!("{e:#}")))?;
-        println!(
-            "{}",
-            serde_json::json!({"ca": id.ca, "cert": id.cert, "key": id.key})
-        );
+        let out = match id {
+            session::Identity::Tls(t) => {
+                serde_json::json!({"ca": t.ca, "cert": t.cert, "key": t.key})
+            }
+            // The password itself stays in its file: a tool reads it from there.
+            session::Identity::Login(l) => {
+                serde_json::json!({"user": l.user, "users_file": l.users_file})
+            }
+        };
+        println!("{out}");
         return Ok(());
     }
     cfg.check_host(Some(&args.host)).map_err(ConfigFault::new)?;

@@ -6,6 +6,12 @@ fn main() {
     x2c_shared::exit::quiet_broken_pipe();
     // Zenoh reports refused connections only in its log: this layer counts them.
     let refusals = x2c_bridge::session::Refusals::default();
+    // Zenoh's own info lines name the session's id, which on a loopback set is derived from
+    // its password: keep them out of the log unless asked for (RUST_LOG). Set before any
+    // thread of this process exists (the first thing `main` does), which makes it sound.
+    if std::env::var_os("RUST_LOG").is_none() {
+        std::env::set_var("RUST_LOG", "info,zenoh=warn,zenoh_transport=warn");
+    }
     x2c_shared::log::init_with(None, refusals.layer());
     let args = x2c_bridge::Args::parse();
     let span = x2c_shared::log::process_span("bridge", args.generation);

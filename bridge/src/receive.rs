@@ -91,6 +91,9 @@ impl Sink {
     }
 }
 
+/// A sending bridge's liveliness token: (its epoch, up).
+type TokenEvent = (u64, bool);
+
 /// What the Zenoh callback hands the stream's thread.
 type Arrival = (Meta, ZBytes);
 
@@ -133,7 +136,7 @@ fn inbox(
 fn watch_tokens(
     ctx: &Ctx,
     from: &str,
-) -> Result<(zenoh::pubsub::Subscriber<()>, Chan<(u64, bool)>)> {
+) -> Result<(zenoh::pubsub::Subscriber<()>, Chan<TokenEvent>)> {
     let names = x2c_shared::bus::ServiceNames::new(&ctx.plan.pipeline);
     let (tx, rx) = bounded(64);
     let from_host = from.to_string();

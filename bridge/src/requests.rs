@@ -79,8 +79,24 @@ where
         String,
     );
     let mut in_flight: Vec<InFlight<Req, Ans>> = Vec::new();
+    let mut take_failures = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
     while !ctx.stopped() {
-        while let Some(t) = server.take()? {
+        loop {
+            let t = match server.take() {
+                Ok(Some(t)) => t,
+                Ok(None) => break,
+                // A command that went away mid-request, say: not the relay's end.
+                Err(e) => {
+                    if let Some(held) = take_failures.allow() {
+                        tracing::warn!(
+                            "relay {}: {e}{}",
+                            kind.as_str(),
+                            x2c_shared::ratelimit::held_note(held)
+                        );
+                    }
+                    break;
+                }
+            };
             if in_flight.len() >= FORWARDED {
                 server.finish(
                     t,

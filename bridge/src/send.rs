@@ -160,7 +160,11 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
         tracing::info!(stream = %s.service, to = %s.to, "consumer on host {} ready", s.to);
         ctx.awaiting_consumers.fetch_sub(1, Ordering::Relaxed);
     }
-    let put = |bytes: ZBytes, h: Header| -> Result<()> {
+    // A put that fails (the session to the peer is going down) is not the bridge's end: a
+    // credited message stays unacknowledged and is resent once the receiver is back; an
+    // uncredited one is a gap the receiver counts.
+    let mut put_failures = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
+    let mut put = |bytes: ZBytes, h: Header| {
         let n = bytes.len() as u64;
         let meta = Meta {
             epoch: h.epoch,
@@ -168,14 +172,23 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             oldest: h.oldest,
             sent_ns: ctx.view.now_ns(),
         };
-        publisher
-            .put(bytes)
-            .attachment(meta.encode())
-            .wait()
-            .map_err(zerr)?;
-        add(&ctx.stats.sent, 1);
-        add(&ctx.stats.bytes_sent, n);
-        Ok(())
+        match publisher.put(bytes).attachment(meta.encode()).wait() {
+            Ok(()) => {
+                add(&ctx.stats.sent, 1);
+                add(&ctx.stats.bytes_sent, n);
+            }
+            Err(e) => {
+                if let Some(held) = put_failures.allow() {
+                    tracing::warn!(
+                        stream = %s.service,
+                        seq = h.seq,
+                        "sending to host {} failed: {e}{}",
+                        s.to,
+                        x2c_shared::ratelimit::held_note(held)
+                    );
+                }
+            }
+        }
     };
     let mut source = Source::open(&ctx, &bus, &s)?;
     let mut seq = 0u64;
@@ -184,7 +197,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             take_grant(&mut state);
             while let Some((h, b)) = state.next_resend(x2c_shared::time::monotonic_ns()) {
                 let b = b.clone();
-                put(b, h)?;
+                put(b, h);
                 add(&ctx.stats.resent, 1);
             }
             if !state.can_take() {
@@ -212,7 +225,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
                 oldest: seq,
             }
         };
-        put(bytes, h)?;
+        put(bytes, h);
     }
     Ok(())
 }

@@ -1,11 +1,12 @@
 //! The Zenoh session of a host's bridge: endpoints, mutual TLS, the access control, sizes and
 //! the lease; and the count of connections Zenoh refused.
 //!
-//! Each host's bridge listens on its own `[hosts]` endpoint and connects to every other
-//! host's (`reach` when set); multicast and gossip scouting are off, so only configured
-//! endpoints are ever used. Every endpoint is TLS with mutual authentication: `tls/` with the
-//! lab's certificates, `tcp/` (loopback only) with identities x2c makes for the set
-//! (`credentials`). Zenoh retries a lost connection with back-off by itself.
+//! Each host's bridge listens on its own `[hosts]` endpoint and connects to the other hosts'
+//! (`reach` when set); multicast and gossip scouting are off, so only configured endpoints
+//! are ever used. Every connection is authenticated: `tls/` endpoints with mutual TLS and the
+//! lab's certificates; `tcp/` endpoints (loopback only) with a user name and password per
+//! identity that x2c makes for the set (`credentials`: why not TLS there, and who dials whom).
+//! Zenoh retries a lost connection with back-off by itself.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -13,7 +14,6 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
 use x2c_shared::config::PipelineConfig;
-use x2c_shared::hosts::Endpoint;
 
 use crate::plan::{Payload, Plan};
 
@@ -29,24 +29,40 @@ pub fn set(z: &mut zenoh::Config, key: &str, value: serde_json::Value) -> Result
         .map_err(|e| anyhow::anyhow!("zenoh config {key}: {e}"))
 }
 
-/// The Zenoh locator of an endpoint: always TLS (see the module docs).
-pub fn locator(ep: &Endpoint) -> String {
-    Endpoint {
-        tls: true,
-        ..ep.clone()
-    }
-    .to_string()
+/// A TLS identity: the lab's CA, the certificate (common name = the identity) and its key.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TlsFiles {
+    pub ca: PathBuf,
+    pub cert: PathBuf,
+    pub key: PathBuf,
 }
 
-/// Where `name`'s TLS identity is: the lab's files for a `tls/` set, the set's generated
-/// ones for a loopback set (made now if missing).
-pub fn identity_of(cfg: &PipelineConfig, name: &str) -> Result<crate::credentials::Identity> {
-    let tls = cfg
-        .host_names()
+/// How one identity of the set authenticates.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Identity {
+    /// `tls/` sets: mutual TLS.
+    Tls(TlsFiles),
+    /// `tcp/` sets (loopback): a user name and password.
+    Login(crate::credentials::Login),
+}
+
+/// Whether the set runs over TLS (else: loopback TCP with logins).
+pub fn is_tls(cfg: &PipelineConfig) -> bool {
+    cfg.host_names()
         .iter()
-        .any(|h| cfg.endpoint_of(h).is_some_and(|e| e.tls));
-    if !tls {
-        return Ok(crate::credentials::identity(cfg, name)?);
+        .any(|h| cfg.endpoint_of(h).is_some_and(|e| e.tls))
+}
+
+/// Whether `host` dials `peer` (loopback sets connect each pair one way: see `credentials`).
+pub fn dials(cfg: &PipelineConfig, host: &str, peer: &str) -> bool {
+    host != peer && (is_tls(cfg) || host < peer)
+}
+
+/// Where `name`'s identity is: the lab's files for a `tls/` set, the set's login for a
+/// loopback set (made now if missing).
+pub fn identity_of(cfg: &PipelineConfig, name: &str) -> Result<Identity> {
+    if !is_tls(cfg) {
+        return Ok(Identity::Login(crate::credentials::login(cfg, name)?));
     }
     let entry = cfg.hosts.get(name).with_context(|| {
         format!(
@@ -58,11 +74,11 @@ pub fn identity_of(cfg: &PipelineConfig, name: &str) -> Result<crate::credential
             .map(|p| cfg.base_dir().join(p))
             .unwrap_or_default()
     };
-    Ok(crate::credentials::Identity {
+    Ok(Identity::Tls(TlsFiles {
         ca: path(&entry.tls_ca),
         cert: path(&entry.tls_cert),
         key: path(&entry.tls_key),
-    })
+    }))
 }
 
 /// The largest message any stream of the set carries, plus room for Zenoh's framing: what a
@@ -84,15 +100,33 @@ pub fn max_message_size(cfg: &PipelineConfig) -> usize {
     largest_payload + MESSAGE_OVERHEAD
 }
 
-/// The TLS part of a session's config for `id`.
-pub fn set_tls(z: &mut zenoh::Config, id: &crate::credentials::Identity) -> Result<()> {
-    let s = |p: &PathBuf| serde_json::Value::from(p.display().to_string());
-    set(z, "transport/link/tls/root_ca_certificate", s(&id.ca))?;
-    set(z, "transport/link/tls/listen_certificate", s(&id.cert))?;
-    set(z, "transport/link/tls/listen_private_key", s(&id.key))?;
-    set(z, "transport/link/tls/connect_certificate", s(&id.cert))?;
-    set(z, "transport/link/tls/connect_private_key", s(&id.key))?;
-    set(z, "transport/link/tls/enable_mtls", true.into())
+/// The authentication part of a session's config for `id`.
+pub fn set_identity(z: &mut zenoh::Config, id: &Identity) -> Result<()> {
+    match id {
+        Identity::Tls(t) => {
+            let s = |p: &PathBuf| serde_json::Value::from(p.display().to_string());
+            set(z, "transport/link/tls/root_ca_certificate", s(&t.ca))?;
+            set(z, "transport/link/tls/listen_certificate", s(&t.cert))?;
+            set(z, "transport/link/tls/listen_private_key", s(&t.key))?;
+            set(z, "transport/link/tls/connect_certificate", s(&t.cert))?;
+            set(z, "transport/link/tls/connect_private_key", s(&t.key))?;
+            set(z, "transport/link/tls/enable_mtls", true.into())
+        }
+        Identity::Login(l) => {
+            set(z, "id", l.zid().into())?;
+            set(z, "transport/auth/usrpwd/user", l.user.clone().into())?;
+            set(
+                z,
+                "transport/auth/usrpwd/password",
+                l.password.clone().into(),
+            )?;
+            set(
+                z,
+                "transport/auth/usrpwd/dictionary_file",
+                l.users_file.display().to_string().into(),
+            )
+        }
+    }
 }
 
 /// The Zenoh configuration of `host`'s session (see the module docs).
@@ -103,16 +137,16 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
     let connect: Vec<String> = cfg
         .host_names()
         .into_iter()
-        .filter(|h| *h != host)
+        .filter(|h| dials(cfg, host, h))
         .filter_map(|h| cfg.reach_of(h))
-        .map(|e| locator(&e))
+        .map(|e| e.to_string())
         .collect();
     let mut z = zenoh::Config::default();
     set(&mut z, "mode", "peer".into())?;
     set(
         &mut z,
         "listen/endpoints",
-        serde_json::json!([locator(&me)]),
+        serde_json::json!([me.to_string()]),
     )?;
     set(&mut z, "connect/endpoints", serde_json::json!(connect))?;
     set(&mut z, "scouting/multicast/enabled", false.into())?;
@@ -123,13 +157,17 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
         "transport/link/rx/max_message_size",
         max_message_size(cfg).into(),
     )?;
-    set_tls(&mut z, &identity_of(cfg, host)?)?;
-    set(&mut z, "access_control", crate::acl::access_control(cfg))?;
+    set_identity(&mut z, &identity_of(cfg, host)?)?;
+    set(
+        &mut z,
+        "access_control",
+        crate::acl::access_control(cfg, host)?,
+    )?;
     Ok(z)
 }
 
 /// Counts the connections Zenoh refused at connect. Zenoh says so only in its log (the TLS
-/// acceptor's warning; the session handshake's error line), so this layer of the bridge's
+/// acceptor's warning; the session handshake's lines), so this layer of the bridge's
 /// `tracing` subscriber reads those events, whatever `RUST_LOG` lets through to stderr.
 #[derive(Clone, Default)]
 pub struct Refusals {
@@ -170,13 +208,14 @@ impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for Refusals {
         let why = m.0.split(". Hint:").next().unwrap_or_default().to_string();
         let tls_accept = event.metadata().target().starts_with("zenoh_link_tls")
             && m.0.contains("Hint: increase the system open file limit");
-        // After TLS, Zenoh's own handshake: its failures are errors (a duplicate link between
-        // two peers that dial each other is only a debug line, and no refusal).
+        // Zenoh's own handshake: a missing or wrong login is a debug line naming the
+        // user/password extension; other refusals are errors (a duplicate link between two
+        // peers is only a debug line, and no refusal).
         let handshake = event
             .metadata()
             .target()
             .starts_with("zenoh_transport::unicast::establishment::accept")
-            && *event.metadata().level() == tracing::Level::ERROR;
+            && (*event.metadata().level() == tracing::Level::ERROR || m.0.contains("UsrPwd"));
         if tls_accept || handshake {
             self.count.fetch_add(1, Ordering::Relaxed);
             if let Ok(mut l) = self.last.lock() {
@@ -193,7 +232,7 @@ impl Refusals {
     ) -> impl tracing_subscriber::Layer<tracing_subscriber::Registry> + Send + Sync + 'static {
         use tracing_subscriber::Layer;
         self.clone()
-            .with_filter(tracing_subscriber::filter::filter_fn(|m| refusal_site(m)))
+            .with_filter(tracing_subscriber::filter::filter_fn(refusal_site))
     }
 }
 
@@ -201,7 +240,7 @@ fn refusal_site(meta: &tracing::Metadata<'_>) -> bool {
     let t = meta.target();
     (t.starts_with("zenoh_link_tls") && *meta.level() <= tracing::Level::WARN)
         || (t.starts_with("zenoh_transport::unicast::establishment::accept")
-            && *meta.level() == tracing::Level::ERROR)
+            && *meta.level() <= tracing::Level::DEBUG)
 }
 
 #[cfg(test)]
@@ -210,21 +249,25 @@ mod tests {
     use std::path::Path;
 
     #[test]
-    fn a_loopback_set_is_tls_with_its_own_identities_and_bounded_messages() {
+    fn a_loopback_set_logs_in_dials_one_way_and_bounds_its_messages() {
         let dir = std::env::temp_dir().join(format!("x2c-session-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("dir");
-        let cfg =
+        let mut cfg =
             PipelineConfig::parse(crate::plan::tests::TWO, &dir.join("h2.toml")).expect("config");
-        let mut cfg = cfg;
         cfg.source_path = Some(dir.join("h2.toml"));
-        let z = zenoh_config(&cfg, "robot").expect("config");
-        let listen = z.get_json("listen/endpoints").expect("listen");
-        assert!(listen.contains("tls/127.0.0.1:17448"), "{listen}");
-        let connect = z.get_json("connect/endpoints").expect("connect");
-        assert!(connect.contains("tls/127.0.0.1:17447"), "{connect}");
-        assert!(dir.join("h2.credentials/robot.key").exists());
-        let max: usize = z
+        let robot = zenoh_config(&cfg, "robot").expect("config");
+        let listen = robot.get_json("listen/endpoints").expect("listen");
+        assert!(listen.contains("tcp/127.0.0.1:17448"), "{listen}");
+        // robot < vision: the robot dials, the vision host only listens.
+        let connect = robot.get_json("connect/endpoints").expect("connect");
+        assert!(connect.contains("tcp/127.0.0.1:17447"), "{connect}");
+        let vision = zenoh_config(&cfg, "vision").expect("config");
+        assert_eq!(vision.get_json("connect/endpoints").expect("connect"), "[]");
+        let user = robot.get_json("transport/auth/usrpwd/user").expect("user");
+        assert_eq!(user, "\"robot\"");
+        assert!(dir.join("h2.credentials/users").exists());
+        let max: usize = robot
             .get_json("transport/link/rx/max_message_size")
             .expect("max")
             .parse()
@@ -234,7 +277,7 @@ mod tests {
             max,
             std::mem::size_of::<x2c_shared::msg::PreviewMsg>() + 4096
         );
-        let acl = z
+        let acl = robot
             .get_json("access_control/default_permission")
             .expect("acl");
         assert!(acl.contains("deny"));

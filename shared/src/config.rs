@@ -34,7 +34,7 @@ pub struct PipelineSection {
     #[serde(default = "default_block_timeout_ms")]
     pub block_timeout_ms: u64,
     /// Multi-host sets on loopback (`tcp/` endpoints): the folder where the bridges keep the
-    /// set's TLS identities, made on the first start (mode 0700, keys 0600; see
+    /// set's logins, made on the first start (mode 0700, `users` 0600; see
     /// `x2c_bridge::credentials`). Default: `<config file stem>.credentials` beside the config.
     #[serde(default)]
     pub credentials: Option<PathBuf>,

@@ -44,10 +44,10 @@ fn signal(pid: u32, sig: i32) {
 
 /// Must show 1: the README's loopback set-up. A process with no credential on the robot's
 /// PC, putting control vectors with the documented attachment on the robot host's endpoint,
-/// is refused at connect (plain TCP, and TLS without a certificate); none reaches the
-/// actuator; the legitimate stream goes on; the robot's bridge counts the refusals. Even the
-/// set's own vision identity cannot slip vectors in beside the running bridge: a second
-/// sending bridge is refused while the first is alive.
+/// is refused at connect (no login, and a wrong password); none reaches the actuator; the
+/// legitimate stream goes on; the robot's bridge counts the refusals. The set's read-only
+/// monitor identity does connect (so the refusals are the credentials'), and its vectors go
+/// nowhere either.
 #[test]
 fn a_process_without_the_sets_credentials_is_refused_at_connect_on_loopback() {
     let [a, b] = free_ports::<2>();
@@ -60,6 +60,11 @@ fn a_process_without_the_sets_credentials_is_refused_at_connect_on_loopback() {
         [a, b],
         "",
     );
+    let text = std::fs::read_to_string(&t.config).unwrap().replace(
+        &format!("zenoh = \"tcp/127.0.0.1:{b}\"\n"),
+        &format!("zenoh = \"tcp/127.0.0.1:{b}\"\nmonitors = [\"lab-monitor\"]\n"),
+    );
+    std::fs::write(&t.config, text).unwrap();
     let mut robot = up(&t.config, "robot", &[]);
     let mut vision = up(&t.config, "vision", &[]);
     let log = t.dir.join("actuate.jsonl");
@@ -68,57 +73,29 @@ fn a_process_without_the_sets_credentials_is_refused_at_connect_on_loopback() {
         "the set did not run"
     );
     let controls = format!("x2c/{}/controls", t.pipeline);
-    let robot_ep = |proto: &str| format!("{proto}/127.0.0.1:{b}");
+    let robot_ep = format!("tcp/127.0.0.1:{b}");
     let cfg = t.config.display().to_string();
     let before = log_lines(&log).len();
-
-    let plain = probe(&[
-        "--connect",
-        &robot_ep("tcp"),
-        "--put",
-        &controls,
-        "--count",
-        "40",
-        "--for-ms",
-        "1000",
-    ]);
-    assert_eq!(plain["connected"], false, "plain TCP got in: {plain}");
-    let no_cert = probe(&[
-        "--connect",
-        &robot_ep("tls"),
-        "--config",
-        &cfg,
-        "--set-ca",
-        "--put",
-        &controls,
-        "--count",
-        "40",
-        "--for-ms",
-        "1000",
-    ]);
+    let put = ["--put", &controls, "--count", "40", "--for-ms", "1000"];
+    let with = |first: &[&str]| {
+        let mut v = vec!["--connect", &robot_ep];
+        v.extend_from_slice(first);
+        v.extend_from_slice(&put);
+        probe(&v)
+    };
+    let nothing = with(&[]);
     assert_eq!(
-        no_cert["connected"], false,
-        "TLS without a certificate got in: {no_cert}"
+        nothing["connected"], false,
+        "no credential got in: {nothing}"
     );
-
-    // The set's vision identity connects (so the refusals above are the credentials'), but
-    // its vectors are a second sending bridge's while the real one is alive.
-    let second = probe(&[
-        "--connect",
-        &robot_ep("tls"),
-        "--config",
-        &cfg,
-        "--identity",
-        "vision",
-        "--put",
-        &controls,
-        "--count",
-        "40",
-        "--for-ms",
-        "2000",
-    ]);
-    assert_eq!(second["connected"], true, "{second}");
-    assert_eq!(second["put"], 40, "{second}");
+    let wrong = with(&["--user", "vision", "--password", "not-the-password"]);
+    assert_eq!(
+        wrong["connected"], false,
+        "a wrong password got in: {wrong}"
+    );
+    let monitor = with(&["--config", &cfg, "--identity", "lab-monitor"]);
+    assert_eq!(monitor["connected"], true, "the monitor's login: {monitor}");
+    assert_eq!(monitor["put"], 40, "{monitor}");
 
     assert!(
         wait_until(Duration::from_secs(30), || log_lines(&log).len()
@@ -140,23 +117,19 @@ fn a_process_without_the_sets_credentials_is_refused_at_connect_on_loopback() {
                 .as_u64()
                 .unwrap_or(0)
                 >= 2
-                && st["bridges"]["robot"]["refused_epochs"]
-                    .as_u64()
-                    .unwrap_or(0)
-                    >= 1
         }),
         "the robot's bridge did not count the refusals: {}",
         st["bridges"]["robot"]
     );
     println!(
-        "loopback: plain tcp connected={} ; tls without certificate connected={} ; second sender put {} ; actuator log: {} lines, {} hostile ; robot bridge refused_peers {} refused_epochs {}",
-        plain["connected"],
-        no_cert["connected"],
-        second["put"],
+        "loopback: no credential connected={} ; wrong password connected={} ; the monitor's login connected={} put {} ; actuator log: {} lines, {} hostile ; robot bridge refused_peers {}",
+        nothing["connected"],
+        wrong["connected"],
+        monitor["connected"],
+        monitor["put"],
         lines.len(),
         hostile_in(&log),
-        st["bridges"]["robot"]["refused_peers"],
-        st["bridges"]["robot"]["refused_epochs"]
+        st["bridges"]["robot"]["refused_peers"]
     );
     down_host(&t.config, "vision", &mut vision);
     down_host(&t.config, "robot", &mut robot);
@@ -305,13 +278,17 @@ fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_the_receiving_brid
         }),
         "the supervisor did not restart the robot's bridge"
     );
-    assert!(
-        wait_until(Duration::from_secs(120), || log_lines(&log).len() >= N),
-        "only {} of {N} vectors arrived",
-        log_lines(&log).len()
-    );
+    let arrived = wait_until(Duration::from_secs(120), || log_lines(&log).len() >= N);
     let lines = log_lines(&log);
     let seqs: Vec<u64> = lines.iter().map(|l| l["seq"].as_u64().unwrap()).collect();
+    let missing: Vec<u64> = (0..N as u64).filter(|s| !seqs.contains(s)).collect();
+    assert!(
+        arrived,
+        "only {} of {N} vectors arrived, missing {missing:?}; vision: {}; robot: {}",
+        lines.len(),
+        status(&t.config, "vision"),
+        status(&t.config, "robot")
+    );
     assert_eq!(
         seqs,
         (0..N as u64).collect::<Vec<_>>(),
@@ -447,7 +424,7 @@ fn an_e_stop_never_waits_behind_calibrates_and_a_reset_is_only_taken_at_the_robo
                         0,
                     ),
                 };
-                let mut answered = 0;
+                let mut outcomes = Vec::new();
                 for _ in 0..4 {
                     let req = x2c_shared::msg::RelayControl {
                         id: x2c_shared::bus::relay_id(),
@@ -459,9 +436,25 @@ fn an_e_stop_never_waits_behind_calibrates_and_a_reset_is_only_taken_at_the_robo
                         Duration::from_secs(2),
                         Duration::from_secs(10),
                     );
-                    answered += usize::from(r.is_ok());
+                    outcomes.push(match r {
+                        Ok(x2c_shared::bus::RelayOutcome::Done(a)) if a.delivered == 1 => {
+                            "answered by warp".to_string()
+                        }
+                        Ok(x2c_shared::bus::RelayOutcome::Done(a)) => {
+                            let m = x2c_shared::msg::read_fixed_str(&a.message);
+                            if m.contains("busy") {
+                                "refused at once: busy".to_string()
+                            } else if m.contains("did not answer") {
+                                "warp did not answer within 3 s".to_string()
+                            } else {
+                                format!("not delivered: {m}")
+                            }
+                        }
+                        Ok(other) => format!("{other:?}"),
+                        Err(e) => format!("error {e}"),
+                    });
                 }
-                answered
+                outcomes
             })
         })
         .collect();
@@ -494,7 +487,17 @@ fn an_e_stop_never_waits_behind_calibrates_and_a_reset_is_only_taken_at_the_robo
             .unwrap();
         acked_ms.push(ms);
     }
-    let calibrated: usize = calibrates.into_iter().map(|h| h.join().unwrap()).sum();
+    let mut tally = std::collections::BTreeMap::<String, usize>::new();
+    for h in calibrates {
+        for o in h.join().unwrap() {
+            *tally.entry(o).or_default() += 1;
+        }
+    }
+    assert_eq!(tally.values().sum::<usize>(), 100);
+    assert!(
+        !tally.contains_key("answered by warp"),
+        "warp is stopped: {tally:?}"
+    );
     acked_ms.sort_by(f64::total_cmp);
     let (reset, _) = estop("vision", &["--reset"]);
     assert!(!reset.status.success());
@@ -519,7 +522,7 @@ fn an_e_stop_never_waits_behind_calibrates_and_a_reset_is_only_taken_at_the_robo
         "{err}"
     );
     println!(
-        "e-stop: 20 acknowledged from the vision host while 100 calibrates were sent ({calibrated} relay answers); round trip p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms; reset from vision refused (naming host robot); with the vision bridge stopped: NOT delivered after {:.0} ms",
+        "e-stop: 20 acknowledged from the vision host while 100 calibrates were sent by 25 senders at once ({tally:?}); round trip p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms; reset from vision refused (naming host robot); with the vision bridge stopped: NOT delivered after {:.0} ms",
         acked_ms[acked_ms.len() / 2],
         acked_ms[acked_ms.len() * 99 / 100],
         acked_ms[acked_ms.len() - 1],

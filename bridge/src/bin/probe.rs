@@ -2,10 +2,11 @@
 //! robot's PC or the lab network could, and reports what it could do: publish (`--put`),
 //! receive (`--sub`), answer queries for a key (`--queryable`) or ask one (`--get`). Whatever
 //! it sends is marked (a control vector of stream id 0xBAD, every value out of range), and
-//! whatever it receives is counted, marked or not. With `--cert`/`--key` (or `--identity NAME
-//! --config C`: that identity's files) it presents a certificate; without, it has none;
-//! `tcp/` speaks plain TCP. The bridges' TLS and access control must turn it away unless the
-//! identity may do what it tries. Prints one JSON object.
+//! whatever it receives is counted, marked or not. It presents what it is given: a
+//! certificate (`--cert`/`--key`, TLS), a login (`--user`/`--password`, loopback TCP), or one
+//! of the set's identities (`--identity NAME --config C`); or nothing at all. The bridges'
+//! authentication and access control must turn it away unless the identity may do what it
+//! tries. Prints one JSON object.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -34,9 +35,11 @@ struct Args {
     identity: Option<String>,
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Trust the set's CA (from --config) without presenting any certificate.
-    #[arg(long, requires = "config")]
-    set_ca: bool,
+    /// Log in with this user name and password (loopback sets).
+    #[arg(long, requires = "password")]
+    user: Option<String>,
+    #[arg(long)]
+    password: Option<String>,
     /// Publish this many marked control vectors on this key, with the documented attachment.
     #[arg(long)]
     put: Option<String>,
@@ -63,21 +66,18 @@ fn config(a: &Args) -> anyhow::Result<zenoh::Config> {
     set(&mut z, "connect/endpoints", serde_json::json!([a.connect]))?;
     set(&mut z, "scouting/multicast/enabled", false.into())?;
     set(&mut z, "scouting/gossip/enabled", false.into())?;
-    let cfg = match &a.config {
-        Some(c) => Some(x2c_shared::config::PipelineConfig::load(c)?),
-        None => None,
-    };
-    if let (Some(name), Some(cfg)) = (&a.identity, &cfg) {
-        let id = x2c_bridge::session::identity_of(cfg, name)?;
-        x2c_bridge::session::set_tls(&mut z, &id)?;
+    if let (Some(name), Some(c)) = (&a.identity, &a.config) {
+        let cfg = x2c_shared::config::PipelineConfig::load(c)?;
+        let id = x2c_bridge::session::identity_of(&cfg, name)?;
+        x2c_bridge::session::set_identity(&mut z, &id)?;
         return Ok(z);
     }
+    if let (Some(u), Some(p)) = (&a.user, &a.password) {
+        set(&mut z, "transport/auth/usrpwd/user", u.clone().into())?;
+        set(&mut z, "transport/auth/usrpwd/password", p.clone().into())?;
+    }
     let s = |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string());
-    let ca = match (&cfg, a.set_ca) {
-        (Some(cfg), true) => Some(cfg.credentials_dir().join("ca.pem").display().to_string()),
-        _ => s(&a.ca),
-    };
-    if let Some(ca) = ca {
+    if let Some(ca) = s(&a.ca) {
         set(&mut z, "transport/link/tls/root_ca_certificate", ca.into())?;
     }
     if let (Some(c), Some(k)) = (s(&a.cert), s(&a.key)) {
