@@ -38,8 +38,10 @@ impl Source {
     fn open(ctx: &Ctx, bus: &Bus, s: &DataStream) -> Result<Source> {
         Ok(match s.payload {
             Payload::Frames { .. } => Source::Frames(bus.frame_receiver(&s.service)?),
+            // Replaying: after a restart of this bridge, the vectors its predecessor held
+            // come again from the producer's history (duplicates are dropped downstream).
             Payload::Controls => Source::Controls(
-                bus.receiver(&s.service)?,
+                bus.replaying_receiver(&s.service)?,
                 Admission::new(ctx.supervisor_pid, "x2c-regress"),
             ),
             Payload::Truth => Source::Truth(bus.advisory_receiver(&s.service)?),

@@ -227,9 +227,10 @@ fn over_tls_a_vision_identity_cannot_speak_for_the_robot() {
 /// Must show 3: lossless, every connection through a relay. The relays are blackholed for
 /// 1.5 s mid-stream (block_timeout_ms 5000, 600 frames at 30 fps, the actuator's default
 /// input rules), then the robot's bridge is SIGKILLed mid-stream and restarted by its
-/// supervisor: every seq reaches the actuator once, in order, and the bridges report 0 lost.
+/// supervisor, then the vision host's (the sending side): every seq reaches the actuator
+/// once, in order, and the bridges report 0 lost.
 #[test]
-fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_the_receiving_bridge() {
+fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_either_bridge() {
     const N: usize = 600;
     let [a, b] = free_ports::<2>();
     let (ra, rb) = (Relay::start(a), Relay::start(b));
@@ -278,6 +279,24 @@ fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_the_receiving_brid
         }),
         "the supervisor did not restart the robot's bridge"
     );
+    // Then the sending side: the vision host's bridge, which holds what is in flight.
+    assert!(
+        wait_until(Duration::from_secs(60), || log_lines(&log).len() >= 450),
+        "the stream did not resume after the robot bridge's restart: {} lines",
+        log_lines(&log).len()
+    );
+    let sender = pid_of(&status(&t.config, "vision"), "bridges", "vision");
+    assert_ne!(sender, 0);
+    let sender_killed_ns = x2c_shared::time::monotonic_ns();
+    signal(sender, libc::SIGKILL);
+    let mut sender_new = 0;
+    assert!(
+        wait_until(Duration::from_secs(60), || {
+            sender_new = pid_of(&status(&t.config, "vision"), "bridges", "vision");
+            sender_new != 0 && sender_new != sender
+        }),
+        "the supervisor did not restart the vision host's bridge"
+    );
     let arrived = wait_until(Duration::from_secs(120), || log_lines(&log).len() >= N);
     let lines = log_lines(&log);
     let seqs: Vec<u64> = lines.iter().map(|l| l["seq"].as_u64().unwrap()).collect();
@@ -294,12 +313,16 @@ fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_the_receiving_brid
         (0..N as u64).collect::<Vec<_>>(),
         "every seq once, in order"
     );
-    let resumed_ns = lines
-        .iter()
-        .map(|l| l["recv_ns"].as_u64().unwrap())
-        .filter(|&r| r > killed_ns)
-        .min()
-        .unwrap();
+    let resumed_after = |killed: u64| {
+        lines
+            .iter()
+            .map(|l| l["recv_ns"].as_u64().unwrap())
+            .filter(|&r| r > killed)
+            .min()
+            .unwrap_or(killed)
+            - killed
+    };
+    let (resumed, sender_resumed) = (resumed_after(killed_ns), resumed_after(sender_killed_ns));
     let refused_old = lines
         .iter()
         .filter(|l| l["held"].as_u64() == Some(0x3fff_ffff))
@@ -309,8 +332,9 @@ fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_the_receiving_brid
         assert_eq!(s["bridges"][h]["lost"], 0, "{h}: {}", s["bridges"][h]);
     }
     println!(
-        "lossless: {N} of {N} seqs once, in order; robot bridge {old} -> {new}, first vector {:.0} ms after the SIGKILL (block_timeout_ms 5000); {refused_old} vectors refused by the gate as too old (logged, not actuated); vision bridge resent {} ; robot bridge duplicates {} lost 0, vision lost 0",
-        (resumed_ns - killed_ns) as f64 / 1e6,
+        "lossless: {N} of {N} seqs once, in order; robot bridge {old} -> {new}, first vector {:.0} ms after its SIGKILL; vision bridge {sender} -> {sender_new}, first vector {:.0} ms after its SIGKILL (block_timeout_ms 5000); {refused_old} vectors refused by the gate as too old (logged, not actuated); vision bridge resent {} ; robot bridge duplicates {} lost 0, vision lost 0",
+        resumed as f64 / 1e6,
+        sender_resumed as f64 / 1e6,
         vs["bridges"]["vision"]["resent"],
         rs["bridges"]["robot"]["duplicates"],
     );

@@ -124,6 +124,7 @@ impl Bus {
             link,
             max_bytes,
             undelivered,
+            lossless: (self.mode == DeliveryMode::Lossless).then_some(self.block_timeout),
             svc,
         })
     }
@@ -156,6 +157,8 @@ pub struct FrameSender {
     link: ProducerLink,
     max_bytes: usize,
     undelivered: Arc<AtomicU64>,
+    /// Lossless: how long a send waits for a consumer when there is none.
+    lossless: Option<Duration>,
     svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
 }
 
@@ -200,6 +203,12 @@ impl FrameSender {
                 max: self.max_bytes,
             });
         }
+        super::messages::await_consumer(
+            self.lossless,
+            &self.undelivered,
+            || self.svc.dynamic_config().number_of_subscribers(),
+            |t| self.wait_for_consumers(1, t),
+        );
         let mut sample = self
             .publisher
             .loan_slice_uninit(len)

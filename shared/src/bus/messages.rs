@@ -30,35 +30,57 @@ impl Bus {
             .map_err(err("service", service))
     }
 
+    /// The service of fixed-size messages that follow the delivery mode (control vectors):
+    /// lossless keeps a history of [`limits::CONTROL_QUEUE`] (see there).
+    fn mode_service<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>, BusError>
+    {
+        let (overflow, history, buffer) = match self.mode {
+            DeliveryMode::Lossless => (false, limits::CONTROL_QUEUE, limits::CONTROL_QUEUE),
+            DeliveryMode::Realtime => (true, 0, limits::SMALL_BUFFER),
+        };
+        self.small_service::<T>(
+            service,
+            overflow,
+            history,
+            buffer,
+            limits::SMALL_SUBSCRIBERS,
+        )
+    }
+
     /// Sender of fixed-size messages that follow the delivery mode (control vectors).
     pub fn sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
         &self,
         service: &str,
     ) -> Result<Sender<T>, BusError> {
-        let lossless = self.mode == DeliveryMode::Lossless;
-        let svc = self.small_service::<T>(
-            service,
-            !lossless,
-            0,
-            limits::SMALL_BUFFER,
-            limits::SMALL_SUBSCRIBERS,
-        )?;
-        self.make_sender(svc, service, lossless)
+        let svc = self.mode_service::<T>(service)?;
+        self.make_sender(svc, service, self.mode == DeliveryMode::Lossless)
     }
 
+    /// A consumer of what [`Bus::sender`] sends, from now on.
     pub fn receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
         &self,
         service: &str,
     ) -> Result<Receiver<T>, BusError> {
-        let lossless = self.mode == DeliveryMode::Lossless;
-        let svc = self.small_service::<T>(
-            service,
-            !lossless,
-            0,
-            limits::SMALL_BUFFER,
-            limits::SMALL_SUBSCRIBERS,
-        )?;
+        let svc = self.mode_service::<T>(service)?;
         self.make_receiver(svc, service, 0)
+    }
+
+    /// [`Bus::receiver`] that first gets the publishers' history (lossless: the last
+    /// [`limits::CONTROL_QUEUE`] messages): a bridge that restarted re-sends what its
+    /// predecessor held, and the consumer on the other host drops what it already has.
+    pub fn replaying_receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<Receiver<T>, BusError> {
+        let svc = self.mode_service::<T>(service)?;
+        let history = match self.mode {
+            DeliveryMode::Lossless => limits::CONTROL_QUEUE,
+            DeliveryMode::Realtime => 0,
+        };
+        self.make_receiver(svc, service, history)
     }
 
     /// Sender of advisory messages (ground truth): never blocks, overflows oldest first.
@@ -212,6 +234,7 @@ impl Bus {
             publisher,
             link,
             undelivered,
+            lossless: lossless.then_some(self.block_timeout),
             svc,
         })
     }
@@ -222,10 +245,8 @@ impl Bus {
         service: &str,
         history: usize,
     ) -> Result<Receiver<T>, BusError> {
-        let mut b = svc.subscriber_builder();
-        if history > 0 {
-            b = b.history_request(history);
-        }
+        // Explicitly: without a request iceoryx2 hands a new subscriber the whole history.
+        let b = svc.subscriber_builder().history_request(history);
         let subscriber = b.create().map_err(err("subscriber", service))?;
         let svc = Rc::new(svc);
         let registry = svc.clone();
@@ -262,6 +283,9 @@ pub struct Sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
     publisher: Publisher<Ipc, T, ()>,
     link: ProducerLink,
     undelivered: Arc<AtomicU64>,
+    /// Lossless: how long a send waits for a consumer when there is none (see
+    /// [`await_consumer`]).
+    lossless: Option<Duration>,
     svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
 }
 
@@ -272,6 +296,12 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
     /// [`Sender::send`], returning how many consumers took the message (0: none connected, or
     /// each stayed full past the bounded wait).
     pub fn send_counted(&self, value: T) -> Result<usize, BusError> {
+        await_consumer(
+            self.lossless,
+            &self.undelivered,
+            || self.svc.dynamic_config().number_of_subscribers(),
+            |t| self.wait_for_consumers(1, t),
+        );
         let n = self
             .publisher
             .send_copy(value)
@@ -406,5 +436,23 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Receiver<T> {
             last = Some(v);
         }
         Ok(last)
+    }
+}
+
+/// Lossless producers: a message sent while no consumer is connected would go to nobody,
+/// uncounted (a consumer that crashed and is restarting, a bridge being restarted), so a send
+/// first waits for one, as long as a full consumer would hold it (`block_timeout_ms`); past
+/// that the message is sent anyway (it stays in the service's history for a consumer that
+/// comes later) and counted undelivered.
+pub(super) fn await_consumer(
+    lossless: Option<Duration>,
+    undelivered: &AtomicU64,
+    consumers: impl Fn() -> usize,
+    wait: impl FnOnce(Duration) -> Result<(), BusError>,
+) {
+    if let Some(timeout) = lossless {
+        if consumers() == 0 && wait(timeout).is_err() {
+            undelivered.fetch_add(1, Ordering::Relaxed);
+        }
     }
 }

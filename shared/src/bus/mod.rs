@@ -53,6 +53,10 @@ pub mod limits {
     pub const FRAME_BUFFER: usize = 2;
     /// Realtime consumers hold the newest frame while they look for a newer one.
     pub const FRAME_BORROWED: usize = 2;
+    /// Lossless control vectors: each consumer's queue, and the history a publisher keeps, so
+    /// that a bridge that restarts (it held what was in flight to another host) is handed
+    /// the recent vectors again on connecting; the consumer drops what it already has.
+    pub const CONTROL_QUEUE: usize = 32;
     pub const SMALL_PUBLISHERS: usize = 2;
     pub const SMALL_SUBSCRIBERS: usize = 4;
     pub const SMALL_BUFFER: usize = 16;

@@ -142,6 +142,7 @@ impl Bus {
             std::thread::sleep(POLL);
         }
         let mut pending = Vec::new();
+        let mut poll = POLL;
         let mut deadline = take_deadline;
         let mut resend_at = Instant::now();
         let mut taken = false;
@@ -173,8 +174,13 @@ impl Bus {
                     RelayOutcome::NotTaken
                 });
             }
-            // Polling for at most an answer's time: cheaper than making a listener.
-            std::thread::sleep(POLL);
+            // Polling for at most an answer's time: cheaper than making a listener. Every 1 ms
+            // until the bridge has the request, then backing off to 8 ms (a calibrate may wait
+            // seconds; an e-stop's answer comes within tens of milliseconds).
+            std::thread::sleep(if taken { poll } else { POLL });
+            if taken {
+                poll = (poll * 2).min(POLL * 8);
+            }
         }
     }
 }
