@@ -192,7 +192,6 @@ fn grants(r: &Rights) -> Vec<(&'static str, &'static str, &BTreeSet<String>)> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::path::Path;
 
     fn cfg(warp_on: &str) -> PipelineConfig {
         static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);

@@ -246,7 +246,6 @@ fn refusal_site(meta: &tracing::Metadata<'_>) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::path::Path;
 
     #[test]
     fn a_loopback_set_logs_in_dials_one_way_and_bounds_its_messages() {
@@ -281,6 +280,5 @@ mod tests {
             .get_json("access_control/default_permission")
             .expect("acl");
         assert!(acl.contains("deny"));
-        let _ = Path::new("");
     }
 }
