@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Makes tests/fixtures/ssim: image pairs and scikit-image's SSIM of each, the reference that
-x2c's SSIM (dataset/src/ssim.rs) is tested against (dataset/tests/ssim.rs).
+x2c's SSIM (dataset/src/ssim.rs) is tested against (dataset/tests/it/ssim.rs).
 
 SSIM is computed exactly as x2c specifies it:
     structural_similarity(Ya, Yb, gaussian_weights=True, sigma=1.5,

@@ -25,6 +25,21 @@ pub const CLOCK_OFFSET_ENV: &str = "X2C_TEST_BRIDGE_CLOCK_OFFSET_NS";
 /// bridge's view of its clock jumps mid-run (a suspend, a VM pause).
 pub const CLOCK_STEP_ENV: &str = "X2C_TEST_BRIDGE_CLOCK_STEP";
 
+/// The bridge's executable, beside the command's; if it was not built (`make demo` builds a
+/// one-host set only), an error that says how to build it.
+pub fn require_binary() -> Result<PathBuf> {
+    let bin = bin_dir()?.join(BINARY);
+    if !bin.is_file() {
+        bail!(
+            "this set runs across hosts ([hosts]) and needs the bridge, {}, which is not built: \
+             run `make build`, or `cargo build --release -p x2c-bridge` (`cargo build -p \
+             x2c-bridge` beside a debug build)",
+            bin.display()
+        );
+    }
+    Ok(bin)
+}
+
 pub struct Keeper {
     procs: Procs<Bridge>,
     proc: Option<Proc<Bridge>>,
@@ -51,6 +66,7 @@ impl Keeper {
         echo_stderr: bool,
         bus: &Bus,
     ) -> Result<Keeper> {
+        require_binary()?;
         let mut k = Keeper {
             procs: Procs::new(),
             proc: None,

@@ -156,14 +156,19 @@ pub struct HostReport {
     pub clock_uncertainty_ns: u64,
 }
 
-/// `x2c record` as a child of the demo.
+/// `x2c record` as a child of the demo. Every wait on it is bounded: the demo never waits on
+/// an observer indefinitely (and the set itself never waits on it at all).
 struct Recorder {
     child: std::process::Child,
-    lines: std::io::Lines<std::io::BufReader<std::process::ChildStdout>>,
+    /// Its stdout, line by line, from a reader thread (so that a wait can time out).
+    lines: crossbeam_channel::Receiver<String>,
 }
 
+/// The longest the demo waits for the recorder to subscribe before it starts the set.
+const RECORDER_START_LIMIT: Duration = Duration::from_secs(60);
+
 impl Recorder {
-    /// Starts it and waits for its first line: it is subscribed to every channel then.
+    /// Starts it and waits (bounded) for its first line: it is subscribed to every channel then.
     fn start(pipeline: &str, out: &Path, fps: f64) -> Result<Recorder> {
         use std::io::BufRead;
         let exe = std::env::current_exe().context("locating the x2c executable")?;
@@ -185,26 +190,54 @@ impl Recorder {
             .spawn()
             .context("starting x2c record")?;
         let stdout = child.stdout.take().context("x2c record has no stdout")?;
-        let mut lines = std::io::BufReader::new(stdout).lines();
-        match lines.next() {
-            Some(Ok(l)) if l.contains("\"recording\"") => Ok(Recorder { child, lines }),
+        let (tx, lines) = crossbeam_channel::unbounded();
+        std::thread::Builder::new()
+            .name("record-stdout".into())
+            .spawn(move || {
+                for l in std::io::BufReader::new(stdout)
+                    .lines()
+                    .map_while(Result::ok)
+                {
+                    if tx.send(l).is_err() {
+                        break;
+                    }
+                }
+            })
+            .context("starting the recorder's reader")?;
+        let mut r = Recorder { child, lines };
+        match r.lines.recv_timeout(RECORDER_START_LIMIT) {
+            Ok(l) if l.contains("\"recording\"") => Ok(r),
+            Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
+                r.kill();
+                bail!("x2c record did not subscribe within {RECORDER_START_LIMIT:?}")
+            }
             _ => {
-                let status = child.wait().ok();
+                let status = r.child.wait().ok();
                 bail!("x2c record did not start ({status:?}; its error is above)")
             }
         }
     }
 
-    /// Waits up to `limit` for it to end by itself (the input stale), else stops it; returns
-    /// its JSON report.
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Waits up to `limit` for it to end by itself (the input stale), else stops it (SIGTERM,
+    /// then SIGKILL after another `limit`); returns its JSON report.
     fn finish(mut self, limit: Duration) -> Result<serde_json::Value> {
         let pid = self.child.id();
         if !crate::procs::wait_gone(pid, limit).unwrap_or(false) {
             // SAFETY: plain kill(2) of our own child, not yet reaped.
             unsafe { libc::kill(pid as i32, libc::SIGTERM) };
+            if !crate::procs::wait_gone(pid, limit).unwrap_or(false) {
+                self.kill();
+                bail!("x2c record did not stop within {limit:?} of SIGTERM: killed");
+            }
         }
-        let last = self.lines.by_ref().map_while(Result::ok).last();
         let status = self.child.wait().context("waiting for x2c record")?;
+        // It has exited: the reader thread ends at the pipe's end.
+        let last = self.lines.iter().last();
         if !status.success() {
             bail!("x2c record {status}");
         }

@@ -186,6 +186,41 @@ fn cpu_seconds() -> f64 {
     total
 }
 
+/// Tests: the recorder sleeps this many milliseconds after its first vector frame, as a slow
+/// ffmpeg start on a loaded machine holds its first write up; meanwhile the tick stream
+/// overflows (`limits::TICK_BUFFER`), so the accounting of unseen vectors is exercised.
+pub const STALL_ENV: &str = "X2C_TEST_RECORD_STALL_MS";
+
+fn stall_hook() -> Option<u64> {
+    std::env::var(STALL_ENV).ok().and_then(|v| v.parse().ok())
+}
+
+/// Exactly which control vectors the recorder never saw: each tick carries its actuator's
+/// running count of vectors commanded (`TickMsg::vectors`), so the ticks lost to an overflow
+/// (the recorder fell behind, at start-up its first write waits on ffmpeg) are accounted for,
+/// not only those it saw without their frames. Before this, a vector commanded in a lost tick
+/// was neither in the video nor counted `left_out`.
+#[derive(Debug, Default)]
+struct Accounting {
+    /// The newest count seen, per actuator process (a restarted one counts from 0).
+    seen: HashMap<u32, u64>,
+}
+
+impl Accounting {
+    /// How many vectors this actuator commanded that the recorder saw no tick of, given that
+    /// `t` starts a new vector (`new_vector`) or not.
+    fn unseen(&mut self, t: &TickMsg, new_vector: bool, subscribed_ns: u64) -> u64 {
+        let this = u64::from(new_vector);
+        match self.seen.insert(t.pid, t.vectors) {
+            Some(before) => t.vectors.saturating_sub(before).saturating_sub(this),
+            // It started after the recorder subscribed: all its vectors are the recording's.
+            None if t.started_ns >= subscribed_ns => t.vectors.saturating_sub(this),
+            // Attached to a running actuator: what it commanded before is not the recording's.
+            None => 0,
+        }
+    }
+}
+
 /// The sidecar path of a video: `<out>.frames.jsonl`.
 pub fn sidecar_of(out: &Path) -> PathBuf {
     let mut s = out.as_os_str().to_owned();
@@ -282,9 +317,6 @@ pub fn run(
         Duration::from_millis(10),
     )?;
     let names = bus.names().clone();
-    let ticks = bus.tick_receiver()?;
-    let rx_camera = bus.recording_receiver(&names.frames())?;
-    let rx_warped = bus.recording_receiver(&names.warped())?;
     if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -293,6 +325,12 @@ pub fn run(
     let sidecar_path = sidecar_of(&o.out);
     let sidecar = std::fs::File::create(&sidecar_path)
         .with_context(|| format!("creating {}", sidecar_path.display()))?;
+    // Subscribed last, just before the loop reads: what a running set sends from here on is
+    // the recording's to account for (see `Accounting`).
+    let subscribed_ns = x2c_shared::time::monotonic_ns();
+    let ticks = bus.tick_receiver()?;
+    let rx_camera = bus.recording_receiver(&names.frames())?;
+    let rx_warped = bus.recording_receiver(&names.warped())?;
     let mut w = Writer {
         report: RecordReport {
             out: o.out.clone(),
@@ -307,6 +345,8 @@ pub fn run(
         sidecar: std::io::BufWriter::new(sidecar),
     };
     subscribed();
+    let mut stall = stall_hook();
+    let mut accounting = Accounting::default();
     let (start, cpu0) = (Instant::now(), cpu_seconds());
     let mut camera = Panels::default();
     let mut warped = Panels::default();
@@ -350,7 +390,10 @@ pub fn run(
             last_tick = Some(t.tick);
             w.report.ticks_seen += 1;
             let source = t.source();
-            if source.is_some() && source != last_source {
+            let new_vector = source.is_some() && source != last_source;
+            // Vectors commanded in ticks that never reached the recorder: left out, counted.
+            w.report.left_out += accounting.unseen(t, new_vector, subscribed_ns);
+            if new_vector {
                 last_source = source;
                 let id = source.unwrap_or_default();
                 match camera.get(id) {
@@ -358,6 +401,11 @@ pub fn run(
                         w.frame(t, Some(id.1), Some(cam), warped.get(id), false)?;
                         shown = Some(id);
                         last_frame_ns = Some(t.t_ns);
+                        if let Some(ms) = stall.take() {
+                            // Test hook: as a slow ffmpeg start on a loaded machine holds the
+                            // first write up.
+                            std::thread::sleep(Duration::from_millis(ms));
+                        }
                     }
                     None => w.report.left_out += 1,
                 }
@@ -390,4 +438,42 @@ pub fn run(
     report.cpu_s = cpu_seconds() - cpu0;
     report.cpu_percent_of_core = 100.0 * report.cpu_s / report.wall_s.max(1e-9);
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tick(pid: u32, vectors: u64, started_ns: u64) -> TickMsg {
+        TickMsg {
+            tick: 0,
+            t_ns: 0,
+            stream_id: 1,
+            last_seq: vectors,
+            capture_ns: 0,
+            vectors,
+            started_ns,
+            pid,
+            flags: 0,
+            command: [0.0; x2c_shared::NUM_CONTROLS],
+        }
+    }
+
+    #[test]
+    fn every_vector_in_a_lost_tick_is_counted_once() {
+        let mut a = Accounting::default();
+        // An actuator that started after the recorder subscribed (at 100): its first tick the
+        // recorder reads already follows vector 3, so 1 and 2 were in lost ticks.
+        assert_eq!(a.unseen(&tick(7, 3, 200), true, 100), 2);
+        assert_eq!(a.unseen(&tick(7, 3, 200), false, 100), 0);
+        assert_eq!(a.unseen(&tick(7, 4, 200), true, 100), 0);
+        // Ticks lost: the next one read follows vector 9 (5..8 unseen).
+        assert_eq!(a.unseen(&tick(7, 9, 200), true, 100), 4);
+        // A restarted actuator counts from 0 again.
+        assert_eq!(a.unseen(&tick(8, 1, 300), true, 100), 0);
+        // One that was running before the recorder: its earlier vectors are not the recording's.
+        let mut late = Accounting::default();
+        assert_eq!(late.unseen(&tick(9, 50, 10), true, 100), 0);
+        assert_eq!(late.unseen(&tick(9, 52, 10), true, 100), 1);
+    }
 }

@@ -91,7 +91,7 @@ mod tests {
             ("FrameHeader", size_of::<FrameHeader>(), 112),
             ("GroundTruthMsg", size_of::<GroundTruthMsg>(), 136),
             ("PreviewMsg", size_of::<PreviewMsg>(), 12320),
-            ("TickMsg", size_of::<TickMsg>(), 168),
+            ("TickMsg", size_of::<TickMsg>(), 184),
             ("EventMsg", size_of::<EventMsg>(), 280),
         ] {
             assert_eq!(size, stated, "{name}");

@@ -640,7 +640,7 @@ pub const TICK_STOPPING: u32 = 4;
 /// no reader can hold the actuator up.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
-#[type_name("x2c::TickMsg/v1")]
+#[type_name("x2c::TickMsg/v2")]
 pub struct TickMsg {
     /// Tick number since this actuator process started.
     pub tick: u64,
@@ -651,6 +651,12 @@ pub struct TickMsg {
     pub last_seq: u64,
     /// That vector's capture time stamp (capture -> actuate latency: `t_ns - capture_ns`).
     pub capture_ns: u64,
+    /// Control vectors this actuator has commanded so far, this tick's included: a reader
+    /// that lost ticks (its buffer overflowed) knows exactly how many vectors it never saw.
+    pub vectors: u64,
+    /// When this actuator started publishing ticks (CLOCK_MONOTONIC ns): a reader that
+    /// subscribed before it knows that every one of its vectors is for it to see.
+    pub started_ns: u64,
     pub pid: u32,
     /// `TICK_*` bits.
     pub flags: u32,
@@ -1111,6 +1117,7 @@ impl Stamped for TickMsg {
     fn shift_stamps(&mut self, delta_ns: i64) {
         self.t_ns = shift_ns(self.t_ns, delta_ns);
         self.capture_ns = shift_ns(self.capture_ns, delta_ns);
+        self.started_ns = shift_ns(self.started_ns, delta_ns);
     }
 }
 

@@ -9,7 +9,8 @@ use x2c_shared::msg::{TickMsg, TICK_ESTOP, TICK_STALE, TICK_STOPPING};
 use crate::envelope::{TickOut, FLAG_ESTOP, FLAG_STALE, FLAG_STOPPING};
 
 /// The message of one tick; `followed` is (stream, seq, capture stamp) of the newest vector
-/// the command follows (seq `u64::MAX`: none yet).
+/// the command follows (seq `u64::MAX`: none yet). `vectors` and `started_ns` are zero: the
+/// publisher fills them in.
 pub fn tick_msg(out: &TickOut, followed: (u64, u64, u64)) -> TickMsg {
     let mut flags = 0;
     if out.flags & FLAG_ESTOP != 0 {
@@ -28,6 +29,8 @@ pub fn tick_msg(out: &TickOut, followed: (u64, u64, u64)) -> TickMsg {
         stream_id,
         last_seq,
         capture_ns,
+        vectors: 0,
+        started_ns: 0,
         pid: std::process::id(),
         flags,
         command: std::array::from_fn(|i| out.command[i] as f32),
@@ -38,6 +41,27 @@ pub struct TickPublisher {
     tx: Sender<TickMsg>,
     /// Sends that failed (never blocks the loop; counted).
     pub errors: u64,
+    counter: VectorCounter,
+    started_ns: u64,
+}
+
+/// Counts the distinct control vectors the command has followed (a new (stream, seq)).
+#[derive(Debug, Default)]
+pub struct VectorCounter {
+    last: Option<(u64, u64)>,
+    vectors: u64,
+}
+
+impl VectorCounter {
+    /// The count after a tick that followed `(stream, seq)` (seq `u64::MAX`: none yet).
+    pub fn tick(&mut self, stream: u64, seq: u64) -> u64 {
+        let now = (seq != u64::MAX).then_some((stream, seq));
+        if now.is_some() && now != self.last {
+            self.vectors += 1;
+            self.last = now;
+        }
+        self.vectors
+    }
 }
 
 impl TickPublisher {
@@ -45,12 +69,17 @@ impl TickPublisher {
         Ok(TickPublisher {
             tx: bus.tick_sender()?,
             errors: 0,
+            counter: VectorCounter::default(),
+            started_ns: x2c_shared::time::monotonic_ns(),
         })
     }
 
     /// Publishes one tick; false if the send failed.
     pub fn publish(&mut self, out: &TickOut, followed: (u64, u64, u64)) -> bool {
-        let ok = self.tx.send(tick_msg(out, followed)).is_ok();
+        let mut m = tick_msg(out, followed);
+        m.vectors = self.counter.tick(followed.0, followed.1);
+        m.started_ns = self.started_ns;
+        let ok = self.tx.send(m).is_ok();
         if !ok {
             self.errors += 1;
         }
@@ -82,5 +111,23 @@ mod tests {
         assert_eq!(m.command[3], 0.75);
         assert_eq!(m.source(), Some((9, 41)));
         assert_eq!(tick_msg(&out, (0, u64::MAX, 0)).source(), None);
+    }
+
+    #[test]
+    fn the_counter_counts_each_new_vector_once() {
+        let mut c = VectorCounter::default();
+        let seen: Vec<u64> = [
+            (0, u64::MAX),
+            (1, 0),
+            (1, 0),
+            (1, 1),
+            (1, 1),
+            (2, 1),
+            (2, 1),
+        ]
+        .iter()
+        .map(|&(s, q)| c.tick(s, q))
+        .collect();
+        assert_eq!(seen, [0, 1, 1, 2, 2, 3, 3]);
     }
 }

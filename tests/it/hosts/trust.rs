@@ -50,6 +50,7 @@ fn signal(pid: u32, sig: i32) {
 /// nowhere either.
 #[test]
 fn a_process_without_the_sets_credentials_is_refused_at_connect_on_loopback() {
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let t = two_hosts(
         "trust-loopback",
@@ -141,6 +142,7 @@ fn a_process_without_the_sets_credentials_is_refused_at_connect_on_loopback() {
 /// forgery would land: nothing marked arrives.
 #[test]
 fn over_tls_a_vision_identity_cannot_speak_for_the_robot() {
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let t = two_hosts("trust-acl", "lossless", 1_000_000, 20.0, None, [a, b], "");
     make_certs(&t.dir, &["vision", "robot"]);
@@ -231,6 +233,7 @@ fn over_tls_a_vision_identity_cannot_speak_for_the_robot() {
 /// once, in order, and the bridges report 0 lost.
 #[test]
 fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_either_bridge() {
+    let _machine = machine(Share::Whole);
     const N: usize = 600;
     let [a, b] = free_ports::<2>();
     let (ra, rb) = (Relay::start(a), Relay::start(b));
@@ -348,6 +351,7 @@ fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_either_bridge() {
 /// arrives seconds late, all arrive.
 #[test]
 fn a_clock_step_mid_run_holds_stamped_data_until_the_estimate_is_new() {
+    let _machine = machine(Share::Whole);
     const N: usize = 200;
     let [a, b] = free_ports::<2>();
     let t = two_hosts("trust-step", "lossless", N as u64, 20.0, None, [a, b], "");
@@ -408,6 +412,7 @@ fn a_clock_step_mid_run_holds_stamped_data_until_the_estimate_is_new() {
 /// `x2c estop` says NOT delivered at once.
 #[test]
 fn an_e_stop_never_waits_behind_calibrates_and_a_reset_is_only_taken_at_the_robot() {
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let t = two_hosts("trust-estop", "realtime", 1_000_000, 20.0, None, [a, b], "");
     let text = std::fs::read_to_string(&t.config)
@@ -561,6 +566,7 @@ fn an_e_stop_never_waits_behind_calibrates_and_a_reset_is_only_taken_at_the_robo
 /// after a reboot) has its new events delivered.
 #[test]
 fn events_arrive_once_through_a_bridge_restart_and_after_a_reboot() {
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let t = two_hosts(
         "trust-events",

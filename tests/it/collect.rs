@@ -1,6 +1,6 @@
 //! `x2c collect` on the virtual robot: the twin camera films what the actuator sends.
 
-mod common;
+use crate::common;
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -84,6 +84,7 @@ fn decode(path: &Path) -> (Vec<u8>, u32, u32) {
 
 #[test]
 fn collect_on_the_twin_stores_the_links_command_and_an_image_of_it() {
+    let _machine = machine(Share::Half);
     let pipeline = unique_pipeline("collect");
     let dir = scratch("collect");
     let cfg = collect_config(&dir, &pipeline);
@@ -178,6 +179,7 @@ fn collect_on_the_twin_stores_the_links_command_and_an_image_of_it() {
 
 #[test]
 fn a_sigkilled_collection_resumes_without_a_missing_or_duplicate_pair() {
+    let _machine = machine(Share::Half);
     let pipeline = unique_pipeline("collect-kill");
     let dir = scratch("collect-kill");
     let cfg = collect_config(&dir, &pipeline);

@@ -1,7 +1,7 @@
 //! `x2c demo --video`: the side-by-side video and its twin panel, held against what the
 //! `jsonl:` link wrote at each tick.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 
@@ -17,6 +17,7 @@ fn crop(rgb: &[u8], w: usize, x: usize, y: usize, cw: usize, ch: usize) -> Vec<u
 
 #[test]
 fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_tick() {
+    let _machine = machine(Share::Whole);
     assert!(
         x2c_video::ffmpeg_available(),
         "the ffmpeg command is missing: scripts/setup.sh installs it (make test runs it)"
@@ -110,6 +111,7 @@ fn log_seqs(path: &Path) -> Vec<u64> {
 
 #[test]
 fn a_stopped_recorder_never_holds_up_a_lossless_set() {
+    let _machine = machine(Share::Whole);
     assert!(
         x2c_video::ffmpeg_available(),
         "the ffmpeg command is missing: scripts/setup.sh installs it (make test runs it)"
@@ -184,5 +186,69 @@ fn a_stopped_recorder_never_holds_up_a_lossless_set() {
     let seqs = log_seqs(&log);
     let n = seqs.len() as u64;
     assert_eq!(seqs, (0..n).collect::<Vec<_>>(), "every seq once, in order");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The start-up race, made deterministic: the recorder's first write waits (here 3 s, by
+/// `X2C_TEST_RECORD_STALL_MS`; on a loaded machine ffmpeg's start did it) while the actuator's
+/// ticks overflow the recorder's 64-tick buffer (1.28 s at 50 Hz). Every control vector must
+/// still be in the video or counted `left_out`: before `TickMsg::vectors`, those commanded in
+/// the lost ticks were neither (CI saw 87 of 90 framed, 0 left out).
+#[test]
+fn a_recorder_held_up_at_start_accounts_for_every_vector() {
+    let _machine = machine(Share::Whole);
+    assert!(
+        x2c_video::ffmpeg_available(),
+        "the ffmpeg command is missing: scripts/setup.sh installs it (make test runs it)"
+    );
+    let pipeline = unique_pipeline("recstall");
+    let dir = scratch("recstall");
+    let video = dir.join("stall.mp4");
+    let out = run_with_timeout(
+        {
+            let mut c = x2c();
+            c.args([
+                "demo",
+                "--frames",
+                "60",
+                "--fps",
+                "10",
+                "--json",
+                "--pipeline",
+                &pipeline,
+            ])
+            .arg("--video")
+            .arg(&video)
+            .env(x2c::record::STALL_ENV, "3000");
+            c
+        },
+        std::time::Duration::from_secs(300),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report = last_json_line(&out);
+    let rec = &report["video"];
+    let actuated = report["controls_actuated"].as_u64().unwrap();
+    assert_eq!(actuated, 60, "{report}");
+    let (framed, left_out) = (
+        rec["vector_frames"].as_u64().unwrap(),
+        rec["left_out"].as_u64().unwrap(),
+    );
+    assert!(
+        rec["ticks_missed"].as_u64().unwrap() > 0 && left_out > 0,
+        "the stall did not overflow the tick stream: {rec}"
+    );
+    assert_eq!(
+        framed + left_out,
+        actuated,
+        "every vector framed or counted left out: {rec}"
+    );
+    eprintln!(
+        "recorder held up 3 s at start: {framed} framed + {left_out} left out = {actuated} actuated; {} ticks missed",
+        rec["ticks_missed"]
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

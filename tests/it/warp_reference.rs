@@ -12,7 +12,7 @@
 //! rotated per frame to level the eyes (the old rule) misses by up to 15 degrees, and its
 //! keypoints and images by far more than the tolerance.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -158,6 +158,7 @@ fn compare_geometry(rust: &[serde_json::Value], py: &[serde_json::Value]) {
 /// reference's own implementation of the same steps.
 #[test]
 fn landmark_framing_and_lip_normalisation_match_the_python_reference() {
+    let _machine = machine(Share::Whole);
     let dir = scratch("warp-reference-lmk");
     let clip = roll_slide_clip_of(&dir, FRAMES);
     let bundle = standin(&dir, &["--face-models"]);
@@ -170,6 +171,7 @@ fn landmark_framing_and_lip_normalisation_match_the_python_reference() {
 
 #[test]
 fn the_warp_engine_matches_the_python_reference_frame_by_frame() {
+    let _machine = machine(Share::Whole);
     let dir = scratch("warp-reference");
     let clip = roll_slide_clip_of(&dir, FRAMES);
     let bundle = standin(&dir, &[]);

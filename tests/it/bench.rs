@@ -2,9 +2,9 @@
 //! of their JSON, so none of them can silently break again (`x2c bench bus` once deadlocked in
 //! its own connect handshake and nothing noticed).
 
-mod common;
+use crate::common;
 
-use common::{last_json_line, run_with_timeout, x2c};
+use common::{last_json_line, machine, run_with_timeout, x2c, Share};
 use std::time::Duration;
 
 fn last_json(out: &std::process::Output) -> serde_json::Value {
@@ -22,6 +22,7 @@ fn last_json(out: &std::process::Output) -> serde_json::Value {
 
 #[test]
 fn bench_bus_completes_with_four_rows_in_order() {
+    let _machine = machine(Share::Half);
     let out = x2c()
         .args([
             "bench",
@@ -59,6 +60,7 @@ fn bench_bus_completes_with_four_rows_in_order() {
 
 #[test]
 fn bench_wake_measures_both_doorbells() {
+    let _machine = machine(Share::Half);
     let out = x2c()
         .args(["bench", "wake", "--wakes", "20", "--hz", "200", "--json"])
         .output()
@@ -79,6 +81,7 @@ fn bench_wake_measures_both_doorbells() {
 
 #[test]
 fn bench_overhead_reports_hops_and_the_floor() {
+    let _machine = machine(Share::Whole);
     let out = x2c()
         .args([
             "bench", "overhead", "--runs", "1", "--frames", "30", "--fps", "60", "--wakes", "10",
@@ -106,6 +109,7 @@ fn bench_overhead_reports_hops_and_the_floor() {
 
 #[test]
 fn bench_swap_measures_a_swap_and_a_restart() {
+    let _machine = machine(Share::Whole);
     let out = x2c()
         .args([
             "bench", "swap", "--swaps", "1", "--kills", "1", "--fps", "30",
@@ -128,6 +132,7 @@ fn bench_swap_measures_a_swap_and_a_restart() {
 
 #[test]
 fn bench_record_measures_the_three_producers() {
+    let _machine = machine(Share::Whole);
     let out = x2c()
         .args(["bench", "record", "--frames", "20", "--json"])
         .output()
@@ -153,6 +158,7 @@ fn bench_record_measures_the_three_producers() {
 /// the fixed-rate run is lossless. No thresholds on the times.
 #[test]
 fn bench_hosts_runs_and_its_fixed_rate_run_is_lossless() {
+    let _machine = machine(Share::Whole);
     let out = run_with_timeout(
         {
             let mut c = x2c();

@@ -1,7 +1,7 @@
 //! `x2c face detect` and `x2c models check` as a user runs them, and a bundle with one wrong
 //! file stopping `x2c up` at the warp stage's start.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -31,6 +31,7 @@ fn standin(dir: &Path, wrong: Option<&str>) -> PathBuf {
 
 #[test]
 fn face_detect_finds_the_astronaut_and_nothing_in_a_blank_image() {
+    let _machine = machine(Share::Half);
     let out = x2c()
         .args(["face", "detect"])
         .arg(repo().join("tests/fixtures/images/astronaut.jpg"))
@@ -97,6 +98,7 @@ fn face_detect_finds_the_astronaut_and_nothing_in_a_blank_image() {
 
 #[test]
 fn models_check_prints_every_model_and_refuses_a_wrong_file() {
+    let _machine = machine(Share::Half);
     let dir = scratch("models-check");
     let good = standin(&dir, None);
     let out = x2c().args(["models", "check"]).arg(&good).output().unwrap();
@@ -130,6 +132,7 @@ fn models_check_prints_every_model_and_refuses_a_wrong_file() {
 
 #[test]
 fn a_wrong_bundle_file_stops_x2c_up_naming_the_file() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("warp-badbundle");
     let dir = scratch("warp-badbundle");
     let bad = standin(&dir, Some("warping_spade"));
@@ -169,6 +172,7 @@ fn a_wrong_bundle_file_stops_x2c_up_naming_the_file() {
 /// `x2c models bench` (the BENCHMARKS.md warp tables) runs end to end, on both framings.
 #[test]
 fn models_bench_times_every_step_with_either_framing() {
+    let _machine = machine(Share::Half);
     let dir = scratch("models-bench");
     let plain = standin(&dir, None);
     let faces = dir.join("faces");

@@ -1,7 +1,7 @@
 //! Exit codes (README, "Exit codes"; `x2c_shared::exit`): a permanent configuration error exits
 //! 78 and is not retried by the supervisor; a closed stdout exits 0 quietly.
 
-mod common;
+use crate::common;
 
 use std::io::{BufRead, BufReader};
 use std::process::Stdio;
@@ -36,6 +36,7 @@ fn wait_exit(up: &mut KillOnDrop) -> std::process::ExitStatus {
 
 #[test]
 fn a_missing_model_at_start_exits_78_naming_the_file() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("x78start");
     let dir = scratch("x78start");
     let model = dir.join("no-such-model.onnx");
@@ -60,6 +61,7 @@ fn a_missing_model_at_start_exits_78_naming_the_file() {
 
 #[test]
 fn a_model_deleted_under_a_running_set_stops_it_with_78_after_one_restart_attempt() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("x78run");
     let dir = scratch("x78run");
     // A copy of the shipped fixture model that the test may delete.
@@ -145,6 +147,7 @@ fn print_profile_into_a_closed_pipe_exits_0_quietly() {
 
 #[test]
 fn monitor_json_into_a_closed_pipe_exits_0_quietly() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("xpipe");
     let dir = scratch("xpipe");
     let cfg = write_config(

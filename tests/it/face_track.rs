@@ -3,7 +3,7 @@
 //! reach the motion extractor as the robot's Head Roll) and, in `fixed`, keeps one box (head
 //! translation must reach it too); `track` follows the face, unrotated.
 
-mod common;
+use crate::common;
 
 use common::*;
 
@@ -41,6 +41,7 @@ fn center(l: &serde_json::Value) -> (f64, f64) {
 
 #[test]
 fn fixed_holds_one_unrotated_box_and_track_follows_the_slide_unrotated() {
+    let _machine = machine(Share::Half);
     let dir = scratch("face-track");
     let clip = roll_slide_clip(&dir);
 
@@ -88,6 +89,7 @@ fn fixed_holds_one_unrotated_box_and_track_follows_the_slide_unrotated() {
 
 #[test]
 fn face_track_refuses_a_missing_video_and_bundle_options_without_a_bundle() {
+    let _machine = machine(Share::Half);
     let out = x2c()
         .args(["face", "track", "/nonexistent/clip.mp4", "--json"])
         .output()

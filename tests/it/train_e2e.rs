@@ -14,7 +14,7 @@
 //!
 //! Needs `scripts/setup.sh` (it installs torch and the venv); `make test` runs it.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -166,6 +166,7 @@ fn has_note(r: &serde_json::Value, text: &str) -> bool {
 
 #[test]
 fn trained_model_loads_in_regress_and_beats_mean_on_a_held_out_render() {
+    let _machine = machine(Share::Whole);
     let t = trained();
     let m = x2c_model::MappingModel::load(&t.model, 1).expect("the regress loader accepts it");
     assert!(m.contract.trained);
@@ -292,6 +293,7 @@ onnx.save(m, sys.argv[3])
 
 #[test]
 fn python_and_rust_preprocess_and_infer_alike_on_one_png() {
+    let _machine = machine(Share::Whole);
     let t = trained();
     let img = t.held_out.join("images0/000003.png");
     let rgb = image::open(&img).unwrap().into_rgb8();
@@ -384,6 +386,7 @@ fn python_and_rust_infer_alike(model: &Path, t: &Trained) {
 /// controls from another's.)
 #[test]
 fn short_budget_options_export_and_deploy_alike() {
+    let _machine = machine(Share::Whole);
     let t = trained();
     let model = t.dir.join("tiny-short-budget.onnx");
     train_tiny(
@@ -422,6 +425,7 @@ fn short_budget_options_export_and_deploy_alike() {
 
 #[test]
 fn demo_on_the_trained_model_reports_the_closed_loop_error() {
+    let _machine = machine(Share::Whole);
     let t = trained();
     let pipeline = unique_pipeline("train-e2e-demo");
     let r = eval_json(&[
@@ -466,6 +470,7 @@ fn demo_on_the_trained_model_reports_the_closed_loop_error() {
 
 #[test]
 fn python_split_and_source_identity_equal_rusts() {
+    let _machine = machine(Share::Whole);
     let t = trained();
     let sp: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(t.held_out.join("split.json")).unwrap())
@@ -518,6 +523,7 @@ fn eval_refuses(model: &Path, expect: &[&str]) {
 
 #[test]
 fn eval_refuses_models_without_contract_or_with_other_controls() {
+    let _machine = machine(Share::Whole);
     eval_refuses(&fixture_model("no-contract.onnx"), &["x2c.contract"]);
     eval_refuses(
         &fixture_model("wrong-controls.onnx"),
@@ -537,6 +543,7 @@ fn eval_refuses_models_without_contract_or_with_other_controls() {
 /// landmarks by `x2c eval`: on the same records, Rust's LMKC MAE is Python's validation MAE.
 #[test]
 fn quantized_lmkc_is_evaluated_on_the_same_grid() {
+    let _machine = machine(Share::Whole);
     let t = trained();
     let out = t.dir.join("lmkc-q16.onnx");
     let py: serde_json::Value = serde_json::from_str(
@@ -617,6 +624,7 @@ fn quantized_lmkc_is_evaluated_on_the_same_grid() {
 /// model for your own robot" path on the virtual robot.
 #[test]
 fn a_model_trained_on_a_collection_from_the_twin_loads_in_regress_and_beats_mean() {
+    let _machine = machine(Share::Whole);
     let dir = scratch("collect-train");
     let pipeline = unique_pipeline("collect-train");
     let anims = dir.join("anims");

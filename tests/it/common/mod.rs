@@ -55,11 +55,28 @@ pub fn fixture_model(name: &str) -> PathBuf {
 
 /// A pipeline name of this test run alone: runs on one host (two checkouts, say) must not
 /// open each other's services.
+///
+/// Every test file is a module of one binary (one process), so a name may be taken once.
 pub fn unique_pipeline(name: &str) -> String {
+    claim("pipeline", name);
     format!("it-{name}-{}", std::process::id())
 }
 
+/// Panics if `name` was already taken for `what` in this process: two tests sharing a
+/// pipeline or a scratch folder would open each other's services or delete each other's files.
+fn claim(what: &str, name: &str) {
+    static TAKEN: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+    let key = format!("{what}:{name}");
+    let mut taken = TAKEN.lock().unwrap_or_else(|e| e.into_inner());
+    assert!(
+        !taken.contains(&key),
+        "two tests use the {what} name {name:?}"
+    );
+    taken.push(key);
+}
+
 pub fn scratch(name: &str) -> PathBuf {
+    claim("scratch", name);
     let d = std::env::temp_dir().join(format!("x2c-it-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
@@ -352,4 +369,60 @@ pub fn down(pipeline: &str, up: &mut std::process::Child) {
     );
     assert!(up.wait().unwrap().success());
     assert!(stale_shm(pipeline).is_empty(), "{:?}", stale_shm(pipeline));
+}
+
+/// The machine's share a test that starts processes holds while it runs: the suite is one
+/// binary whose tests run two at a time (one per core), and two whole sets at once on 2
+/// cores made timing-sensitive tests flaky (a two-host set alone is 8 processes).
+/// `Share::Half`: a one-host set, a command that starts stages (two may run together);
+/// `Share::Whole`: a two-host set, the video, training (alone; it is let in before any
+/// half-share test that asks after it, so it is never starved).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Share {
+    Half,
+    Whole,
+}
+
+pub struct MachineGuard(u32);
+
+#[derive(Default)]
+struct Slots {
+    used: u32,
+    whole_waiting: u32,
+}
+
+static SLOTS: std::sync::Mutex<Slots> = std::sync::Mutex::new(Slots {
+    used: 0,
+    whole_waiting: 0,
+});
+static FREED: std::sync::Condvar = std::sync::Condvar::new();
+const SLOTS_TOTAL: u32 = 2;
+
+/// Waits (without a deadline: the holders are tests with their own) for `share` of the
+/// machine; it is given back when the guard drops, also when the test panics.
+pub fn machine(share: Share) -> MachineGuard {
+    let want = match share {
+        Share::Half => 1,
+        Share::Whole => SLOTS_TOTAL,
+    };
+    let mut s = SLOTS.lock().unwrap_or_else(|e| e.into_inner());
+    if share == Share::Whole {
+        s.whole_waiting += 1;
+    }
+    while s.used + want > SLOTS_TOTAL || (share == Share::Half && s.whole_waiting > 0) {
+        s = FREED.wait(s).unwrap_or_else(|e| e.into_inner());
+    }
+    if share == Share::Whole {
+        s.whole_waiting -= 1;
+    }
+    s.used += want;
+    MachineGuard(want)
+}
+
+impl Drop for MachineGuard {
+    fn drop(&mut self) {
+        let mut s = SLOTS.lock().unwrap_or_else(|e| e.into_inner());
+        s.used -= self.0;
+        FREED.notify_all();
+    }
 }

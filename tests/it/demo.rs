@@ -1,7 +1,7 @@
 //! The demo's four stages run as four processes, and in lossless mode every captured frame
 //! reaches the actuator exactly once, in order.
 
-mod common;
+use crate::common;
 
 use std::collections::HashSet;
 use std::time::Duration;
@@ -10,6 +10,7 @@ use common::*;
 
 #[test]
 fn lossless_demo_delivers_every_frame_once_in_order() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("demo-lossless");
     let mut cmd = x2c();
     cmd.args([
@@ -85,6 +86,7 @@ fn lossless_demo_delivers_every_frame_once_in_order() {
 
 #[test]
 fn realtime_demo_counts_every_drop() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("demo-realtime");
     let mut cmd = x2c();
     cmd.args([
@@ -132,6 +134,7 @@ fn realtime_demo_counts_every_drop() {
 
 #[test]
 fn constant_model_reaches_the_actuator_unchanged() {
+    let _machine = machine(Share::Half);
     // A model whose output is the neutral pose: the actuator's commands must be exactly it,
     // which checks output mapping, message layout and the envelope end to end.
     let pipeline = &unique_pipeline("demo-neutral");

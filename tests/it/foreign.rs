@@ -5,7 +5,7 @@
 //! sends) is regress's, its drop counter stays 0, and telemetry's `foreign` counts the
 //! intruder's vectors.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 
@@ -40,6 +40,7 @@ fn hostile(i: u64) -> ControlMsg {
 
 #[test]
 fn a_second_publisher_on_the_controls_service_moves_nothing_and_is_counted() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("foreign");
     let dir = scratch("foreign");
     // Endless at 30 fps: stopped with `x2c down` once the intruder is counted.

@@ -1,6 +1,6 @@
 //! Supervision and live swaps (real processes; assertions on frame ids and counts only).
 
-mod common;
+use crate::common;
 
 use std::collections::HashMap;
 use std::time::Duration;
@@ -25,6 +25,7 @@ fn assert_commands_legal(lines: &[serde_json::Value]) {
 
 #[test]
 fn sigkilled_regress_is_restarted_and_the_pipeline_resumes() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("restart");
     let dir = scratch("restart");
     let cfg = write_config(
@@ -82,6 +83,7 @@ fn swap(pipeline: &str, model: &std::path::Path) -> std::process::Output {
 
 #[test]
 fn swapping_regress_mid_stream_loses_and_duplicates_nothing() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("swap");
     let dir = scratch("swap");
     let n = 360u64;
@@ -158,6 +160,7 @@ fn swapping_regress_mid_stream_loses_and_duplicates_nothing() {
 
 #[test]
 fn swapping_to_a_broken_model_is_refused_and_the_old_one_keeps_serving() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("swap-broken");
     let dir = scratch("swapbroken");
     let n = 240u64;
@@ -242,6 +245,7 @@ fn ticks(path: &std::path::Path) -> Vec<(f64, Vec<f64>)> {
 
 #[test]
 fn swapping_actuate_mid_stream_continues_the_commands_within_the_velocity_limit() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("swap-act");
     let dir = scratch("swapact");
     let model = repo().join("models/x2c-untrained-tiny.onnx");
@@ -355,6 +359,7 @@ fn swapping_actuate_mid_stream_continues_the_commands_within_the_velocity_limit(
 
 #[test]
 fn repeated_crashes_stop_the_set_after_the_limit_with_the_robot_at_neutral() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("crashes");
     let dir = scratch("crashes");
     let cfg = write_config_with(

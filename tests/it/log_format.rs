@@ -1,7 +1,7 @@
 //! One log: with `--log-format json` every stderr line of `x2c demo` - the supervisor's and
 //! all four stages' - is one JSON object with a level, a time stamp and the stage it came from.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeSet;
 use std::time::Duration;
@@ -10,6 +10,7 @@ use common::*;
 
 #[test]
 fn demo_log_format_json_makes_every_stderr_line_a_json_object_with_level_time_and_stage() {
+    let _machine = machine(Share::Half);
     let pipeline = unique_pipeline("logjson");
     let out = run_with_timeout(
         {
@@ -57,6 +58,7 @@ fn demo_log_format_json_makes_every_stderr_line_a_json_object_with_level_time_an
 
 #[test]
 fn text_lines_carry_time_level_and_the_process_span() {
+    let _machine = machine(Share::Half);
     let out = std::process::Command::new(
         std::path::Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-regress"),
     )

@@ -1,8 +1,7 @@
 //! Two hosts on this machine: each `x2c up --host` has its own shared memory and bridge, and
 //! Zenoh runs over 127.0.0.1 only. These tests start the real binaries.
 
-mod common;
-#[path = "hosts/trust.rs"]
+use crate::common;
 mod trust;
 
 use std::io::{Read, Write};
@@ -219,6 +218,7 @@ fn status(cfg: &Path, host: &str) -> serde_json::Value {
 
 #[test]
 fn a_multi_host_config_needs_a_host_and_the_stages_name_theirs() {
+    let _machine = machine(Share::Half);
     let [a, b] = free_ports::<2>();
     let t = two_hosts("hosts-refuse", "lossless", 10, 30.0, None, [a, b], "");
     let out = x2c()
@@ -246,6 +246,22 @@ fn a_multi_host_config_needs_a_host_and_the_stages_name_theirs() {
     assert_eq!(out.status.code(), Some(78));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no such host"));
 
+    // `make demo` builds no bridge: `x2c up` on a host of a split set says how to build it.
+    let no_bridge = t.dir.join("bin-without-bridge");
+    std::fs::create_dir_all(&no_bridge).unwrap();
+    let out = x2c()
+        .args(["up", "--host", "robot", "--config"])
+        .arg(&t.config)
+        .env("X2C_BIN_DIR", &no_bridge)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("needs the bridge") && err.contains("cargo build --release -p x2c-bridge"),
+        "{err}"
+    );
+
     let text = std::fs::read_to_string(&t.config).unwrap();
     let lan = t.dir.join("lan.toml");
     std::fs::write(
@@ -268,6 +284,7 @@ fn a_multi_host_config_needs_a_host_and_the_stages_name_theirs() {
 
 #[test]
 fn the_two_host_demo_is_lossless_in_order_with_two_bridges() {
+    let _machine = machine(Share::Whole);
     let pipeline = &unique_pipeline("demo-hosts");
     let mut cmd = x2c();
     cmd.args([
@@ -327,6 +344,7 @@ fn the_two_host_demo_is_lossless_in_order_with_two_bridges() {
 /// every vector would arrive 5 s "from the future" and be refused.
 #[test]
 fn a_clock_offset_of_seconds_between_the_hosts_is_translated_away() {
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let t = two_hosts("hosts-clock", "lossless", 60, 20.0, None, [a, b], "");
     let mut robot = up(&t.config, "robot", &[]);
@@ -515,6 +533,7 @@ fn pids_and_generations(t: &TwoHosts) -> Vec<(String, u64, u64)> {
 /// pass traffic again new vectors reach the actuator and no stage was restarted.
 #[test]
 fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_returns() {
+    let _machine = machine(Share::Whole);
     const STALE_MS: f64 = 300.0;
     let [a, b] = free_ports::<2>();
     let (ra, rb) = (Relay::start(a), Relay::start(b));
@@ -613,7 +632,7 @@ fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_r
             );
         }
     }
-    // The measured figures, for a closing note (`cargo test --test hosts -- --nocapture`).
+    // The measured figures, for a closing note (`cargo test -p x2c --test it hosts:: -- --nocapture`).
     println!(
         "partition: last vector -> first stale tick {:.1} ms (bound {:.0}); {} ticks inside the envelope; pids and generations unchanged: {before:?}",
         first_stale - last_rx_ms,
@@ -711,6 +730,7 @@ fn probe(args: &[&str]) -> serde_json::Value {
 /// read a frame. A host's own identity can (so the refusals are the access control's).
 #[test]
 fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let dir = scratch("hosts-tls");
     make_certs(&dir, &["vision", "robot", "intruder", "lab-monitor"]);
@@ -866,6 +886,7 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
 /// model changes mid-stream.
 #[test]
 fn a_swap_of_regress_typed_on_the_robot_host_is_lossless_across_hosts() {
+    let _machine = machine(Share::Whole);
     const N: usize = 200;
     let [a, b] = free_ports::<2>();
     let t = two_hosts("hosts-swap", "lossless", N as u64, 20.0, None, [a, b], "");

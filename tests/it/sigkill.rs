@@ -1,7 +1,7 @@
 //! A stage killed with SIGKILL: `x2c up` notices, reports which one, stops the set cleanly
 //! (no orphan process), and the next start finds no stale shared memory.
 
-mod common;
+use crate::common;
 
 use std::process::Stdio;
 use std::time::Duration;
@@ -10,9 +10,10 @@ use common::*;
 
 #[test]
 fn sigkilled_stage_stops_the_set_cleanly_and_restart_is_clean() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("sigkill");
     let dir = scratch("sigkill");
-    // Restarts off: this test is about stopping cleanly (restarts: tests/supervise.rs).
+    // Restarts off: this test is about stopping cleanly (restarts: tests/it/supervise.rs).
     let no_restart = "\n[supervisor]\nmax_restarts = 0\n";
     let cfg = write_config_with(
         &dir,

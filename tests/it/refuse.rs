@@ -1,7 +1,7 @@
 //! A missing or mismatched model: the set refuses to start with a one-line error naming the
 //! file and the expected vs actual value, and nothing is left running.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 
@@ -43,6 +43,7 @@ fn refuses(name: &str, pipeline: &str, model: std::path::PathBuf, expect: &[&str
 
 #[test]
 fn missing_model_file() {
+    let _machine = machine(Share::Half);
     refuses(
         "missing",
         &unique_pipeline("refuse-missing"),
@@ -53,6 +54,7 @@ fn missing_model_file() {
 
 #[test]
 fn model_without_contract() {
+    let _machine = machine(Share::Half);
     refuses(
         "nocontract",
         &unique_pipeline("refuse-nocontract"),
@@ -63,6 +65,7 @@ fn model_without_contract() {
 
 #[test]
 fn model_with_other_controls() {
+    let _machine = machine(Share::Half);
     refuses(
         "controls",
         &unique_pipeline("refuse-controls"),
@@ -77,6 +80,7 @@ fn model_with_other_controls() {
 
 #[test]
 fn model_with_wrong_output_shape() {
+    let _machine = machine(Share::Half);
     refuses(
         "shape",
         &unique_pipeline("refuse-shape"),
@@ -91,6 +95,7 @@ fn model_with_wrong_output_shape() {
 
 #[test]
 fn model_with_wrong_input_name() {
+    let _machine = machine(Share::Half);
     refuses(
         "input",
         &unique_pipeline("refuse-input"),
@@ -101,6 +106,7 @@ fn model_with_wrong_input_name() {
 
 #[test]
 fn malformed_config_names_key_and_line() {
+    let _machine = machine(Share::Half);
     let dir = scratch("badcfg");
     let cfg = write_config(
         &dir,

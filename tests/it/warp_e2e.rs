@@ -3,7 +3,7 @@
 //! actuator exactly once, frames without a face included (flagged, holding the last image).
 //! Also: a mapping model that names another source image stops the start at the warp stage.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -120,6 +120,7 @@ fn config_in_mode(
 
 #[test]
 fn video_liveportrait_pipeline_accounts_for_every_frame() {
+    let _machine = machine(Share::Half);
     if !ffmpeg_present() {
         eprintln!("SKIP: the `ffmpeg` command is not installed (scripts/setup.sh installs it)");
         return;
@@ -190,6 +191,7 @@ fn video_liveportrait_pipeline_accounts_for_every_frame() {
 
 #[test]
 fn mapping_model_of_another_source_image_stops_the_start() {
+    let _machine = machine(Share::Half);
     if !ffmpeg_present() {
         eprintln!("SKIP: the `ffmpeg` command is not installed (scripts/setup.sh installs it)");
         return;
@@ -237,6 +239,7 @@ fn mapping_model_of_another_source_image_stops_the_start() {
 
 #[test]
 fn realtime_warp_works_on_the_newest_frame_and_counts_every_skip() {
+    let _machine = machine(Share::Half);
     if !ffmpeg_present() {
         eprintln!("SKIP: the `ffmpeg` command is not installed (scripts/setup.sh installs it)");
         return;

@@ -1,7 +1,7 @@
 //! The monitor reads telemetry only: attaching and detaching it never drops a frame, and the
 //! TUI shows the four stages and the control bars (drawn for real under tmux).
 
-mod common;
+use crate::common;
 
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -19,6 +19,7 @@ fn seqs(path: &std::path::Path) -> Vec<u64> {
 
 #[test]
 fn twenty_monitor_attach_detach_cycles_drop_nothing() {
+    let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("monitor");
     let dir = scratch("monitor");
     let n = 300u64;
@@ -111,6 +112,7 @@ fn twenty_monitor_attach_detach_cycles_drop_nothing() {
 
 #[test]
 fn tui_under_tmux_shows_stages_and_control_bars() {
+    let _machine = machine(Share::Half);
     if Command::new("tmux").arg("-V").output().is_err() {
         panic!("tmux is required (scripts/setup.sh installs it)");
     }
