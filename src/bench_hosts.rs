@@ -90,12 +90,18 @@ fn frame(tx: &FrameSender, seq: u64) -> Result<()> {
     Ok(())
 }
 
-/// Waits for the next control vector; its one-way latency in ns.
-fn recv_control(rx: &Receiver<ControlMsg>) -> Result<u64> {
+// One-way latency is timed on this process's clock, send to receive, never from the message's
+// stamp: the receiving bridge translates stamps into its host's clock by its offset estimate,
+// and on one machine that estimate's error (tens to hundreds of microseconds under load) is as
+// large as the latency itself - a fresh-clone CI run once measured p50 0 us (stamps "from the
+// future", clamped), and the test failed.
+
+/// Waits for the next control vector.
+fn recv_control(rx: &Receiver<ControlMsg>) -> Result<()> {
     let deadline = Instant::now() + RECV_LIMIT;
     loop {
-        if let Some(m) = rx.try_recv()? {
-            return Ok(monotonic_ns().saturating_sub(m.capture_ns));
+        if rx.try_recv()?.is_some() {
+            return Ok(());
         }
         if Instant::now() > deadline {
             bail!("a control vector did not arrive within {RECV_LIMIT:?}");
@@ -104,13 +110,12 @@ fn recv_control(rx: &Receiver<ControlMsg>) -> Result<u64> {
     }
 }
 
-/// Waits for the next frame; (seq, one-way latency in ns).
-fn recv_frame(rx: &FrameReceiver) -> Result<(u64, u64)> {
+/// Waits for the next frame; its seq.
+fn recv_frame(rx: &FrameReceiver) -> Result<u64> {
     let deadline = Instant::now() + RECV_LIMIT;
     loop {
         if let Some(s) = rx.try_recv()? {
-            let h = s.user_header();
-            return Ok((h.seq, monotonic_ns().saturating_sub(h.capture_ns)));
+            return Ok(s.user_header().seq);
         }
         if Instant::now() > deadline {
             bail!("a frame did not arrive within {RECV_LIMIT:?}");
@@ -230,8 +235,10 @@ fn one_at_a_time(
 ) -> Result<[LatencyRow; 2]> {
     let mut ns = Vec::new();
     for i in 0..messages {
+        let sent_ns = monotonic_ns();
         ctl_tx.send(control(i as u64))?;
-        ns.push(recv_control(ctl_rx)?);
+        recv_control(ctl_rx)?;
+        ns.push(monotonic_ns() - sent_ns);
     }
     let controls = row(
         "control vector",
@@ -241,8 +248,10 @@ fn one_at_a_time(
     );
     let mut ns = Vec::new();
     for i in 0..frames {
+        let sent_ns = monotonic_ns();
         frame(frame_tx, i as u64)?;
-        ns.push(recv_frame(frame_rx)?.1);
+        recv_frame(frame_rx)?;
+        ns.push(monotonic_ns() - sent_ns);
     }
     Ok([controls, row("512x512 frame", path, BYTES, ns)])
 }
@@ -312,18 +321,22 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
     let mut gaps = 0u64;
     let mut expect = first;
     let mut ns = Vec::new();
+    let mut sent_ns = std::collections::HashMap::new();
     let tick = crossbeam_channel::tick(Duration::from_millis(1));
     let end_limit =
         Instant::now() + Duration::from_secs_f64(rate_frames as f64 / fps.max(1.0) + 30.0);
     while !(sent == rate_frames && received + gaps >= rate_frames) {
         if sent < rate_frames && Instant::now() >= next {
+            sent_ns.insert(first + sent, monotonic_ns());
             frame(&frame_tx, first + sent)?;
             sent += 1;
             next += period;
         }
         while let Some(s) = frame_rx.try_recv()? {
             let h = s.user_header();
-            ns.push(monotonic_ns().saturating_sub(h.capture_ns));
+            if let Some(t) = sent_ns.remove(&h.seq) {
+                ns.push(monotonic_ns().saturating_sub(t));
+            }
             gaps += h.seq.saturating_sub(expect);
             expect = h.seq + 1;
             received += 1;
