@@ -38,7 +38,8 @@ pub const PANEL_PX: u32 = 256;
 /// Height of the caption strip under the panels.
 pub const CAPTION_PX: u32 = 24;
 /// Camera frames kept per panel while their control vector is on its way.
-const KEEP_FRAMES: usize = 64;
+/// (The reader keeps them while the renderer catches up: at most 2 x 128 x 192 KiB.)
+const KEEP_FRAMES: usize = 128;
 
 #[derive(Debug, Clone)]
 pub struct RecordOptions {
@@ -186,8 +187,8 @@ fn cpu_seconds() -> f64 {
     total
 }
 
-/// Tests: the recorder sleeps this many milliseconds after its first vector frame, as a slow
-/// ffmpeg start on a loaded machine holds its first write up; meanwhile the tick stream
+/// Tests: the recorder's reader sleeps this many milliseconds after the first tick that follows
+/// a vector, as a recorder starved or stopped at start would; meanwhile the tick stream
 /// overflows (`limits::TICK_BUFFER`), so the accounting of unseen vectors is exercised.
 pub const STALL_ENV: &str = "X2C_TEST_RECORD_STALL_MS";
 
@@ -219,6 +220,143 @@ impl Accounting {
             None => 0,
         }
     }
+}
+
+/// The recorder's reading side, on its own thread: subscribes to the tick stream and the two
+/// recording channels, and drains them as they fill - ticks into a channel for the renderer,
+/// frames down to panels (the last [`KEEP_FRAMES`]) - so that rendering and encoding, which
+/// run at nice 10 and wait on ffmpeg, never make the channels overflow. Before, one thread did
+/// both: on a loaded machine its first write waited on ffmpeg's start and the 64-tick buffer
+/// overflowed. The reader stays at the recorder's own priority; its work per frame is the box
+/// filter down to a panel.
+struct Reader {
+    ticks: crossbeam_channel::Receiver<TickMsg>,
+    /// (camera, warped) panels; the reader adds a frame's panels before the ticks that follow
+    /// it, so a tick's vector has its panels by the time the renderer sees the tick.
+    shared: std::sync::Arc<std::sync::Mutex<(Panels, Panels)>>,
+    /// When the reader subscribed (CLOCK_MONOTONIC ns).
+    subscribed_ns: u64,
+    failed: std::sync::Arc<std::sync::Mutex<Option<String>>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// The longest `Reader::start` waits for the reader to subscribe.
+const READER_START_LIMIT: Duration = Duration::from_secs(30);
+
+impl Reader {
+    fn start(pipeline: &str) -> Result<Reader> {
+        use std::sync::{atomic::AtomicBool, Arc, Mutex};
+        let (tx, ticks) = crossbeam_channel::unbounded();
+        let (ready_tx, ready) = crossbeam_channel::bounded::<Result<u64, String>>(1);
+        let shared = Arc::new(Mutex::new((Panels::default(), Panels::default())));
+        let failed = Arc::new(Mutex::new(None));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (pipeline, panels, err, halt) = (
+            pipeline.to_string(),
+            shared.clone(),
+            failed.clone(),
+            stop.clone(),
+        );
+        let thread = std::thread::Builder::new()
+            .name("record-reader".into())
+            .spawn(move || {
+                if let Err(e) = read(&pipeline, &tx, &panels, &ready_tx, &halt) {
+                    let msg = format!("{e:#}");
+                    let _ = ready_tx.try_send(Err(msg.clone()));
+                    *err.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
+                }
+            })
+            .context("starting the recorder's reader")?;
+        let subscribed_ns = match ready.recv_timeout(READER_START_LIMIT) {
+            Ok(Ok(ns)) => ns,
+            Ok(Err(e)) => bail!("{e}"),
+            Err(_) => {
+                bail!("the recorder's reader did not subscribe within {READER_START_LIMIT:?}")
+            }
+        };
+        Ok(Reader {
+            ticks,
+            shared,
+            subscribed_ns,
+            failed,
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    /// Copies of the panels of frame `id` (camera, warped): the lock is held for the copy only.
+    fn panels(&self, id: (u64, u64)) -> (Option<Vec<u8>>, Option<Vec<u8>>) {
+        let p = self.shared.lock().unwrap_or_else(|e| e.into_inner());
+        (p.0.get(id).cloned(), p.1.get(id).cloned())
+    }
+
+    fn error(&self) -> String {
+        self.failed
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+            .unwrap_or_else(|| "no error recorded".into())
+    }
+}
+
+impl Drop for Reader {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The reader thread's loop (its own bus: iceoryx2 ports stay on the thread that made them).
+fn read(
+    pipeline: &str,
+    tx: &crossbeam_channel::Sender<TickMsg>,
+    panels: &std::sync::Mutex<(Panels, Panels)>,
+    ready: &crossbeam_channel::Sender<Result<u64, String>>,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<()> {
+    let bus = Bus::open(
+        pipeline,
+        &format!("x2c-record-{}", std::process::id()),
+        DeliveryMode::Realtime,
+        Duration::from_millis(10),
+    )?;
+    let names = bus.names().clone();
+    let subscribed_ns = x2c_shared::time::monotonic_ns();
+    let ticks = bus.tick_receiver()?;
+    let rx_camera = bus.recording_receiver(&names.frames())?;
+    let rx_warped = bus.recording_receiver(&names.warped())?;
+    let _ = ready.send(Ok(subscribed_ns));
+    let mut stall = stall_hook();
+    let mut batch = Vec::new();
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        ticks.wait(Duration::from_millis(20));
+        batch.clear();
+        while let Ok(Some(t)) = ticks.try_recv() {
+            batch.push(t);
+        }
+        // After the ticks: every frame published before them is in by now.
+        {
+            let mut p = panels.lock().unwrap_or_else(|e| e.into_inner());
+            p.0.drain(&rx_camera);
+            p.1.drain(&rx_warped);
+        }
+        let followed_a_vector = batch.iter().any(|t| t.source().is_some());
+        for t in batch.drain(..) {
+            if tx.send(t).is_err() {
+                return Ok(()); // the renderer is done
+            }
+        }
+        if followed_a_vector {
+            if let Some(ms) = stall.take() {
+                // Test hook: the whole recorder held up (starved, stopped) at start.
+                std::thread::sleep(Duration::from_millis(ms));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The sidecar path of a video: `<out>.frames.jsonl`.
@@ -306,17 +444,14 @@ pub fn run(
     if !(o.fps.is_finite() && o.fps > 0.0 && o.fps <= 120.0) {
         bail!("--fps {} is outside (0, 120]", o.fps);
     }
-    // SAFETY: setpriority on our own process; a failure only leaves the priority as it was.
+    // The reader first, at the priority the recorder was started with; then this thread (the
+    // renderer) and the ffmpeg it starts go to nice 10 (Linux: setpriority(PRIO_PROCESS, 0)
+    // applies to the calling thread only).
+    let reader = Reader::start(&o.pipeline)?;
+    // SAFETY: setpriority on our own thread; a failure only leaves the priority as it was.
     if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) } != 0 {
         tracing::debug!("could not lower the recorder's priority");
     }
-    let bus = Bus::open(
-        &o.pipeline,
-        &format!("x2c-record-{}", std::process::id()),
-        DeliveryMode::Realtime,
-        Duration::from_millis(10),
-    )?;
-    let names = bus.names().clone();
     if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -325,12 +460,7 @@ pub fn run(
     let sidecar_path = sidecar_of(&o.out);
     let sidecar = std::fs::File::create(&sidecar_path)
         .with_context(|| format!("creating {}", sidecar_path.display()))?;
-    // Subscribed last, just before the loop reads: what a running set sends from here on is
-    // the recording's to account for (see `Accounting`).
-    let subscribed_ns = x2c_shared::time::monotonic_ns();
-    let ticks = bus.tick_receiver()?;
-    let rx_camera = bus.recording_receiver(&names.frames())?;
-    let rx_warped = bus.recording_receiver(&names.warped())?;
+    let subscribed_ns = reader.subscribed_ns;
     let mut w = Writer {
         report: RecordReport {
             out: o.out.clone(),
@@ -345,11 +475,8 @@ pub fn run(
         sidecar: std::io::BufWriter::new(sidecar),
     };
     subscribed();
-    let mut stall = stall_hook();
     let mut accounting = Accounting::default();
     let (start, cpu0) = (Instant::now(), cpu_seconds());
-    let mut camera = Panels::default();
-    let mut warped = Panels::default();
     let mut batch: Vec<TickMsg> = Vec::new();
     let mut last_tick: Option<u64> = None;
     let mut last_source: Option<(u64, u64)> = None;
@@ -373,15 +500,17 @@ pub fn run(
                 o.connect_timeout
             );
         }
-        // The actuator notifies every tick: this is the recorder's clock.
-        ticks.wait(Duration::from_millis(100));
+        // The actuator notifies every tick: this is the recorder's clock. The reader has put
+        // every frame published before these ticks into the panels already.
         batch.clear();
-        while let Ok(Some(t)) = ticks.try_recv() {
-            batch.push(t);
+        match reader.ticks.recv_timeout(Duration::from_millis(100)) {
+            Ok(t) => batch.push(t),
+            Err(crossbeam_channel::RecvTimeoutError::Timeout) => {}
+            Err(crossbeam_channel::RecvTimeoutError::Disconnected) => {
+                bail!("the recorder's reader stopped: {}", reader.error())
+            }
         }
-        // After the ticks: every frame published before them is in by now.
-        camera.drain(&rx_camera);
-        warped.drain(&rx_warped);
+        batch.extend(reader.ticks.try_iter());
         for t in &batch {
             // (A new actuator - a swap, a restart - counts from 0 again: no gap then.)
             if let Some(prev) = last_tick.filter(|&p| t.tick > p + 1) {
@@ -396,24 +525,18 @@ pub fn run(
             if new_vector {
                 last_source = source;
                 let id = source.unwrap_or_default();
-                match camera.get(id) {
-                    Some(cam) => {
-                        w.frame(t, Some(id.1), Some(cam), warped.get(id), false)?;
+                match reader.panels(id) {
+                    (Some(cam), war) => {
+                        w.frame(t, Some(id.1), Some(&cam), war.as_ref(), false)?;
                         shown = Some(id);
                         last_frame_ns = Some(t.t_ns);
-                        if let Some(ms) = stall.take() {
-                            // Test hook: as a slow ffmpeg start on a loaded machine holds the
-                            // first write up.
-                            std::thread::sleep(Duration::from_millis(ms));
-                        }
                     }
-                    None => w.report.left_out += 1,
+                    (None, _) => w.report.left_out += 1,
                 }
             } else if last_frame_ns.is_some_and(|f| t.t_ns >= f + frame_ns) {
                 // No new vector for a frame period: keep the clock going with the command.
-                let cam = shown.and_then(|id| camera.get(id));
-                let war = shown.and_then(|id| warped.get(id));
-                w.frame(t, shown.map(|s| s.1), cam, war, true)?;
+                let (cam, war) = shown.map(|id| reader.panels(id)).unwrap_or_default();
+                w.frame(t, shown.map(|s| s.1), cam.as_ref(), war.as_ref(), true)?;
                 last_frame_ns = Some(t.t_ns);
             }
             if t.stale() {

@@ -386,7 +386,22 @@ fn a_clock_offset_of_seconds_between_the_hosts_is_translated_away() {
     assert!((off - 5_000_000_000).abs() < 2_000_000, "offset {off}: {m}");
 
     let lines = log_lines(&log);
-    let refused: Vec<_> = lines.iter().filter(|l| l["commanded"] != true).collect();
+    // Not commanded and not superseded: refused. (A vector is superseded - `commanded` false,
+    // the newest of its tick commanded - when a newer one arrived before the same tick; on a
+    // loaded machine two vectors can cross within one 20 ms tick. The vectors of one tick are
+    // logged together, each with that tick's command.)
+    let refused: Vec<_> = lines
+        .iter()
+        .enumerate()
+        .filter(|&(i, l)| {
+            l["commanded"] != true
+                && !lines[i + 1..]
+                    .iter()
+                    .take_while(|n| n["command"] == l["command"])
+                    .any(|n| n["commanded"] == true)
+        })
+        .map(|(_, l)| l)
+        .collect();
     assert!(
         refused.is_empty(),
         "{} vectors refused, e.g. {}",
