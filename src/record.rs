@@ -248,7 +248,7 @@ impl Reader {
     fn start(pipeline: &str) -> Result<Reader> {
         use std::sync::{atomic::AtomicBool, Arc, Mutex};
         let (tx, ticks) = crossbeam_channel::unbounded();
-        let (ready_tx, ready) = crossbeam_channel::bounded::<Result<u64, String>>(1);
+        let (ready_tx, ready) = crossbeam_channel::bounded::<Result<u64>>(1);
         let shared = Arc::new(Mutex::new((Panels::default(), Panels::default())));
         let failed = Arc::new(Mutex::new(None));
         let stop = Arc::new(AtomicBool::new(false));
@@ -262,15 +262,14 @@ impl Reader {
             .name("record-reader".into())
             .spawn(move || {
                 if let Err(e) = read(&pipeline, &tx, &panels, &ready_tx, &halt) {
-                    let msg = format!("{e:#}");
-                    let _ = ready_tx.try_send(Err(msg.clone()));
-                    *err.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
+                    *err.lock().unwrap_or_else(|e| e.into_inner()) = Some(format!("{e:#}"));
+                    let _ = ready_tx.try_send(Err(e));
                 }
             })
             .context("starting the recorder's reader")?;
         let subscribed_ns = match ready.recv_timeout(READER_START_LIMIT) {
             Ok(Ok(ns)) => ns,
-            Ok(Err(e)) => bail!("{e}"),
+            Ok(Err(e)) => return Err(e.context("the recorder's reader")),
             Err(_) => {
                 bail!("the recorder's reader did not subscribe within {READER_START_LIMIT:?}")
             }
@@ -314,7 +313,7 @@ fn read(
     pipeline: &str,
     tx: &crossbeam_channel::Sender<TickMsg>,
     panels: &std::sync::Mutex<(Panels, Panels)>,
-    ready: &crossbeam_channel::Sender<Result<u64, String>>,
+    ready: &crossbeam_channel::Sender<Result<u64>>,
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<()> {
     let bus = Bus::open(

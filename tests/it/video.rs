@@ -246,9 +246,5 @@ fn a_recorder_held_up_at_start_accounts_for_every_vector() {
         actuated,
         "every vector framed or counted left out: {rec}"
     );
-    eprintln!(
-        "recorder held up 3 s at start: {framed} framed + {left_out} left out = {actuated} actuated; {} ticks missed",
-        rec["ticks_missed"]
-    );
     let _ = std::fs::remove_dir_all(&dir);
 }
