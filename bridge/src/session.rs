@@ -2,7 +2,7 @@
 //! the lease; and the count of connections Zenoh refused.
 //!
 //! Each host's bridge listens on its own `[hosts]` endpoint and connects to the other hosts'
-//! (`reach` when set); multicast and gossip scouting are off, so only configured endpoints
+//! (`reach` when set) whose names sort after its own (`dials`: one connection per pair); multicast and gossip scouting are off, so only configured endpoints
 //! are ever used. Every connection is authenticated: `tls/` endpoints with mutual TLS and the
 //! lab's certificates; `tcp/` endpoints (loopback only) with a user name and password per
 //! identity that x2c makes for the set (`credentials`: why not TLS there, and who dials whom).
@@ -53,9 +53,14 @@ pub fn is_tls(cfg: &PipelineConfig) -> bool {
         .any(|h| cfg.endpoint_of(h).is_some_and(|e| e.tls))
 }
 
-/// Whether `host` dials `peer` (loopback sets connect each pair one way: see `credentials`).
-pub fn dials(cfg: &PipelineConfig, host: &str, peer: &str) -> bool {
-    host != peer && (is_tls(cfg) || host < peer)
+/// Whether `host` dials `peer`: each pair connects one way, the name that sorts first dials.
+/// Loopback logins need it (`credentials`: only the dialling side is checked by password). TLS
+/// sets do it too: with both sides dialling, every start and every reconnection ran two TLS
+/// handshakes for one pair, one of them redundant, and Zenoh 1.10's TLS link is unsound under
+/// concurrency (eclipse-zenoh/zenoh#2557). (A TLS set once did not connect within 90 s on CI
+/// while both sides dialled; its logs were not kept, so that cause is not proven.)
+pub fn dials(_cfg: &PipelineConfig, host: &str, peer: &str) -> bool {
+    host < peer
 }
 
 /// Where `name`'s identity is: the lab's files for a `tls/` set, the set's login for a
@@ -280,5 +285,30 @@ mod tests {
             .get_json("access_control/default_permission")
             .expect("acl");
         assert!(acl.contains("deny"));
+    }
+
+    #[test]
+    fn a_tls_set_dials_one_way_too() {
+        let text = crate::plan::tests::TWO
+            .replace(
+                "zenoh = \"tcp/127.0.0.1:17447\"",
+                "zenoh = \"tls/127.0.0.1:17447\"\ntls_ca = \"ca.pem\"\ntls_cert = \"vision.pem\"\ntls_key = \"vision.key\"",
+            )
+            .replace(
+                "zenoh = \"tcp/127.0.0.1:17448\"",
+                "zenoh = \"tls/127.0.0.1:17448\"\ntls_ca = \"ca.pem\"\ntls_cert = \"robot.pem\"\ntls_key = \"robot.key\"",
+            );
+        assert!(text.contains("tls/127.0.0.1:17447") && text.contains("tls/127.0.0.1:17448"));
+        let cfg = PipelineConfig::parse(&text, std::path::Path::new("/t/h2.toml")).expect("config");
+        assert!(is_tls(&cfg));
+        let robot = zenoh_config(&cfg, "robot").expect("config");
+        let connect = robot.get_json("connect/endpoints").expect("connect");
+        assert!(connect.contains("tls/127.0.0.1:17447"), "{connect}");
+        let vision = zenoh_config(&cfg, "vision").expect("config");
+        assert_eq!(vision.get_json("connect/endpoints").expect("connect"), "[]");
+        assert!(vision
+            .get_json("transport/link/tls/enable_mtls")
+            .expect("mtls")
+            .contains("true"));
     }
 }

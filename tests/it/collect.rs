@@ -20,6 +20,10 @@ fn collect_config(dir: &Path, pipeline: &str) -> PathBuf {
     p
 }
 
+/// The samples of `animations()` at `--dt 0.1`, both ends included: smile 4 s, surprise 3 s,
+/// reach 2 s.
+const SAMPLES: u64 = 41 + 31 + 21;
+
 fn collect_cmd(cfg: &Path, anims: &Path, out: &Path) -> std::process::Command {
     let mut c = x2c();
     c.arg("collect")
@@ -29,6 +33,9 @@ fn collect_cmd(cfg: &Path, anims: &Path, out: &Path) -> std::process::Command {
         .arg(anims)
         .arg("--out")
         .arg(out)
+        // Every 0.1 s of each animation (the default, 0.05 s, doubles the real-time run for
+        // nothing these tests look at).
+        .args(["--dt", "0.1"])
         .arg("--json");
     c
 }
@@ -105,7 +112,7 @@ fn collect_on_the_twin_stores_the_links_command_and_an_image_of_it() {
     );
     assert!(meta.len() >= 10, "{report}");
     // Every sample of the three animations was attempted once: kept or dropped, and why.
-    let samples = 81 + 61 + 41; // smile 4 s, surprise 3 s, reach 2 s at 0.05 s
+    let samples = SAMPLES;
     let attempted = report["kept"].as_u64().unwrap()
         + report["dropped_moving"].as_u64().unwrap()
         + report["dropped_duplicate"].as_u64().unwrap()
@@ -236,12 +243,12 @@ fn a_sigkilled_collection_resumes_without_a_missing_or_duplicate_pair() {
         .collect();
     let attempted = samples_of(&progress);
     assert!(
-        progress.len() <= 183 + 1,
+        progress.len() <= SAMPLES as usize + 1,
         "{} progress lines",
         progress.len()
     );
     assert!(
-        attempted.len() >= 182,
+        attempted.len() >= SAMPLES as usize - 1,
         "{} samples attempted",
         attempted.len()
     );
@@ -260,5 +267,65 @@ fn a_sigkilled_collection_resumes_without_a_missing_or_duplicate_pair() {
         .map(|m| m["file_name"].as_str().unwrap().to_string())
         .collect();
     assert_eq!(names, want, "landmarks match the metadata line by line");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `x2c collect` on the twin camera, then `train/` on what it collected: the whole "train a
+/// model for your own robot" path on the virtual robot. Half the machine while it collects
+/// (real time, light: the set idles between poses) and all of it while torch trains, so the
+/// other collection tests run beside the collection.
+#[test]
+fn a_model_trained_on_a_collection_from_the_twin_loads_in_regress_and_beats_mean() {
+    let half = machine(Share::Half);
+    let dir = scratch("collect-train");
+    let pipeline = unique_pipeline("collect-train");
+    let anims = dir.join("anims");
+    std::fs::create_dir_all(&anims).unwrap();
+    for k in 0..8 {
+        let a = x2c_sim::generate::generate(31, k);
+        std::fs::write(anims.join(format!("gen-{k}.json")), a.to_json()).unwrap();
+    }
+    let cfg = dir.join("collect.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[pipeline]\nname = \"{pipeline}\"\nmode = \"lossless\"\n\n[capture]\nsource = \"twin\"\nfps = 30\nwidth = 128\nheight = 128\n\n[actuate]\nlog = {:?}\n",
+            dir.join("actuate.jsonl").display().to_string()
+        ),
+    )
+    .unwrap();
+    let ds = dir.join("ds");
+    let out = crate::train_e2e::x2c_ok(&[
+        "collect",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--animations",
+        anims.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+        // Every 0.2 s: about 170 samples in 79 s (0.1 s took 127 s of real time); measured:
+        // MAE 0.096 against MEAN's 0.112 on the held-out 30.
+        "--dt",
+        "0.2",
+        "--json",
+    ]);
+    let report: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let pairs = report["pairs"].as_u64().unwrap();
+    assert!(pairs >= 100, "{report}");
+    drop(half);
+    let _machine = machine(Share::Whole);
+    let model = dir.join("collected.onnx");
+    crate::train_e2e::train_tiny(&ds, &model, &["--epochs", "12"]);
+    let m = x2c_model::MappingModel::load(&model, 1).expect("the regress loader accepts it");
+    assert!(m.contract.trained);
+    // The held-out 20 % of the collection (the seeded split train/ used too).
+    let r = crate::train_e2e::eval_model(&model, &ds, "test", &dir.join("eval.png"), &[]);
+    let mae = r["model"]["mae"].as_f64().unwrap();
+    let mean = r["baselines"]["mean"]["mae"].as_f64().unwrap();
+    assert!(
+        mae < mean,
+        "collected {pairs} pairs; held-out n {}: model MAE {mae} vs MEAN {mean}",
+        r["n"]
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -173,6 +173,22 @@ link = {:?}
     }
 }
 
+/// The last lines each host's `x2c up` wrote (`<host>.log` beside the config): what a failed
+/// start assertion prints, so a failure on CI says which host stopped and why.
+fn hosts_said(cfg: &Path) -> String {
+    ["vision", "robot"]
+        .iter()
+        .map(|h| {
+            let text =
+                std::fs::read_to_string(cfg.with_file_name(format!("{h}.log"))).unwrap_or_default();
+            let lines: Vec<&str> = text.lines().collect();
+            let tail = lines[lines.len().saturating_sub(30)..].join("\n");
+            format!("--- {h}.log (last 30 of {} lines):\n{tail}", lines.len())
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
 /// `x2c up --host` of one host; its log goes to `<host>.log` beside the config (what a
 /// failed test leaves to read).
 fn up(cfg: &Path, host: &str, env: &[(&str, String)]) -> KillOnDrop {
@@ -768,7 +784,8 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
     let log = dir.join("actuate.jsonl");
     assert!(
         wait_until(Duration::from_secs(90), || log_lines(&log).len() >= 20),
-        "the set did not run over TLS"
+        "the set did not run over TLS\n{}",
+        hosts_said(&cfg)
     );
     let ca = dir.join("ca.pem").display().to_string();
     let cert = |n: &str| {

@@ -52,7 +52,7 @@ fn x2c_train(args: &[&str]) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
-fn x2c_ok(args: &[&str]) -> String {
+pub(crate) fn x2c_ok(args: &[&str]) -> String {
     let mut cmd = x2c();
     cmd.args(args);
     let out = run_with_timeout(cmd, Duration::from_secs(600));
@@ -104,7 +104,7 @@ fn trained() -> &'static Trained {
 
 /// `x2c_train train` of the tests' tiny model: ShuffleNet v2 x0.5 at 64 px, 4 epochs of batch
 /// 16 on one thread, plus `extra`.
-fn train_tiny(data: &Path, out: &Path, extra: &[&str]) -> String {
+pub(crate) fn train_tiny(data: &Path, out: &Path, extra: &[&str]) -> String {
     let mut args = vec![
         "train",
         "--data",
@@ -132,7 +132,7 @@ fn eval_json(args: &[&str]) -> serde_json::Value {
 }
 
 /// `x2c eval --json` of `model` on `data`'s `split`, its chart to `png`, plus `extra`.
-fn eval_model(
+pub(crate) fn eval_model(
     model: &Path,
     data: &Path,
     split: &str,
@@ -618,58 +618,4 @@ fn quantized_lmkc_is_evaluated_on_the_same_grid() {
         .unwrap();
     assert_eq!(out.status.code(), Some(1), "{out:?}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("quantize_px is 0"));
-}
-
-/// `x2c collect` on the twin camera, then `train/` on what it collected: the whole "train a
-/// model for your own robot" path on the virtual robot.
-#[test]
-fn a_model_trained_on_a_collection_from_the_twin_loads_in_regress_and_beats_mean() {
-    let _machine = machine(Share::Whole);
-    let dir = scratch("collect-train");
-    let pipeline = unique_pipeline("collect-train");
-    let anims = dir.join("anims");
-    std::fs::create_dir_all(&anims).unwrap();
-    for k in 0..8 {
-        let a = x2c_sim::generate::generate(31, k);
-        std::fs::write(anims.join(format!("gen-{k}.json")), a.to_json()).unwrap();
-    }
-    let cfg = dir.join("collect.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "[pipeline]\nname = \"{pipeline}\"\nmode = \"lossless\"\n\n[capture]\nsource = \"twin\"\nfps = 30\nwidth = 128\nheight = 128\n\n[actuate]\nlog = {:?}\n",
-            dir.join("actuate.jsonl").display().to_string()
-        ),
-    )
-    .unwrap();
-    let ds = dir.join("ds");
-    let out = x2c_ok(&[
-        "collect",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--animations",
-        anims.to_str().unwrap(),
-        "--out",
-        ds.to_str().unwrap(),
-        "--dt",
-        "0.1",
-        "--json",
-    ]);
-    let report: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
-    let pairs = report["pairs"].as_u64().unwrap();
-    assert!(pairs >= 100, "{report}");
-    let model = dir.join("collected.onnx");
-    train_tiny(&ds, &model, &["--epochs", "12"]);
-    let m = x2c_model::MappingModel::load(&model, 1).expect("the regress loader accepts it");
-    assert!(m.contract.trained);
-    // The held-out 20 % of the collection (the seeded split train/ used too).
-    let r = eval_model(&model, &ds, "test", &dir.join("eval.png"), &[]);
-    let mae = r["model"]["mae"].as_f64().unwrap();
-    let mean = r["baselines"]["mean"]["mae"].as_f64().unwrap();
-    assert!(
-        mae < mean,
-        "collected {pairs} pairs; held-out n {}: model MAE {mae} vs MEAN {mean}",
-        r["n"]
-    );
-    let _ = std::fs::remove_dir_all(&dir);
 }

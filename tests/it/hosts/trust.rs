@@ -71,7 +71,8 @@ fn a_process_without_the_sets_credentials_is_refused_at_connect_on_loopback() {
     let log = t.dir.join("actuate.jsonl");
     assert!(
         wait_until(Duration::from_secs(90), || log_lines(&log).len() >= 20),
-        "the set did not run"
+        "the set did not run\n{}",
+        hosts_said(&t.config)
     );
     let controls = format!("x2c/{}/controls", t.pipeline);
     let robot_ep = format!("tcp/127.0.0.1:{b}");
@@ -164,7 +165,8 @@ fn over_tls_a_vision_identity_cannot_speak_for_the_robot() {
     let log = t.dir.join("actuate.jsonl");
     assert!(
         wait_until(Duration::from_secs(90), || log_lines(&log).len() >= 20),
-        "the set did not run over TLS"
+        "the set did not run over TLS\n{}",
+        hosts_said(&t.config)
     );
     let robot_ep = format!("tls/127.0.0.1:{b}");
     let d = |f: &str| t.dir.join(f).display().to_string();
@@ -424,7 +426,8 @@ fn an_e_stop_never_waits_behind_calibrates_and_a_reset_is_only_taken_at_the_robo
     let log = t.dir.join("actuate.jsonl");
     assert!(
         wait_until(Duration::from_secs(90), || log_lines(&log).len() >= 20),
-        "the set did not run"
+        "the set did not run\n{}",
+        hosts_said(&t.config)
     );
     let warp = pid_of(&status(&t.config, "robot"), "stages", "warp");
     assert_ne!(warp, 0);
