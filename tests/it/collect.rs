@@ -20,9 +20,9 @@ fn collect_config(dir: &Path, pipeline: &str) -> PathBuf {
     p
 }
 
-/// The samples of `animations()` at `--dt 0.1`, both ends included: smile 4 s, surprise 3 s,
-/// reach 2 s.
-const SAMPLES: u64 = 41 + 31 + 21;
+/// The samples of `animations()` at the default `--dt` (0.05 s), both ends included: smile
+/// 4 s, surprise 3 s, reach 2 s.
+const SAMPLES: u64 = 81 + 61 + 41;
 
 fn collect_cmd(cfg: &Path, anims: &Path, out: &Path) -> std::process::Command {
     let mut c = x2c();
@@ -33,9 +33,6 @@ fn collect_cmd(cfg: &Path, anims: &Path, out: &Path) -> std::process::Command {
         .arg(anims)
         .arg("--out")
         .arg(out)
-        // Every 0.1 s of each animation (the default, 0.05 s, doubles the real-time run for
-        // nothing these tests look at).
-        .args(["--dt", "0.1"])
         .arg("--json");
     c
 }
@@ -303,10 +300,8 @@ fn a_model_trained_on_a_collection_from_the_twin_loads_in_regress_and_beats_mean
         anims.to_str().unwrap(),
         "--out",
         ds.to_str().unwrap(),
-        // Every 0.2 s: about 170 samples in 79 s (0.1 s took 127 s of real time); measured:
-        // MAE 0.096 against MEAN's 0.112 on the held-out 30.
         "--dt",
-        "0.2",
+        "0.1",
         "--json",
     ]);
     let report: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
