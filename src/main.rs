@@ -502,12 +502,13 @@ fn run(cli: Cli) -> Result<()> {
                 }
             })?;
             println!(
-                "{}: {} frames ({} from control vectors, {} held), {} left out, {} ticks missed; CPU {:.1} s ({:.0} % of a core)",
+                "{}: {} frames ({} from control vectors, {} held), {} left out, {} never followed by the actuator, {} ticks missed; CPU {:.1} s ({:.0} % of a core)",
                 r.out.display(),
                 r.frames,
                 r.vector_frames,
                 r.hold_frames,
                 r.left_out,
+                r.not_followed,
                 r.ticks_missed,
                 r.cpu_s,
                 r.cpu_percent_of_core

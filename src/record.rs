@@ -82,8 +82,14 @@ pub struct RecordReport {
     pub vector_frames: u64,
     /// Frames from the ticks while no new vector came (stale, stalled, e-stop).
     pub hold_frames: u64,
-    /// Vectors whose camera frames the recorder no longer held (it fell behind): left out.
+    /// Vectors the recorder could not show: their camera frames were no longer held, or their
+    /// ticks never reached it (it fell behind).
     pub left_out: u64,
+    /// Vectors the actuator took but no tick followed (a newer one came within the same tick,
+    /// or its gate refused it): the robot never showed them, so no frame can. Counted from
+    /// ticks that reached the recorder back to back; in a run of lost ticks they are
+    /// `left_out`.
+    pub not_followed: u64,
     /// Ticks that never reached the recorder (the tick stream overflowed).
     pub ticks_missed: u64,
     pub ticks_seen: u64,
@@ -196,11 +202,13 @@ fn stall_hook() -> Option<u64> {
     std::env::var(STALL_ENV).ok().and_then(|v| v.parse().ok())
 }
 
-/// Exactly which control vectors the recorder never saw: each tick carries its actuator's
-/// running count of vectors commanded (`TickMsg::vectors`), so the ticks lost to an overflow
-/// (the recorder fell behind, at start-up its first write waits on ffmpeg) are accounted for,
-/// not only those it saw without their frames. Before this, a vector commanded in a lost tick
-/// was neither in the video nor counted `left_out`.
+/// Exactly which control vectors no frame of the video shows: each tick carries its
+/// actuator's running count of vectors taken (`TickMsg::vectors`), so those in ticks lost to an
+/// overflow (the recorder fell behind, at start-up its first write waits on ffmpeg) are
+/// accounted for, and so are those the actuator took but never followed (a newer one came in
+/// the same tick, or the gate refused it: on a loaded machine regress can deliver two within
+/// one 20 ms tick). Before, a vector commanded in a lost tick, and one superseded within a
+/// tick, were neither in the video nor counted `left_out`.
 #[derive(Debug, Default)]
 struct Accounting {
     /// The newest count seen, per actuator process (a restarted one counts from 0).
@@ -515,12 +523,19 @@ pub fn run(
             if let Some(prev) = last_tick.filter(|&p| t.tick > p + 1) {
                 w.report.ticks_missed += t.tick - prev - 1;
             }
+            let back_to_back = last_tick.is_some_and(|p| t.tick == p + 1);
             last_tick = Some(t.tick);
             w.report.ticks_seen += 1;
             let source = t.source();
             let new_vector = source.is_some() && source != last_source;
-            // Vectors commanded in ticks that never reached the recorder: left out, counted.
-            w.report.left_out += accounting.unseen(t, new_vector, subscribed_ns);
+            // Vectors no tick the recorder saw follows: in the ticks just before this one if
+            // it lost them (left out), else taken by this tick and never followed.
+            let unseen = accounting.unseen(t, new_vector, subscribed_ns);
+            if back_to_back {
+                w.report.not_followed += unseen;
+            } else {
+                w.report.left_out += unseen;
+            }
             if new_vector {
                 last_source = source;
                 let id = source.unwrap_or_default();
@@ -591,6 +606,11 @@ mod tests {
         assert_eq!(a.unseen(&tick(7, 4, 200), true, 100), 0);
         // Ticks lost: the next one read follows vector 9 (5..8 unseen).
         assert_eq!(a.unseen(&tick(7, 9, 200), true, 100), 4);
+        // No tick lost, but the tick took two vectors and follows the newer: the older one
+        // was superseded, and no frame shows it.
+        assert_eq!(a.unseen(&tick(7, 11, 200), true, 100), 1);
+        // A tick that took one vector the gate refused (the command follows the older one).
+        assert_eq!(a.unseen(&tick(7, 12, 200), false, 100), 1);
         // A restarted actuator counts from 0 again.
         assert_eq!(a.unseen(&tick(8, 1, 300), true, 100), 0);
         // One that was running before the recorder: its earlier vectors are not the recording's.

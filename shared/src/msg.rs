@@ -651,8 +651,10 @@ pub struct TickMsg {
     pub last_seq: u64,
     /// That vector's capture time stamp (capture -> actuate latency: `t_ns - capture_ns`).
     pub capture_ns: u64,
-    /// Control vectors this actuator has commanded so far, this tick's included: a reader
-    /// that lost ticks (its buffer overflowed) knows exactly how many vectors it never saw.
+    /// Control vectors this actuator has taken from its input so far, this tick's included,
+    /// each once (the newest of a tick is followed; older ones of the same tick were superseded,
+    /// and the gate may refuse one): a reader knows exactly how many vectors no tick it saw
+    /// follows, also when it lost ticks (its buffer overflowed).
     pub vectors: u64,
     /// When this actuator started publishing ticks (CLOCK_MONOTONIC ns): a reader that
     /// subscribed before it knows that every one of its vectors is for it to see.

@@ -55,9 +55,19 @@ fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_ti
     );
     let report = last_json_line(&out);
     let rec = &report["video"];
+    // One frame per control vector the actuator followed; the others it took but superseded
+    // within a tick (a loaded machine can deliver two in one 20 ms tick) or refused: its log
+    // marks them `commanded: false`, and the recorder must count exactly those.
+    let not_commanded = std::fs::read_to_string(report["actuate_log"].as_str().unwrap())
+        .unwrap()
+        .lines()
+        .filter(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["commanded"] == false)
+        .count() as u64;
+    assert_eq!(rec["not_followed"], not_commanded, "{rec}");
     assert_eq!(
-        rec["vector_frames"], 90,
-        "one frame per control vector: {rec}"
+        rec["vector_frames"].as_u64().unwrap() + not_commanded,
+        90,
+        "one frame per control vector followed: {rec}"
     );
     assert_eq!(rec["left_out"], 0, "{rec}");
     let (width, frames) = x2c_video::probe(&video).unwrap();
@@ -76,12 +86,20 @@ fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_ti
     assert_eq!(lines.len() as u64, frames, "the sidecar names every frame");
     let mut twin = x2c_video::Twin::new(256).unwrap();
     let mut ssim = x2c_dataset::ssim::Ssim::new();
-    let (mut worst, mut stale_checked) = (1.0f64, 0);
+    let (mut worst, mut stale_checked, mut overwritten) = (1.0f64, 0, 0u64);
+    let (first, last) = (*ticks.keys().min().unwrap(), *ticks.keys().max().unwrap());
     for (frame, line) in decoded.iter().zip(&lines) {
         let tick = line["tick"].as_u64().unwrap();
-        let (cmd, flags) = ticks
-            .get(&tick)
-            .unwrap_or_else(|| panic!("tick {tick} is not in the link's output"));
+        let Some((cmd, flags)) = ticks.get(&tick) else {
+            // The link takes the newest command (its writer thread fell behind: a loaded
+            // machine); one it never wrote lies between two it did.
+            assert!(
+                (first..=last).contains(&tick),
+                "tick {tick} is not in the link's output ({first}..={last})"
+            );
+            overwritten += 1;
+            continue;
+        };
         let cmd: [f32; 30] = std::array::from_fn(|i| cmd[i] as f32);
         // The link's flags and the video's agree on stale (FLAG_STALE = 2).
         assert_eq!(line["stale"].as_bool().unwrap(), flags & 2 != 0, "{line}");
@@ -93,6 +111,10 @@ fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_ti
     assert!(
         worst >= 0.98,
         "twin panel vs a fresh render of the link's command: SSIM {worst}"
+    );
+    assert!(
+        overwritten * 10 <= frames,
+        "{overwritten} of {frames} frames show a tick the link never wrote"
     );
     assert!(
         stale_checked >= 5,
@@ -192,8 +214,9 @@ fn a_stopped_recorder_never_holds_up_a_lossless_set() {
 /// The start-up race, made deterministic: the recorder's first write waits (here 3 s, by
 /// `X2C_TEST_RECORD_STALL_MS`; on a loaded machine ffmpeg's start did it) while the actuator's
 /// ticks overflow the recorder's 64-tick buffer (1.28 s at 50 Hz). Every control vector must
-/// still be in the video or counted `left_out`: before `TickMsg::vectors`, those commanded in
-/// the lost ticks were neither (CI saw 87 of 90 framed, 0 left out).
+/// still be in the video or counted (`left_out`, or `not_followed` if the actuator superseded
+/// it): before `TickMsg::vectors`, those commanded in the lost ticks were neither (CI saw 87 of
+/// 90 framed, 0 left out).
 #[test]
 fn a_recorder_held_up_at_start_accounts_for_every_vector() {
     let _machine = machine(Share::Whole);
@@ -242,7 +265,7 @@ fn a_recorder_held_up_at_start_accounts_for_every_vector() {
         "the stall did not overflow the tick stream: {rec}"
     );
     assert_eq!(
-        framed + left_out,
+        framed + left_out + rec["not_followed"].as_u64().unwrap(),
         actuated,
         "every vector framed or counted left out: {rec}"
     );

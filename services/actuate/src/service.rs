@@ -392,6 +392,9 @@ impl Io for LiveIo<'_> {
         out: &TickOut,
         consumed: &[(Event, Option<Verdict>)],
     ) -> Flow {
+        // Every control vector this tick took (one line each in the log), followed or not: the
+        // tick stream's running count, so a recorder knows which vectors no tick shows.
+        let taken = self.batch.iter().filter(|m| m.is_some()).count() as u64;
         if let Err(e) = self.log_batch(out, consumed) {
             // The log is not the robot: report once, keep the robot's frames flowing.
             if self.error.is_none() {
@@ -403,7 +406,7 @@ impl Io for LiveIo<'_> {
         }
         self.status.update(out, consumed, self.log_errors);
         if let Some(t) = self.ticks.as_mut() {
-            if !t.publish(out, self.followed) {
+            if !t.publish(out, self.followed, taken) {
                 self.rt.telemetry.errors += 1;
             }
         }

@@ -41,27 +41,9 @@ pub struct TickPublisher {
     tx: Sender<TickMsg>,
     /// Sends that failed (never blocks the loop; counted).
     pub errors: u64,
-    counter: VectorCounter,
-    started_ns: u64,
-}
-
-/// Counts the distinct control vectors the command has followed (a new (stream, seq)).
-#[derive(Debug, Default)]
-pub struct VectorCounter {
-    last: Option<(u64, u64)>,
+    /// Control vectors taken so far (`TickMsg::vectors`).
     vectors: u64,
-}
-
-impl VectorCounter {
-    /// The count after a tick that followed `(stream, seq)` (seq `u64::MAX`: none yet).
-    pub fn tick(&mut self, stream: u64, seq: u64) -> u64 {
-        let now = (seq != u64::MAX).then_some((stream, seq));
-        if now.is_some() && now != self.last {
-            self.vectors += 1;
-            self.last = now;
-        }
-        self.vectors
-    }
+    started_ns: u64,
 }
 
 impl TickPublisher {
@@ -69,15 +51,18 @@ impl TickPublisher {
         Ok(TickPublisher {
             tx: bus.tick_sender()?,
             errors: 0,
-            counter: VectorCounter::default(),
+            vectors: 0,
             started_ns: x2c_shared::time::monotonic_ns(),
         })
     }
 
-    /// Publishes one tick; false if the send failed.
-    pub fn publish(&mut self, out: &TickOut, followed: (u64, u64, u64)) -> bool {
+    /// Publishes one tick that took `taken` control vectors from the input (the newest of
+    /// them, if the gate passed it, is `followed`; the others were superseded within the tick
+    /// or refused); false if the send failed.
+    pub fn publish(&mut self, out: &TickOut, followed: (u64, u64, u64), taken: u64) -> bool {
         let mut m = tick_msg(out, followed);
-        m.vectors = self.counter.tick(followed.0, followed.1);
+        self.vectors += taken;
+        m.vectors = self.vectors;
         m.started_ns = self.started_ns;
         let ok = self.tx.send(m).is_ok();
         if !ok {
@@ -111,23 +96,5 @@ mod tests {
         assert_eq!(m.command[3], 0.75);
         assert_eq!(m.source(), Some((9, 41)));
         assert_eq!(tick_msg(&out, (0, u64::MAX, 0)).source(), None);
-    }
-
-    #[test]
-    fn the_counter_counts_each_new_vector_once() {
-        let mut c = VectorCounter::default();
-        let seen: Vec<u64> = [
-            (0, u64::MAX),
-            (1, 0),
-            (1, 0),
-            (1, 1),
-            (1, 1),
-            (2, 1),
-            (2, 1),
-        ]
-        .iter()
-        .map(|&(s, q)| c.tick(s, q))
-        .collect();
-        assert_eq!(seen, [0, 1, 1, 2, 2, 3, 3]);
     }
 }
