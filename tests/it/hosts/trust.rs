@@ -612,16 +612,23 @@ fn events_arrive_once_through_a_bridge_restart_and_after_a_reboot() {
         }),
         "the vision bridge did not come back"
     );
-    // Its replay (the log's last 16 events) has had time to arrive: two repeat periods.
-    let restarted = monitor_events();
+    // Its replay (the log's last 16 events) has arrived once the restart event shows. The
+    // snapshot checked is the one that shows it: a monitor started on a loaded machine may
+    // print before the event history reached it (`--once` waits for every stage's and
+    // bridge's telemetry, up to 1 s), and an empty list would prove nothing either way.
+    let mut after = Vec::new();
     assert!(
-        wait_until(Duration::from_secs(30), || monitor_events()
-            .iter()
-            .any(|e| e.contains("restart"))),
-        "the bridge restart event did not arrive: {restarted:?}"
+        wait_until(Duration::from_secs(30), || {
+            after = monitor_events();
+            after.iter().any(|e| e.contains("restart"))
+        }),
+        "the bridge restart event did not arrive: {after:?}"
     );
-    let after = monitor_events();
-    assert_eq!(started(&after), 1, "an event arrived twice: {after:?}");
+    assert_eq!(
+        started(&after),
+        1,
+        "the start event missing or delivered twice: {after:?}"
+    );
     let mut unique = after.clone();
     unique.sort();
     unique.dedup();
