@@ -292,19 +292,15 @@ fn a_model_trained_on_a_collection_from_the_twin_loads_in_regress_and_beats_mean
     )
     .unwrap();
     let ds = dir.join("ds");
-    let out = crate::train_e2e::x2c_ok(&[
-        "collect",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--animations",
-        anims.to_str().unwrap(),
-        "--out",
-        ds.to_str().unwrap(),
-        "--dt",
-        "0.1",
-        "--json",
-    ]);
-    let report: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let mut collect = collect_cmd(&cfg, &anims, &ds);
+    collect.args(["--dt", "0.1"]);
+    let out = run_with_timeout(collect, Duration::from_secs(600));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report = last_json_line(&out);
     let pairs = report["pairs"].as_u64().unwrap();
     assert!(pairs >= 100, "{report}");
     drop(half);

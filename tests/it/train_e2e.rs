@@ -52,7 +52,7 @@ fn x2c_train(args: &[&str]) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
-pub(crate) fn x2c_ok(args: &[&str]) -> String {
+fn x2c_ok(args: &[&str]) -> String {
     let mut cmd = x2c();
     cmd.args(args);
     let out = run_with_timeout(cmd, Duration::from_secs(600));
