@@ -116,7 +116,7 @@ fn subjects_of(cfg: &PipelineConfig, me: &str, name: &str) -> Result<Vec<serde_j
             serde_json::json!({"id": name, "cert_common_names": [name]}),
         ]);
     }
-    if crate::session::dials(cfg, me, name) {
+    if crate::session::dials(me, name) {
         let login = crate::credentials::login(cfg, name)?;
         return Ok(vec![serde_json::json!({"id": name, "zids": [login.zid()]})]);
     }

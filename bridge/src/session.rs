@@ -59,7 +59,7 @@ pub fn is_tls(cfg: &PipelineConfig) -> bool {
 /// handshakes for one pair, one of them redundant, and Zenoh 1.10's TLS link is unsound under
 /// concurrency (eclipse-zenoh/zenoh#2557). (A TLS set once did not connect within 90 s on CI
 /// while both sides dialled; its logs were not kept, so that cause is not proven.)
-pub fn dials(_cfg: &PipelineConfig, host: &str, peer: &str) -> bool {
+pub fn dials(host: &str, peer: &str) -> bool {
     host < peer
 }
 
@@ -142,7 +142,7 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
     let connect: Vec<String> = cfg
         .host_names()
         .into_iter()
-        .filter(|h| dials(cfg, host, h))
+        .filter(|h| dials(host, h))
         .filter_map(|h| cfg.reach_of(h))
         .map(|e| e.to_string())
         .collect();
