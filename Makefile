@@ -6,7 +6,7 @@
 
 CARGO ?= cargo
 
-.PHONY: setup build demo test bench fmt lint models
+.PHONY: setup build demo test bench fmt lint models gpu-pack gpu-rehearsal
 
 setup:
 	bash scripts/setup.sh
@@ -45,3 +45,21 @@ lint:
 # Regenerates the shipped untrained model and the test fixture models.
 models: setup
 	.x2c/venv/bin/python scripts/make_models.py --verify
+
+# The GPU run (train/gpu_run.sh) prepared: the stripped binary that travels, checked against the
+# device tool's 64 MiB.
+gpu-pack: setup
+	bash train/gpu_pack.sh
+
+# The whole GPU run on this CPU at a tiny budget (a few hundred images, about a minute of
+# training, torch without torchvision as the GPU machine may be), then what comes back made a
+# model here and evaluated: the rehearsal the GPU run depends on. About 4 minutes after the build.
+REHEARSAL = .x2c/gpu-rehearsal
+gpu-rehearsal: gpu-pack
+	rm -rf $(REHEARSAL)
+	OUT=$(REHEARSAL)/out X2C_GPU_DEVICE=cpu X2C_GPU_WORK_S=110 X2C_GPU_RENDER_S=20 \
+	  X2C_GPU_MAX_IMAGES=600 X2C_GPU_EXPORT_S=30 X2C_GPU_BATCH=64 \
+	  X2C_GPU_SCRATCH=$(REHEARSAL)/scratch X2C_GPU_PYTHON=.x2c/venv/bin/python \
+	  X2C_TRAIN_NO_TORCHVISION=1 bash train/gpu_run.sh
+	X2C_GPU_TEST_FRAMES=500 bash train/gpu_import.sh $(REHEARSAL)/out $(REHEARSAL)/test \
+	  $(REHEARSAL)/scratch/train

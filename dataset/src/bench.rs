@@ -93,6 +93,7 @@ pub fn run(frames: usize, dataset_frames: usize, progress: bool) -> Result<Bench
         threshold: crate::ssim::DEFAULT_THRESHOLD,
         jobs: 0,
         progress,
+        raw: None,
     });
     let _ = std::fs::remove_dir_all(&out);
     let rep = rep?;

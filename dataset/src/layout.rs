@@ -7,6 +7,9 @@
 //! DIR/dataset.json     (x2c renders) how it was made: seed, size, look, dt, threshold, counts,
 //!                      control and landmark names, angle unit
 //! DIR/split.json       (x2c renders) seeded 80/20 split: {"seed": S, "train": [...], "test": [...]}
+//! DIR/images.raw       (x2c renders with `--raw N`, instead of the PNG folders) every image
+//!                      shrunk to N x N as whole-pixel box sums, u16 little-endian, HWC, in
+//!                      metadata order; `file_name` is then `images.raw/<idx, 6 digits>`
 //! ```
 //!
 //! * `file_name` **includes** the folder and is relative to `DIR` (what a Hugging Face
@@ -30,6 +33,8 @@ pub const MANIFEST: &str = "dataset.json";
 pub const SPLIT: &str = "split.json";
 /// Images per `images<k>/` folder.
 pub const PER_FOLDER: usize = 10_000;
+/// The one file a raw render writes its images to (see the module docs).
+pub const RAW_IMAGES: &str = "images.raw";
 
 /// Unit of the angle-valued controls in a metadata file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
@@ -82,6 +87,12 @@ pub struct LandmarkLine {
 /// `images<idx // 10000>/<idx, 6 digits>.png`, relative to the dataset directory.
 pub fn file_name_for(idx: usize) -> String {
     format!("images{}/{idx:06}.png", idx / PER_FOLDER)
+}
+
+/// `images.raw/<idx, 6 digits>`: a record of a raw render (its image is record `idx` of
+/// `images.raw`; no such file exists).
+pub fn raw_name_for(idx: usize) -> String {
+    format!("{RAW_IMAGES}/{idx:06}")
 }
 
 /// A dataset on disk: its records in metadata order.
@@ -155,13 +166,19 @@ impl Dataset {
     }
 
     pub fn image_path(&self, idx: usize) -> Result<PathBuf, DatasetError> {
-        self.files
-            .get(idx)
-            .map(|f| self.dir.join(f))
-            .ok_or(DatasetError::Index {
-                idx,
-                len: self.len(),
-            })
+        let f = self.files.get(idx).ok_or(DatasetError::Index {
+            idx,
+            len: self.len(),
+        })?;
+        if f.starts_with(&format!("{RAW_IMAGES}/")) {
+            return Err(DatasetError::Invalid {
+                path: self.dir.join(RAW_IMAGES),
+                message: "a raw render (`--raw`) holds shrunk images for training only, no \
+                          image files: render without --raw for this command"
+                    .into(),
+            });
+        }
+        Ok(self.dir.join(f))
     }
 
     /// Landmarks per record from `landmarks.jsonl`, if the dataset has them.
@@ -196,17 +213,35 @@ impl Dataset {
     }
 }
 
+/// Where a writer puts the images.
+enum Images {
+    /// One PNG file per record, in `images<k>/`.
+    Png,
+    /// Appended to `images.raw` (already encoded by the caller: box sums).
+    Raw(BufWriter<std::fs::File>),
+}
+
 /// Appends records to a dataset directory (metadata and landmarks, images by the caller).
 pub struct Writer {
     dir: PathBuf,
     meta: BufWriter<std::fs::File>,
     marks: BufWriter<std::fs::File>,
+    images: Images,
     next: usize,
 }
 
 impl Writer {
     /// Starts a new dataset in `dir`; refuses one that already holds a dataset.
     pub fn create(dir: &Path) -> Result<Writer, DatasetError> {
+        Writer::open(dir, false)
+    }
+
+    /// Like [`Writer::create`], the images appended to `images.raw` instead of PNG files.
+    pub fn create_raw(dir: &Path) -> Result<Writer, DatasetError> {
+        Writer::open(dir, true)
+    }
+
+    fn open(dir: &Path, raw: bool) -> Result<Writer, DatasetError> {
         let meta_path = dir.join(METADATA);
         if meta_path.exists() {
             return Err(DatasetError::Invalid {
@@ -224,6 +259,11 @@ impl Writer {
             dir: dir.to_path_buf(),
             meta: open(meta_path)?,
             marks: open(dir.join(LANDMARKS))?,
+            images: if raw {
+                Images::Raw(open(dir.join(RAW_IMAGES))?)
+            } else {
+                Images::Png
+            },
             next: 0,
         })
     }
@@ -236,22 +276,32 @@ impl Writer {
         self.next == 0
     }
 
-    /// Writes one record: the encoded image bytes, its controls and landmarks. Returns its index.
+    /// Writes one record: the encoded image bytes (a PNG file's, or a raw writer's record),
+    /// its controls and landmarks. Returns its index.
     pub fn push(
         &mut self,
-        png: &[u8],
+        image: &[u8],
         controls: &[f32; NUM_CONTROLS],
         landmarks: &[Pt],
     ) -> Result<usize, DatasetError> {
         let idx = self.next;
-        let name = file_name_for(idx);
-        let path = self.dir.join(&name);
-        if idx.is_multiple_of(PER_FOLDER) {
-            if let Some(p) = path.parent() {
-                std::fs::create_dir_all(p).map_err(io(p))?;
+        let name = match &mut self.images {
+            Images::Png => {
+                let name = file_name_for(idx);
+                let path = self.dir.join(&name);
+                if idx.is_multiple_of(PER_FOLDER) {
+                    if let Some(p) = path.parent() {
+                        std::fs::create_dir_all(p).map_err(io(p))?;
+                    }
+                }
+                std::fs::write(&path, image).map_err(io(&path))?;
+                name
             }
-        }
-        std::fs::write(&path, png).map_err(io(&path))?;
+            Images::Raw(f) => {
+                f.write_all(image).map_err(io(&self.dir.join(RAW_IMAGES)))?;
+                raw_name_for(idx)
+            }
+        };
         let meta = MetaLine {
             file_name: name.clone(),
             ctrl_value: controls.to_vec(),
@@ -276,6 +326,9 @@ impl Writer {
     pub fn finish(mut self) -> Result<usize, DatasetError> {
         self.meta.flush().map_err(io(&self.dir.join(METADATA)))?;
         self.marks.flush().map_err(io(&self.dir.join(LANDMARKS)))?;
+        if let Images::Raw(f) = &mut self.images {
+            f.flush().map_err(io(&self.dir.join(RAW_IMAGES)))?;
+        }
         Ok(self.next)
     }
 }

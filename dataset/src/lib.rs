@@ -65,6 +65,11 @@ pub enum DatasetCmd {
         /// Worker threads (0 = all cores).
         #[arg(long, default_value_t = 0)]
         jobs: usize,
+        /// For training only: instead of PNG files, every image shrunk to N x N as exact box
+        /// sums in one file, `images.raw` (what `x2c_train` reads without decoding; 24 KB an
+        /// image at 64 px). N must divide the image's size.
+        #[arg(long, value_name = "N")]
+        raw: Option<u32>,
     },
     /// Per-control mean, std, max, min, neutral (paper Table 3) and a distribution chart.
     Stats {
@@ -152,6 +157,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             dt,
             threshold,
             jobs,
+            raw,
         } => {
             let source = match (animations, random) {
                 (Some(d), _) => Source::Folder(d),
@@ -169,6 +175,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
                 threshold,
                 jobs,
                 progress: true,
+                raw,
             })?;
             println!(
                 "{}: {} animations, {} frames sampled, {} kept, {} dropped as duplicates (SSIM > {threshold}); train {} / test {}; {:.1} images/s on {} workers",

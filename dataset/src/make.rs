@@ -1,7 +1,8 @@
 //! `x2c dataset render`: animations -> sampled every `dt` -> rendered -> SSIM de-duplicated ->
 //! (image, 30 controls, landmarks) records in the X2C layout, in parallel over all cores.
 //!
-//! Work is split by animation: each worker renders, de-duplicates and PNG-encodes whole
+//! Work is split by animation: each worker renders, de-duplicates and encodes (PNG, or with
+//! `raw` the box sums a training run reads without decoding anything) whole
 //! animations, and the main thread writes them in animation order, so the output is the same
 //! for any number of workers. De-duplication compares each frame with the last kept frame of
 //! its animation; the first frame of an animation is compared with the last kept frame of the
@@ -23,7 +24,7 @@ use x2c_shared::schema::{names, NUM_CONTROLS};
 use x2c_sim::generate::generate;
 use x2c_sim::{Animation, Appearance, Look, Pt, Renderer, LANDMARK_NAMES};
 
-use crate::layout::{split, write_json, Writer, MANIFEST, SPLIT};
+use crate::layout::{split, write_json, Writer, MANIFEST, RAW_IMAGES, SPLIT};
 use crate::ssim::{luma_centred, Dedup, Ssim};
 
 /// Where the animations come from.
@@ -49,6 +50,78 @@ pub struct RenderOptions {
     /// Worker threads (0 = all cores).
     pub jobs: usize,
     pub progress: bool,
+    /// Instead of PNG files, every image shrunk to `raw` x `raw` box sums in one file
+    /// (`images.raw`; see [`box_sums`]).
+    pub raw: Option<u32>,
+}
+
+/// How a raw render stores its images (the manifest's `raw`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct RawImages {
+    pub file: &'static str,
+    pub width: u32,
+    pub height: u32,
+    /// Source pixels summed per output pixel: [columns, rows].
+    pub box_px: [u32; 2],
+    pub dtype: &'static str,
+    pub layout: &'static str,
+}
+
+impl RawImages {
+    /// The layout for `width` x `height` renders shrunk to `side` x `side`: whole-pixel boxes
+    /// only, and sums that fit u16 (boxes of at most 257 pixels).
+    pub fn new(width: u32, height: u32, side: u32) -> Result<RawImages> {
+        if side == 0 || !width.is_multiple_of(side) || !height.is_multiple_of(side) {
+            bail!("--raw {side}: the image ({width}x{height}) must be a whole multiple of it on both sides");
+        }
+        let (kx, ky) = (width / side, height / side);
+        if (kx * ky) as u64 * 255 > u16::MAX as u64 {
+            bail!(
+                "--raw {side}: boxes of {kx}x{ky} pixels overflow u16 sums; choose a larger side"
+            );
+        }
+        Ok(RawImages {
+            file: RAW_IMAGES,
+            width: side,
+            height: side,
+            box_px: [kx, ky],
+            dtype: "u16le box sums",
+            layout: "HWC",
+        })
+    }
+
+    pub fn record_bytes(&self) -> usize {
+        (self.width * self.height * 3 * 2) as usize
+    }
+}
+
+/// `rgb` (packed RGB8, `w` pixels wide) shrunk by whole-pixel boxes of `kx` x `ky`: each
+/// output value the exact sum of its box's bytes, u16 little-endian, rows of RGB. Why sums and
+/// not means: the model's `area` resize of these boxes is the sum times 1/(kx*ky) in float32,
+/// so the trainer gets the same tensor bit for bit as from the PNG (train/x2c_train/
+/// preprocess.py sums the same way), at 1/32 of the bytes of the image and no PNG to encode
+/// here or decode there.
+pub fn box_sums(rgb: &[u8], w: usize, kx: usize, ky: usize, out: &mut Vec<u8>) {
+    let h = rgb.len() / (3 * w);
+    let (ow, oh) = (w / kx, h / ky);
+    let mut row = vec![0u16; 3 * ow];
+    out.clear();
+    out.reserve(2 * 3 * ow * oh);
+    for oy in 0..oh {
+        row.fill(0);
+        for y in oy * ky..(oy + 1) * ky {
+            let line = &rgb[3 * w * y..3 * w * (y + 1)];
+            for (x, px) in line.chunks_exact(3).enumerate().take(ow * kx) {
+                let o = 3 * (x / kx);
+                row[o] += px[0] as u16;
+                row[o + 1] += px[1] as u16;
+                row[o + 2] += px[2] as u16;
+            }
+        }
+        for v in &row {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
 }
 
 /// What a render run did.
@@ -83,6 +156,8 @@ struct Manifest<'a> {
     file_name_includes_folder: bool,
     controls: Vec<&'static str>,
     landmarks: &'a [&'static str],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    raw: Option<RawImages>,
 }
 
 /// One animation's worth of work: the animation and how many of its samples to use.
@@ -92,7 +167,8 @@ struct Job {
 }
 
 struct Kept {
-    png: Vec<u8>,
+    /// PNG bytes, or the raw record.
+    image: Vec<u8>,
     controls: [f32; NUM_CONTROLS],
     landmarks: Vec<Pt>,
 }
@@ -148,7 +224,13 @@ fn encode_png(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>> {
     Ok(out)
 }
 
-fn work(o: &RenderOptions, job_idx: usize, job: &Job, bar: &ProgressBar) -> Result<Done> {
+fn work(
+    o: &RenderOptions,
+    raw: Option<RawImages>,
+    job_idx: usize,
+    job: &Job,
+    bar: &ProgressBar,
+) -> Result<Done> {
     let (w, h) = (o.width as usize, o.height as usize);
     let mut r = Renderer::new(o.width, o.height, Appearance::of(o.look))?;
     let mut dedup = Dedup::new(o.threshold, w, h);
@@ -166,8 +248,16 @@ fn work(o: &RenderOptions, job_idx: usize, job: &Job, bar: &ProgressBar) -> Resu
             if kept.is_empty() {
                 first_luma = luma.clone();
             }
+            let image = match raw {
+                Some(r) => {
+                    let mut b = Vec::new();
+                    box_sums(&rgb, w, r.box_px[0] as usize, r.box_px[1] as usize, &mut b);
+                    b
+                }
+                None => encode_png(&rgb, o.width, o.height)?,
+            };
             kept.push(Kept {
-                png: encode_png(&rgb, o.width, o.height)?,
+                image,
                 controls: c,
                 landmarks: lm,
             });
@@ -192,10 +282,18 @@ pub fn render(o: &RenderOptions) -> Result<RenderReport> {
     if !(0.0..=1.0).contains(&o.threshold) {
         bail!("--threshold must lie in 0..=1, got {}", o.threshold);
     }
+    let raw = o
+        .raw
+        .map(|side| RawImages::new(o.width, o.height, side))
+        .transpose()?;
     let started = std::time::Instant::now();
     let jobs = load_jobs(o)?;
     let total: usize = jobs.iter().map(|j| j.frames).sum();
-    let mut writer = Writer::create(&o.out)?;
+    let mut writer = if raw.is_some() {
+        Writer::create_raw(&o.out)?
+    } else {
+        Writer::create(&o.out)?
+    };
     let workers = match o.jobs {
         0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
         n => n,
@@ -221,7 +319,7 @@ pub fn render(o: &RenderOptions) -> Result<RenderReport> {
             s.spawn(move || loop {
                 let j = next.fetch_add(1, Ordering::Relaxed);
                 let Some(job) = jobs.get(j) else { break };
-                let r = work(o, j, job, bar);
+                let r = work(o, raw, j, job, bar);
                 let failed = r.is_err();
                 if tx.send(r).is_err() || failed {
                     // Stop handing out work: the run is failing.
@@ -246,7 +344,7 @@ pub fn render(o: &RenderOptions) -> Result<RenderReport> {
                     skip_first = ssim.luma(prev, &d.first_luma, w, h)? > o.threshold;
                 }
                 for k in d.kept.iter().skip(skip_first as usize) {
-                    writer.push(&k.png, &k.controls, &k.landmarks)?;
+                    writer.push(&k.image, &k.controls, &k.landmarks)?;
                 }
                 if d.kept.len() > skip_first as usize {
                     prev_last = Some(d.last_luma);
@@ -282,6 +380,7 @@ pub fn render(o: &RenderOptions) -> Result<RenderReport> {
         file_name_includes_folder: true,
         controls: names().collect(),
         landmarks: &LANDMARK_NAMES,
+        raw,
     };
     write_json(&o.out.join(MANIFEST), &manifest)?;
     let seconds = started.elapsed().as_secs_f64();

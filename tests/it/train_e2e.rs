@@ -619,3 +619,56 @@ fn quantized_lmkc_is_evaluated_on_the_same_grid() {
     assert_eq!(out.status.code(), Some(1), "{out:?}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("quantize_px is 0"));
 }
+
+/// The GPU run's data path with the real binary: `x2c dataset render --raw` read by the
+/// trainer's loader gives the tensor the PNG render of the same seed gives, bit for bit.
+#[test]
+fn a_raw_render_trains_on_the_tensor_of_the_png_render() {
+    let _machine = machine(Share::Half);
+    let dir = scratch("raw-render");
+    let (png, raw) = (dir.join("png"), dir.join("raw"));
+    for (d, extra) in [(&png, None), (&raw, Some("32"))] {
+        let mut args = vec![
+            "dataset", "render", "--random", "200", "--seed", "21", "--size", "128", "--jobs", "1",
+            "--out",
+        ];
+        args.push(d.to_str().unwrap());
+        if let Some(side) = extra {
+            args.extend(["--raw", side]);
+        }
+        x2c_ok(&args);
+    }
+    let script = r#"
+import sys, torch
+from x2c_train import data, schema
+from x2c_train.train import load_all
+spec = schema.contract("t", False, "x", 32, 32, resize="area")["input"]
+a, b = (data.open_dataset(d) for d in sys.argv[1:3])
+assert data.is_raw(b) and not data.is_raw(a)
+assert (a.controls == b.controls).all()
+idx = list(range(len(a)))
+x, y = load_all(a, idx, spec, "png"), load_all(b, idx, spec, "raw")
+print(len(idx), bool(torch.equal(x, y)), float((x - y).abs().max()))
+"#;
+    let out = Command::new(python())
+        .env("PYTHONPATH", repo().join("train"))
+        .arg("-c")
+        .arg(script)
+        .arg(&png)
+        .arg(&raw)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let fields: Vec<&str> = text.split_whitespace().collect();
+    assert!(
+        fields[0].parse::<usize>().unwrap() > 50,
+        "a render of 200 frames keeps more than 50: {text}"
+    );
+    assert_eq!(fields[1], "True", "raw and PNG tensors differ: {text}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -108,6 +108,34 @@ class ModelTest(unittest.TestCase):
             with self.assertRaises(models.BackboneError, msg=bad):
                 models.backbone(bad, 64)
 
+    def test_resnet10_without_torchvision_is_torchvisions_network(self):
+        # The GPU machine may have torch alone: the local ResNet10 must be the same network
+        # (same state dict keys and shapes, the same outputs from the same weights).
+        import os
+        for name in ("resnet10", "resnet10_w48_flat3", "resnet10_w16"):
+            torch.manual_seed(0)
+            tv = models.MappingNet(name, 64).eval()
+            os.environ["X2C_TRAIN_NO_TORCHVISION"] = "1"
+            try:
+                self.assertIsNone(models.torchvision_or_none())
+                local = models.MappingNet(name, 64).eval()
+            finally:
+                del os.environ["X2C_TRAIN_NO_TORCHVISION"]
+            self.assertNotIn("torchvision", type(local.features).__module__)
+            a, b = tv.state_dict(), local.state_dict()
+            self.assertEqual({k: v.shape for k, v in a.items()}, {k: v.shape for k, v in b.items()}, name)
+            x = torch.randn(2, 3, 64, 64)
+            self.assertFalse(torch.equal(tv(x), local(x)), "different weights: the check can fail")
+            local.load_state_dict(a)
+            torch.testing.assert_close(local(x), tv(x), rtol=0, atol=0, msg=name)
+        os.environ["X2C_TRAIN_NO_TORCHVISION"] = "1"
+        try:
+            with self.assertRaises(models.BackboneError) as e:
+                models.backbone("resnet18", 64)
+            self.assertIn("needs torchvision", str(e.exception))
+        finally:
+            del os.environ["X2C_TRAIN_NO_TORCHVISION"]
+
     def test_bf16_forward_hands_back_float32(self):
         from argparse import Namespace
         from x2c_train.train import forward

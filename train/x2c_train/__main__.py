@@ -1,4 +1,4 @@
-"""x2c-train command line: `python -m x2c_train {train,lmkc,predict,preprocess,split,bench,bench-train}`."""
+"""x2c-train command line: `python -m x2c_train {train,export,smoke,lmkc,predict,preprocess,split,bench,bench-train}`."""
 
 import argparse
 import json
@@ -82,6 +82,27 @@ def main(argv=None):
                    help="the LMKC's learning rate (it keeps the paper's Huber 0.01 and weight "
                         "decay 0.05 whatever --lr, --loss, --huber-delta, --weight-decay say)")
     t.add_argument("--report", default=None, help="JSON report (default OUT's stem + .train.json)")
+    t.add_argument("--time-budget-s", type=float, default=0.0,
+                   help="choose --epochs to fit this many seconds from the start (timed on a few "
+                        "real steps after preprocessing; the schedule then runs whole); 0: off")
+    t.add_argument("--stop-after-s", type=float, default=0.0,
+                   help="hard stop: this many seconds after the start, end the current step and "
+                        "export the network as it is (the report says stopped_early); 0: off")
+    t.add_argument("--checkpoint", default=None,
+                   help="write a checkpoint here every --checkpoint-every-s and at the end "
+                        "(`export` turns one into the ONNX file, on any machine)")
+    t.add_argument("--checkpoint-every-s", type=float, default=60.0)
+
+    ex = sub.add_parser("export", help="export a --checkpoint to ONNX with its contract "
+                                       "(onnxruntime checked against torch)")
+    ex.add_argument("--checkpoint", required=True)
+    ex.add_argument("--out", required=True)
+
+    sm = sub.add_parser("smoke", help="what this machine offers a training run (packages, "
+                                      "device, bfloat16, a timed matmul); exit 3 if it cannot run")
+    sm.add_argument("--device", default="cuda")
+    sm.add_argument("--scratch", default="/tmp", help="where the run writes its data (free disk)")
+    sm.add_argument("--seconds", type=float, default=2.0)
 
     lm = sub.add_parser("lmkc", help="train the LMKC landmark baseline and export it")
     train_args(lm)
@@ -157,6 +178,21 @@ def run(a):
         print(json.dumps({"model": rep["model"], "model_id": rep["model_id"],
                           "final": rep["training"]["final"], "seconds": rep["training"]["seconds"],
                           "lmkc": rep.get("lmkc", {}).get("lmkc"), "report": report}))
+    elif a.cmd == "export":
+        from .train import export_checkpoint
+        rep = export_checkpoint(a.checkpoint, a.out)
+        print(json.dumps({"model": rep["model"], "model_id": rep["model_id"],
+                          "ort_vs_torch_max_abs": rep["ort_vs_torch_max_abs"],
+                          "steps_done": rep["training"].get("steps_done"),
+                          "final": rep["training"].get("final")}))
+    elif a.cmd == "smoke":
+        from .smoke import smoke
+        rep = smoke(a.device, a.scratch, a.seconds)
+        print(json.dumps(rep))
+        if rep["missing"]:
+            print(f"x2c-train: error: this machine cannot run the training: missing "
+                  f"{', '.join(rep['missing'])}", file=sys.stderr)
+            return 3
     elif a.cmd == "lmkc":
         from .lmkc import train_lmkc
         print(json.dumps(train_lmkc(a)))

@@ -5,6 +5,9 @@
     DIR/landmarks.jsonl  (x2c renders) {"file_name": ..., "landmarks": [[x, y] x 47]}
     DIR/dataset.json     (x2c renders) seed, size, look, ...
     DIR/split.json       (x2c renders) {"seed": S, "train": [...], "test": [...]}
+    DIR/images.raw       (x2c renders with --raw N, instead of the PNG folders) every image as
+                         N x N whole-pixel box sums, uint16 little-endian, HWC, in metadata
+                         order; dataset.json's `raw` says the box (see `RawImages`)
 
 The same rules as the Rust reader (dataset/src/layout.rs): a bare file name is looked up in
 `images<line // 10000>/`, angles may be stored in degrees (converted to radians here), and a
@@ -25,6 +28,7 @@ METADATA = "metadata.jsonl"
 LANDMARKS = "landmarks.jsonl"
 MANIFEST = "dataset.json"
 SPLIT = "split.json"
+RAW = "images.raw"
 PER_FOLDER = 10_000
 MASK64 = (1 << 64) - 1
 
@@ -99,6 +103,41 @@ def open_dataset(root, angles="radians"):
         mask = np.asarray(schema.angle_mask())
         ctrl[:, mask] = np.deg2rad(ctrl[:, mask])
     return Dataset(root, files, ctrl, hashlib.sha256(raw).hexdigest())
+
+
+class RawImages:
+    """The images of a raw render (`x2c dataset render --raw N`): box sums, memory-mapped.
+    `sums[i]` is record i's uint16 [height, width, 3]; dividing by `box_px[0] * box_px[1]` gives
+    the `area` resize of the rendered image (preprocess.from_box_sums)."""
+
+    def __init__(self, ds):
+        man = ds.manifest() or {}
+        r = man.get("raw")
+        if not isinstance(r, dict):
+            raise DatasetError(f"{ds.root}: not a raw render (dataset.json has no `raw`)")
+        try:
+            self.width, self.height = int(r["width"]), int(r["height"])
+            self.box_px = (int(r["box_px"][0]), int(r["box_px"][1]))
+            self.source = (int(man["width"]), int(man["height"]))
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise DatasetError(f"{ds.root}/{MANIFEST}: bad `raw` entry: {e}")
+        if r.get("dtype") != "u16le box sums" or r.get("layout") != "HWC":
+            raise DatasetError(f"{ds.root}/{MANIFEST}: raw images stored as {r.get('dtype')!r} "
+                               f"{r.get('layout')!r}; this reader knows 'u16le box sums' 'HWC'")
+        path = os.path.join(ds.root, r.get("file", RAW))
+        per = self.height * self.width * 3 * 2
+        size = os.path.getsize(path) if os.path.exists(path) else -1
+        if size != per * len(ds):
+            raise DatasetError(f"{path}: {size} bytes, expected {len(ds)} records of {per} "
+                               "(a render that did not finish?)")
+        self.sums = np.memmap(path, dtype="<u2", mode="r",
+                              shape=(len(ds), self.height, self.width, 3))
+
+
+def is_raw(ds):
+    """Whether `ds` is a raw render (its images in images.raw, no image files)."""
+    man = ds.manifest() or {}
+    return isinstance(man.get("raw"), dict)
 
 
 def read_landmarks(ds):

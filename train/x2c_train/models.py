@@ -4,14 +4,29 @@ head Linear(F,256)-ReLU-Linear(256,256)-ReLU-Linear(256,30).
 Backbones are built with `weights=None` (nothing is downloaded); `weights_file` loads a local
 torchvision state dict into the backbone before its classifier is removed. Only long-standing
 torchvision APIs are used (the `weights=` builder argument, torchvision >= 0.13), so the same
-code runs on Debian's torch 1.13 and on a current CUDA PyTorch.
+code runs on Debian's torch 1.13 and on a current CUDA PyTorch. The resnet10 family (the shipped
+default's) also builds without torchvision (`_LocalResNet10`: a machine that has torch alone, as
+the GPU machine's advertised packages are), with torchvision's module names, so a state dict
+moves between the two.
 """
 
+import os
 import re
 
 import torch
 import torch.nn as nn
-import torchvision
+
+
+def torchvision_or_none():
+    """torchvision, or None where it is not installed (or X2C_TRAIN_NO_TORCHVISION=1, which the
+    tests and the GPU rehearsal use to run the fallback)."""
+    if os.environ.get("X2C_TRAIN_NO_TORCHVISION") == "1":
+        return None
+    try:
+        import torchvision
+        return torchvision
+    except ImportError:
+        return None
 
 #: The paper's backbones, then small ones that train on a CPU.
 PAPER_BACKBONES = ("resnet18", "efficientnet_b0", "vgg16", "vit_b_16")
@@ -50,10 +65,15 @@ def _resnet10(width=64, stages=None):
     flattens their last feature map instead of averaging it: the camera and the robot's face
     are fixed, so *where* an edge is (the eyelid's row, a lip corner's column) is the signal,
     and the head reads it per position; layer4's 2 x 2 map at 64 px adds compute that CPUs run
-    poorly. Built from torchvision's own ResNet and BasicBlock."""
-    from torchvision.models.resnet import BasicBlock, ResNet
-    m = ResNet(BasicBlock, [1, 1, 1, 1])
-    if width != 64:
+    poorly. Built from torchvision's own ResNet and BasicBlock (`_LocalResNet10` where
+    torchvision is missing)."""
+    tv = torchvision_or_none()
+    if tv is None:
+        m = _LocalResNet10(width)
+    else:
+        from torchvision.models.resnet import BasicBlock, ResNet
+        m = ResNet(BasicBlock, [1, 1, 1, 1])
+    if width != 64 and tv is not None:
         m.inplanes = width
         m.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
         m.bn1 = nn.BatchNorm2d(width)
@@ -66,6 +86,60 @@ def _resnet10(width=64, stages=None):
             setattr(m, f"layer{k}", nn.Identity())
         m.avgpool = nn.Identity()       # ResNet.forward flattens what is left: C x H x W
     return m
+
+
+class _Block(nn.Module):
+    """torchvision's BasicBlock: the same layers, names and forward."""
+
+    def __init__(self, inplanes, planes, stride=1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = None
+        if stride != 1 or inplanes != planes:
+            self.downsample = nn.Sequential(nn.Conv2d(inplanes, planes, 1, stride, bias=False),
+                                            nn.BatchNorm2d(planes))
+
+    def forward(self, x):
+        out = self.bn2(self.conv2(self.relu(self.bn1(self.conv1(x)))))
+        return self.relu(out + (x if self.downsample is None else self.downsample(x)))
+
+
+class _LocalResNet10(nn.Module):
+    """torchvision's ResNet(BasicBlock, [1, 1, 1, 1]) at `width` first-stage channels, without
+    torchvision: the same modules under the same names (a state dict loads strictly either way;
+    tests/test_recipe.py checks it against torchvision's), the same forward and initialisation:
+    at width 64 torchvision's (Kaiming normal, fan-out, for convolutions; BatchNorm at 1 and 0);
+    at another width PyTorch's defaults, because `_resnet10` re-makes torchvision's layers at
+    that width after ResNet's own initialisation ran (the shipped model was trained so)."""
+
+    def __init__(self, width=64):
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
+        w = [width, 2 * width, 4 * width, 8 * width]
+        self.layer1 = nn.Sequential(_Block(width, w[0]))
+        self.layer2 = nn.Sequential(_Block(w[0], w[1], 2))
+        self.layer3 = nn.Sequential(_Block(w[1], w[2], 2))
+        self.layer4 = nn.Sequential(_Block(w[2], w[3], 2))
+        self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
+        self.fc = nn.Linear(w[3], 1000)
+        for m in self.modules() if width == 64 else ():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.constant_(m.weight, 1)
+                nn.init.constant_(m.bias, 0)
+
+    def forward(self, x):
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return self.fc(torch.flatten(self.avgpool(x), 1))
 
 
 def _strip_classifier(name, m):
@@ -92,6 +166,10 @@ def backbone(name, image_size, weights_file=None):
             raise BackboneError(f"{name}: width {width} is outside 4..256")
         m = _resnet10(width, int(r10.group(2)) if r10.group(2) else None)
     else:
+        torchvision = torchvision_or_none()
+        if torchvision is None:
+            raise BackboneError(f"{name} needs torchvision, which this Python lacks (the resnet10 "
+                                "family builds without it)")
         builder = getattr(torchvision.models, name, None)
         if builder is None:
             raise BackboneError(f"this torchvision ({torchvision.__version__}) has no {name}")

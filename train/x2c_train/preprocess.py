@@ -93,10 +93,31 @@ class Preprocessor:
             top = p00 + (p01 - p00) * self.wx
             bot = p10 + (p11 - p10) * self.wx
             v = top + (bot - top) * self.wy        # [h, w, 3] in source channel order
-        out = np.empty((3, self.dst_h, self.dst_w), dtype=np.float32)
+        return self.finish(v[None])[0]
+
+    def finish(self, v):
+        """float32 [N, h, w, 3] resized pixels (source channel order) -> [N, 3, h, w] model
+        input: channel order, scale, mean/std."""
+        out = np.empty((v.shape[0], 3, self.dst_h, self.dst_w), dtype=np.float32)
         for c in range(3):
-            out[c] = v[:, :, self.src_ch[c]] * self.a[c] + self.b[c]
+            out[:, c] = v[..., self.src_ch[c]] * self.a[c] + self.b[c]
         return out
+
+    def from_box_sums(self, sums, box_px):
+        """Model inputs [N, 3, h, w] from a raw render's box sums (uint16 [N, h, w, 3], boxes of
+        `box_px` = (columns, rows) source pixels): bit for bit what `__call__` makes of the
+        rendered images, because `_area` sums whole-pixel boxes exactly too and scales by the
+        same float32 1/(kx*ky)."""
+        kx, ky = box_px
+        if self.resize != "area" or sums.shape[1:3] != (self.dst_h, self.dst_w) \
+                or (self.src_w, self.src_h) != (kx * self.dst_w, ky * self.dst_h):
+            raise ValueError(
+                f"the raw render holds {sums.shape[2]}x{sums.shape[1]} box sums of "
+                f"{kx * sums.shape[2]}x{ky * sums.shape[1]} images; the model wants "
+                f"{self.dst_w}x{self.dst_h} ({self.resize}) of {self.src_w}x{self.src_h}: train "
+                f"it with --size {sums.shape[1]} --resize area")
+        inv = np.float32(1.0 / (ky * kx))
+        return self.finish(np.asarray(sums).astype(np.float32) * inv)
 
     def _area(self, rgb):
         """Rows, then columns, per channel -> float32 [h, w, 3]."""

@@ -14,6 +14,8 @@ shuffling, subsampling).
 """
 
 import argparse
+import copy
+import json
 import math
 import multiprocessing as mp
 import os
@@ -73,16 +75,35 @@ class ImageSet(torch.utils.data.Dataset):
     def __init__(self, ds, indices, spec):
         self.ds, self.indices, self.spec = ds, list(indices), spec
         self.prep = None
+        self.raw = None
 
     def __len__(self):
         return len(self.indices)
 
     def __getitem__(self, k):
-        if self.prep is None:
-            self.prep = preprocess.Cache(self.spec)
         i = self.indices[k]
-        x = self.prep(data.read_rgb(self.ds.path(i)))
+        if data.is_raw(self.ds):
+            if self.raw is None:
+                self.raw = raw_reader(self.ds, self.spec)
+            raw, prep = self.raw
+            x = prep.from_box_sums(raw.sums[i:i + 1], raw.box_px)[0]
+        else:
+            if self.prep is None:
+                self.prep = preprocess.Cache(self.spec)
+            x = self.prep(data.read_rgb(self.ds.path(i)))
         return torch.from_numpy(x), torch.from_numpy(self.ds.controls[i])
+
+
+def raw_reader(ds, spec):
+    """(the raw render's images, the Preprocessor of their source size), or a TrainError
+    saying which --size/--resize the raw render needs."""
+    raw = data.RawImages(ds)
+    prep = preprocess.Preprocessor(raw.source[0], raw.source[1], spec)
+    try:
+        prep.from_box_sums(raw.sums[:0], raw.box_px)
+    except ValueError as e:
+        raise TrainError(f"{ds.root}: {e}") from None
+    return raw, prep
 
 
 _worker_prep = None
@@ -106,8 +127,24 @@ def load_all(ds, indices, spec, desc, workers=1):
     whatever the count."""
     h, w = int(spec["height"]), int(spec["width"])
     out = torch.empty((len(indices), 3, h, w), dtype=torch.float32)
-    paths = [ds.path(i) for i in indices]
     bar = Progress(len(indices), desc)
+    if data.is_raw(ds):
+        # A raw render: no decoding, only the box sums' scaling, vectorised in chunks of 4096
+        # images on `workers` threads (numpy lets go of the GIL in these loops).
+        from concurrent.futures import ThreadPoolExecutor
+        raw, prep = raw_reader(ds, spec)
+        idx = np.asarray(indices, dtype=np.int64)
+
+        def chunk(k):
+            part = idx[k:k + 4096]
+            out[k:k + len(part)] = torch.from_numpy(prep.from_box_sums(raw.sums[part], raw.box_px))
+            return len(part)
+        with ThreadPoolExecutor(max(1, workers)) as pool:
+            for done in pool.map(chunk, range(0, len(idx), 4096)):
+                bar.update(done)
+        bar.close()
+        return out
+    paths = [ds.path(i) for i in indices]
 
     def fill(tensors):
         for k, x in enumerate(tensors):
@@ -244,6 +281,130 @@ def forward(net, xb, a):
     return out.float()
 
 
+CHECKPOINT_FORMAT = "x2c-train-checkpoint-1"
+
+
+def save_checkpoint(path, net, a, lo, hi, contract, training, check, history):
+    """Everything `export` needs to rebuild and export the network on another machine (another
+    torch: only tensors and strings, so `torch.load(weights_only=True)` reads it on torch 1.13
+    and 2.x alike). Written to PATH.tmp and renamed: a run cut off while saving leaves the
+    previous checkpoint whole."""
+    state = {k: v.detach().to("cpu").contiguous() for k, v in net.state_dict().items()}
+    ck = {
+        "format": CHECKPOINT_FORMAT,
+        "backbone": a.backbone, "size": int(a.size),
+        "state_dict": state,
+        "lo": torch.as_tensor(lo), "hi": torch.as_tensor(hi),
+        "contract": json.dumps(contract), "training": json.dumps(training),
+        "history": json.dumps(history),
+        "check": torch.as_tensor(np.ascontiguousarray(check)),
+    }
+    tmp = path + ".tmp"
+    torch.save(ck, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path):
+    """A checkpoint `save_checkpoint` wrote, or a TrainError."""
+    kwargs = {"map_location": "cpu"}
+    if "weights_only" in __import__("inspect").signature(torch.load).parameters:
+        kwargs["weights_only"] = True   # tensors and plain containers only: no code runs
+    try:
+        ck = torch.load(path, **kwargs)
+    except Exception as e:  # a truncated or foreign file: one line
+        raise TrainError(f"{path}: not a readable checkpoint: {e}") from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise TrainError(f"{path}: not an x2c-train checkpoint (format {CHECKPOINT_FORMAT})")
+    return ck
+
+
+def export_checkpoint(path, out):
+    """Rebuilds the network of a checkpoint, exports it with its contract, checks onnxruntime
+    against torch on the checkpoint's own images. Returns the report."""
+    ck = load_checkpoint(path)
+    net = models.MappingNet(ck["backbone"], ck["size"])
+    net.load_state_dict(ck["state_dict"])
+    net.eval()
+    deployed = models.Deployed(net, ck["lo"].numpy(), ck["hi"].numpy()).eval()
+    contract, training = json.loads(ck["contract"]), json.loads(ck["training"])
+    training["exported_by"] = {"torch": torch.__version__, "python": platform.python_version(),
+                               "from_checkpoint": os.path.basename(path)}
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    diff = export.export_mapping(deployed, contract, training, out, ck["check"].numpy())
+    if diff > 1e-4:
+        raise TrainError(f"{out}: onnxruntime and torch disagree by {diff:.3g} on the same input")
+    log(f"wrote {out} from {path} ({os.path.getsize(out) / 1e6:.1f} MB); onnxruntime vs torch "
+        f"max |diff| {diff:.2g}")
+    return {"model": os.path.abspath(out), "model_id": contract["model_id"],
+            "ort_vs_torch_max_abs": diff, "training": training,
+            "history": json.loads(ck["history"])}
+
+
+def calibrate_epochs(net, opt_factory, batches, a, device, budget_s, steps_per_epoch, n, val=None):
+    """How many whole epochs fit `budget_s` of training: times a few real steps (after 3 of
+    warm-up, which on a GPU includes cuDNN's autotuning) and, with `val` (a function that runs
+    one validation pass), a validation every `--val-every` epochs; then puts the network back as
+    it was, so the run itself starts from the same initial weights. At least 1."""
+    saved = copy.deepcopy(net.state_dict())
+    net.train()
+    opt = opt_factory()
+    loss_fn = loss_function(a.loss, a.huber_delta)
+    timed, t0 = 0, None
+    for k, (xb, yb) in enumerate(batches):
+        if k == 3:
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.time()
+        xb, yb = xb.to(device), yb.to(device)
+        opt.zero_grad(set_to_none=True)
+        err = forward(net, xb, a) - yb
+        loss = loss_fn(err / net.out_scale if a.standardize else err)
+        loss.backward()
+        opt.step()
+        timed += k >= 3
+        if k >= 3 + 12:
+            break
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    step_s = (time.time() - t0) / max(timed, 1) if t0 else float("inf")
+    val_s = 0.0
+    if val is not None:
+        t1 = time.time()
+        val()
+        val_s = time.time() - t1
+    net.load_state_dict(saved)
+    epoch_s = step_s * steps_per_epoch + val_s / max(a.val_every, 1)
+    epochs = max(1, int(budget_s / epoch_s))
+    log(f"time budget {budget_s:.0f} s: {1 / step_s:.1f} steps/s ({a.batch / step_s:.0f} images/s), "
+        f"validation {val_s:.2f} s every {a.val_every} epochs -> {epochs} epochs of "
+        f"{steps_per_epoch} steps ({n} images)")
+    return epochs
+
+
+def training_record(a, ds, train_idx, val_idx, bf16_mode, bf16_native, warm, total, device,
+                    seconds, history, steps_done, stopped_early):
+    """The contract's `training` entry: how this model was made."""
+    return {
+        "x2c_train": __import__("x2c_train").__version__,
+        "data": os.path.abspath(a.data),
+        "training_data_hash": ds.hash,
+        "split": {"source": "split.json" if os.path.exists(os.path.join(a.data, data.SPLIT)) else f"seed {a.split_seed}",
+                  "train": len(train_idx), "val": len(val_idx)},
+        "backbone": a.backbone, "image_size": a.size, "resize": a.resize, "epochs": a.epochs, "batch": a.batch,
+        "lr": a.lr, "weight_decay": a.weight_decay, "warmup_fraction": a.warmup,
+        "warmup_steps": warm, "steps": total, "steps_done": steps_done, "stopped_early": stopped_early,
+        "time_budget_s": getattr(a, "time_budget_s", 0) or None,
+        "grad_clip": a.clip, "loss": a.loss, "huber_delta": a.huber_delta,
+        "standardize": a.standardize, "mean_image": a.mean_image,
+        "bf16": a.bf16, "bf16_mode": bf16_mode, "bf16_native": bf16_native, "channels_last": a.channels_last,
+        "seed": a.seed, "weights": os.path.basename(a.weights) if a.weights else None,
+        "device": str(device), "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+        "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "python": platform.python_version(), "seconds": round(seconds, 1),
+        "final": history[-1] if history else None,
+    }
+
+
 def train(a):
     """Runs one training; `a` holds the CLI's options (see __main__). Returns the report."""
     started = time.time()
@@ -309,15 +470,63 @@ def train(a):
     net.to(device)
     if a.channels_last:
         net.to(memory_format=torch.channels_last)
-    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=a.weight_decay)
+    if cache and device.type == "cuda":
+        # The whole cached set on the GPU when it takes under half its free memory: each step's
+        # batch is then gathered there, not on the CPU and copied over.
+        free, _ = torch.cuda.mem_get_info(device)
+        need = x_train.numel() * x_train.element_size()
+        if need < free // 2:
+            x_train, y_train = x_train.to(device), y_train.to(device)
+            log(f"training set held on {device}: {need / 1e9:.1f} GB of {free / 1e9:.1f} GB free")
     steps_per_epoch = math.ceil(len(train_idx) / a.batch)
+    n = len(train_idx)
+    if getattr(a, "time_budget_s", 0):
+
+        def some_batches():
+            if cache:
+                perm = torch.randperm(n, generator=torch.Generator().manual_seed(a.seed + 7))
+                return ((x_train[perm[k:k + a.batch]], y_train[perm[k:k + a.batch]])
+                        for k in range(0, n, a.batch))
+            return iter(loader)
+        budget = a.time_budget_s - (time.time() - started)
+        def one_validation():
+            if cache:
+                predict(net, x_val, device)
+            else:
+                predict_loader(net, val_loader, device)
+        epochs = calibrate_epochs(
+            net, lambda: torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=a.weight_decay),
+            some_batches(), a, device, budget, steps_per_epoch, n,
+            one_validation if val_idx else None)
+        a = argparse.Namespace(**{**vars(a), "epochs": epochs})
+    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=a.weight_decay)
     total = steps_per_epoch * a.epochs
     factor, warm = cosine_with_warmup(max(total, 1), a.warmup)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     loss_fn = loss_function(a.loss, a.huber_delta)
     history = []
-    n = len(train_idx)
+    if cache:
+        check = (x_val if x_val is not None and len(x_val) >= 2 else x_train)[:4].numpy()
+    else:
+        check = np.stack([ImageSet(ds, (val_idx or train_idx)[:4], spec)[k][0].numpy()
+                          for k in range(min(4, len(val_idx or train_idx)))])
+    stop_at = started + a.stop_after_s if getattr(a, "stop_after_s", 0) else None
+    checkpoint = getattr(a, "checkpoint", None)
+    every_s = getattr(a, "checkpoint_every_s", 60.0)
+    last_ck = time.time()
+    steps_done, stopped_early = 0, False
+
+    def record():
+        return training_record(a, ds, train_idx, val_idx, bf16_mode, bf16_native, warm, total,
+                               device, time.time() - started, history, steps_done, stopped_early)
+
+    def save():
+        save_checkpoint(checkpoint, net, a, lo, hi, contract, record(), check, history)
+        log(f"checkpoint {checkpoint}: step {steps_done} of {total}")
+
     for epoch in range(1, a.epochs + 1):
+        if stopped_early:
+            break
         net.train()
         t0 = time.time()
         bar = Progress(steps_per_epoch, f"epoch {epoch}/{a.epochs}")
@@ -339,40 +548,32 @@ def train(a):
             sched.step()
             loss_sum += float(loss) * len(xb)
             seen += len(xb)
+            steps_done += 1
             bar.update(1, f"loss {loss_sum / seen:.5f} lr {sched.get_last_lr()[0]:.2e}")
-        row = {"epoch": epoch, "train_loss": loss_sum / max(seen, 1), "seconds": time.time() - t0}
-        if val_idx and (epoch % a.val_every == 0 or epoch == a.epochs):
+            if checkpoint and time.time() - last_ck >= every_s:
+                save()
+                last_ck = time.time()
+            if stop_at is not None and time.time() >= stop_at:
+                log(f"--stop-after-s {a.stop_after_s}: stopping at step {steps_done} of {total}; "
+                    "exporting the network as it is")
+                stopped_early = True
+                break
+        row = {"epoch": epoch, "train_loss": loss_sum / max(seen, 1), "seconds": time.time() - t0,
+               "images_per_s": seen / max(time.time() - t0, 1e-9)}
+        if val_idx and (epoch % a.val_every == 0 or epoch == a.epochs or stopped_early):
             pv = predict(net, x_val, device) if cache else predict_loader(net, val_loader, device)
             pv = np.clip(pv.numpy(), lo, hi)
             row.update({f"val_{k}": v for k, v in mae_report(pv, y_val, width).items()})
-        bar.close(f"loss {row['train_loss']:.5f}" + (
+        bar.close(f"loss {row['train_loss']:.5f}, {row['images_per_s']:.0f} images/s" + (
             f" val MAE {row['val_mae']:.4f} (normalised {row['val_mae_normalized']:.4f})" if "val_mae" in row else ""))
         history.append(row)
 
+    if checkpoint:
+        save()
     net.cpu().eval()
     deployed = models.Deployed(net, lo, hi).eval()
-    if cache:
-        check = (x_val if x_val is not None and len(x_val) >= 2 else x_train)[:4].numpy()
-    else:
-        check = np.stack([ImageSet(ds, (val_idx or train_idx)[:4], spec)[k][0].numpy()
-                          for k in range(min(4, len(val_idx or train_idx)))])
-    train_s = time.time() - started
-    training = {
-        "x2c_train": __import__("x2c_train").__version__,
-        "data": os.path.abspath(a.data),
-        "training_data_hash": ds.hash,
-        "split": {"source": "split.json" if os.path.exists(os.path.join(a.data, data.SPLIT)) else f"seed {a.split_seed}",
-                  "train": len(train_idx), "val": len(val_idx)},
-        "backbone": a.backbone, "image_size": a.size, "resize": a.resize, "epochs": a.epochs, "batch": a.batch,
-        "lr": a.lr, "weight_decay": a.weight_decay, "warmup_fraction": a.warmup,
-        "warmup_steps": warm, "steps": total, "grad_clip": a.clip, "loss": a.loss, "huber_delta": a.huber_delta,
-        "standardize": a.standardize, "mean_image": a.mean_image,
-        "bf16": a.bf16, "bf16_mode": bf16_mode, "bf16_native": bf16_native, "channels_last": a.channels_last,
-        "seed": a.seed, "weights": os.path.basename(a.weights) if a.weights else None,
-        "device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__,
-        "python": platform.python_version(), "seconds": round(train_s, 1),
-        "final": history[-1] if history else None,
-    }
+    training = record()
+    train_s = training["seconds"]
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     diff = export.export_mapping(deployed, contract, training, a.out, check)
     if diff > 1e-4:

@@ -26,6 +26,7 @@ fn opts(out: PathBuf, jobs: usize) -> RenderOptions {
         threshold: 0.99,
         jobs,
         progress: false,
+        raw: None,
     }
 }
 
@@ -143,4 +144,58 @@ fn writer_layout_folders_split_and_degrees() {
     all.sort();
     assert_eq!(all, (0..1000).collect::<Vec<_>>());
     std::fs::remove_dir_all(&out).unwrap();
+}
+
+#[test]
+fn a_raw_render_holds_the_box_sums_of_the_png_render() {
+    let (png, raw) = (tmp("png"), tmp("raw"));
+    let rep_png = render(&opts(png.clone(), 2)).unwrap();
+    let rep_raw = render(&RenderOptions {
+        raw: Some(16),
+        ..opts(raw.clone(), 2)
+    })
+    .unwrap();
+    assert_eq!(rep_png.kept, rep_raw.kept);
+    let (dp, dr) = (
+        Dataset::open(&png, AngleUnit::Radians).unwrap(),
+        Dataset::open(&raw, AngleUnit::Radians).unwrap(),
+    );
+    assert_eq!(dp.controls, dr.controls);
+    assert_eq!(dr.files[1], "images.raw/000001");
+    let err = dr.image_path(1).unwrap_err().to_string();
+    assert!(err.contains("render without --raw"), "{err}");
+    let bytes = std::fs::read(raw.join("images.raw")).unwrap();
+    // 96 x 80 in boxes of 6 x 5 -> 16 x 16, three u16 per pixel.
+    let record = 16 * 16 * 3 * 2;
+    assert_eq!(bytes.len(), record * dr.len());
+    for i in [0, dr.len() / 2, dr.len() - 1] {
+        let (rgb, w, _) = read_rgb(&dp.image_path(i).unwrap()).unwrap();
+        let got = &bytes[i * record..(i + 1) * record];
+        for (oy, ox, c) in [(0, 0, 0), (7, 9, 1), (15, 15, 2), (10, 3, 0)] {
+            let mut sum = 0u32;
+            for y in oy * 5..oy * 5 + 5 {
+                for x in ox * 6..ox * 6 + 6 {
+                    sum += rgb[3 * (w * y + x) + c] as u32;
+                }
+            }
+            let k = 2 * (3 * (16 * oy + ox) + c);
+            assert_eq!(
+                u16::from_le_bytes([got[k], got[k + 1]]) as u32,
+                sum,
+                "image {i} pixel ({ox}, {oy}) channel {c}"
+            );
+        }
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(raw.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(manifest["raw"]["box_px"], serde_json::json!([6, 5]));
+    assert!(render(&RenderOptions {
+        raw: Some(7),
+        ..opts(tmp("raw7"), 1)
+    })
+    .unwrap_err()
+    .to_string()
+    .contains("whole multiple"));
+    std::fs::remove_dir_all(&png).unwrap();
+    std::fs::remove_dir_all(&raw).unwrap();
 }
