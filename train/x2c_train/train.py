@@ -530,9 +530,11 @@ def train(a):
         net.train()
         t0 = time.time()
         bar = Progress(steps_per_epoch, f"epoch {epoch}/{a.epochs}")
-        loss_sum, seen = 0.0, 0
+        # The loss is summed on the device and read back only every 50 steps: reading it each
+        # step makes a GPU wait for every step before queueing the next.
+        loss_acc, seen = torch.zeros((), device=device), 0
         if cache:
-            perm = torch.randperm(n, generator=gen)
+            perm = torch.randperm(n, generator=gen).to(x_train.device)
             batches = ((x_train[perm[k:k + a.batch]], y_train[perm[k:k + a.batch]])
                        for k in range(0, n, a.batch))
         else:
@@ -546,10 +548,13 @@ def train(a):
             nn.utils.clip_grad_norm_(net.parameters(), a.clip)
             opt.step()
             sched.step()
-            loss_sum += float(loss) * len(xb)
+            loss_acc += loss.detach() * len(xb)
             seen += len(xb)
             steps_done += 1
-            bar.update(1, f"loss {loss_sum / seen:.5f} lr {sched.get_last_lr()[0]:.2e}")
+            if device.type == "cpu" or steps_done % 50 == 0:
+                bar.update(1, f"loss {float(loss_acc) / seen:.5f} lr {sched.get_last_lr()[0]:.2e}")
+            else:
+                bar.update(1)
             if checkpoint and time.time() - last_ck >= every_s:
                 save()
                 last_ck = time.time()
@@ -558,6 +563,7 @@ def train(a):
                     "exporting the network as it is")
                 stopped_early = True
                 break
+        loss_sum = float(loss_acc)
         row = {"epoch": epoch, "train_loss": loss_sum / max(seen, 1), "seconds": time.time() - t0,
                "images_per_s": seen / max(time.time() - t0, 1e-9)}
         if val_idx and (epoch % a.val_every == 0 or epoch == a.epochs or stopped_early):
