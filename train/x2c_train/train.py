@@ -360,7 +360,9 @@ def calibrate_epochs(net, opt_factory, batches, a, device, budget_s, steps_per_e
         err = forward(net, xb, a) - yb
         loss = loss_fn(err / net.out_scale if a.standardize else err)
         loss.backward()
+        nn.utils.clip_grad_norm_(net.parameters(), a.clip)
         opt.step()
+        float(loss)
         timed += k >= 3
         if k >= 3 + 12:
             break
