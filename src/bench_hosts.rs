@@ -4,7 +4,15 @@
 //! - one-way latency of a control vector and of a 512x512 RGB frame sent one at a time, across
 //!   the bridges and, as the baseline, within one host's shared memory;
 //! - 512x512 frames at a fixed rate (30 fps) across the bridges, lossless: frames lost, and the
-//!   CPU both bridge processes used meanwhile.
+//!   CPU both bridge processes used meanwhile; a control vector sent 2 ms after each frame, while
+//!   that frame is in transit (what a vector pays for sharing the way with frames);
+//! - the floors, in the same run: Zenoh alone (two sessions of this process with the bridges'
+//!   own configurations - endpoints, logins, access control - and no bridge, the same keys,
+//!   priorities and congestion control), and the wake-up floor (`x2c bench wake`'s two rows);
+//! - control vectors paced at the pipeline's 30 Hz across the bridges (the one-at-a-time rows
+//!   send the next as soon as the last arrives, which a pipeline never does);
+//! - both bridges idle, then at 30 fps: CPU and wake-ups (voluntary and involuntary context
+//!   switches of all their threads, `/proc/<pid>/task/*/status`), each bridge.
 //!
 //! The bench process is the producer on host `a` and the consumer on host `b` (one monotonic
 //! clock, so one-way latency is a plain difference). The two bridges are real `x2c-bridge`
@@ -48,10 +56,32 @@ pub struct RateRow {
     pub bridges_cpu_percent: f64,
 }
 
+/// One bridge process over a stretch of the run.
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeLoad {
+    pub host: String,
+    pub phase: String,
+    pub seconds: f64,
+    /// CPU time as a share of one core.
+    pub cpu_percent: f64,
+    /// Context switches of all its threads per second (each one a thread put to sleep or
+    /// preempted, so an upper bound of its wake-ups).
+    pub wakeups_per_s: f64,
+    pub threads: usize,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct HostsBench {
     pub latency: Vec<LatencyRow>,
     pub rate: RateRow,
+    /// Vectors sent while a frame of the fixed-rate run was in transit.
+    pub vectors_with_frames: LatencyRow,
+    /// Vectors paced at `fps` across the bridges.
+    pub paced: LatencyRow,
+    /// Zenoh alone: a vector and a frame paced at `fps`, session to session.
+    pub zenoh_alone: Vec<LatencyRow>,
+    pub wake_floor: Vec<crate::bench_wake::WakeResult>,
+    pub bridges: Vec<BridgeLoad>,
 }
 
 const W: usize = 512;
@@ -136,8 +166,8 @@ fn row(message: &str, path: &str, bytes: usize, mut ns: Vec<u64>) -> LatencyRow 
     }
 }
 
-/// The two-host config this bench runs, in its own scratch directory.
-fn write_config(pipeline: &str) -> Result<PathBuf> {
+/// The two-host config this bench runs, in its own scratch directory (`name`: the file).
+fn write_config(pipeline: &str, name: &str) -> Result<PathBuf> {
     let dir = x2c_shared::config::runtime_dir(pipeline);
     std::fs::create_dir_all(&dir)?;
     let ports = crate::demo::free_loopback_ports::<2>()?;
@@ -145,7 +175,7 @@ fn write_config(pipeline: &str) -> Result<PathBuf> {
         "# written by `x2c bench hosts`\n[pipeline]\nname = \"{pipeline}\"\nmode = \"lossless\"\n\n[hosts.a]\nzenoh = \"tcp/127.0.0.1:{}\"\n\n[hosts.b]\nzenoh = \"tcp/127.0.0.1:{}\"\n\n[capture]\nhost = \"a\"\nsource = \"synthetic\"\nfps = 30\nwidth = {W}\nheight = {H}\n\n[warp]\nhost = \"b\"\n\n[regress]\nhost = \"a\"\nmodel = \"unused.onnx\"\n\n[actuate]\nhost = \"b\"\n",
         ports[0], ports[1]
     );
-    let path = dir.join("bench-hosts.toml");
+    let path = dir.join(name);
     std::fs::write(&path, text)?;
     Ok(path)
 }
@@ -154,9 +184,8 @@ fn write_config(pipeline: &str) -> Result<PathBuf> {
 struct Bridge(std::process::Child);
 
 impl Bridge {
-    fn start(config: &std::path::Path, host: &str) -> Result<Bridge> {
-        let bin = crate::supervisor::bin_dir()?.join(crate::bridge::BINARY);
-        let child = std::process::Command::new(&bin)
+    fn start(bin: &std::path::Path, config: &std::path::Path, host: &str) -> Result<Bridge> {
+        let child = std::process::Command::new(bin)
             .args(["--host", host, "--config"])
             .arg(config)
             .stdin(std::process::Stdio::null())
@@ -165,6 +194,31 @@ impl Bridge {
             .spawn()
             .with_context(|| format!("starting {}", bin.display()))?;
         Ok(Bridge(child))
+    }
+
+    /// (context switches of all threads so far, threads now).
+    fn switches(&self) -> (u64, usize) {
+        let dir = format!("/proc/{}/task", self.0.id());
+        let Ok(tasks) = std::fs::read_dir(dir) else {
+            return (0, 0);
+        };
+        let mut sum = 0;
+        let mut n = 0;
+        for t in tasks.flatten() {
+            let Ok(status) = std::fs::read_to_string(t.path().join("status")) else {
+                continue;
+            };
+            n += 1;
+            sum += status
+                .lines()
+                .filter(|l| {
+                    l.starts_with("voluntary_ctxt_switches")
+                        || l.starts_with("nonvoluntary_ctxt_switches")
+                })
+                .filter_map(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
+                .sum::<u64>();
+        }
+        (sum, n)
     }
 
     /// User + system CPU time so far, in clock ticks (`/proc/<pid>/stat` fields 14, 15).
@@ -192,18 +246,21 @@ impl Drop for Bridge {
 }
 
 /// Until the bridges connect and the remote consumers exist, the producers' handshakes wait;
-/// the consumer ports are this process's, so they are answered here between tries.
+/// the frame consumer port is this thread's, so it is answered here between tries (the control
+/// consumer's thread answers its own).
 fn connect(
     ctl_tx: &Sender<ControlMsg>,
     frame_tx: &FrameSender,
-    ctl_rx: &Receiver<ControlMsg>,
+    ctl_rx: Option<&Receiver<ControlMsg>>,
     frame_rx: &FrameReceiver,
 ) -> Result<()> {
     let deadline = Instant::now() + Duration::from_secs(60);
     let mut ctl_ok = false;
     let mut frame_ok = false;
     while !(ctl_ok && frame_ok) {
-        let _ = ctl_rx.try_recv()?;
+        if let Some(rx) = ctl_rx {
+            let _ = rx.try_recv()?;
+        }
         let _ = frame_rx.try_recv()?;
         ctl_ok = ctl_ok
             || ctl_tx
@@ -220,13 +277,16 @@ fn connect(
     Ok(())
 }
 
+/// Waits for the next control vector; when it arrived (monotonic ns).
+type RecvControl<'a> = &'a dyn Fn() -> Result<u64>;
+
 /// The two latency rows of one path: `messages` control vectors, then `frames` frames, each
 /// sent only once the previous one arrived.
 fn one_at_a_time(
     path: &str,
-    (ctl_tx, ctl_rx, frame_tx, frame_rx): (
+    (ctl_tx, recv_ctl, frame_tx, frame_rx): (
         &Sender<ControlMsg>,
-        &Receiver<ControlMsg>,
+        RecvControl,
         &FrameSender,
         &FrameReceiver,
     ),
@@ -237,8 +297,7 @@ fn one_at_a_time(
     for i in 0..messages {
         let sent_ns = monotonic_ns();
         ctl_tx.send(control(i as u64))?;
-        recv_control(ctl_rx)?;
-        ns.push(monotonic_ns() - sent_ns);
+        ns.push(recv_ctl()?.saturating_sub(sent_ns));
     }
     let controls = row(
         "control vector",
@@ -256,12 +315,227 @@ fn one_at_a_time(
     Ok([controls, row("512x512 frame", path, BYTES, ns)])
 }
 
-pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result<HostsBench> {
+/// Host `b`'s control consumer in its own thread (its own node: ports are not thread-safe),
+/// so a vector's arrival is stamped when its listener wakes, whatever the bench's main loop is
+/// doing: (seq, arrival ns) per vector. It also holds the set's other consumers of what
+/// crosses (host `a`'s of the warped frames, regress's input; host `b`'s of the ground truth),
+/// so that each bridge sees its consumers as in a real set instead of waiting for them (which
+/// polls).
+struct ControlConsumer {
+    arrivals: crossbeam_channel::Receiver<(u64, u64)>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<Result<()>>>,
+}
+
+impl ControlConsumer {
+    fn start(pipeline: &str, timeout: Duration) -> Result<ControlConsumer> {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let (tx, arrivals) = crossbeam_channel::bounded(4096);
+        let (ready_tx, ready) = crossbeam_channel::bounded::<Result<()>>(1);
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let (p, st) = (pipeline.to_string(), stop.clone());
+        let thread = std::thread::spawn(move || -> Result<()> {
+            let names = x2c_shared::bus::ServiceNames::new(&p);
+            let opened = Bus::open_on(
+                &p,
+                Some("b"),
+                "x2c-bench-b-ctl",
+                DeliveryMode::Lossless,
+                timeout,
+            )
+            .and_then(|bus| {
+                let rx = bus.receiver::<ControlMsg>(&names.controls())?;
+                let truth =
+                    bus.advisory_receiver::<x2c_shared::msg::GroundTruthMsg>(&names.truth())?;
+                Ok((bus, rx, truth))
+            })
+            .and_then(|(bus, rx, truth)| {
+                let a = Bus::open_on(
+                    &p,
+                    Some("a"),
+                    "x2c-bench-a-warped",
+                    DeliveryMode::Lossless,
+                    timeout,
+                )?;
+                let warped = a.frame_receiver(&names.warped())?;
+                Ok((bus, rx, truth, a, warped))
+            });
+            let (_bus, rx, truth, _a, warped) = match opened {
+                Ok(v) => {
+                    let _ = ready_tx.send(Ok(()));
+                    v
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(anyhow::anyhow!("{e:#}")));
+                    return Ok(());
+                }
+            };
+            while !st.load(Ordering::Relaxed) {
+                while let Some(m) = rx.try_recv()? {
+                    let _ = tx.try_send((m.seq, monotonic_ns()));
+                }
+                while warped.try_recv()?.is_some() {}
+                while truth.try_recv()?.is_some() {}
+                rx.wait(Duration::from_millis(20));
+            }
+            Ok(())
+        });
+        ready
+            .recv_timeout(Duration::from_secs(30))
+            .context("the control consumer did not start")??;
+        Ok(ControlConsumer {
+            arrivals,
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    fn next(&self) -> Result<u64> {
+        match self.arrivals.recv_timeout(RECV_LIMIT) {
+            Ok((_, t)) => Ok(t),
+            Err(_) => bail!("a control vector did not arrive within {RECV_LIMIT:?}"),
+        }
+    }
+}
+
+impl Drop for ControlConsumer {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// A bridge's counters at one moment.
+struct Snapshot {
+    at: Instant,
+    cpu_ticks: u64,
+    switches: u64,
+    threads: usize,
+}
+
+fn snapshot(b: &Bridge) -> Snapshot {
+    let (switches, threads) = b.switches();
+    Snapshot {
+        at: Instant::now(),
+        cpu_ticks: b.cpu_ticks(),
+        switches,
+        threads,
+    }
+}
+
+fn clock_ticks_per_s() -> f64 {
+    // SAFETY: sysconf has no preconditions.
+    unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64
+}
+
+fn load(host: &str, phase: &str, a: &Snapshot, b: &Snapshot) -> BridgeLoad {
+    let s = (b.at - a.at).as_secs_f64().max(1e-3);
+    BridgeLoad {
+        host: host.into(),
+        phase: phase.into(),
+        seconds: s,
+        cpu_percent: 100.0 * b.cpu_ticks.saturating_sub(a.cpu_ticks) as f64
+            / clock_ticks_per_s()
+            / s,
+        wakeups_per_s: b.switches.saturating_sub(a.switches) as f64 / s,
+        threads: b.threads,
+    }
+}
+
+/// Zenoh alone (see the module docs), from `x2c-bridge --floor` on a config of its own ports.
+fn zenoh_alone(
+    pipeline: &str,
+    messages: usize,
+    frames: usize,
+    fps: f64,
+) -> Result<Vec<LatencyRow>> {
+    let config = write_config(pipeline, "bench-hosts-zenoh.toml")?;
+    let bin = crate::supervisor::bin_dir()?.join(crate::bridge::BINARY);
+    let mut cmd = std::process::Command::new(&bin);
+    cmd.args(["--host", "a", "--config"])
+        .arg(&config)
+        .args([
+            "--floor",
+            &messages.to_string(),
+            "--floor-frames",
+            &frames.to_string(),
+        ])
+        .args(["--floor-fps", &fps.to_string()])
+        .stdin(std::process::Stdio::null());
+    let out = cmd
+        .output()
+        .with_context(|| format!("starting {}", bin.display()))?;
+    if !out.status.success() {
+        bail!(
+            "{} --floor failed: {}",
+            bin.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let v: serde_json::Value = serde_json::from_str(text.lines().last().unwrap_or(""))
+        .with_context(|| format!("{} --floor printed {text:?}", bin.display()))?;
+    let samples = |k: &str| -> Vec<u64> {
+        v[k].as_array()
+            .map(|a| a.iter().filter_map(|x| x.as_u64()).collect())
+            .unwrap_or_default()
+    };
+    let path = format!("Zenoh alone (two sessions, loopback), paced at {fps} Hz");
+    Ok(vec![
+        row(
+            "control vector",
+            &path,
+            std::mem::size_of::<ControlMsg>(),
+            samples("control_ns"),
+        ),
+        row("512x512 frame", &path, BYTES, samples("frame_ns")),
+    ])
+}
+
+/// What one run measures, and for how long (`x2c bench hosts`'s flags).
+#[derive(Debug, Clone, clap::Args)]
+pub struct HostsOptions {
+    /// Control vectors per latency row (one at a time, paced, Zenoh alone, the wake floor).
+    #[arg(long, default_value_t = 200)]
+    pub messages: usize,
+    /// Frames per one-at-a-time and Zenoh-alone row.
+    #[arg(long, default_value_t = 100)]
+    pub frames: usize,
+    /// Frames of the fixed-rate run.
+    #[arg(long, default_value_t = 300)]
+    pub rate_frames: u64,
+    /// Rate of the fixed-rate run, the paced vectors and the floors.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Seconds both bridges are watched idle (CPU, wake-ups).
+    #[arg(long, default_value_t = 10.0)]
+    pub idle_s: f64,
+    /// The x2c-bridge binary under test (default: the one beside x2c), e.g. an older build's,
+    /// measured against the same floors; Zenoh alone always runs the one beside x2c.
+    #[arg(long)]
+    pub bridge: Option<PathBuf>,
+}
+
+pub fn run(o: HostsOptions) -> Result<HostsBench> {
+    let (messages, frames, rate_frames, fps) = (o.messages, o.frames, o.rate_frames, o.fps);
+    let bridge_bin = match o.bridge {
+        Some(b) => b,
+        None => crate::supervisor::bin_dir()?.join(crate::bridge::BINARY),
+    };
     let pipeline = format!("bench-hosts-{}", std::process::id());
-    let config = write_config(&pipeline)?;
     let timeout = Duration::from_secs(2);
     let names = x2c_shared::bus::ServiceNames::new(&pipeline);
     let mut latency = Vec::new();
+    let period = Duration::from_secs_f64(1.0 / fps.max(1.0));
+
+    // The floors first, while nothing else runs.
+    let wake_floor = vec![
+        crate::bench_wake::run(crate::bench_wake::WakeKind::Event, messages, fps)?,
+        crate::bench_wake::run(crate::bench_wake::WakeKind::Eventfd, messages, fps)?,
+    ];
+    let zenoh_alone = zenoh_alone(&pipeline, messages, frames, fps)?;
 
     // Baseline: the same messages within one host's shared memory.
     {
@@ -276,12 +550,18 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
         let frame_rx = one.frame_receiver(&names.frames())?;
         let ctl_tx = one.sender::<ControlMsg>(&names.controls())?;
         let frame_tx = one.frame_sender(&names.frames(), BYTES)?;
-        connect(&ctl_tx, &frame_tx, &ctl_rx, &frame_rx)?;
-        let io = (&ctl_tx, &ctl_rx, &frame_tx, &frame_rx);
+        connect(&ctl_tx, &frame_tx, Some(&ctl_rx), &frame_rx)?;
+        let recv = || -> Result<u64> {
+            recv_control(&ctl_rx)?;
+            Ok(monotonic_ns())
+        };
+        let io = (&ctl_tx, &recv as RecvControl, &frame_tx, &frame_rx);
         latency.extend(one_at_a_time("one host (iceoryx2)", io, messages, frames)?);
     }
 
     // Across the bridges: the consumers on host b first (their bridge waits for them).
+    let config = write_config(&pipeline, "bench-hosts.toml")?;
+    let consumer = ControlConsumer::start(&pipeline, timeout)?;
     let bus_b = Bus::open_on(
         &pipeline,
         Some("b"),
@@ -289,9 +569,11 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
         DeliveryMode::Lossless,
         timeout,
     )?;
-    let ctl_rx = bus_b.receiver::<ControlMsg>(&names.controls())?;
     let frame_rx = bus_b.frame_receiver(&names.frames())?;
-    let bridges = [Bridge::start(&config, "b")?, Bridge::start(&config, "a")?];
+    let bridges = [
+        Bridge::start(&bridge_bin, &config, "b")?,
+        Bridge::start(&bridge_bin, &config, "a")?,
+    ];
     let bus_a = Bus::open_on(
         &pipeline,
         Some("a"),
@@ -301,8 +583,19 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
     )?;
     let ctl_tx = bus_a.sender::<ControlMsg>(&names.controls())?;
     let frame_tx = bus_a.frame_sender(&names.frames(), BYTES)?;
-    connect(&ctl_tx, &frame_tx, &ctl_rx, &frame_rx)?;
-    let io = (&ctl_tx, &ctl_rx, &frame_tx, &frame_rx);
+    connect(&ctl_tx, &frame_tx, None, &frame_rx)?;
+    let mut bridge_loads = Vec::new();
+    let hosts = ["b", "a"];
+
+    // Idle: connected, nothing to carry.
+    let before: Vec<Snapshot> = bridges.iter().map(snapshot).collect();
+    std::thread::sleep(Duration::from_secs_f64(o.idle_s));
+    for (k, b) in bridges.iter().enumerate() {
+        bridge_loads.push(load(hosts[k], "idle", &before[k], &snapshot(b)));
+    }
+
+    let recv = || consumer.next();
+    let io = (&ctl_tx, &recv as RecvControl, &frame_tx, &frame_rx);
     latency.extend(one_at_a_time(
         "across the bridges (Zenoh, loopback)",
         io,
@@ -310,8 +603,26 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
         frames,
     )?);
 
-    // A fixed rate, lossless: the producer sends on its schedule, the consumer drains.
-    let period = Duration::from_secs_f64(1.0 / fps.max(1.0));
+    // Vectors at the pipeline's rate.
+    let mut ns = Vec::new();
+    let mut next = Instant::now();
+    for i in 0..messages {
+        next += period;
+        std::thread::sleep(next.saturating_duration_since(Instant::now()));
+        let t0 = monotonic_ns();
+        ctl_tx.send(control(10_000 + i as u64))?;
+        ns.push(consumer.next()?.saturating_sub(t0));
+    }
+    let paced = row(
+        "control vector",
+        &format!("across the bridges, paced at {fps} Hz"),
+        std::mem::size_of::<ControlMsg>(),
+        ns,
+    );
+
+    // A fixed rate, lossless: the producer sends on its schedule, the consumer drains; a
+    // vector 2 ms after each frame, while that frame crosses.
+    let before: Vec<Snapshot> = bridges.iter().map(snapshot).collect();
     let cpu0: u64 = bridges.iter().map(Bridge::cpu_ticks).sum();
     let t0 = Instant::now();
     let first = frames as u64;
@@ -322,15 +633,37 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
     let mut expect = first;
     let mut ns = Vec::new();
     let mut sent_ns = std::collections::HashMap::new();
+    let mut vector_due: Option<Instant> = None;
+    let mut vectors_sent = std::collections::HashMap::new();
+    let mut vector_ns = Vec::new();
     let tick = crossbeam_channel::tick(Duration::from_millis(1));
     let end_limit =
         Instant::now() + Duration::from_secs_f64(rate_frames as f64 / fps.max(1.0) + 30.0);
-    while !(sent == rate_frames && received + gaps >= rate_frames) {
+    let vector_seq = |k: u64| 20_000 + k;
+    let done = |sent,
+                received: u64,
+                gaps,
+                due: &Option<Instant>,
+                vs: &std::collections::HashMap<u64, u64>| {
+        sent == rate_frames && received + gaps >= rate_frames && due.is_none() && vs.is_empty()
+    };
+    while !done(sent, received, gaps, &vector_due, &vectors_sent) {
         if sent < rate_frames && Instant::now() >= next {
+            // A loop that fell behind sends the last frame's vector before the next frame.
+            if vector_due.take().is_some() {
+                vectors_sent.insert(vector_seq(sent), monotonic_ns());
+                ctl_tx.send(control(vector_seq(sent)))?;
+            }
             sent_ns.insert(first + sent, monotonic_ns());
             frame(&frame_tx, first + sent)?;
             sent += 1;
             next += period;
+            vector_due = Some(Instant::now() + Duration::from_millis(2));
+        }
+        if vector_due.is_some_and(|d| Instant::now() >= d) {
+            vector_due = None;
+            vectors_sent.insert(vector_seq(sent), monotonic_ns());
+            ctl_tx.send(control(vector_seq(sent)))?;
         }
         while let Some(s) = frame_rx.try_recv()? {
             let h = s.user_header();
@@ -341,6 +674,11 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
             expect = h.seq + 1;
             received += 1;
         }
+        while let Ok((seq, t)) = consumer.arrivals.try_recv() {
+            if let Some(t0) = vectors_sent.remove(&seq) {
+                vector_ns.push(t.saturating_sub(t0));
+            }
+        }
         if Instant::now() > end_limit {
             break;
         }
@@ -348,8 +686,14 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
     }
     let wall_s = t0.elapsed().as_secs_f64();
     let cpu1: u64 = bridges.iter().map(Bridge::cpu_ticks).sum();
-    // SAFETY: sysconf has no preconditions.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    for (k, b) in bridges.iter().enumerate() {
+        bridge_loads.push(load(
+            hosts[k],
+            &format!("{fps} fps"),
+            &before[k],
+            &snapshot(b),
+        ));
+    }
     let mut sorted = ns.clone();
     sorted.sort_unstable();
     let rate = RateRow {
@@ -360,22 +704,52 @@ pub fn run(messages: usize, frames: usize, rate_frames: u64, fps: f64) -> Result
         lost: rate_frames - received,
         p50_us: percentile_sorted(&sorted, 50.0) as f64 / 1e3,
         p99_us: percentile_sorted(&sorted, 99.0) as f64 / 1e3,
-        bridges_cpu_percent: 100.0 * (cpu1 - cpu0) as f64 / hz / wall_s,
+        bridges_cpu_percent: 100.0 * (cpu1 - cpu0) as f64 / clock_ticks_per_s() / wall_s,
     };
+    let vectors_with_frames = row(
+        "control vector",
+        &format!("across the bridges, 2 ms after each frame at {fps} fps"),
+        std::mem::size_of::<ControlMsg>(),
+        vector_ns,
+    );
+    drop(consumer);
     drop(bridges);
     crate::cleanup::reap_dead_nodes(&x2c_shared::bus::domain(&pipeline, Some("a")));
     crate::cleanup::reap_dead_nodes(&x2c_shared::bus::domain(&pipeline, Some("b")));
     let _ = std::fs::remove_dir_all(x2c_shared::config::runtime_dir(&pipeline));
-    Ok(HostsBench { latency, rate })
+    Ok(HostsBench {
+        latency,
+        rate,
+        vectors_with_frames,
+        paced,
+        zenoh_alone,
+        wake_floor,
+        bridges: bridge_loads,
+    })
 }
 
 pub fn print_table(b: &HostsBench) {
     println!("| message | path | count | p50 (us) | p99 (us) |");
     println!("|---|---|---|---|---|");
-    for r in &b.latency {
+    let rows = b
+        .latency
+        .iter()
+        .chain([&b.paced, &b.vectors_with_frames])
+        .chain(&b.zenoh_alone);
+    for r in rows {
         println!(
             "| {} | {} | {} | {:.1} | {:.1} |",
             r.message, r.path, r.count, r.p50_us, r.p99_us
+        );
+    }
+    for w in &b.wake_floor {
+        println!(
+            "| wake-up ({}) | floor, at {} Hz | {} | {:.1} | {:.1} |",
+            w.kind.as_str(),
+            w.rate_hz,
+            w.wakes,
+            w.p50_us,
+            w.p99_us
         );
     }
     let r = &b.rate;
@@ -383,4 +757,10 @@ pub fn print_table(b: &HostsBench) {
         "512x512 frames at {} fps across the bridges, lossless: {} sent, {} received, {} lost; latency p50 {:.1} us, p99 {:.1} us; both bridges {:.1} % of one core",
         r.fps, r.frames, r.received, r.lost, r.p50_us, r.p99_us, r.bridges_cpu_percent
     );
+    for l in &b.bridges {
+        println!(
+            "bridge {} {} ({:.1} s): {:.2} % of one core, {:.0} wake-ups/s over {} threads",
+            l.host, l.phase, l.seconds, l.cpu_percent, l.wakeups_per_s, l.threads
+        );
+    }
 }

@@ -36,7 +36,7 @@ pub enum WakeKind {
 }
 
 impl WakeKind {
-    fn as_str(self) -> &'static str {
+    pub fn as_str(self) -> &'static str {
         match self {
             WakeKind::Event => "event",
             WakeKind::Eventfd => "eventfd",

@@ -307,20 +307,12 @@ enum BenchCmd {
         fps: f64,
     },
     /// Crossing hosts: control vectors and 512x512 frames across two bridges (Zenoh on
-    /// loopback) vs within one host, and 512x512 at a fixed rate across, lossless.
+    /// loopback) vs within one host, paced and with frames in transit, 512x512 at a fixed
+    /// rate, lossless; beside Zenoh alone and the wake-up floor; the bridges' CPU and wake-ups
+    /// idle and at the rate.
     Hosts {
-        /// Control vectors (and, separately, frames) sent one at a time per path.
-        #[arg(long, default_value_t = 200)]
-        messages: usize,
-        /// Frames sent one at a time per path.
-        #[arg(long, default_value_t = 100)]
-        frames: usize,
-        /// Frames of the fixed-rate run.
-        #[arg(long, default_value_t = 300)]
-        rate_frames: u64,
-        /// Rate of the fixed-rate run.
-        #[arg(long, default_value_t = 30.0)]
-        fps: f64,
+        #[command(flatten)]
+        opts: x2c::bench_hosts::HostsOptions,
         /// Print the result as one JSON object as the last line.
         #[arg(long)]
         json: bool,
@@ -617,16 +609,9 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Cmd::Bench {
-            what:
-                BenchCmd::Hosts {
-                    messages,
-                    frames,
-                    rate_frames,
-                    fps,
-                    json,
-                },
+            what: BenchCmd::Hosts { opts, json },
         } => {
-            let b = x2c::bench_hosts::run(messages, frames, rate_frames, fps)?;
+            let b = x2c::bench_hosts::run(opts)?;
             x2c::bench_hosts::print_table(&b);
             if json {
                 println!("{}", serde_json::to_string(&b)?);

@@ -23,6 +23,15 @@
 //!   one of two links that two peers dialling each other made at once, closed as a duplicate
 //!   (seen here once in 23 starts: the stream then waited for a message that never came).
 //!
+//! - Grants: the receiver grants at once for anything but an in-order delivery (a gap, a
+//!   duplicate, a refusal, a rewind, a new sender), and for in-order deliveries once half the
+//!   window is delivered since its last grant; otherwise its heartbeat carries the rest, every
+//!   [`HEARTBEAT_NS`] while the stream is busy and every [`QUIET_HEARTBEAT_NS`] once nothing
+//!   arrived for [`QUIET_AFTER_NS`] and no rewind is waiting (an idle bridge then wakes once a
+//!   second per stream, not ten times). Exact still: every grant carries the whole state.
+//!   Half the window, not every message: a put per message was one more Zenoh message and
+//!   wake-up on both hosts per vector; the sender never waits on it below the window.
+//!
 //! Nothing is ever given up: a cut of any length ends with the resend, and a producer that
 //! cannot wait that long counts its own undelivered messages (`block_timeout_ms`).
 
@@ -35,6 +44,34 @@ pub const REASK_NS: u64 = 200_000_000;
 /// A message unacknowledged this long after it was sent, while grants keep coming, is resent
 /// (three of the receiver's 100 ms heartbeats).
 pub const RTO_NS: u64 = 300_000_000;
+/// The receiver's heartbeat while its stream is busy (and while a rewind waits).
+pub const HEARTBEAT_NS: u64 = 100_000_000;
+/// Its heartbeat once the stream is quiet: a message lost after a quiet second is resent at
+/// the next one, within this plus [`RTO_NS`].
+pub const QUIET_HEARTBEAT_NS: u64 = 1_000_000_000;
+/// Quiet: nothing arrived for this long.
+pub const QUIET_AFTER_NS: u64 = 1_000_000_000;
+
+/// The receiver's heartbeat period, `since_arrival_ns` after the last message arrived.
+pub fn heartbeat_ns(since_arrival_ns: u64, rewind_pending: bool) -> u64 {
+    if rewind_pending || since_arrival_ns < QUIET_AFTER_NS {
+        HEARTBEAT_NS
+    } else {
+        QUIET_HEARTBEAT_NS
+    }
+}
+
+/// Whether the receiver sends `now` at once, `last` being what it last granted (see the
+/// module docs, "Grants").
+pub fn grant_now(last: &Grant, now: &Grant, delivered_in_order: bool) -> bool {
+    !delivered_in_order
+        || now.receiver != last.receiver
+        || now.sender != last.sender
+        || now.rewinds != last.rewinds
+        || now.ready != last.ready
+        || now.acked.saturating_sub(last.acked) >= (WINDOW / 2) as u64
+}
+
 /// A sender whose liveliness token is gone and that has not been heard for this long is
 /// taken for dead, even if the token's removal never arrived.
 pub const SENDER_SILENT_NS: u64 = 3_000_000_000;
@@ -256,6 +293,8 @@ pub struct Receiver {
     rewinds: u64,
     /// Where and when the last rewind was asked for.
     asked: Option<(u64, u64)>,
+    /// When rewinds began to be asked for at `asked`'s position (re-asks keep it).
+    asked_since: u64,
     ready: bool,
     pub duplicates: u64,
     pub refused: u64,
@@ -269,6 +308,7 @@ impl Receiver {
             expected: 0,
             rewinds: 0,
             asked: None,
+            asked_since: 0,
             ready: false,
             duplicates: 0,
             refused: 0,
@@ -303,6 +343,9 @@ impl Receiver {
             .asked
             .is_some_and(|(at, t)| at == self.expected && now_ns.saturating_sub(t) < REASK_NS);
         if !recent {
+            if self.asked.map(|(at, _)| at) != Some(self.expected) {
+                self.asked_since = now_ns;
+            }
             self.rewinds += 1;
             self.asked = Some((self.expected, now_ns));
         }
@@ -357,6 +400,16 @@ impl Receiver {
         }
     }
 
+    /// Whether a rewind first asked for within the last [`QUIET_AFTER_NS`] is still
+    /// unanswered (nothing arrived since where it asked): the heartbeat stays fast meanwhile.
+    /// The heartbeat's own re-asks (`tick`) do not extend it: a sender with nothing to resend
+    /// never answers one, and an idle stream would otherwise never be quiet.
+    pub fn rewind_pending(&self, now_ns: u64) -> bool {
+        self.asked.is_some_and(|(at, _)| {
+            at == self.expected && now_ns.saturating_sub(self.asked_since) < QUIET_AFTER_NS
+        })
+    }
+
     /// Called on every heartbeat: a rewind still unanswered is asked for again.
     pub fn tick(&mut self, now_ns: u64) {
         if let Some((at, t)) = self.asked {
@@ -373,6 +426,60 @@ mod tests {
     use super::*;
 
     const MS: u64 = 1_000_000;
+
+    #[test]
+    fn grants_wait_for_half_the_window_but_never_for_anything_else() {
+        let g = Grant {
+            receiver: 7,
+            sender: 3,
+            acked: 10,
+            rewinds: 2,
+            ready: true,
+        };
+        let one_more = Grant { acked: 11, ..g };
+        let half = Grant {
+            acked: 10 + (WINDOW / 2) as u64,
+            ..g
+        };
+        assert!(!grant_now(&g, &one_more, true), "one delivery waits");
+        assert!(grant_now(&g, &half, true), "half the window goes at once");
+        assert!(
+            grant_now(&g, &one_more, false),
+            "a gap or duplicate goes at once"
+        );
+        assert!(grant_now(&g, &Grant { rewinds: 3, ..g }, true));
+        assert!(grant_now(&g, &Grant { sender: 4, ..g }, true));
+        assert!(grant_now(&g, &Grant { receiver: 8, ..g }, true));
+        // Never more than half the window unacknowledged by grants alone, so a sender that
+        // keeps sending never fills its window waiting for a heartbeat.
+        const { assert!(WINDOW / 2 < WINDOW) };
+    }
+
+    #[test]
+    fn the_heartbeat_slows_only_when_quiet_and_no_rewind_waits() {
+        assert_eq!(heartbeat_ns(0, false), HEARTBEAT_NS);
+        assert_eq!(heartbeat_ns(QUIET_AFTER_NS - 1, false), HEARTBEAT_NS);
+        assert_eq!(heartbeat_ns(QUIET_AFTER_NS, false), QUIET_HEARTBEAT_NS);
+        assert_eq!(heartbeat_ns(QUIET_AFTER_NS * 5, true), HEARTBEAT_NS);
+        let mut r = Receiver::new(1);
+        r.set_ready(0);
+        assert!(r.rewind_pending(10 * MS), "asked at ready, nothing since");
+        r.tick(300 * MS);
+        r.tick(600 * MS);
+        assert!(r.rewind_pending(700 * MS));
+        assert!(
+            !r.rewind_pending(QUIET_AFTER_NS + 10 * MS),
+            "a second after the first ask it is quiet, the re-asks notwithstanding"
+        );
+        let h = Header {
+            epoch: 5,
+            seq: 1,
+            oldest: 1,
+        };
+        assert_eq!(r.on_message(h, 20 * MS), Verdict::Deliver);
+        r.delivered(1);
+        assert!(!r.rewind_pending(30 * MS), "answered: the stream moved on");
+    }
 
     /// A scripted link: what the sender put, in order, that the test delivers, loses, repeats
     /// or reorders; and a consumer that records what it got.

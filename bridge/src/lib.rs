@@ -15,6 +15,7 @@ pub mod acl;
 pub mod clock;
 pub mod credentials;
 pub mod credit;
+pub mod floor;
 pub mod plan;
 pub mod receive;
 pub mod reports;
@@ -43,7 +44,10 @@ use crate::plan::Plan;
 use crate::session::Refusals;
 use crate::streams::{zerr, Ctx, Stats};
 
-/// How often each peer's clock is asked (faster until the first good estimate).
+/// How often each peer's clock is asked (faster until the first good estimate). Its queries
+/// and replies are about a fifth of an idle bridge's wake-ups, but a slower period (1 s was
+/// tried) let a vector through a clock step a second late
+/// (`hosts::trust::a_clock_step_mid_run_holds_stamped_data_until_the_estimate_is_new`).
 const CLOCK_PERIOD: Duration = Duration::from_millis(200);
 const CLOCK_PERIOD_FAST: Duration = Duration::from_millis(20);
 /// How often this bridge publishes its telemetry.
@@ -83,6 +87,14 @@ pub struct Args {
     /// monitoring tool presents (a loopback set's logins are made now if missing).
     #[arg(long, value_name = "NAME")]
     pub identity: Option<String>,
+    /// Benchmarks: Zenoh alone between this set's hosts `a` and `b` (`floor`), N control
+    /// vectors and `--floor-frames` frames at `--floor-fps`; prints the samples and exits.
+    #[arg(long, value_name = "N", hide = true)]
+    pub floor: Option<usize>,
+    #[arg(long, default_value_t = 0, hide = true)]
+    pub floor_frames: usize,
+    #[arg(long, default_value_t = 30.0, hide = true)]
+    pub floor_fps: f64,
 }
 
 /// Runs the bridge until SIGTERM/SIGINT.
@@ -111,6 +123,9 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
         };
         println!("{out}");
         return Ok(());
+    }
+    if let Some(n) = args.floor {
+        return floor::run(&cfg, n, args.floor_frames, args.floor_fps);
     }
     cfg.check_host(Some(&args.host)).map_err(ConfigFault::new)?;
     let plan = Plan::new(&cfg, &args.host);
@@ -327,12 +342,12 @@ fn supervise(
             tel.published_ns = x2c_shared::time::monotonic_ns();
             let _ = tel_tx.send(tel);
         }
-        // Signals only set a flag, so the wait is bounded to see it within 50 ms; a receiver
-        // that needs a fresh clock sample cuts it short.
+        // Until the next clock query or telemetry (signals only set a flag, seen then: within
+        // the telemetry period); a receiver that needs a fresh clock sample cuts it short.
         let left = next_clock
             .min(next_tel)
             .saturating_duration_since(Instant::now())
-            .min(Duration::from_millis(50));
+            .min(TELEMETRY_PERIOD);
         if ctx.clocks.sleep_unless_wanted(left) {
             // A receiver doubts the estimate: ask now, but not more often than the fast period.
             next_clock = next_clock.min(asked_at + CLOCK_PERIOD_FAST);

@@ -15,7 +15,7 @@ use zenoh::Wait;
 use crate::clock::{Clocks, Fit};
 use crate::credit::{self, Header, Verdict};
 use crate::plan::{DataStream, Delivery, Payload};
-use crate::streams::{add, topic, zerr, Ctx, Stats, HEARTBEAT};
+use crate::streams::{add, topic, zerr, Ctx, Stats, HEARTBEAT, STOP_CHECK};
 use crate::wire::{Credit, Meta};
 
 /// Publishes what arrived to the local consumer.
@@ -247,18 +247,33 @@ fn receive_credited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>) -
     send_grant(&state);
     tracing::info!(stream = %s.service, from = %s.from, "local consumer connected");
     let mut last_grant = Instant::now();
+    let mut granted = state.grant();
+    let mut last_arrival = Instant::now();
     let mut counted = (0u64, 0u64);
     let mut second_sender = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
     while !ctx.stopped() {
+        // Lazy but exact acknowledgement (`credit`, "Grants"): at once for anything but an
+        // in-order delivery, else once half the window is delivered, else on the heartbeat;
+        // the heartbeat slows down while the stream is quiet.
+        let beat = credit::heartbeat_ns(
+            last_arrival.elapsed().as_nanos() as u64,
+            state.rewind_pending(now()),
+        );
+        let beat = Duration::from_nanos(beat);
         crossbeam_channel::select! {
             recv(token_rx) -> t => if let Ok((epoch, up)) = t {
                 state.on_token(epoch, up, now());
                 send_grant(&state);
+                granted = state.grant();
+                last_grant = Instant::now();
             },
             recv(rx) -> m => {
                 let Ok((meta, bytes)) = m else { break };
+                last_arrival = Instant::now();
                 let h = Header { epoch: meta.epoch, seq: meta.seq, oldest: meta.oldest };
-                match state.on_message(h, now()) {
+                let verdict = state.on_message(h, now());
+                let delivered_in_order = verdict == Verdict::Deliver;
+                match verdict {
                     Verdict::Deliver => {
                         let Some(d) = hold_for_clock(ctx, &s.from, meta.sent_ns, || send_grant(&state)) else {
                             break;
@@ -292,14 +307,19 @@ fn receive_credited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>) -
                     }
                     Verdict::Duplicate | Verdict::Early | Verdict::NotReady => {}
                 }
-                send_grant(&state);
-                last_grant = Instant::now();
+                let g = state.grant();
+                if credit::grant_now(&granted, &g, delivered_in_order) {
+                    send_grant(&state);
+                    granted = g;
+                    last_grant = Instant::now();
+                }
             },
-            default(HEARTBEAT) => {},
+            default(beat) => {},
         }
-        if last_grant.elapsed() >= HEARTBEAT {
+        if last_grant.elapsed() >= beat {
             state.tick(now());
             send_grant(&state);
+            granted = state.grant();
             last_grant = Instant::now();
         }
         let c = (state.duplicates, state.refused);
@@ -334,7 +354,7 @@ fn receive_uncredited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>)
                 Ok(m) => m,
                 Err(_) => break,
             },
-            default(HEARTBEAT) => continue,
+            default(STOP_CHECK) => continue,
         };
         match gate.admit(meta.epoch, now()) {
             credit::Admit::Refused => {

@@ -154,7 +154,7 @@ pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
             let rx = bus.tick_receiver()?;
             while !ctx.stopped() {
                 drain::<TickMsg>(&ctx, &publisher, &rx, |_| {});
-                rx.wait(HEARTBEAT);
+                rx.wait(crate::streams::STOP_CHECK);
             }
         }
         Report::Events => {
@@ -177,7 +177,11 @@ pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
                         .for_each(|b| put_report(&ctx, &publisher, b.clone()));
                     repeated = Instant::now();
                 }
-                rx.wait(HEARTBEAT);
+                rx.wait(
+                    REPEAT_UNCHANGED
+                        .saturating_sub(repeated.elapsed())
+                        .min(crate::streams::STOP_CHECK),
+                );
             }
         }
         other => anyhow::bail!("{other:?} is a latest-only report, not a feed"),
@@ -268,15 +272,17 @@ pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> 
     }
     drop(tx);
     while !ctx.stopped() {
-        if offered.elapsed() >= HEARTBEAT {
+        // Twice a second: a monitor that starts late sees the history within half a second.
+        if offered.elapsed() >= crate::streams::STOP_CHECK {
             offers.iter().for_each(|o| o());
             offered = Instant::now();
         }
-        let (i, sent_ns, b) = match rx.recv_timeout(HEARTBEAT) {
-            Ok(m) => m,
-            Err(RecvTimeoutError::Timeout) => continue,
-            Err(RecvTimeoutError::Disconnected) => break,
-        };
+        let (i, sent_ns, b) =
+            match rx.recv_timeout(crate::streams::STOP_CHECK.saturating_sub(offered.elapsed())) {
+                Ok(m) => m,
+                Err(RecvTimeoutError::Timeout) => continue,
+                Err(RecvTimeoutError::Disconnected) => break,
+            };
         let (from, p) = &mut publish[i];
         match ctx.clocks.delta_for(from, &ctx.view) {
             // Reports are newest-only or repeated: one "from the future" (a clock step) is

@@ -151,16 +151,16 @@ where
                 None => i += 1,
             }
         }
-        // Measured here: the doorbell of a command's fresh notifier (each command is a new
-        // process) often did not wake this thread, and an e-stop then waited for the whole
-        // 50 ms; the e-stop relay also looks every 5 ms on its own (200 wake-ups a second,
-        // the price of a fast e-stop), the others rely on the doorbell and 50 ms.
+        // A command rings the relay's doorbell (a Unix datagram socket,
+        // `x2c_shared::bus::relay`) with its request and with each resend every 10 ms until
+        // this thread has it, so an idle relay sleeps until rung. (It used to look every 5 ms
+        // for e-stops, from when the doorbell was an iceoryx2 notifier that a command's fresh
+        // port often failed to ring: 200 wake-ups a second.) Answers in flight arrive on Zenoh
+        // channels this loop cannot sleep on: looked at every 2 ms.
         server.wait(if !in_flight.is_empty() {
             Duration::from_millis(2)
-        } else if kind == RelayKind::EStop {
-            Duration::from_millis(5)
         } else {
-            Duration::from_millis(50)
+            crate::streams::STOP_CHECK
         });
     }
     Ok(())
@@ -332,7 +332,7 @@ pub fn serve_control(bus: &Bus, queries: &Chan<(Stage, Query)>, stop: &dyn Fn() 
     // One client per stage, made on first use and kept: an e-stop pays no port set-up.
     let mut clients: Vec<(Stage, x2c_shared::bus::ControlClient)> = Vec::new();
     while !stop() {
-        let Ok((stage, q)) = queries.recv_timeout(Duration::from_millis(100)) else {
+        let Ok((stage, q)) = queries.recv_timeout(crate::streams::STOP_CHECK) else {
             continue;
         };
         let req = q
@@ -375,7 +375,7 @@ pub fn serve_control(bus: &Bus, queries: &Chan<(Stage, Query)>, stop: &dyn Fn() 
 /// swap takes seconds: no Zenoh callback may wait that long, hence this thread.
 pub fn serve_swaps(bus: &Bus, queries: &Chan<Query>, stop: &dyn Fn() -> bool) {
     while !stop() {
-        let Ok(q) = queries.recv_timeout(Duration::from_millis(100)) else {
+        let Ok(q) = queries.recv_timeout(crate::streams::STOP_CHECK) else {
             continue;
         };
         let req = q

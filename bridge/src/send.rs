@@ -16,7 +16,7 @@ use zenoh::Wait;
 
 use crate::credit::{self, Header};
 use crate::plan::{DataStream, Delivery, Payload};
-use crate::streams::{add, topic, zerr, Ctx, Stats, HEARTBEAT, IDLE};
+use crate::streams::{add, topic, zerr, Ctx, Stats, HEARTBEAT, IDLE, STOP_CHECK};
 use crate::wire::{Credit, Meta};
 
 fn priority_of(p: Payload) -> Priority {
@@ -213,7 +213,13 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             &ctx.stats,
         )?
         else {
-            source.wait(IDLE);
+            // Messages in flight wait on the resend timer (`credit::RTO_NS`); otherwise the
+            // local producer's next message wakes this thread.
+            source.wait(if credited && state.in_flight() > 0 {
+                IDLE
+            } else {
+                STOP_CHECK
+            });
             continue;
         };
         let bytes = ZBytes::from(bytes);

@@ -27,8 +27,14 @@ use crate::plan::Plan;
 
 /// How often a receiving bridge repeats its grant while nothing arrives.
 pub const HEARTBEAT: Duration = Duration::from_millis(100);
-/// How often idle loops look at the stop flag.
+/// How often a loop that waits on work it cannot be woken for (a credit window's resend
+/// timer) looks again.
 pub const IDLE: Duration = Duration::from_millis(20);
+/// How long a thread with nothing to do sleeps: it wakes at once for work (its iceoryx2
+/// listener, channel or doorbell), so this only bounds how late it sees the stop flag (a
+/// bridge stops within it). Each such wake-up is one of the bridge's idle wake-ups (`x2c
+/// bench hosts`, "idle"): they were 20-100 ms before, ~650 a second per bridge in all.
+pub const STOP_CHECK: Duration = Duration::from_millis(500);
 
 /// Counters of one bridge, shared by its threads (they go into `BridgeTelemetry`).
 #[derive(Default)]

@@ -171,6 +171,8 @@ fn bench_hosts_runs_and_its_fixed_rate_run_is_lossless() {
                 "5",
                 "--rate-frames",
                 "30",
+                "--idle-s",
+                "1",
                 "--json",
             ]);
             c
@@ -192,4 +194,26 @@ fn bench_hosts_runs_and_its_fixed_rate_run_is_lossless() {
     assert_eq!(r["rate"]["frames"], 30);
     assert_eq!(r["rate"]["received"], 30);
     assert_eq!(r["rate"]["lost"], 0);
+    // The floors and the paced rows of the same run (issue 31): Zenoh alone, the wake-up
+    // floor, vectors paced at the rate and vectors sent while frames cross.
+    let zenoh = r["zenoh_alone"].as_array().expect("zenoh_alone");
+    assert_eq!(zenoh.len(), 2, "{r}");
+    assert_eq!(zenoh[0]["count"], 10);
+    assert_eq!(zenoh[1]["count"], 5);
+    assert_eq!(r["wake_floor"].as_array().map(Vec::len), Some(2), "{r}");
+    assert_eq!(r["paced"]["count"], 10);
+    assert_eq!(
+        r["vectors_with_frames"]["count"], 30,
+        "one vector per frame"
+    );
+    for row in zenoh.iter().chain([&r["paced"], &r["vectors_with_frames"]]) {
+        assert!(row["p50_us"].as_f64().unwrap() > 0.0, "{row}");
+    }
+    // Each bridge idle and at the rate, with its threads counted.
+    let loads = r["bridges"].as_array().expect("bridges");
+    assert_eq!(loads.len(), 4, "{r}");
+    for l in loads {
+        assert!(l["threads"].as_u64().unwrap() > 1, "{l}");
+        assert!(l["wakeups_per_s"].as_f64().unwrap() > 0.0, "{l}");
+    }
 }
