@@ -55,39 +55,68 @@ impl Sink {
     }
 
     /// Delivers one message, its stamps shifted by `delta_ns`.
-    fn deliver(&self, b: &[u8], delta_ns: i64) -> Result<Taken> {
+    fn deliver(&self, z: &ZBytes, delta_ns: i64) -> Result<Taken> {
         let n = match self {
             Sink::Frames(tx) => {
                 let hl = std::mem::size_of::<FrameHeader>();
-                let Some(mut h) = b.get(..hl).and_then(from_bytes::<FrameHeader>) else {
+                let Some(px_len) = z.len().checked_sub(hl) else {
                     return Ok(Taken::Malformed);
                 };
-                let pixels = &b[hl..];
-                if h.payload_len() != pixels.len() {
+                // The header's few bytes may straddle two of Zenoh's slices: gathered here.
+                let mut head = vec![0u8; hl];
+                copy_from(z, 0, &mut head);
+                let Some(mut h) = from_bytes::<FrameHeader>(&head) else {
+                    return Ok(Taken::Malformed);
+                };
+                if h.payload_len() != px_len {
                     return Ok(Taken::Malformed);
                 }
                 h.shift_stamps(delta_ns);
-                // The copy from the received buffer into the loaned shared-memory sample.
-                tx.send_with_counted(pixels.len(), |hdr, out| {
+                // The one copy on receive: from Zenoh's buffers straight into the loaned
+                // shared-memory sample, slice by slice (a frame Zenoh received in fragments is
+                // never joined into a buffer of its own first).
+                tx.send_with_counted(px_len, |hdr, out| {
                     *hdr = h;
-                    out.copy_from_slice(pixels);
+                    copy_from(z, hl, out);
                 })?
             }
+            // Small messages: `to_bytes` borrows a single slice and joins only a fragmented one.
             Sink::Controls(tx) => {
-                let Some(mut m) = from_bytes::<ControlMsg>(b) else {
+                let b = z.to_bytes();
+                let Some(mut m) = from_bytes::<ControlMsg>(&b) else {
                     return Ok(Taken::Malformed);
                 };
                 m.shift_stamps(delta_ns);
                 tx.send_counted(m)?
             }
             Sink::Truth(tx) => {
-                let Some(m) = from_bytes::<GroundTruthMsg>(b) else {
+                let Some(m) = from_bytes::<GroundTruthMsg>(&z.to_bytes()) else {
                     return Ok(Taken::Malformed);
                 };
                 tx.send_counted(m)?
             }
         };
         Ok(if n > 0 { Taken::Yes } else { Taken::No })
+    }
+}
+
+/// Copies `out.len()` bytes of `z`, from byte `skip` on, into `out`, slice by slice; `out` must
+/// not be longer than what `z` holds from `skip`.
+fn copy_from(z: &ZBytes, mut skip: usize, out: &mut [u8]) {
+    let mut at = 0;
+    for s in z.slices() {
+        if at == out.len() {
+            break;
+        }
+        if skip >= s.len() {
+            skip -= s.len();
+            continue;
+        }
+        let s = &s[skip..];
+        skip = 0;
+        let n = s.len().min(out.len() - at);
+        out[at..at + n].copy_from_slice(&s[..n]);
+        at += n;
     }
 }
 
@@ -278,7 +307,7 @@ fn receive_credited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>) -
                         let Some(d) = hold_for_clock(ctx, &s.from, meta.sent_ns, || send_grant(&state)) else {
                             break;
                         };
-                        match sink.deliver(&bytes.to_bytes(), d)? {
+                        match sink.deliver(&bytes, d)? {
                             Taken::Yes => {
                                 state.delivered(h.seq);
                                 add(&ctx.stats.received, 1);
@@ -384,7 +413,7 @@ fn receive_uncredited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>)
                 continue;
             }
         }
-        match sink.deliver(&bytes.to_bytes(), d)? {
+        match sink.deliver(&bytes, d)? {
             Taken::Yes => add(&ctx.stats.received, 1),
             Taken::No => add(&ctx.stats.undelivered, 1),
             Taken::Malformed => add(&ctx.stats.dropped, 1),
@@ -416,6 +445,22 @@ mod tests {
             sent_ns: 0,
         };
         (meta, ZBytes::from(vec![seq as u8]))
+    }
+
+    #[test]
+    fn copy_from_reads_across_slices_whatever_the_offset() {
+        let data: Vec<u8> = (0..200u8).collect();
+        let mut w = ZBytes::writer();
+        for part in [&data[..7], &data[7..8], &data[8..120], &data[120..]] {
+            w.append(ZBytes::from(part.to_vec()));
+        }
+        let z = w.finish();
+        assert!(z.slices().count() > 1, "a fragmented message");
+        for (skip, len) in [(0, 200), (5, 10), (7, 1), (3, 150), (119, 81), (0, 0)] {
+            let mut out = vec![0u8; len];
+            copy_from(&z, skip, &mut out);
+            assert_eq!(out, data[skip..skip + len], "skip {skip} len {len}");
+        }
     }
 
     #[test]

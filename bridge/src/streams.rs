@@ -9,10 +9,12 @@
 //! message (a one-slot mailbox that overwrites, each overwrite counted); ground truth is
 //! advisory (in order, what does not fit is counted).
 //!
-//! Copies: the frame path inside a host is zero-copy; across hosts a frame is copied out of
-//! shared memory into the buffer Zenoh sends (kept, without another copy, until acknowledged),
-//! and on the other host from the received buffer into a loaned shared-memory sample (a second
-//! copy only where Zenoh received the frame in fragments and must join them first).
+//! Copies: the frame path inside a host is zero-copy; across hosts a frame is copied once by
+//! the sending bridge, out of shared memory into the buffer Zenoh sends (kept, without another
+//! copy, until acknowledged), and once by the receiving bridge, from Zenoh's received buffers
+//! straight into a loaned shared-memory sample, slice by slice (`receive::copy_from`: a frame
+//! Zenoh received in fragments is not joined first). Between the two, Zenoh and the kernel copy
+//! as TCP does (into its batches and the socket, out of the socket into its buffers).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
