@@ -76,13 +76,14 @@ class ImageSet(torch.utils.data.Dataset):
         self.ds, self.indices, self.spec = ds, list(indices), spec
         self.prep = None
         self.raw = None
+        self.is_raw = data.is_raw(ds)       # read dataset.json once, not per image
 
     def __len__(self):
         return len(self.indices)
 
     def __getitem__(self, k):
         i = self.indices[k]
-        if data.is_raw(self.ds):
+        if self.is_raw:
             if self.raw is None:
                 self.raw = raw_reader(self.ds, self.spec)
             raw, prep = self.raw
@@ -340,6 +341,18 @@ def export_checkpoint(path, out):
             "history": json.loads(ck["history"])}
 
 
+def train_step(net, opt, xb, yb, a, loss_fn, device):
+    """One optimiser step on a batch (the run's and the calibration's); the loss, on the device."""
+    xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
+    opt.zero_grad(set_to_none=True)
+    err = forward(net, xb, a) - yb
+    loss = loss_fn(err / net.out_scale if a.standardize else err)
+    loss.backward()
+    nn.utils.clip_grad_norm_(net.parameters(), a.clip)
+    opt.step()
+    return loss
+
+
 def calibrate_epochs(net, opt_factory, batches, a, device, budget_s, steps_per_epoch, n, val=None):
     """How many whole epochs fit `budget_s` of training: times a few real steps (after 3 of
     warm-up, which on a GPU includes cuDNN's autotuning) and, with `val` (a function that runs
@@ -355,14 +368,7 @@ def calibrate_epochs(net, opt_factory, batches, a, device, budget_s, steps_per_e
             if device.type == "cuda":
                 torch.cuda.synchronize()
             t0 = time.time()
-        xb, yb = xb.to(device), yb.to(device)
-        opt.zero_grad(set_to_none=True)
-        err = forward(net, xb, a) - yb
-        loss = loss_fn(err / net.out_scale if a.standardize else err)
-        loss.backward()
-        nn.utils.clip_grad_norm_(net.parameters(), a.clip)
-        opt.step()
-        float(loss)
+        float(train_step(net, opt, xb, yb, a, loss_fn, device))   # float(): waits for the step
         timed += k >= 3
         if k >= 3 + 12:
             break
@@ -482,26 +488,29 @@ def train(a):
             log(f"training set held on {device}: {need / 1e9:.1f} GB of {free / 1e9:.1f} GB free")
     steps_per_epoch = math.ceil(len(train_idx) / a.batch)
     n = len(train_idx)
-    if getattr(a, "time_budget_s", 0):
 
-        def some_batches():
-            if cache:
-                perm = torch.randperm(n, generator=torch.Generator().manual_seed(a.seed + 7))
-                return ((x_train[perm[k:k + a.batch]], y_train[perm[k:k + a.batch]])
-                        for k in range(0, n, a.batch))
-            return iter(loader)
+    def epoch_batches(g):
+        """One epoch's batches, shuffled with generator `g`."""
+        if cache:
+            perm = torch.randperm(n, generator=g).to(x_train.device)
+            return ((x_train[perm[k:k + a.batch]], y_train[perm[k:k + a.batch]])
+                    for k in range(0, n, a.batch))
+        return iter(loader)
+
+    def validate():
+        return predict(net, x_val, device) if cache else predict_loader(net, val_loader, device)
+
+    def new_optimizer():
+        return torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=a.weight_decay)
+
+    if getattr(a, "time_budget_s", 0):
         budget = a.time_budget_s - (time.time() - started)
-        def one_validation():
-            if cache:
-                predict(net, x_val, device)
-            else:
-                predict_loader(net, val_loader, device)
+        # Its own shuffle, so the calibration leaves the run's generator as it was.
         epochs = calibrate_epochs(
-            net, lambda: torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=a.weight_decay),
-            some_batches(), a, device, budget, steps_per_epoch, n,
-            one_validation if val_idx else None)
+            net, new_optimizer, epoch_batches(torch.Generator().manual_seed(a.seed + 7)), a,
+            device, budget, steps_per_epoch, n, validate if val_idx else None)
         a = argparse.Namespace(**{**vars(a), "epochs": epochs})
-    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=a.weight_decay)
+    opt = new_optimizer()
     total = steps_per_epoch * a.epochs
     factor, warm = cosine_with_warmup(max(total, 1), a.warmup)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
@@ -535,20 +544,8 @@ def train(a):
         # The loss is summed on the device and read back only every 50 steps: reading it each
         # step makes a GPU wait for every step before queueing the next.
         loss_acc, seen = torch.zeros((), device=device), 0
-        if cache:
-            perm = torch.randperm(n, generator=gen).to(x_train.device)
-            batches = ((x_train[perm[k:k + a.batch]], y_train[perm[k:k + a.batch]])
-                       for k in range(0, n, a.batch))
-        else:
-            batches = iter(loader)
-        for xb, yb in batches:
-            xb, yb = xb.to(device, non_blocking=True), yb.to(device, non_blocking=True)
-            opt.zero_grad(set_to_none=True)
-            err = forward(net, xb, a) - yb
-            loss = loss_fn(err / net.out_scale if a.standardize else err)
-            loss.backward()
-            nn.utils.clip_grad_norm_(net.parameters(), a.clip)
-            opt.step()
+        for xb, yb in epoch_batches(gen):
+            loss = train_step(net, opt, xb, yb, a, loss_fn, device)
             sched.step()
             loss_acc += loss.detach() * len(xb)
             seen += len(xb)
@@ -569,8 +566,7 @@ def train(a):
         row = {"epoch": epoch, "train_loss": loss_sum / max(seen, 1), "seconds": time.time() - t0,
                "images_per_s": seen / max(time.time() - t0, 1e-9)}
         if val_idx and (epoch % a.val_every == 0 or epoch == a.epochs or stopped_early):
-            pv = predict(net, x_val, device) if cache else predict_loader(net, val_loader, device)
-            pv = np.clip(pv.numpy(), lo, hi)
+            pv = np.clip(validate().numpy(), lo, hi)
             row.update({f"val_{k}": v for k, v in mae_report(pv, y_val, width).items()})
         bar.close(f"loss {row['train_loss']:.5f}, {row['images_per_s']:.0f} images/s" + (
             f" val MAE {row['val_mae']:.4f} (normalised {row['val_mae_normalized']:.4f})" if "val_mae" in row else ""))
