@@ -623,8 +623,6 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
     // A fixed rate, lossless: the producer sends on its schedule, the consumer drains; a
     // vector 2 ms after each frame, while that frame crosses.
     let before: Vec<Snapshot> = bridges.iter().map(snapshot).collect();
-    let cpu0: u64 = bridges.iter().map(Bridge::cpu_ticks).sum();
-    let t0 = Instant::now();
     let first = frames as u64;
     let mut next = Instant::now();
     let mut sent = 0u64;
@@ -684,16 +682,11 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
         }
         let _ = tick.recv();
     }
-    let wall_s = t0.elapsed().as_secs_f64();
-    let cpu1: u64 = bridges.iter().map(Bridge::cpu_ticks).sum();
-    for (k, b) in bridges.iter().enumerate() {
-        bridge_loads.push(load(
-            hosts[k],
-            &format!("{fps} fps"),
-            &before[k],
-            &snapshot(b),
-        ));
-    }
+    let at_rate: Vec<BridgeLoad> = bridges
+        .iter()
+        .enumerate()
+        .map(|(k, b)| load(hosts[k], &format!("{fps} fps"), &before[k], &snapshot(b)))
+        .collect();
     let mut sorted = ns.clone();
     sorted.sort_unstable();
     let rate = RateRow {
@@ -704,8 +697,9 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
         lost: rate_frames - received,
         p50_us: percentile_sorted(&sorted, 50.0) as f64 / 1e3,
         p99_us: percentile_sorted(&sorted, 99.0) as f64 / 1e3,
-        bridges_cpu_percent: 100.0 * (cpu1 - cpu0) as f64 / clock_ticks_per_s() / wall_s,
+        bridges_cpu_percent: at_rate.iter().map(|l| l.cpu_percent).sum(),
     };
+    bridge_loads.extend(at_rate);
     let vectors_with_frames = row(
         "control vector",
         &format!("across the bridges, 2 ms after each frame at {fps} fps"),
