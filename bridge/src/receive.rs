@@ -58,12 +58,13 @@ impl Sink {
     fn deliver(&self, z: &ZBytes, delta_ns: i64) -> Result<Taken> {
         let n = match self {
             Sink::Frames(tx) => {
-                let hl = std::mem::size_of::<FrameHeader>();
-                let Some(px_len) = z.len().checked_sub(hl) else {
+                const HL: usize = std::mem::size_of::<FrameHeader>();
+                let Some(px_len) = z.len().checked_sub(HL) else {
                     return Ok(Taken::Malformed);
                 };
-                // The header's few bytes may straddle two of Zenoh's slices: gathered here.
-                let mut head = vec![0u8; hl];
+                // The header's few bytes may straddle two of Zenoh's slices: gathered here, on
+                // the stack (this runs per frame).
+                let mut head = [0u8; HL];
                 copy_from(z, 0, &mut head);
                 let Some(mut h) = from_bytes::<FrameHeader>(&head) else {
                     return Ok(Taken::Malformed);
@@ -77,7 +78,7 @@ impl Sink {
                 // never joined into a buffer of its own first).
                 tx.send_with_counted(px_len, |hdr, out| {
                     *hdr = h;
-                    copy_from(z, hl, out);
+                    copy_from(z, HL, out);
                 })?
             }
             // Small messages: `to_bytes` borrows a single slice and joins only a fragmented one.
