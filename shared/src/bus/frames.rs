@@ -114,6 +114,7 @@ impl Bus {
                 .set_backpressure_handler(bounded_backpressure(
                     self.block_timeout,
                     undelivered.clone(),
+                    Default::default(),
                 ));
         }
         let link = self.producer_link(service)?;

@@ -219,6 +219,7 @@ impl Bus {
         lossless: bool,
     ) -> Result<Sender<T>, BusError> {
         let undelivered = Arc::new(AtomicU64::new(0));
+        let no_wait = Arc::new(NoWait::default());
         let mut b = svc.publisher_builder().max_loaned_samples(1);
         if lossless {
             b = b
@@ -226,6 +227,7 @@ impl Bus {
                 .set_backpressure_handler(bounded_backpressure(
                     self.block_timeout,
                     undelivered.clone(),
+                    no_wait.clone(),
                 ));
         }
         let link = self.producer_link(service)?;
@@ -235,6 +237,7 @@ impl Bus {
             link,
             undelivered,
             lossless: lossless.then_some(self.block_timeout),
+            no_wait,
             svc,
         })
     }
@@ -286,6 +289,7 @@ pub struct Sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
     /// Lossless: how long a send waits for a consumer when there is none (see
     /// [`await_consumer`]).
     lossless: Option<Duration>,
+    no_wait: Arc<NoWait>,
     svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
 }
 
@@ -308,6 +312,29 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
             .map_err(err("send", &self.link.service))?;
         self.link.notify()?;
         Ok(n)
+    }
+    /// [`Sender::send_counted`] that never waits: `None` where it would have (lossless, and no
+    /// consumer connected, or every consumer full), the message sent to nobody, so a caller
+    /// that must not block (a network callback) hands it to one that may. `Some(n)`: `n`
+    /// consumers took it; a lossless consumer that was full while another took it is passed
+    /// over for this message and counted undelivered, as a bounded wait that ran out would be.
+    pub fn try_send_counted(&self, value: T) -> Result<Option<usize>, BusError> {
+        if self.lossless.is_some() && self.svc.dynamic_config().number_of_subscribers() == 0 {
+            return Ok(None);
+        }
+        let passed = self.no_wait.passed.swap(0, Ordering::Relaxed);
+        debug_assert_eq!(passed, 0);
+        self.no_wait.on.store(true, Ordering::Relaxed);
+        let sent = self.publisher.send_copy(value);
+        self.no_wait.on.store(false, Ordering::Relaxed);
+        let passed = self.no_wait.passed.swap(0, Ordering::Relaxed);
+        let n = sent.map_err(err("send", &self.link.service))?;
+        if n == 0 && self.lossless.is_some() {
+            return Ok(None);
+        }
+        self.undelivered.fetch_add(passed, Ordering::Relaxed);
+        self.link.notify()?;
+        Ok(Some(n))
     }
     /// Hands the history to receivers that connected since the last send. iceoryx2 delivers
     /// a service's history only when the publisher next looks at its connections (a send or

@@ -215,17 +215,32 @@ impl Bus {
 /// Lossless back-pressure with a bound: retry (iceoryx2 waits adaptively between retries) while
 /// the consumer is full, give up on that consumer for this message after `timeout` and count it.
 /// A hung consumer can stall a producer for at most `timeout` per message; a dead one is
-/// disconnected by iceoryx2 as soon as its node is reaped.
+/// disconnected by iceoryx2 as soon as its node is reaped. A send made under
+/// [`NoWait::on`] gives up on a full consumer at once and counts it in [`NoWait::passed`]
+/// instead ([`Sender::try_send_counted`]).
 fn bounded_backpressure(
     timeout: Duration,
     undelivered: Arc<AtomicU64>,
+    no_wait: Arc<NoWait>,
 ) -> impl Fn(&iceoryx2::port::BackpressureInfo) -> BackpressureAction + Send + 'static {
     move |info| {
-        if info.elapsed_time < timeout {
+        if no_wait.on.load(Ordering::Relaxed) {
+            no_wait.passed.fetch_add(1, Ordering::Relaxed);
+            BackpressureAction::DiscardData
+        } else if info.elapsed_time < timeout {
             BackpressureAction::Retry
         } else {
             undelivered.fetch_add(1, Ordering::Relaxed);
             BackpressureAction::DiscardData
         }
     }
+}
+
+/// What a lossless sender's back-pressure handler reads besides its bound: whether the send
+/// under way may wait at all, and how many full consumers a send that may not wait passed
+/// over. The port is single-threaded, so the flag is only ever set around one send.
+#[derive(Default)]
+pub(crate) struct NoWait {
+    on: std::sync::atomic::AtomicBool,
+    passed: AtomicU64,
 }

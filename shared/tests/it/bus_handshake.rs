@@ -137,3 +137,70 @@ fn a_two_way_pair_that_waits_first_on_both_sides_connects() {
     assert_eq!(ga, (0..N_TWO_WAY).collect::<Vec<_>>());
     assert_eq!(gb, (0..N_TWO_WAY).collect::<Vec<_>>());
 }
+
+/// `Sender::try_send_counted`, what the bridge's network callback delivers with: it never
+/// waits. Lossless, with no consumer or a full one, it sends to nobody and says so (`None`),
+/// without running into the bounded wait (which would count the message undelivered); what it
+/// did send arrives whole and in order.
+#[test]
+fn a_send_that_may_not_wait_says_so_and_loses_nothing() {
+    let p = pipeline("nowait");
+    let service = format!("x2c/{p}/data");
+    // A short bound: if the send waited, it would give up and count the message undelivered.
+    let tx_bus = Bus::open(
+        &p,
+        "nw-producer",
+        DeliveryMode::Lossless,
+        Duration::from_millis(50),
+    )
+    .expect("bus");
+    let tx = tx_bus.sender::<u64>(&service).expect("sender");
+    assert_eq!(
+        tx.try_send_counted(0).expect("send"),
+        None,
+        "no consumer yet"
+    );
+    let rx_bus = open(&p, "nw-consumer");
+    let rx = rx_bus.receiver::<u64>(&service).expect("receiver");
+    // One thread plays both sides: the consumer answers the handshake when it looks.
+    let deadline = std::time::Instant::now() + CONNECT;
+    while tx.wait_for_consumers(1, Duration::from_millis(10)).is_err() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the consumer never connected"
+        );
+        assert_eq!(rx.try_recv().expect("receive"), None);
+    }
+    let mut sent = 0u64;
+    while sent < 10_000 {
+        match tx.try_send_counted(sent + 1).expect("send") {
+            Some(n) => {
+                assert_eq!(n, 1);
+                sent += 1;
+            }
+            None => break,
+        }
+    }
+    assert_eq!(
+        sent,
+        x2c_shared::bus::limits::CONTROL_QUEUE as u64,
+        "stopped at a full queue"
+    );
+    assert_eq!(
+        tx.try_send_counted(sent + 1).expect("send"),
+        None,
+        "still full"
+    );
+    assert_eq!(
+        tx.undelivered(),
+        0,
+        "a send that may not wait never waited out its bound"
+    );
+    assert_eq!(receive_all(&rx, sent), (1..=sent).collect::<Vec<_>>());
+    assert_eq!(
+        tx.try_send_counted(sent + 1).expect("send"),
+        Some(1),
+        "room again"
+    );
+    assert_eq!(receive_all(&rx, 1), vec![sent + 1]);
+}
