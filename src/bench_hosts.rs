@@ -87,6 +87,11 @@ pub struct HostsBench {
 const W: usize = 512;
 const H: usize = 512;
 const BYTES: usize = W * H * 3;
+/// How long the bridges settle after connecting before the idle window opens: their clocks
+/// are asked at the fast, then the working period until one passes with no data crossing
+/// (then every second, `x2c-bridge`'s `CLOCK_PERIOD_IDLE`); that start is not idling.
+const IDLE_SETTLE: Duration = Duration::from_secs(2);
+
 /// Longest wait for one message (a lost one fails the bench rather than hanging it).
 const RECV_LIMIT: Duration = Duration::from_secs(10);
 
@@ -587,7 +592,8 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
     let mut bridge_loads = Vec::new();
     let hosts = ["b", "a"];
 
-    // Idle: connected, nothing to carry.
+    // Idle: connected, nothing to carry, once the start-up traffic is over.
+    std::thread::sleep(IDLE_SETTLE);
     let before: Vec<Snapshot> = bridges.iter().map(snapshot).collect();
     std::thread::sleep(Duration::from_secs_f64(o.idle_s));
     for (k, b) in bridges.iter().enumerate() {

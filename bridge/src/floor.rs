@@ -1,15 +1,22 @@
 //! `x2c-bridge --floor`: Zenoh alone, the floor `x2c bench hosts` puts beside the bridges. Two
-//! sessions in this one process, each with the configuration its host's bridge would open
-//! (endpoints, the set's logins, the generated access control), no bridge threads and no
-//! iceoryx2: a control vector and a 512x512 frame put from host `a`'s session with the bridge's
-//! own priority, congestion control, express flag and a 24-byte attachment, timed from just
-//! before the put to the subscriber callback on host `b`'s session, paced at the pipeline's rate.
-//! This lives in the bridge because only the bridge links Zenoh; it prints one JSON line of the
-//! samples, in nanoseconds.
+//! sessions in two processes, as the bridges are (this one for host `a`, a child
+//! `x2c-bridge --floor-peer` for host `b`), each with the configuration its host's bridge would
+//! open (endpoints, the set's logins, the generated access control, the bridge's Zenoh worker
+//! pools), no bridge threads and no iceoryx2: a control vector and a 512x512 frame put from
+//! `a`'s session with the bridge's own priority, congestion control, express flag and a 24-byte
+//! attachment, timed from just before the put (its stamp rides in the attachment) to the
+//! subscriber callback in `b`'s process, on the one monotonic clock of this machine, paced at
+//! the pipeline's rate. Two processes, not two sessions of one: with one Zenoh worker a
+//! process's two sessions share the thread that writes and the thread that reads, which hides
+//! the wake-up the receiving host always pays. This lives in the bridge because only the
+//! bridge links Zenoh; it prints one JSON line of the samples, in nanoseconds.
 
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use x2c_shared::config::PipelineConfig;
 use x2c_shared::time::{monotonic_ns, sleep_until_ns};
 use zenoh::bytes::ZBytes;
@@ -20,23 +27,30 @@ use crate::streams::zerr;
 
 /// Longest wait for one message, and for the two sessions to connect.
 const LIMIT: Duration = Duration::from_secs(30);
+/// The attachment's length (the bridge's `Meta`); its first 8 bytes carry the put's stamp, 0
+/// on the probes sent until the peer's subscriber is known.
+const ATTACHMENT: usize = 24;
 
-/// One payload's samples: `n` puts of `bytes` on `key`, one every `period_ns`.
-fn samples(
-    (a, b): (&zenoh::Session, &zenoh::Session),
+fn open(cfg: &PipelineConfig, h: &str) -> Result<zenoh::Session> {
+    let zc = crate::session::zenoh_config(cfg, h)?;
+    zenoh::open(zc)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("opening the Zenoh session of {h}: {e}"))
+}
+
+fn keys(cfg: &PipelineConfig) -> (String, String) {
+    let names = x2c_shared::bus::ServiceNames::new(&cfg.pipeline.name);
+    (names.controls(), names.frames())
+}
+
+/// `n` puts of `bytes` on `key`, one every `period_ns`, each stamped in its attachment.
+fn put_paced(
+    a: &zenoh::Session,
     key: &str,
     (bytes, priority, express): (usize, Priority, bool),
     n: usize,
     period_ns: u64,
-) -> Result<Vec<u64>> {
-    let (tx, rx) = crossbeam_channel::bounded::<u64>(64);
-    let _sub = b
-        .declare_subscriber(key.to_string())
-        .callback(move |_| {
-            let _ = tx.try_send(monotonic_ns());
-        })
-        .wait()
-        .map_err(zerr)?;
+) -> Result<()> {
     let publisher = a
         .declare_publisher(key.to_string())
         .priority(priority)
@@ -45,23 +59,26 @@ fn samples(
         .wait()
         .map_err(zerr)?;
     let payload = vec![0u8; bytes];
-    let attachment = [0u8; 24];
-    // Until the sessions have met and the subscriber is known on `a`'s side.
+    let stamped = |t0: u64| {
+        let mut att = [0u8; ATTACHMENT];
+        att[..8].copy_from_slice(&t0.to_le_bytes());
+        att.to_vec()
+    };
+    // Until the peer's subscriber is known here, then a few probes it ignores.
     let deadline = monotonic_ns() + LIMIT.as_nanos() as u64;
-    loop {
-        let _ = publisher
-            .put(ZBytes::from(payload.clone()))
-            .attachment(attachment.to_vec())
-            .wait();
-        if rx.recv_timeout(Duration::from_millis(100)).is_ok() {
-            break;
-        }
+    while !publisher.matching_status().wait().map_err(zerr)?.matching() {
         if monotonic_ns() > deadline {
             bail!("Zenoh alone: the two sessions did not connect within {LIMIT:?}");
         }
+        std::thread::sleep(Duration::from_millis(10));
     }
-    while rx.recv_timeout(Duration::from_millis(50)).is_ok() {}
-    let mut out = Vec::with_capacity(n);
+    for _ in 0..5 {
+        let _ = publisher
+            .put(ZBytes::from(payload.clone()))
+            .attachment(stamped(0))
+            .wait();
+        std::thread::sleep(Duration::from_millis(20));
+    }
     let mut next = monotonic_ns();
     for _ in 0..n {
         next += period_ns;
@@ -70,53 +87,122 @@ fn samples(
         let t0 = monotonic_ns();
         publisher
             .put(z)
-            .attachment(attachment.to_vec())
+            .attachment(stamped(t0))
             .wait()
             .map_err(zerr)?;
-        match rx.recv_timeout(LIMIT) {
-            Ok(t1) => out.push(t1.saturating_sub(t0)),
-            Err(_) => bail!("Zenoh alone: a message did not arrive within {LIMIT:?}"),
-        }
     }
-    Ok(out)
+    Ok(())
 }
 
-/// Runs the floor of `cfg`'s hosts `a` and `b` and prints
+/// Runs the floor of `cfg`'s hosts `a` and `b` (host `b` in a child process) and prints
 /// `{"control_ns": [...], "frame_ns": [...]}`.
-pub fn run(cfg: &PipelineConfig, messages: usize, frames: usize, fps: f64) -> Result<()> {
-    let open = |h: &str| -> Result<zenoh::Session> {
-        let zc = crate::session::zenoh_config(cfg, h)?;
-        zenoh::open(zc)
-            .wait()
-            .map_err(|e| anyhow::anyhow!("opening the Zenoh session of {h}: {e}"))
-    };
-    let (b, a) = (open("b")?, open("a")?);
-    let names = x2c_shared::bus::ServiceNames::new(&cfg.pipeline.name);
+pub fn run(
+    config: &Path,
+    cfg: &PipelineConfig,
+    messages: usize,
+    frames: usize,
+    fps: f64,
+) -> Result<()> {
+    let exe = std::env::current_exe().context("the bridge's own path")?;
+    let mut peer = Command::new(exe)
+        .arg("--config")
+        .arg(config)
+        .args(["--host", "b", "--floor-peer"])
+        .arg(messages.to_string())
+        .args(["--floor-frames", &frames.to_string()])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .spawn()
+        .context("starting the floor's peer")?;
+    let mut out = BufReader::new(peer.stdout.take().context("the peer's output")?);
+    let mut line = String::new();
+    out.read_line(&mut line).context("the peer's first line")?;
+    if line.trim() != "ready" {
+        let _ = peer.kill();
+        bail!("the floor's peer did not start: {:?}", line.trim());
+    }
+    let a = open(cfg, "a")?;
+    let (controls, frames_key) = keys(cfg);
     let period_ns = (1e9 / fps.max(1.0)) as u64;
-    let control = samples(
-        (&a, &b),
-        &names.controls(),
-        (
-            std::mem::size_of::<x2c_shared::msg::ControlMsg>(),
-            Priority::RealTime,
-            true,
-        ),
+    let control_bytes = std::mem::size_of::<x2c_shared::msg::ControlMsg>();
+    let frame_bytes = 512 * 512 * 3 + std::mem::size_of::<x2c_shared::msg::FrameHeader>();
+    let sent = put_paced(
+        &a,
+        &controls,
+        (control_bytes, Priority::RealTime, true),
         messages,
         period_ns,
-    )?;
-    let frame_bytes = 512 * 512 * 3 + std::mem::size_of::<x2c_shared::msg::FrameHeader>();
-    let frame = samples(
-        (&a, &b),
-        &names.frames(),
-        (frame_bytes, Priority::DataLow, false),
-        frames,
-        period_ns,
-    )?;
+    )
+    .and_then(|()| {
+        put_paced(
+            &a,
+            &frames_key,
+            (frame_bytes, Priority::DataLow, false),
+            frames,
+            period_ns,
+        )
+    });
+    line.clear();
+    let read = out.read_line(&mut line);
+    let status = peer.wait();
+    let _ = a.close().wait();
+    sent?;
+    read.context("the peer's samples")?;
+    if !status.map(|s| s.success()).unwrap_or(false) {
+        bail!("the floor's peer failed (its error is on stderr)");
+    }
+    print!("{line}");
+    Ok(())
+}
+
+/// `x2c-bridge --floor-peer N`: host `b`'s side of [`run`]: says `ready` once its session is
+/// open, times `n` control vectors and `frames` frames from their stamps, prints the samples.
+pub fn peer(cfg: &PipelineConfig, n: usize, frames: usize) -> Result<()> {
+    let b = open(cfg, "b")?;
+    let (controls, frames_key) = keys(cfg);
+    let listen = |key: String| -> Result<(
+        zenoh::pubsub::Subscriber<()>,
+        crossbeam_channel::Receiver<u64>,
+    )> {
+        let (tx, rx) = crossbeam_channel::bounded::<u64>(1024);
+        let sub = b
+            .declare_subscriber(key)
+            .callback(move |sample| {
+                let t1 = monotonic_ns();
+                let Some(att) = sample.attachment().map(|a| a.to_bytes()) else {
+                    return;
+                };
+                let Some(t0) = att.get(..8).and_then(|s| <[u8; 8]>::try_from(s).ok()) else {
+                    return;
+                };
+                let t0 = u64::from_le_bytes(t0);
+                if t0 != 0 {
+                    let _ = tx.try_send(t1.saturating_sub(t0));
+                }
+            })
+            .wait()
+            .map_err(zerr)?;
+        Ok((sub, rx))
+    };
+    let (_c, control_rx) = listen(controls)?;
+    let (_f, frame_rx) = listen(frames_key)?;
+    println!("ready");
+    let collect =
+        |rx: &crossbeam_channel::Receiver<u64>, n: usize, what: &str| -> Result<Vec<u64>> {
+            (0..n)
+                .map(|_| {
+                    rx.recv_timeout(LIMIT).map_err(|_| {
+                        anyhow::anyhow!("Zenoh alone: a {what} did not arrive within {LIMIT:?}")
+                    })
+                })
+                .collect()
+        };
+    let control = collect(&control_rx, n, "control vector")?;
+    let frame = collect(&frame_rx, frames, "frame")?;
     println!(
         "{}",
         serde_json::json!({"control_ns": control, "frame_ns": frame})
     );
-    let _ = a.close().wait();
     let _ = b.close().wait();
     Ok(())
 }

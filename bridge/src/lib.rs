@@ -50,6 +50,12 @@ use crate::streams::{zerr, Ctx, Stats};
 /// (`hosts::trust::a_clock_step_mid_run_holds_stamped_data_until_the_estimate_is_new`).
 const CLOCK_PERIOD: Duration = Duration::from_millis(200);
 const CLOCK_PERIOD_FAST: Duration = Duration::from_millis(20);
+/// How often each peer's clock is asked while no data stream crossed since the last query
+/// (an idle set): the estimate's uncertainty grows by `clock::DRIFT_PPM` of its age, 1 ms
+/// over 1 s, well inside `SYNC_UNCERTAINTY_NS`, and the first message after the pause brings
+/// the period back to `CLOCK_PERIOD` within a telemetry period. Clock traffic was most of an
+/// idle bridge's Zenoh wake-ups (issue 31).
+const CLOCK_PERIOD_IDLE: Duration = Duration::from_secs(1);
 /// How often this bridge publishes its telemetry.
 const TELEMETRY_PERIOD: Duration = Duration::from_millis(250);
 
@@ -95,6 +101,9 @@ pub struct Args {
     pub floor_frames: usize,
     #[arg(long, default_value_t = 30.0, hide = true)]
     pub floor_fps: f64,
+    /// Benchmarks: host `b`'s side of `--floor` (a process of its own), N control vectors.
+    #[arg(long, value_name = "N", hide = true)]
+    pub floor_peer: Option<usize>,
 }
 
 /// Runs the bridge until SIGTERM/SIGINT.
@@ -125,7 +134,10 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
         return Ok(());
     }
     if let Some(n) = args.floor {
-        return floor::run(&cfg, n, args.floor_frames, args.floor_fps);
+        return floor::run(&args.config, &cfg, n, args.floor_frames, args.floor_fps);
+    }
+    if let Some(n) = args.floor_peer {
+        return floor::peer(&cfg, n, args.floor_frames);
     }
     cfg.check_host(Some(&args.host)).map_err(ConfigFault::new)?;
     let plan = Plan::new(&cfg, &args.host);
@@ -302,6 +314,10 @@ fn supervise(
     let mut last_tel_at = Instant::now();
     let mut refused_seen = 0u32;
     let mut failed: Option<anyhow::Error> = None;
+    let data_crossed =
+        || ctx.stats.sent.load(Ordering::Relaxed) + ctx.stats.received.load(Ordering::Relaxed);
+    let mut crossed_seen = data_crossed();
+    let mut idle_clock = false;
     tracing::info!(
         host = %plan.host,
         peers = ?plan.peers,
@@ -311,14 +327,23 @@ fn supervise(
     );
     while !x2c_shared::runtime::stop_requested() {
         let now = Instant::now();
+        let crossed = data_crossed();
+        if idle_clock && crossed != crossed_seen {
+            // Data again: back to the working period at once.
+            next_clock = next_clock.min(asked_at + CLOCK_PERIOD);
+        }
         if now >= next_clock {
             let synced = ask_clocks(ctx);
             asked_at = now;
+            idle_clock = synced && crossed == crossed_seen;
+            crossed_seen = crossed;
             next_clock = now
-                + if synced {
-                    CLOCK_PERIOD
-                } else {
+                + if !synced {
                     CLOCK_PERIOD_FAST
+                } else if idle_clock {
+                    CLOCK_PERIOD_IDLE
+                } else {
+                    CLOCK_PERIOD
                 };
         }
         let refused = refusals.count();

@@ -12,6 +12,14 @@ fn main() {
     if std::env::var_os("RUST_LOG").is_none() {
         std::env::set_var("RUST_LOG", "info,zenoh=warn,zenoh_transport=warn");
     }
+    // Zenoh's worker pools, sized for a bridge (`session::ZENOH_RUNTIME`), unless the lab sets
+    // its own. Same rule as above: before any thread exists.
+    if std::env::var_os(x2c_bridge::session::ZENOH_RUNTIME_ENV).is_none() {
+        std::env::set_var(
+            x2c_bridge::session::ZENOH_RUNTIME_ENV,
+            x2c_bridge::session::ZENOH_RUNTIME,
+        );
+    }
     x2c_shared::log::init_with(None, refusals.layer());
     let args = x2c_bridge::Args::parse();
     let span = x2c_shared::log::process_span("bridge", args.generation);

@@ -1,7 +1,8 @@
 //! The receiving side of a data stream: take what arrives, judge it (`credit` for lossless
 //! streams), hold it for the clock, publish it to the local consumer, grant.
 
-use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering as AtomicOrdering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
@@ -101,6 +102,27 @@ impl Sink {
     }
 }
 
+impl Sink {
+    /// [`Sink::deliver`] that never waits: `None` where it would have (a frame is not copied
+    /// here; a lossless consumer is missing or full), nothing sent.
+    fn try_deliver(&self, z: &ZBytes, delta_ns: i64) -> Result<Option<Taken>> {
+        match self {
+            Sink::Controls(tx) => {
+                let b = z.to_bytes();
+                let Some(mut m) = from_bytes::<ControlMsg>(&b) else {
+                    return Ok(Some(Taken::Malformed));
+                };
+                m.shift_stamps(delta_ns);
+                let n = tx.try_send_counted(m)?;
+                Ok(n.map(|n| if n > 0 { Taken::Yes } else { Taken::No }))
+            }
+            // Advisory: overflows oldest first, never waits.
+            Sink::Truth(_) => self.deliver(z, delta_ns).map(Some),
+            Sink::Frames(_) => Ok(None),
+        }
+    }
+}
+
 /// Copies `out.len()` bytes of `z`, from byte `skip` on, into `out`, slice by slice; `out` must
 /// not be longer than what `z` holds from `skip`.
 fn copy_from(z: &ZBytes, mut skip: usize, out: &mut [u8]) {
@@ -127,12 +149,25 @@ type TokenEvent = (u64, bool);
 /// What the Zenoh callback hands the stream's thread.
 type Arrival = (Meta, ZBytes);
 
+/// What the inbox did with an arrival.
+#[derive(Debug, PartialEq, Eq)]
+enum Inboxed {
+    Queued,
+    /// Queued in place of the one it evicted (realtime keeps only the newest).
+    Replaced,
+    /// Did not fit: dropped and counted.
+    Dropped,
+}
+
 /// The callback's side of a stream's inbox: realtime keeps only the newest (overwriting, each
 /// overwrite counted), the others queue and count what does not fit.
 fn inbox(
     s: &DataStream,
     stats: Arc<Stats>,
-) -> (impl Fn(Arrival) + Send + Sync + 'static, Chan<Arrival>) {
+) -> (
+    impl Fn(Arrival) -> Inboxed + Send + Sync + 'static,
+    Chan<Arrival>,
+) {
     let capacity = match s.delivery {
         Delivery::Credited => 4 * credit::WINDOW,
         Delivery::Newest => 1,
@@ -143,18 +178,21 @@ fn inbox(
     let evict = rx.clone();
     let put = move |a: Arrival| {
         let mut a = a;
+        let mut evicted = false;
         loop {
             match tx.try_send(a) {
-                Ok(()) => return,
+                Ok(()) if evicted => return Inboxed::Replaced,
+                Ok(()) => return Inboxed::Queued,
                 Err(TrySendError::Full(back)) if newest => {
                     if evict.try_recv().is_ok() {
                         add(&stats.overwritten, 1);
+                        evicted = true;
                     }
                     a = back;
                 }
                 Err(_) => {
                     add(&stats.dropped, 1);
-                    return;
+                    return Inboxed::Dropped;
                 }
             }
         }
@@ -186,13 +224,121 @@ fn watch_tokens(
     Ok((sub, rx))
 }
 
+/// Where a stream's judging state lives: the credit protocol's receiver, or the epoch gate and
+/// the next sequence number of an uncredited stream.
+#[allow(clippy::large_enum_variant)] // one per stream, made once
+enum Judge {
+    Credited {
+        state: credit::Receiver,
+        credit_pub: zenoh::pubsub::Publisher<'static>,
+        /// The grant last sent, and when.
+        granted: credit::Grant,
+        last_grant: Instant,
+        /// Duplicates and refusals already added to the bridge's counters.
+        counted: (u64, u64),
+        second_sender: x2c_shared::ratelimit::Every,
+    },
+    Uncredited {
+        gate: credit::EpochGate,
+        next: u64,
+    },
+}
+
+/// What a stream's Zenoh callback and its thread share: the local port and the judging state.
+///
+/// A message takes one of two ways. The callback (Zenoh's receive thread) delivers it at once
+/// when nothing can make it wait: the stream's thread holds nothing back, the message is next
+/// in order, the clock estimate fits it, and the local consumer has room
+/// (`Sender::try_send_counted`). That is the common case, and it costs no wake-up of a thread of
+/// ours: a control vector crosses with Zenoh's wake-up on this side and the consumer's. Anything
+/// else (a frame, a clock hold, a full or missing consumer) goes to the stream's thread in
+/// order, which may wait as the protocol says; from then on the callback queues behind it
+/// (`pending`) until the thread has caught up, so delivery order never changes.
+struct Core {
+    /// Declared before `_bus`: the ports go before the node that made them.
+    sink: Sink,
+    _bus: Bus,
+    judge: Judge,
+    /// Set by the thread once the local consumer is connected: the callback delivers only
+    /// from then on (before, arrivals wait in the inbox as they always did).
+    connected: bool,
+    last_arrival: Instant,
+    /// A bus error met in the callback: the thread ends the stream with it.
+    failed: Option<anyhow::Error>,
+}
+
+/// [`Core`] made sendable.
+///
+/// iceoryx2's `ipc` ports count their shared parts with `Rc` (not atomically), so they are not
+/// `Send`. This cell owns the stream's whole bus: the node and every port made from it, nothing
+/// of it is shared with another object, and iceoryx2 keeps no thread-local state. The cell is
+/// only ever reached through the `Mutex` of [`Shared`], so no two threads touch those counts at
+/// once, and whichever thread drops the last `Arc` owns it alone by then.
+struct Owned(Core);
+// SAFETY: see the type's docs: every `Rc` inside is reachable only through this cell, and the
+// cell only through one `Mutex`; iceoryx2 keeps no thread-local state.
+unsafe impl Send for Owned {}
+
+struct Shared {
+    core: Mutex<Owned>,
+    /// Arrivals handed to the thread and not yet done with: while above 0 the callback queues.
+    pending: AtomicUsize,
+}
+
+impl Shared {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Owned> {
+        // A panic while holding the lock ends the bridge anyway; its data is still whole.
+        self.core.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    fn done_one(&self) {
+        self.pending.fetch_sub(1, AtomicOrdering::AcqRel);
+    }
+}
+
 /// Receives one service from the host that produces it and publishes it to the local
-/// consumer (see `credit` for the protocol of lossless streams).
+/// consumer (see `credit` for the protocol of lossless streams, [`Core`] for who delivers).
 pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     let bus = ctx.bus(&format!("in-{}", topic(&s.service)))?;
     let sink = Sink::open(&bus, &s)?;
-    let stats = ctx.stats.clone();
-    let (put, rx) = inbox(&s, stats.clone());
+    let judge = if s.delivery == Delivery::Credited {
+        let credit_pub = ctx
+            .session
+            .declare_publisher(ctx.plan.credit_key(&s))
+            .priority(Priority::RealTime)
+            .express(true)
+            .wait()
+            .map_err(zerr)?;
+        let state = credit::Receiver::new(ctx.epoch);
+        Judge::Credited {
+            granted: state.grant(),
+            state,
+            credit_pub,
+            last_grant: Instant::now(),
+            counted: (0, 0),
+            second_sender: x2c_shared::ratelimit::Every::new(Duration::from_secs(5)),
+        }
+    } else {
+        Judge::Uncredited {
+            gate: credit::EpochGate::default(),
+            next: 0,
+        }
+    };
+    let shared = Arc::new(Shared {
+        core: Mutex::new(Owned(Core {
+            sink,
+            _bus: bus,
+            judge,
+            connected: false,
+            last_arrival: Instant::now(),
+            failed: None,
+        })),
+        pending: AtomicUsize::new(0),
+    });
+    let (put, rx) = inbox(&s, ctx.stats.clone());
+    // Frames are copied on the stream's thread: 786 KB copied on Zenoh's receive thread would
+    // hold up the credits, clock replies and e-stops behind it.
+    let fast = !matches!(s.payload, Payload::Frames { .. });
+    let (c, st, sh) = (ctx.clone(), s.clone(), shared.clone());
     let _sub = ctx
         .session
         .declare_subscriber(s.service.clone())
@@ -203,15 +349,35 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             else {
                 return;
             };
-            add(&stats.bytes_received, sample.payload().len() as u64);
-            put((meta, sample.payload().clone()));
+            add(&c.stats.bytes_received, sample.payload().len() as u64);
+            let a = (meta, sample.payload().clone());
+            let queue = |a: Arrival| {
+                sh.pending.fetch_add(1, AtomicOrdering::AcqRel);
+                if put(a) != Inboxed::Queued {
+                    sh.done_one();
+                }
+            };
+            if !fast || sh.pending.load(AtomicOrdering::Acquire) > 0 {
+                return queue(a);
+            }
+            // The thread holds the core (a heartbeat, a token): queue behind it.
+            let Ok(mut core) = sh.core.try_lock() else {
+                return queue(a);
+            };
+            if sh.pending.load(AtomicOrdering::Acquire) > 0 || !core.0.connected {
+                return queue(a);
+            }
+            if !core.0.fast(&c, &st, &a) {
+                // Queued while the core is held: the thread takes it next, in order.
+                queue(a);
+            }
         })
         .wait()
         .map_err(zerr)?;
     if s.delivery == Delivery::Credited {
-        receive_credited(&ctx, &s, &sink, rx)
+        receive_credited(&ctx, &s, &shared, rx)
     } else {
-        receive_uncredited(&ctx, &s, &sink, rx)
+        receive_uncredited(&ctx, &s, &shared, rx)
     }
 }
 
@@ -251,158 +417,186 @@ fn hold_for_clock(ctx: &Ctx, from: &str, sent_ns: u64, mut idle: impl FnMut()) -
     }
 }
 
-fn receive_credited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>) -> Result<()> {
-    let credit_pub = ctx
-        .session
-        .declare_publisher(ctx.plan.credit_key(s))
-        .priority(Priority::RealTime)
-        .express(true)
-        .wait()
-        .map_err(zerr)?;
-    let (_tokens, token_rx) = watch_tokens(ctx, &s.from)?;
-    let mut state = credit::Receiver::new(ctx.epoch);
-    let send_grant = |state: &credit::Receiver| {
-        let _ = credit_pub.put(Credit(state.grant()).encode()).wait();
-    };
-    while !sink.connected(HEARTBEAT) {
-        if ctx.stopped() {
-            return Ok(());
+/// The clock shift for a message sent at `sent_ns`, if it fits the estimate now (the
+/// callback's test: a message that needs a hold goes to the thread).
+fn clock_fits_now(ctx: &Ctx, from: &str, sent_ns: u64) -> Option<i64> {
+    let d = ctx.clocks.delta_for(from, &ctx.view)?;
+    match Clocks::judge(sent_ns, d, now()) {
+        Fit::Fits => Some(d),
+        Fit::Late => {
+            ctx.clocks.want();
+            Some(d)
         }
-        while let Ok((epoch, up)) = token_rx.try_recv() {
-            state.on_token(epoch, up, now());
-        }
-        send_grant(&state);
+        Fit::Future => None,
     }
-    state.set_ready(now());
-    send_grant(&state);
-    tracing::info!(stream = %s.service, from = %s.from, "local consumer connected");
-    let mut last_grant = Instant::now();
-    let mut granted = state.grant();
-    let mut last_arrival = Instant::now();
-    let mut counted = (0u64, 0u64);
-    let mut second_sender = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
-    while !ctx.stopped() {
-        // Lazy but exact acknowledgement (`credit`, "Grants"): at once for anything but an
-        // in-order delivery, else once half the window is delivered, else on the heartbeat;
-        // the heartbeat slows down while the stream is quiet.
-        let beat = credit::heartbeat_ns(
-            last_arrival.elapsed().as_nanos() as u64,
-            state.rewind_pending(now()),
-        );
-        let beat = Duration::from_nanos(beat);
-        crossbeam_channel::select! {
-            recv(token_rx) -> t => if let Ok((epoch, up)) = t {
-                state.on_token(epoch, up, now());
-                send_grant(&state);
-                granted = state.grant();
-                last_grant = Instant::now();
-            },
-            recv(rx) -> m => {
-                let Ok((meta, bytes)) = m else { break };
-                last_arrival = Instant::now();
-                let h = Header { epoch: meta.epoch, seq: meta.seq, oldest: meta.oldest };
-                let verdict = state.on_message(h, now());
-                let delivered_in_order = verdict == Verdict::Deliver;
-                match verdict {
-                    Verdict::Deliver => {
-                        let Some(d) = hold_for_clock(ctx, &s.from, meta.sent_ns, || send_grant(&state)) else {
-                            break;
-                        };
-                        match sink.deliver(&bytes, d)? {
-                            Taken::Yes => {
-                                state.delivered(h.seq);
-                                add(&ctx.stats.received, 1);
-                            }
-                            Taken::No => {
-                                add(&ctx.stats.undelivered, 1);
-                                state.undelivered(h.seq, now());
-                            }
-                            Taken::Malformed => {
-                                tracing::warn!(stream = %s.service, from = %s.from, "a malformed message was dropped");
-                                add(&ctx.stats.dropped, 1);
-                                state.delivered(h.seq);
-                            }
-                        }
-                    }
-                    Verdict::Refused => {
-                        if let Some(held) = second_sender.allow() {
-                            tracing::warn!(
-                                stream = %s.service,
-                                epoch = meta.epoch,
-                                "refused a second sending bridge of host {} while the first is alive{}",
-                                s.from,
-                                x2c_shared::ratelimit::held_note(held)
-                            );
-                        }
-                    }
-                    Verdict::Duplicate | Verdict::Early | Verdict::NotReady => {}
-                }
-                let g = state.grant();
-                if credit::grant_now(&granted, &g, delivered_in_order) {
-                    send_grant(&state);
-                    granted = g;
-                    last_grant = Instant::now();
-                }
-            },
-            default(beat) => {},
-        }
-        if last_grant.elapsed() >= beat {
-            state.tick(now());
-            send_grant(&state);
-            granted = state.grant();
-            last_grant = Instant::now();
-        }
-        let c = (state.duplicates, state.refused);
-        add(&ctx.stats.duplicates, c.0 - counted.0);
-        add(&ctx.stats.refused_epochs, c.1 - counted.1);
-        counted = c;
-    }
-    Ok(())
 }
 
-/// Realtime and advisory streams: no credit; gaps are counted lost, and a second sending
-/// bridge's messages are refused while the first is alive (`credit::EpochGate`).
-fn receive_uncredited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>) -> Result<()> {
-    let (_tokens, token_rx) = watch_tokens(ctx, &s.from)?;
-    let mut gate = credit::EpochGate::default();
-    while !sink.connected(HEARTBEAT) {
-        if ctx.stopped() {
-            return Ok(());
+impl Core {
+    /// The callback's way: judges and delivers `a` if nothing makes it wait (true), else
+    /// leaves the state as it found it for the thread to do the same (false).
+    fn fast(&mut self, ctx: &Ctx, s: &DataStream, a: &Arrival) -> bool {
+        let (meta, bytes) = a;
+        self.last_arrival = Instant::now();
+        match &mut self.judge {
+            Judge::Credited { state, .. } => {
+                let h = Header {
+                    epoch: meta.epoch,
+                    seq: meta.seq,
+                    oldest: meta.oldest,
+                };
+                // Judging twice is harmless: a message found in order stays so until delivered.
+                let verdict = state.on_message(h, now());
+                if verdict == Verdict::Deliver {
+                    let Some(d) = clock_fits_now(ctx, &s.from, meta.sent_ns) else {
+                        return false;
+                    };
+                    match self.sink.try_deliver(bytes, d) {
+                        Ok(Some(Taken::Yes)) => {
+                            state.delivered(h.seq);
+                            add(&ctx.stats.received, 1);
+                        }
+                        Ok(Some(Taken::Malformed)) => {
+                            tracing::warn!(stream = %s.service, from = %s.from, "a malformed message was dropped");
+                            add(&ctx.stats.dropped, 1);
+                            state.delivered(h.seq);
+                        }
+                        // The thread sends it, waiting as it may, and says what happened.
+                        Ok(Some(Taken::No)) | Ok(None) | Err(_) => return false,
+                    }
+                } else {
+                    self.judged(s, meta.epoch, verdict);
+                }
+                self.grant_after(verdict == Verdict::Deliver);
+                true
+            }
+            Judge::Uncredited { .. } => {
+                if let Err(e) = self.uncredited(ctx, s, meta, bytes) {
+                    self.failed.get_or_insert(e);
+                }
+                true
+            }
         }
     }
-    tracing::info!(stream = %s.service, from = %s.from, "local consumer connected");
-    let mut next = 0u64;
-    while !ctx.stopped() {
-        let (meta, bytes) = crossbeam_channel::select! {
-            recv(token_rx) -> t => {
-                if let Ok((epoch, up)) = t {
-                    gate.on_token(epoch, up);
+
+    /// Counts and reports what a verdict other than [`Verdict::Deliver`] says.
+    fn judged(&mut self, s: &DataStream, epoch: u64, verdict: Verdict) {
+        let Judge::Credited { second_sender, .. } = &mut self.judge else {
+            return;
+        };
+        if verdict == Verdict::Refused {
+            if let Some(held) = second_sender.allow() {
+                tracing::warn!(
+                    stream = %s.service,
+                    epoch,
+                    "refused a second sending bridge of host {} while the first is alive{}",
+                    s.from,
+                    x2c_shared::ratelimit::held_note(held)
+                );
+            }
+        }
+    }
+
+    /// After a message: the grant if it is due now (`credit::grant_now`).
+    fn grant_after(&mut self, delivered_in_order: bool) {
+        if let Judge::Credited { state, granted, .. } = &mut self.judge {
+            let g = state.grant();
+            if credit::grant_now(granted, &g, delivered_in_order) {
+                self.send_grant();
+            }
+        }
+    }
+
+    fn send_grant(&mut self) {
+        if let Judge::Credited {
+            state,
+            credit_pub,
+            granted,
+            last_grant,
+            ..
+        } = &mut self.judge
+        {
+            *granted = state.grant();
+            *last_grant = Instant::now();
+            let _ = credit_pub.put(Credit(*granted).encode()).wait();
+        }
+    }
+
+    /// Adds what the credit state counted since the last call to the bridge's counters.
+    fn count(&mut self, stats: &Stats) {
+        if let Judge::Credited { state, counted, .. } = &mut self.judge {
+            let c = (state.duplicates, state.refused);
+            add(&stats.duplicates, c.0 - counted.0);
+            add(&stats.refused_epochs, c.1 - counted.1);
+            *counted = c;
+        }
+    }
+
+    /// The thread's way for a credited message: as [`Core::fast`], but it may wait for the
+    /// clock and for the local consumer.
+    fn credited(&mut self, ctx: &Ctx, s: &DataStream, a: Arrival) -> Result<bool> {
+        let (meta, bytes) = a;
+        self.last_arrival = Instant::now();
+        let Judge::Credited { state, .. } = &mut self.judge else {
+            return Ok(true);
+        };
+        let h = Header {
+            epoch: meta.epoch,
+            seq: meta.seq,
+            oldest: meta.oldest,
+        };
+        let verdict = state.on_message(h, now());
+        if verdict == Verdict::Deliver {
+            let Some(d) = hold_for_clock(ctx, &s.from, meta.sent_ns, || self.send_grant()) else {
+                return Ok(false);
+            };
+            let Judge::Credited { state, .. } = &mut self.judge else {
+                return Ok(true);
+            };
+            match self.sink.deliver(&bytes, d)? {
+                Taken::Yes => {
+                    state.delivered(h.seq);
+                    add(&ctx.stats.received, 1);
                 }
-                continue;
-            },
-            recv(rx) -> m => match m {
-                Ok(m) => m,
-                Err(_) => break,
-            },
-            default(STOP_CHECK) => continue,
+                Taken::No => {
+                    add(&ctx.stats.undelivered, 1);
+                    state.undelivered(h.seq, now());
+                }
+                Taken::Malformed => {
+                    tracing::warn!(stream = %s.service, from = %s.from, "a malformed message was dropped");
+                    add(&ctx.stats.dropped, 1);
+                    state.delivered(h.seq);
+                }
+            }
+        } else {
+            self.judged(s, meta.epoch, verdict);
+        }
+        self.grant_after(verdict == Verdict::Deliver);
+        Ok(true)
+    }
+
+    /// An uncredited message (either way: it never waits): gaps counted lost, a second sending
+    /// bridge refused while the first is alive, a message the clock cannot place dropped.
+    fn uncredited(&mut self, ctx: &Ctx, s: &DataStream, meta: &Meta, bytes: &ZBytes) -> Result<()> {
+        let Judge::Uncredited { gate, next } = &mut self.judge else {
+            return Ok(());
         };
         match gate.admit(meta.epoch, now()) {
             credit::Admit::Refused => {
                 add(&ctx.stats.refused_epochs, 1);
-                continue;
+                return Ok(());
             }
             // Ground truth is advisory: what it loses in transit is dropped, as what does not
             // fit its queue; `lost` counts the data streams' losses.
-            credit::Admit::Same if meta.seq > next && s.delivery == Delivery::Fifo => {
-                add(&ctx.stats.dropped, meta.seq - next)
+            credit::Admit::Same if meta.seq > *next && s.delivery == Delivery::Fifo => {
+                add(&ctx.stats.dropped, meta.seq - *next)
             }
-            credit::Admit::Same if meta.seq > next => add(&ctx.stats.lost, meta.seq - next),
+            credit::Admit::Same if meta.seq > *next => add(&ctx.stats.lost, meta.seq - *next),
             _ => {}
         }
-        next = meta.seq + 1;
+        *next = meta.seq + 1;
         let Some(d) = ctx.clocks.delta_for(&s.from, &ctx.view) else {
             add(&ctx.stats.unsynced, 1);
-            continue;
+            return Ok(());
         };
         match Clocks::judge(meta.sent_ns, d, now()) {
             Fit::Fits => {}
@@ -411,13 +605,126 @@ fn receive_uncredited(ctx: &Ctx, s: &DataStream, sink: &Sink, rx: Chan<Arrival>)
                 // Dropped, not mistranslated; the clock loop checks at once.
                 ctx.clocks.want();
                 add(&ctx.stats.unsynced, 1);
-                continue;
+                return Ok(());
             }
         }
-        match sink.deliver(&bytes, d)? {
+        match self.sink.deliver(bytes, d)? {
             Taken::Yes => add(&ctx.stats.received, 1),
             Taken::No => add(&ctx.stats.undelivered, 1),
             Taken::Malformed => add(&ctx.stats.dropped, 1),
+        }
+        Ok(())
+    }
+}
+
+fn receive_credited(ctx: &Ctx, s: &DataStream, shared: &Shared, rx: Chan<Arrival>) -> Result<()> {
+    let (_tokens, token_rx) = watch_tokens(ctx, &s.from)?;
+    loop {
+        let mut core = shared.lock();
+        let core = &mut core.0;
+        if core.sink.connected(HEARTBEAT) {
+            break;
+        }
+        if ctx.stopped() {
+            return Ok(());
+        }
+        if let Judge::Credited { state, .. } = &mut core.judge {
+            while let Ok((epoch, up)) = token_rx.try_recv() {
+                state.on_token(epoch, up, now());
+            }
+        }
+        core.send_grant();
+    }
+    {
+        let mut core = shared.lock();
+        let core = &mut core.0;
+        if let Judge::Credited { state, .. } = &mut core.judge {
+            state.set_ready(now());
+        }
+        core.send_grant();
+        core.connected = true;
+    }
+    tracing::info!(stream = %s.service, from = %s.from, "local consumer connected");
+    while !ctx.stopped() {
+        // Lazy but exact acknowledgement (`credit`, "Grants"): at once for anything but an
+        // in-order delivery, else once half the window is delivered, else on the heartbeat;
+        // the heartbeat slows down while the stream is quiet.
+        let beat = {
+            let core = shared.lock();
+            let Judge::Credited { state, .. } = &core.0.judge else {
+                return Ok(());
+            };
+            credit::heartbeat_ns(
+                core.0.last_arrival.elapsed().as_nanos() as u64,
+                state.rewind_pending(now()),
+            )
+        };
+        let beat = Duration::from_nanos(beat);
+        crossbeam_channel::select! {
+            recv(token_rx) -> t => if let Ok((epoch, up)) = t {
+                let mut core = shared.lock();
+                if let Judge::Credited { state, .. } = &mut core.0.judge {
+                    state.on_token(epoch, up, now());
+                }
+                core.0.send_grant();
+            },
+            recv(rx) -> m => {
+                let Ok(a) = m else { break };
+                let mut core = shared.lock();
+                let went_on = core.0.credited(ctx, s, a);
+                shared.done_one();
+                if !went_on? {
+                    break;
+                }
+            },
+            default(beat) => {},
+        }
+        let mut core = shared.lock();
+        let core = &mut core.0;
+        if let Judge::Credited {
+            state, last_grant, ..
+        } = &mut core.judge
+        {
+            if last_grant.elapsed() >= beat {
+                state.tick(now());
+                core.send_grant();
+            }
+        }
+        core.count(&ctx.stats);
+    }
+    Ok(())
+}
+
+/// Realtime and advisory streams: no credit; gaps are counted lost, and a second sending
+/// bridge's messages are refused while the first is alive (`credit::EpochGate`).
+fn receive_uncredited(ctx: &Ctx, s: &DataStream, shared: &Shared, rx: Chan<Arrival>) -> Result<()> {
+    let (_tokens, token_rx) = watch_tokens(ctx, &s.from)?;
+    while !shared.lock().0.sink.connected(HEARTBEAT) {
+        if ctx.stopped() {
+            return Ok(());
+        }
+    }
+    shared.lock().0.connected = true;
+    tracing::info!(stream = %s.service, from = %s.from, "local consumer connected");
+    while !ctx.stopped() {
+        if let Some(e) = shared.lock().0.failed.take() {
+            return Err(e);
+        }
+        crossbeam_channel::select! {
+            recv(token_rx) -> t => {
+                if let Ok((epoch, up)) = t {
+                    if let Judge::Uncredited { gate, .. } = &mut shared.lock().0.judge {
+                        gate.on_token(epoch, up);
+                    }
+                }
+            },
+            recv(rx) -> m => {
+                let Ok((meta, bytes)) = m else { break };
+                let r = shared.lock().0.uncredited(ctx, s, &meta, &bytes);
+                shared.done_one();
+                r?;
+            },
+            default(STOP_CHECK) => {},
         }
     }
     Ok(())

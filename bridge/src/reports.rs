@@ -18,7 +18,7 @@ use zenoh::Wait;
 
 use crate::clock::{Clocks, Fit};
 use crate::plan::{Report, ReportStream};
-use crate::streams::{add, topic, zerr, Ctx, HEARTBEAT};
+use crate::streams::{add, topic, zerr, Ctx};
 use crate::wire::Meta;
 
 /// The message types a bridge reads and writes on iceoryx2.
@@ -31,6 +31,11 @@ impl<T: iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + Copy + Stamped + 'st
 /// A latest-only report unchanged for this long is sent again anyway, for a late subscriber
 /// (and the event log's recent events, likewise).
 const REPEAT_UNCHANGED: Duration = Duration::from_secs(1);
+/// How often the latest-only reports are looked at: as often as the most frequent of them is
+/// made (the preview; telemetry is every 250 ms), since looking more often only wakes the
+/// thread for nothing (it looked every 100 ms: 10 of an idle bridge's wake-ups a second, now
+/// 5); a report crosses at most this late.
+const REPORT_LOOK: Duration = Duration::from_nanos(x2c_shared::msg::PREVIEW_PERIOD_NS);
 /// Events a host that joins late still gets (the event log's history on iceoryx2).
 const EVENT_HISTORY: usize = 16;
 
@@ -67,7 +72,7 @@ fn put_report(ctx: &Ctx, p: &zenoh::pubsub::Publisher<'static>, b: Vec<u8>) {
 }
 
 /// Sends this host's latest-only reports (its stages' telemetry, the actuator's, its
-/// bridge's, the preview) to the other hosts ten times a second, each only when it changed
+/// bridge's, the preview) to the other hosts five times a second (`REPORT_LOOK`), each only when it changed
 /// (or a second went by): newest only, never waited for.
 pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
     let bus = ctx.bus("out-reports")?;
@@ -107,9 +112,10 @@ pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
             last_sent: None,
         });
     }
-    let tick = crossbeam_channel::tick(Duration::from_millis(100));
+    let tick = crossbeam_channel::tick(REPORT_LOOK);
     while !ctx.stopped() {
-        let _ = tick.recv_timeout(HEARTBEAT);
+        // The tick alone (it never ends): a stop is seen within one `REPORT_LOOK`.
+        let _ = tick.recv();
         for o in &mut outs {
             let due = o.last_sent.is_none_or(|t| t.elapsed() >= REPEAT_UNCHANGED);
             // `None`: nothing new since the last read (the producer is quiet or gone); the

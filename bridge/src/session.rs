@@ -20,6 +20,20 @@ use crate::plan::{Payload, Plan};
 /// Zenoh link lease: a silent peer (cable pulled, host dead) is declared gone after this, and
 /// its reconnection starts.
 pub const LEASE_MS: u64 = 3000;
+/// The variable Zenoh reads its worker pools' sizes from, once, when it first starts one.
+pub const ZENOH_RUNTIME_ENV: &str = "ZENOH_RUNTIME";
+/// A bridge's Zenoh worker pools: one runtime with one worker for everything (receive,
+/// transmit, accept, network), where Zenoh's default is five runtimes and six workers. A
+/// bridge's traffic is a few small messages and at most one frame at a time, which one worker
+/// carries; with one worker a message's transmission, its reception and the callback that
+/// delivers it run on the thread the socket woke, not on a second one woken in turn.
+/// `x2c bench hosts`, this machine, release: idle wake-ups 187 -> 110 a second per bridge, CPU
+/// idle 2.1 -> 1.5 % of a core for both, Zenoh alone's paced vector p50 275 -> 169 us (BENCHMARKS,
+/// issue 31). Blocking calls made on that worker (a `wait()` in a callback) hand its core to
+/// another thread of the same runtime (Tokio's `block_in_place`), so one worker does not
+/// deadlock. A lab can set `ZENOH_RUNTIME` itself; the bridge then leaves it alone.
+pub const ZENOH_RUNTIME: &str =
+    "(rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))";
 /// Room for Zenoh's own framing and our attachment beside the largest payload.
 const MESSAGE_OVERHEAD: usize = 4096;
 
