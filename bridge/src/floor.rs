@@ -64,27 +64,30 @@ fn put_paced(
         att[..8].copy_from_slice(&t0.to_le_bytes());
         att.to_vec()
     };
-    // Until the peer's subscriber is known here, then a few probes it ignores.
-    let deadline = monotonic_ns() + LIMIT.as_nanos() as u64;
-    while !publisher.matching_status().wait().map_err(zerr)?.matching() {
-        if monotonic_ns() > deadline {
-            bail!("Zenoh alone: the two sessions did not connect within {LIMIT:?}");
-        }
-        std::thread::sleep(Duration::from_millis(10));
+    // Until the peer's subscriber is known here (Zenoh says so on a matching listener), then
+    // a few probes it ignores, on the same schedule as the timed puts.
+    let (matched_tx, matched) = crossbeam_channel::bounded::<()>(1);
+    let _listener = publisher
+        .matching_listener()
+        .callback(move |m| {
+            if m.matching() {
+                let _ = matched_tx.try_send(());
+            }
+        })
+        .wait()
+        .map_err(zerr)?;
+    if !publisher.matching_status().wait().map_err(zerr)?.matching()
+        && matched.recv_timeout(LIMIT).is_err()
+    {
+        bail!("Zenoh alone: the two sessions did not connect within {LIMIT:?}");
     }
-    for _ in 0..5 {
-        let _ = publisher
-            .put(ZBytes::from(payload.clone()))
-            .attachment(stamped(0))
-            .wait();
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    const PROBES: usize = 5;
     let mut next = monotonic_ns();
-    for _ in 0..n {
+    for i in 0..PROBES + n {
         next += period_ns;
         sleep_until_ns(next);
         let z = ZBytes::from(payload.clone());
-        let t0 = monotonic_ns();
+        let t0 = if i < PROBES { 0 } else { monotonic_ns() };
         publisher
             .put(z)
             .attachment(stamped(t0))

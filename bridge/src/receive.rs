@@ -432,6 +432,35 @@ fn clock_fits_now(ctx: &Ctx, from: &str, sent_ns: u64) -> Option<i64> {
 }
 
 impl Core {
+    /// Judges a credited arrival (`credit::Receiver::on_message`).
+    fn judge_credited(state: &mut credit::Receiver, meta: &Meta) -> (Header, Verdict) {
+        let h = Header {
+            epoch: meta.epoch,
+            seq: meta.seq,
+            oldest: meta.oldest,
+        };
+        (h, state.on_message(h, now()))
+    }
+
+    /// What the local bus did with credited message `seq`, in the state and the counters.
+    fn took(state: &mut credit::Receiver, ctx: &Ctx, s: &DataStream, seq: u64, taken: Taken) {
+        match taken {
+            Taken::Yes => {
+                state.delivered(seq);
+                add(&ctx.stats.received, 1);
+            }
+            Taken::No => {
+                add(&ctx.stats.undelivered, 1);
+                state.undelivered(seq, now());
+            }
+            Taken::Malformed => {
+                tracing::warn!(stream = %s.service, from = %s.from, "a malformed message was dropped");
+                add(&ctx.stats.dropped, 1);
+                state.delivered(seq);
+            }
+        }
+    }
+
     /// The callback's way: judges and delivers `a` if nothing makes it wait (true), else
     /// leaves the state as it found it for the thread to do the same (false).
     fn fast(&mut self, ctx: &Ctx, s: &DataStream, a: &Arrival) -> bool {
@@ -439,26 +468,15 @@ impl Core {
         self.last_arrival = Instant::now();
         match &mut self.judge {
             Judge::Credited { state, .. } => {
-                let h = Header {
-                    epoch: meta.epoch,
-                    seq: meta.seq,
-                    oldest: meta.oldest,
-                };
                 // Judging twice is harmless: a message found in order stays so until delivered.
-                let verdict = state.on_message(h, now());
+                let (h, verdict) = Self::judge_credited(state, meta);
                 if verdict == Verdict::Deliver {
                     let Some(d) = clock_fits_now(ctx, &s.from, meta.sent_ns) else {
                         return false;
                     };
                     match self.sink.try_deliver(bytes, d) {
-                        Ok(Some(Taken::Yes)) => {
-                            state.delivered(h.seq);
-                            add(&ctx.stats.received, 1);
-                        }
-                        Ok(Some(Taken::Malformed)) => {
-                            tracing::warn!(stream = %s.service, from = %s.from, "a malformed message was dropped");
-                            add(&ctx.stats.dropped, 1);
-                            state.delivered(h.seq);
+                        Ok(Some(t @ (Taken::Yes | Taken::Malformed))) => {
+                            Self::took(state, ctx, s, h.seq, t)
                         }
                         // The thread sends it, waiting as it may, and says what happened.
                         Ok(Some(Taken::No)) | Ok(None) | Err(_) => return false,
@@ -539,33 +557,14 @@ impl Core {
         let Judge::Credited { state, .. } = &mut self.judge else {
             return Ok(true);
         };
-        let h = Header {
-            epoch: meta.epoch,
-            seq: meta.seq,
-            oldest: meta.oldest,
-        };
-        let verdict = state.on_message(h, now());
+        let (h, verdict) = Self::judge_credited(state, &meta);
         if verdict == Verdict::Deliver {
             let Some(d) = hold_for_clock(ctx, &s.from, meta.sent_ns, || self.send_grant()) else {
                 return Ok(false);
             };
-            let Judge::Credited { state, .. } = &mut self.judge else {
-                return Ok(true);
-            };
-            match self.sink.deliver(&bytes, d)? {
-                Taken::Yes => {
-                    state.delivered(h.seq);
-                    add(&ctx.stats.received, 1);
-                }
-                Taken::No => {
-                    add(&ctx.stats.undelivered, 1);
-                    state.undelivered(h.seq, now());
-                }
-                Taken::Malformed => {
-                    tracing::warn!(stream = %s.service, from = %s.from, "a malformed message was dropped");
-                    add(&ctx.stats.dropped, 1);
-                    state.delivered(h.seq);
-                }
+            let taken = self.sink.deliver(&bytes, d)?;
+            if let Judge::Credited { state, .. } = &mut self.judge {
+                Self::took(state, ctx, s, h.seq, taken);
             }
         } else {
             self.judged(s, meta.epoch, verdict);

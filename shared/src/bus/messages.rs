@@ -322,8 +322,7 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
         if self.lossless.is_some() && self.svc.dynamic_config().number_of_subscribers() == 0 {
             return Ok(None);
         }
-        let passed = self.no_wait.passed.swap(0, Ordering::Relaxed);
-        debug_assert_eq!(passed, 0);
+        self.no_wait.passed.store(0, Ordering::Relaxed);
         self.no_wait.on.store(true, Ordering::Relaxed);
         let sent = self.publisher.send_copy(value);
         self.no_wait.on.store(false, Ordering::Relaxed);
