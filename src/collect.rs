@@ -59,35 +59,80 @@ pub const COVERAGE_BINS: usize = 20;
 /// How often the current target is re-sent while the pose settles.
 const RESEND: Duration = Duration::from_millis(100);
 
-#[derive(Debug, Clone)]
+/// What to collect and how (`x2c collect`'s flags, checked by [`CollectOptions::check`]).
+#[derive(Debug, Clone, clap::Args)]
 pub struct CollectOptions {
+    /// Pipeline config: its capture source films the robot (`twin` = the virtual robot),
+    /// its actuate section drives it (link, profile). Warp and regress are not started.
+    #[arg(long)]
     pub config: PathBuf,
+    /// A folder of animation files (`*.json`, x2c-sim's key-frame format), played in name
+    /// order.
+    #[arg(long)]
     pub animations: PathBuf,
+    /// The dataset directory (X2C release layout); an existing collection is resumed.
+    #[arg(long)]
     pub out: PathBuf,
-    /// Every control's command unchanged this long = settled.
+    /// A pose is settled once no control's command changed for this long.
+    #[arg(long, default_value_t = 100)]
     pub settle_ms: u64,
-    /// Then this much more (the robot's own lag).
+    /// Then this much more before the frame is taken (the robot's own lag).
+    #[arg(long, default_value_t = 50)]
     pub extra_delay_ms: u64,
-    /// Sample spacing along each animation.
+    /// Sample spacing along each animation in seconds (the paper: 0.05 s).
+    #[arg(long = "dt", default_value_t = 0.05)]
     pub dt_s: f64,
-    /// SSIM above which a pair is a duplicate of the last kept one.
+    /// Drop a pair whose image has SSIM above this with the last kept one.
+    #[arg(long, default_value_t = x2c_dataset::ssim::DEFAULT_THRESHOLD)]
     pub threshold: f64,
-    /// Give a sample up (counted "unsettled") after this long.
+    /// Give a sample up (counted unsettled) after this long.
+    #[arg(long, default_value_t = 5000)]
     pub sample_timeout_ms: u64,
 }
 
 impl CollectOptions {
-    pub fn new(config: &Path, animations: &Path, out: &Path) -> CollectOptions {
-        CollectOptions {
-            config: config.to_path_buf(),
-            animations: animations.to_path_buf(),
-            out: out.to_path_buf(),
-            settle_ms: 100,
-            extra_delay_ms: 50,
-            dt_s: 0.05,
-            threshold: x2c_dataset::ssim::DEFAULT_THRESHOLD,
-            sample_timeout_ms: 5000,
+    /// The rules clap cannot say: a positive spacing, a threshold in [0, 1].
+    pub fn check(&self) -> Result<()> {
+        if !(self.dt_s.is_finite() && self.dt_s > 0.0 && (0.0..=1.0).contains(&self.threshold)) {
+            bail!("need --dt > 0 and --threshold in [0, 1]");
         }
+        Ok(())
+    }
+}
+
+/// `x2c collect`'s flags.
+#[derive(Debug, clap::Args)]
+pub struct CollectArgs {
+    #[command(flatten)]
+    pub options: CollectOptions,
+    /// Print the report as one JSON object as the last line.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `x2c collect`: collects (or resumes) until done or Ctrl-C, then prints the report.
+pub fn cli(a: CollectArgs) -> Result<()> {
+    a.options.check()?;
+    crate::supervisor::install_signal_handlers();
+    let r = run(&a.options, crate::supervisor::signalled)?;
+    crate::report::print(&r, crate::report::Json::also(a.json))
+}
+
+impl crate::report::Report for CollectReport {
+    fn human(&self, out: &mut dyn Write) -> std::io::Result<()> {
+        let r = self;
+        writeln!(
+            out,
+            "{}: {} pairs; this run kept {}, dropped {} moving, {} duplicate, {} unsettled; {} samples done before; coverage chart {}",
+            r.out.display(),
+            r.pairs,
+            r.kept,
+            r.dropped_moving,
+            r.dropped_duplicate,
+            r.unsettled,
+            r.resumed_past,
+            r.coverage_png.display()
+        )
     }
 }
 

@@ -4,12 +4,13 @@
 //! the last printed line one JSON object.
 
 use std::collections::BTreeMap;
+use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
-use x2c_shared::config::runtime_dir;
+use x2c_shared::config::{runtime_dir, DeliveryMode};
 use x2c_shared::msg::{Stage, StageState};
 use x2c_shared::stats::percentile_sorted;
 
@@ -20,6 +21,59 @@ use crate::supervisor::{install_signal_handlers, Outcome, Supervisor};
 pub const DEFAULT_MODEL: &[u8] = x2c_shared::default_model::BYTES;
 pub const DEFAULT_MODEL_NAME: &str = x2c_shared::default_model::NAME;
 
+/// `x2c demo`'s flags.
+#[derive(Debug, clap::Args)]
+pub struct DemoArgs {
+    /// Frames the synthetic performer plays.
+    #[arg(long, default_value_t = 150)]
+    pub frames: u64,
+    /// Capture rate; 0 = as fast as the pipeline takes frames.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Pipeline name (its services are x2c/<name>/...).
+    #[arg(long, default_value = "demo")]
+    pub pipeline: String,
+    /// Delivery mode: lossless (back-pressure) or realtime (newest frame wins).
+    #[arg(long, value_enum, default_value = "lossless")]
+    pub mode: DeliveryMode,
+    /// A mapping model to use instead of the shipped default.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Print one JSON object as the last line.
+    #[arg(long)]
+    pub json: bool,
+    /// Also record a side-by-side video (captured | warped | the robot's twin, with a
+    /// caption) into this MP4; it ends with the input going stale after the last frame.
+    #[arg(long, value_name = "FILE.mp4")]
+    pub video: Option<PathBuf>,
+    /// Run the set as two hosts on this machine (vision: capture, warp, regress; robot:
+    /// actuate), each with its own shared memory and bridge, Zenoh over 127.0.0.1.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=2), conflicts_with = "video")]
+    pub hosts: Option<u32>,
+}
+
+/// `x2c demo`: runs the embedded default and prints its report.
+pub fn cli(a: DemoArgs) -> Result<()> {
+    x2c_shared::config::validate_pipeline_name(&a.pipeline)?;
+    let opts = DemoOptions {
+        two_hosts: a.hosts == Some(2),
+        pipeline: a.pipeline,
+        frames: a.frames,
+        fps: a.fps,
+        mode: a.mode,
+        model: a.model,
+        video: a.video,
+        ..DemoOptions::default()
+    };
+    crate::report::print(&run(&opts)?, crate::report::Json::also(a.json))
+}
+
+impl crate::report::Report for DemoReport {
+    fn human(&self, out: &mut dyn Write) -> io::Result<()> {
+        print_human(self, out)
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct DemoOptions {
     pub pipeline: String,
@@ -27,7 +81,7 @@ pub struct DemoOptions {
     pub fps: f64,
     pub width: u32,
     pub height: u32,
-    pub mode: String,
+    pub mode: DeliveryMode,
     /// Use this model instead of the embedded default.
     pub model: Option<PathBuf>,
     /// Also record the side-by-side video (`x2c record`) into this file.
@@ -44,7 +98,7 @@ impl Default for DemoOptions {
             fps: 30.0,
             width: 512,
             height: 512,
-            mode: "lossless".into(),
+            mode: DeliveryMode::Lossless,
             model: None,
             video: None,
             two_hosts: false,
@@ -103,7 +157,7 @@ pub struct Hops {
 #[derive(Debug, Clone, Serialize)]
 pub struct DemoReport {
     pub pipeline: String,
-    pub mode: String,
+    pub mode: DeliveryMode,
     pub model_id: String,
     pub model_trained: bool,
     pub note: String,
@@ -261,7 +315,7 @@ pub fn write_demo_config(o: &DemoOptions) -> Result<PathBuf> {
     };
     let text = format!(
         "# written by `x2c demo`\n[pipeline]\nname = \"{}\"\nmode = \"{}\"\n\n[capture]\nsource = \"performer\"\nlook = \"robot\"\nfps = {}\nwidth = {}\nheight = {}\nframes = {}\n\n[warp]\nmode = \"passthrough\"\n\n[regress]\nmodel = {:?}\n\n[actuate]\nsink = \"jsonl\"\nlog = {:?}\n",
-        o.pipeline, o.mode, o.fps, o.width, o.height, o.frames, model.display().to_string(), dir.join("actuate.jsonl").display().to_string()
+        o.pipeline, o.mode.as_str(), o.fps, o.width, o.height, o.frames, model.display().to_string(), dir.join("actuate.jsonl").display().to_string()
     );
     let text = if o.two_hosts {
         // Each demo run makes its set's logins afresh (the folder is the demo's, like its log).
@@ -472,7 +526,7 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
     let (model_id, trained) = (contract.model_id, contract.trained);
     Ok(DemoReport {
         pipeline: o.pipeline.clone(),
-        mode: o.mode.clone(),
+        mode: o.mode,
         note: if trained {
             "trained model".into()
         } else {
@@ -624,25 +678,28 @@ impl RemoteView {
     }
 }
 
-pub fn print_human(r: &DemoReport) {
-    println!(
+pub fn print_human(r: &DemoReport, out: &mut dyn Write) -> io::Result<()> {
+    writeln!(
+        out,
         "x2c demo: pipeline `{}`, {} mode, model {} ({})",
         r.pipeline,
-        r.mode,
+        r.mode.as_str(),
         r.model_id,
         if r.model_trained {
             "trained"
         } else {
             "UNTRAINED weights"
         }
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "{:<8} {:>7} {:>8} {:>8} {:>7} {:>11} {:>9}",
         "stage", "pid", "in", "out", "dropped", "compute_ms", "rss_MB"
-    );
+    )?;
     for st in Stage::ALL {
         let s = &r.stages[st.as_str()];
-        println!(
+        writeln!(
+            out,
             "{:<8} {:>7} {:>8} {:>8} {:>7} {:>11.3} {:>9.1}{}",
             st.as_str(),
             s.pid,
@@ -655,10 +712,10 @@ pub fn print_human(r: &DemoReport) {
                 .as_deref()
                 .map(|h| format!("  on {h}"))
                 .unwrap_or_default()
-        );
+        )?;
     }
     for (h, x) in r.hosts.iter().flatten() {
-        println!(
+        writeln!(out,
             "host {h}: supervisor {} bridge {} sent {} received {} lost {} rtt {} us, peer clock offset {:.3} ms +- {:.3} ms",
             x.supervisor_pid,
             x.bridge.pid,
@@ -668,42 +725,48 @@ pub fn print_human(r: &DemoReport) {
             x.bridge.rtt_us,
             x.clock_offset_ns as f64 / 1e6,
             x.clock_uncertainty_ns as f64 / 1e6
-        );
+        )?;
     }
-    println!(
+    writeln!(out,
         "captured {} frames, actuator received {} control vectors, lost {}, duplicates {}, in order: {}",
         r.frames_captured, r.controls_actuated, r.lost, r.duplicates, r.in_order
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "latency capture->actuate ms: p50 {:.3} p99 {:.3} max {:.3}",
         r.latency_ms.p50, r.latency_ms.p99, r.latency_ms.max
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "pipeline overhead ms (latency minus stage compute): p50 {:.3} p99 {:.3} max {:.3}",
         r.overhead_ms.p50, r.overhead_ms.p99, r.overhead_ms.max
-    );
+    )?;
     for (name, h) in [
         ("capture->warp", &r.overhead_hops_ms.capture_warp),
         ("warp->regress", &r.overhead_hops_ms.warp_regress),
         ("regress->actuate", &r.overhead_hops_ms.regress_actuate),
     ] {
-        println!(
+        writeln!(
+            out,
             "  hop {name:<17} ms: p50 {:.3} p99 {:.3} max {:.3}",
             h.p50, h.p99, h.max
-        );
+        )?;
     }
-    println!(
+    writeln!(
+        out,
         "actuator tick lateness ms: p50 {:.3} p99 {:.3} max {:.3}",
         r.tick_late_ms.p50, r.tick_late_ms.p99, r.tick_late_ms.max
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "shared memory: {} objects, {:.1} MB mapped; actuator log {}",
         r.shm.files,
         r.shm.mapped_bytes as f64 / 1e6,
         r.actuate_log.display()
-    );
+    )?;
     if let Some(cl) = &r.closed_loop {
-        x2c_eval::closed_loop::print_summary(cl);
+        x2c_eval::closed_loop::print_summary(cl, out)?;
     }
-    println!("note: {}", r.note);
+    writeln!(out, "note: {}", r.note)?;
+    Ok(())
 }

@@ -5,6 +5,7 @@
 //! delivered", at once when this host's bridge does not take it within 500 ms. A reset is
 //! only taken on the actuator's host, where a person can see the robot.
 
+use std::io::Write;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -13,10 +14,28 @@ use x2c_shared::bus::Bus;
 use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::{ControlKind, ControlRequest, Stage};
 
+/// `x2c estop`'s flags.
+#[derive(Debug, clap::Args)]
+pub struct EstopArgs {
+    /// The pipeline config (with [hosts] on a multi-host set).
+    #[arg(long)]
+    pub config: std::path::PathBuf,
+    /// On a multi-host set: the host this machine is.
+    #[arg(long)]
+    pub host: Option<String>,
+    /// Clear a latched e-stop instead.
+    #[arg(long)]
+    pub reset: bool,
+}
+
+/// `x2c estop`.
+pub fn cli(a: EstopArgs) -> Result<()> {
+    run(&a.config, a.host.as_deref(), a.reset)
+}
+
+/// Latches (or with `reset` clears) the actuator's e-stop and waits for its answer.
 pub fn run(config: &Path, host: Option<&str>, reset: bool) -> Result<()> {
-    let cfg = PipelineConfig::load(config)?;
-    cfg.check_host(host)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", config.display()))?;
+    let cfg = PipelineConfig::load_on(config, host)?;
     let what = if reset { "reset" } else { "e-stop" };
     let kind = if reset {
         ControlKind::Reset
@@ -46,7 +65,7 @@ pub fn run(config: &Path, host: Option<&str>, reset: bool) -> Result<()> {
     let on = there.map(|h| format!(" on host {h}")).unwrap_or_default();
     match answer {
         Ok(r) if r.ok == 1 => {
-            println!("{what} accepted by the actuator (pid {}){on} in {ms:.1} ms", r.pid);
+            writeln!(std::io::stdout().lock(), "{what} accepted by the actuator (pid {}){on} in {ms:.1} ms", r.pid)?;
             Ok(())
         }
         Ok(r) => bail!("the actuator (pid {}){on} refused the {what}", r.pid),

@@ -4,19 +4,17 @@
 //! `shared/`.
 
 pub mod bench;
-pub mod bench_hosts;
-pub mod bench_record;
-pub mod bench_swap;
-pub mod bench_wake;
 pub mod bridge;
 pub mod cleanup;
 pub mod collect;
 pub mod demo;
+pub mod down;
 pub mod estop;
 pub mod monitor;
 pub mod procs;
 pub mod record;
 pub mod relay;
+pub mod report;
 pub mod status;
 pub mod supervisor;
 pub mod swap;

@@ -407,6 +407,30 @@ pub fn snapshot(st: &MonitorState) -> Snapshot {
     }
 }
 
+/// `x2c monitor`'s flags.
+#[derive(Debug, clap::Args)]
+pub struct MonitorArgs {
+    /// The pipeline to watch (on a multi-host set all stages and bridges are shown).
+    #[command(flatten)]
+    pub target: crate::status::TargetArgs,
+    /// Print one JSON object per second instead of the UI.
+    #[arg(long)]
+    pub json: bool,
+    /// With --json: print one object, then exit.
+    #[arg(long, requires = "json")]
+    pub once: bool,
+}
+
+/// `x2c monitor`: the terminal UI, or JSON lines for scripts.
+pub fn cli(a: MonitorArgs) -> Result<()> {
+    let t = a.target.resolve()?;
+    if a.json {
+        run_json(&t, a.once)
+    } else {
+        run_tui(&t)
+    }
+}
+
 /// `x2c monitor --json [--once]`: one JSON object per second (or one, then exit).
 pub fn run_json(target: &crate::status::Target, once: bool) -> Result<()> {
     let feeds = Feeds::open(target)?;

@@ -44,6 +44,9 @@ const KEEP_FRAMES: usize = 128;
 #[derive(Debug, Clone)]
 pub struct RecordOptions {
     pub pipeline: String,
+    /// This machine's host on a multi-host set: the recorder reads that host's shared memory
+    /// (its own stages' side channels and ticks, none of another host's).
+    pub host: Option<String>,
     pub out: PathBuf,
     /// Stop after this long; `None`: at SIGINT/SIGTERM (or `until_stale_ms`).
     pub seconds: Option<f64>,
@@ -60,6 +63,7 @@ impl RecordOptions {
     pub fn new(pipeline: &str, out: &Path) -> RecordOptions {
         RecordOptions {
             pipeline: pipeline.to_string(),
+            host: None,
             out: out.to_path_buf(),
             seconds: None,
             fps: 30.0,
@@ -253,15 +257,16 @@ struct Reader {
 const READER_START_LIMIT: Duration = Duration::from_secs(30);
 
 impl Reader {
-    fn start(pipeline: &str) -> Result<Reader> {
+    fn start(pipeline: &str, host: Option<&str>) -> Result<Reader> {
         use std::sync::{atomic::AtomicBool, Arc, Mutex};
         let (tx, ticks) = crossbeam_channel::unbounded();
         let (ready_tx, ready) = crossbeam_channel::bounded::<Result<u64>>(1);
         let shared = Arc::new(Mutex::new((Panels::default(), Panels::default())));
         let failed = Arc::new(Mutex::new(None));
         let stop = Arc::new(AtomicBool::new(false));
-        let (pipeline, panels, err, halt) = (
+        let (pipeline, host, panels, err, halt) = (
             pipeline.to_string(),
+            host.map(str::to_string),
             shared.clone(),
             failed.clone(),
             stop.clone(),
@@ -269,7 +274,7 @@ impl Reader {
         let thread = std::thread::Builder::new()
             .name("record-reader".into())
             .spawn(move || {
-                if let Err(e) = read(&pipeline, &tx, &panels, &ready_tx, &halt) {
+                if let Err(e) = read(&pipeline, host.as_deref(), &tx, &panels, &ready_tx, &halt) {
                     *err.lock().unwrap_or_else(|e| e.into_inner()) = Some(format!("{e:#}"));
                     let _ = ready_tx.try_send(Err(e));
                 }
@@ -319,13 +324,15 @@ impl Drop for Reader {
 /// The reader thread's loop (its own bus: iceoryx2 ports stay on the thread that made them).
 fn read(
     pipeline: &str,
+    host: Option<&str>,
     tx: &crossbeam_channel::Sender<TickMsg>,
     panels: &std::sync::Mutex<(Panels, Panels)>,
     ready: &crossbeam_channel::Sender<Result<u64>>,
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<()> {
-    let bus = Bus::open(
+    let bus = Bus::open_on(
         pipeline,
+        host,
         &format!("x2c-record-{}", std::process::id()),
         DeliveryMode::Realtime,
         Duration::from_millis(10),
@@ -441,6 +448,69 @@ impl Writer {
     }
 }
 
+/// `x2c record`'s flags.
+#[derive(Debug, clap::Args)]
+pub struct RecordArgs {
+    /// The running pipeline (on a multi-host set: this host's part of it).
+    #[command(flatten)]
+    pub target: crate::status::TargetArgs,
+    /// The MP4 to write (H.264, yuv420p); `<FILE>.frames.jsonl` says what each frame shows.
+    #[arg(long, value_name = "FILE.mp4")]
+    pub out: PathBuf,
+    /// Stop after this many seconds (default: at Ctrl-C).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// Frame rate of the video (and of hold frames while no new input comes).
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Stop once the input has been stale this long (after at least one frame).
+    #[arg(long, value_name = "MS")]
+    pub until_stale_ms: Option<u64>,
+    /// Print JSON lines: one when recording starts, the report at the end.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `x2c record`: records until Ctrl-C, `--seconds` or `--until-stale-ms`, then prints the
+/// report.
+pub fn cli(a: RecordArgs) -> Result<()> {
+    let t = a.target.resolve()?;
+    crate::supervisor::install_signal_handlers();
+    let mut o = RecordOptions::new(&t.pipeline, &a.out);
+    o.host = t.host.clone();
+    o.seconds = a.seconds;
+    o.fps = a.fps;
+    o.until_stale_ms = a.until_stale_ms;
+    let mut started = Ok(());
+    let r = run(&o, crate::supervisor::signalled, || {
+        tracing::info!(pipeline = %t.domain(), out = %a.out.display(), "recording");
+        if a.json {
+            started = crate::report::line(serde_json::json!({"event": "recording", "out": a.out}));
+        }
+    })?;
+    started?;
+    crate::report::print(&r, crate::report::Json::also(a.json))
+}
+
+impl crate::report::Report for RecordReport {
+    fn human(&self, out: &mut dyn Write) -> std::io::Result<()> {
+        let r = self;
+        writeln!(
+            out,
+            "{}: {} frames ({} from control vectors, {} held), {} left out, {} never followed by the actuator, {} ticks missed; CPU {:.1} s ({:.0} % of a core)",
+            r.out.display(),
+            r.frames,
+            r.vector_frames,
+            r.hold_frames,
+            r.left_out,
+            r.not_followed,
+            r.ticks_missed,
+            r.cpu_s,
+            r.cpu_percent_of_core
+        )
+    }
+}
+
 /// Records until `o.seconds`, `o.until_stale_ms` or `stop()` says so. `subscribed` is called
 /// once the recorder reads every channel (frames published from then on can be recorded).
 pub fn run(
@@ -454,7 +524,7 @@ pub fn run(
     // The reader first, at the priority the recorder was started with; then this thread (the
     // renderer) and the ffmpeg it starts go to nice 10 (Linux: setpriority(PRIO_PROCESS, 0)
     // applies to the calling thread only).
-    let reader = Reader::start(&o.pipeline)?;
+    let reader = Reader::start(&o.pipeline, o.host.as_deref())?;
     // SAFETY: setpriority on our own thread; a failure only leaves the priority as it was.
     if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) } != 0 {
         tracing::debug!("could not lower the recorder's priority");

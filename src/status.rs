@@ -2,12 +2,13 @@
 //! latest telemetry, every process's RSS and the shared memory the pipeline maps.
 
 use std::collections::BTreeMap;
+use std::io::{self, Write};
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use serde::Serialize;
 use x2c_shared::bus::Bus;
-use x2c_shared::config::{runtime_dir, DeliveryMode};
+use x2c_shared::config::DeliveryMode;
 use x2c_shared::msg::{
     read_fixed_str, ControlKind, ControlRequest, LatencyUs, Stage, StageState, Telemetry,
 };
@@ -147,6 +148,51 @@ impl BridgeStatus {
 }
 
 /// Which host of which pipeline a command looks at.
+/// Which running pipeline a command is about (`down`, `status`, `monitor`, `record`): its
+/// config file or its name, and on a multi-host set this machine's host.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TargetArgs {
+    /// The pipeline of this config file.
+    #[arg(long, conflicts_with = "pipeline")]
+    pub config: Option<std::path::PathBuf>,
+    /// The pipeline of this name (default `demo`).
+    #[arg(long)]
+    pub pipeline: Option<String>,
+    /// On a multi-host set: this machine's host.
+    #[arg(long)]
+    pub host: Option<String>,
+}
+
+impl TargetArgs {
+    /// The checked target ([`Target::resolve`]).
+    pub fn resolve(self) -> Result<Target> {
+        Target::resolve(self.config.as_deref(), self.pipeline, self.host)
+    }
+}
+
+/// `x2c status`'s flags.
+#[derive(Debug, clap::Args)]
+pub struct StatusArgs {
+    #[command(flatten)]
+    pub target: TargetArgs,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `x2c status`: every process, counter and shared-memory file of the pipeline (on a
+/// multi-host set, all stages and bridges are shown).
+pub fn cli(a: StatusArgs) -> Result<()> {
+    let s = collect(&a.target.resolve()?)?;
+    crate::report::print(&s, crate::report::Json::instead(a.json))
+}
+
+impl crate::report::Report for Status {
+    fn human(&self, out: &mut dyn Write) -> io::Result<()> {
+        print_human(self, out)
+    }
+}
+
 #[derive(Debug, Clone, Default)]
 pub struct Target {
     pub pipeline: String,
@@ -172,7 +218,8 @@ impl Target {
     pub fn local_host(&self) -> &str {
         self.host.as_deref().unwrap_or("")
     }
-    /// From `--config`/`--pipeline` and `--host`: a multi-host config needs `--host`.
+    /// From `--config`/`--pipeline` and `--host`: a multi-host config needs `--host`. Every
+    /// error is permanent (exit 78): a bad file, host or pipeline name.
     pub fn resolve(
         config: Option<&std::path::Path>,
         pipeline: Option<String>,
@@ -180,9 +227,7 @@ impl Target {
     ) -> Result<Target> {
         match config {
             Some(c) => {
-                let cfg = x2c_shared::config::PipelineConfig::load(c)?;
-                cfg.check_host(host.as_deref())
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", c.display()))?;
+                let cfg = x2c_shared::config::PipelineConfig::load_on(c, host.as_deref())?;
                 Ok(Target {
                     pipeline: cfg.pipeline.name.clone(),
                     host,
@@ -192,10 +237,9 @@ impl Target {
             }
             None => {
                 let pipeline = pipeline.unwrap_or_else(|| "demo".to_string());
-                x2c_shared::config::validate_pipeline_name(&pipeline)
-                    .map_err(anyhow::Error::msg)?;
+                x2c_shared::config::validate_pipeline_name(&pipeline)?;
                 if let Some(h) = &host {
-                    x2c_shared::hosts::validate_host_name(h).map_err(anyhow::Error::msg)?;
+                    x2c_shared::hosts::validate_host_name(h)?;
                 }
                 Ok(Target {
                     pipeline,
@@ -247,7 +291,7 @@ pub fn collect(target: &Target) -> Result<Status> {
     let domain = target.domain();
     let pipeline = target.pipeline.as_str();
     let supervisor_pid =
-        read_pid(&runtime_dir(&domain).join("supervisor.pid")).filter(|&p| process_alive(p));
+        read_pid(&crate::supervisor::pid_file_of(&domain)).filter(|&p| process_alive(p));
     let node_list: Vec<NodeInfo> = nodes(&domain);
     let up = supervisor_pid.is_some();
     let mut stages = BTreeMap::new();
@@ -314,17 +358,19 @@ fn mb(b: u64) -> String {
     format!("{:.1} MB", b as f64 / 1e6)
 }
 
-pub fn print_human(s: &Status) {
+pub fn print_human(s: &Status, out: &mut dyn Write) -> io::Result<()> {
     match s.supervisor_pid {
-        Some(pid) => println!(
+        Some(pid) => writeln!(
+            out,
             "pipeline `{}`: up (supervisor pid {pid}, RSS {})",
             s.pipeline,
             mb(s.supervisor_rss_bytes)
         ),
-        None => println!("pipeline `{}`: not up", s.pipeline),
-    }
+        None => writeln!(out, "pipeline `{}`: not up", s.pipeline),
+    }?;
     if !s.stages.is_empty() {
-        println!(
+        writeln!(
+            out,
             "{:<8} {:<10} {:>7} {:>5} {:<9} {:>8} {:>8} {:>7} {:>8} {:>9} {:>9}",
             "stage",
             "host",
@@ -337,10 +383,11 @@ pub fn print_human(s: &Status) {
             "rate_hz",
             "p50_us",
             "rss"
-        );
+        )?;
         for st in Stage::ALL {
             if let Some(x) = s.stages.get(st.as_str()) {
-                println!(
+                writeln!(
+                    out,
                     "{:<8} {:<10} {:>7} {:>5} {:<9} {:>8} {:>8} {:>7} {:>8.1} {:>9} {:>9}",
                     st.as_str(),
                     if x.host.is_empty() { "-" } else { &x.host },
@@ -353,12 +400,12 @@ pub fn print_human(s: &Status) {
                     x.rate_out_hz,
                     x.compute_us.p50,
                     mb(x.rss_bytes)
-                );
+                )?;
             }
         }
     }
     for (h, b) in &s.bridges {
-        println!(
+        writeln!(out,
             "bridge {h}: pid {} {} peers {} sent {} received {} lost {} dropped {} undelivered {} resent {} duplicates {} refused peers {} rtt {} us clock offset {:.3} ms +- {}",
             b.pid,
             b.state.as_str(),
@@ -375,27 +422,31 @@ pub fn print_human(s: &Status) {
             b.clock_offset_ns as f64 / 1e6,
             b.clock_uncertainty_ns
                 .map_or("unknown".to_string(), |u| format!("{:.3} ms", u as f64 / 1e6)),
-        );
+        )?;
     }
     let alive = s.nodes.iter().filter(|n| n.alive).count();
-    println!(
+    writeln!(
+        out,
         "iceoryx2 nodes: {} alive, {} dead",
         alive,
         s.nodes.len() - alive
-    );
+    )?;
     for n in &s.nodes {
-        println!(
+        writeln!(
+            out,
             "  {:<16} pid {:>7} {}",
             n.name,
             n.pid,
             if n.alive { "alive" } else { "DEAD (stale)" }
-        );
+        )?;
     }
-    println!(
+    writeln!(
+        out,
         "shared memory: {} objects, {} mapped, {} resident; total RSS of the set {}",
         s.shm.files,
         mb(s.shm.mapped_bytes),
         mb(s.shm.resident_bytes),
         mb(s.total_rss_bytes)
-    );
+    )?;
+    Ok(())
 }

@@ -104,8 +104,15 @@ pub fn bin_dir() -> Result<PathBuf> {
         .to_path_buf())
 }
 
+/// The supervisor's pid file of `cfg`'s domain.
 pub fn pid_file(cfg: &PipelineConfig) -> PathBuf {
-    cfg.runtime_dir().join("supervisor.pid")
+    pid_file_of(&cfg.domain())
+}
+
+/// The supervisor's pid file of a shared-memory domain (`pipeline` or `pipeline@host`): the one
+/// place its name is spelled (`x2c down` and `x2c status` read it).
+pub fn pid_file_of(domain: &str) -> PathBuf {
+    x2c_shared::config::runtime_dir(domain).join("supervisor.pid")
 }
 
 /// Why supervision ended.
@@ -404,10 +411,7 @@ impl Supervisor {
         stages: &[Stage],
         host: Option<&str>,
     ) -> Result<Supervisor> {
-        let mut config = PipelineConfig::load(config_path)?;
-        config
-            .check_host(host)
-            .map_err(|e| exit::ConfigFault::new(format!("{}: {e}", config_path.display())))?;
+        let mut config = PipelineConfig::load_on(config_path, host)?;
         config.local_host = host.map(str::to_string);
         let stages: Vec<Stage> = match host {
             Some(h) => {
@@ -991,6 +995,23 @@ pub fn process_alive(pid: u32) -> bool {
         .and_then(|s| s.split_whitespace().next())
         .unwrap_or("");
     state != "Z" && state != "X"
+}
+
+/// `x2c up`'s flags.
+#[derive(Debug, clap::Args)]
+pub struct UpArgs {
+    /// Pipeline config file (TOML).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// On a multi-host config ([hosts]): the host this machine is; starts that host's
+    /// stages and its bridge.
+    #[arg(long)]
+    pub host: Option<String>,
+}
+
+/// `x2c up`.
+pub fn cli(a: UpArgs) -> Result<()> {
+    up(&a.config, a.host.as_deref())
 }
 
 /// `x2c up`: start, supervise until a signal or a stage fails for good, stop in order.

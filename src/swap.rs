@@ -40,6 +40,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use x2c_shared::bus::Bus;
+use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::{
     fixed_str, read_fixed_str, ControlKind, ControlResponse, Stage, StageState, SwapKind,
     SwapRequest, SwapResponse, Telemetry,
@@ -783,6 +784,56 @@ pub fn request_on(
         bail!("swap refused: {}", read_fixed_str(&r.message));
     }
     Ok(r)
+}
+
+/// `x2c swap`'s flags.
+#[derive(Debug, clap::Args)]
+pub struct SwapArgs {
+    /// The stage to replace.
+    #[arg(value_enum)]
+    pub stage: Stage,
+    /// A new mapping model for regress.
+    #[arg(long, conflicts_with = "new_config")]
+    pub model: Option<PathBuf>,
+    /// A new pipeline config for the stage (same pipeline name and mode).
+    #[arg(long = "config", id = "new_config")]
+    pub new_config: Option<PathBuf>,
+    /// The running pipeline (default: the new config's, else `demo`).
+    #[arg(long)]
+    pub pipeline: Option<String>,
+    /// A multi-host set: its config (with [hosts]). A stage on another host than
+    /// `--host` is swapped by that host's supervisor, through its bridge.
+    #[arg(long, requires = "host")]
+    pub set: Option<PathBuf>,
+    /// With --set: the host this machine is.
+    #[arg(long)]
+    pub host: Option<String>,
+}
+
+/// `x2c swap`: asks the running set for a make-before-break swap and prints its answer.
+pub fn cli(a: SwapArgs) -> Result<()> {
+    let set = match &a.set {
+        Some(c) => Some(PipelineConfig::load_on(c, a.host.as_deref())?),
+        None => None,
+    };
+    let (kind, path) = match (a.model, a.new_config.clone()) {
+        (Some(m), _) => (SwapKind::Model, m),
+        (None, Some(c)) => (SwapKind::Config, c),
+        (None, None) => bail!("give --model FILE or --config FILE"),
+    };
+    let r = match (&set, a.host.as_deref()) {
+        (Some(cfg), Some(here)) => request_on(cfg, here, a.stage, kind, &path)?,
+        _ => {
+            let pipeline = match (a.pipeline, &a.new_config) {
+                (Some(p), _) => p,
+                (None, Some(c)) => PipelineConfig::load(c)?.pipeline.name,
+                (None, None) => "demo".into(),
+            };
+            x2c_shared::config::validate_pipeline_name(&pipeline)?;
+            request(&pipeline, a.stage, kind, &path)?
+        }
+    };
+    crate::report::line(read_fixed_str(&r.message))
 }
 
 /// Client side: asks the running `x2c up` of `pipeline` to swap `stage`.

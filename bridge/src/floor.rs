@@ -11,7 +11,7 @@
 //! the wake-up the receiving host always pays. This lives in the bridge because only the
 //! bridge links Zenoh; it prints one JSON line of the samples, in nanoseconds.
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Write};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -154,7 +154,7 @@ pub fn run(
     if !status.map(|s| s.success()).unwrap_or(false) {
         bail!("the floor's peer failed (its error is on stderr)");
     }
-    print!("{line}");
+    write!(std::io::stdout().lock(), "{line}")?;
     Ok(())
 }
 
@@ -189,7 +189,7 @@ pub fn peer(cfg: &PipelineConfig, n: usize, frames: usize) -> Result<()> {
     };
     let (_c, control_rx) = listen(controls)?;
     let (_f, frame_rx) = listen(frames_key)?;
-    println!("ready");
+    writeln!(std::io::stdout().lock(), "ready")?;
     let collect =
         |rx: &crossbeam_channel::Receiver<u64>, n: usize, what: &str| -> Result<Vec<u64>> {
             (0..n)
@@ -202,10 +202,11 @@ pub fn peer(cfg: &PipelineConfig, n: usize, frames: usize) -> Result<()> {
         };
     let control = collect(&control_rx, n, "control vector")?;
     let frame = collect(&frame_rx, frames, "frame")?;
-    println!(
+    writeln!(
+        std::io::stdout().lock(),
         "{}",
         serde_json::json!({"control_ns": control, "frame_ns": frame})
-    );
+    )?;
     let _ = b.close().wait();
     Ok(())
 }

@@ -130,7 +130,8 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
                 serde_json::json!({"user": l.user, "users_file": l.users_file})
             }
         };
-        println!("{out}");
+        use std::io::Write;
+        writeln!(std::io::stdout().lock(), "{out}")?;
         return Ok(());
     }
     if let Some(n) = args.floor {
@@ -139,7 +140,7 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
     if let Some(n) = args.floor_peer {
         return floor::peer(&cfg, n, args.floor_frames);
     }
-    cfg.check_host(Some(&args.host)).map_err(ConfigFault::new)?;
+    cfg.check_host(Some(&args.host))?;
     let plan = Plan::new(&cfg, &args.host);
     let zc =
         session::zenoh_config(&cfg, &args.host).map_err(|e| ConfigFault::new(format!("{e:#}")))?;

@@ -3,7 +3,6 @@
 use clap::Parser;
 
 fn main() {
-    x2c_shared::exit::quiet_broken_pipe();
     // Zenoh reports refused connections only in its log: this layer counts them.
     let refusals = x2c_bridge::session::Refusals::default();
     // Zenoh's own info lines name the session's id, which on a loopback set is derived from
@@ -23,12 +22,5 @@ fn main() {
     x2c_shared::log::init_with(None, refusals.layer());
     let args = x2c_bridge::Args::parse();
     let span = x2c_shared::log::process_span("bridge", args.generation);
-    let _in_span = span.enter();
-    if let Err(e) = x2c_bridge::run(args, refusals) {
-        let code = x2c_shared::exit::code_of(e.chain(), |_| false);
-        if code != x2c_shared::exit::OK {
-            tracing::error!("{e:#}");
-        }
-        std::process::exit(code);
-    }
+    x2c_shared::exit::main(span, |_| false, || x2c_bridge::run(args, refusals));
 }

@@ -11,6 +11,7 @@ pub mod make;
 pub mod ssim;
 pub mod stats;
 
+use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
@@ -143,7 +144,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
                 );
             }
             let s = ssim::Ssim::new().rgb(&pa, &pb, wa, ha)?;
-            println!("{s:.6}");
+            writeln!(std::io::stdout().lock(), "{s:.6}")?;
             Ok(())
         }
         DatasetCmd::Render {
@@ -177,7 +178,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
                 progress: true,
                 raw,
             })?;
-            println!(
+            writeln!(std::io::stdout().lock(),
                 "{}: {} animations, {} frames sampled, {} kept, {} dropped as duplicates (SSIM > {threshold}); train {} / test {}; {:.1} images/s on {} workers",
                 out.display(),
                 rep.animations,
@@ -188,8 +189,8 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
                 rep.test,
                 rep.images_per_s,
                 rep.workers
-            );
-            println!("{}", serde_json::to_string(&rep)?);
+            )?;
+            writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&rep)?)?;
             Ok(())
         }
         DatasetCmd::Stats {
@@ -206,10 +207,10 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             let png = png.unwrap_or_else(|| dir.join("stats.png"));
             stats::distribution_chart(&d.controls, &s, &png)?;
             if json {
-                println!("{}", serde_json::to_string(&s)?);
+                writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&s)?)?;
             } else {
-                print!("{}", stats::table(&s));
-                println!("chart: {}", png.display());
+                write!(std::io::stdout().lock(), "{}", stats::table(&s))?;
+                writeln!(std::io::stdout().lock(), "chart: {}", png.display())?;
             }
             Ok(())
         }
@@ -226,7 +227,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             let title = format!("#{idx} {}", d.files[idx].replace('_', "-"));
             stats::show_chart(&rgb, w, h, &d.controls[idx], &title, &out)
                 .with_context(|| format!("showing {}", path.display()))?;
-            println!("{}", out.display());
+            writeln!(std::io::stdout().lock(), "{}", out.display())?;
             Ok(())
         }
         DatasetCmd::Bench {
@@ -235,24 +236,26 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             json,
         } => {
             let r = bench::run(frames, dataset_frames, !json)?;
-            println!(
+            writeln!(std::io::stdout().lock(),
                 "renderer 512x512, one core: robot {:.0} frames/s (p50 {:.2} ms), human {:.0} frames/s",
                 r.render_fps_robot, r.render_ms_p50_robot, r.render_fps_human
-            );
-            println!(
+            )?;
+            writeln!(
+                std::io::stdout().lock(),
                 "SSIM 512x512 pair: {:.2} ms (luma given), {:.2} ms (from RGB)",
-                r.ssim_ms, r.ssim_rgb_ms
-            );
-            println!(
+                r.ssim_ms,
+                r.ssim_rgb_ms
+            )?;
+            writeln!(std::io::stdout().lock(),
                 "dataset render: {} sampled -> {} kept, {:.1} images/s ({:.1} sampled frames/s) on {} workers",
                 r.dataset_sampled,
                 r.dataset_kept,
                 r.dataset_images_per_s,
                 r.dataset_sampled_per_s,
                 r.dataset_workers
-            );
+            )?;
             if json {
-                println!("{}", serde_json::to_string(&r)?);
+                writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&r)?)?;
             }
             Ok(())
         }

@@ -11,6 +11,7 @@
 //! its vector was logged comes on its own line (`"truth_of": {"stream_id", "seq"}`) and is
 //! joined here by frame id.
 
+use std::io::Write;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -127,7 +128,7 @@ pub fn from_actuate_log(path: &Path) -> Result<Option<ClosedLoop>, ClosedLoopErr
 }
 
 /// The demo summary's lines: overall, per group, and per control (abbreviation = MAE).
-pub fn print_summary(cl: &ClosedLoop) {
+pub fn print_summary(cl: &ClosedLoop, out: &mut dyn Write) -> std::io::Result<()> {
     for (what, s) in [
         ("actuated vs truth", &cl.actuated),
         ("predicted vs truth", &cl.predicted),
@@ -137,14 +138,14 @@ pub fn print_summary(cl: &ClosedLoop) {
             .iter()
             .map(|(g, v)| format!("{g} {v:.4}"))
             .collect();
-        println!(
+        writeln!(out,
             "closed loop, {what} ({} vectors): MAE {:.4} (SD {:.4}, MAE/range {:.4}); per group: {}",
             s.n,
             s.mae,
             s.sd,
             s.mae_normalized,
             groups.join(", ")
-        );
+        )?;
     }
     let per: Vec<String> = cl
         .actuated
@@ -152,7 +153,12 @@ pub fn print_summary(cl: &ClosedLoop) {
         .iter()
         .map(|c| format!("{}={:.3}", c.abbrev, c.mae))
         .collect();
-    println!("closed loop, actuated MAE per control: {}", per.join(" "));
+    writeln!(
+        out,
+        "closed loop, actuated MAE per control: {}",
+        per.join(" ")
+    )?;
+    Ok(())
 }
 
 #[cfg(test)]

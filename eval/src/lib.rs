@@ -15,6 +15,7 @@ pub mod closed_loop;
 pub mod lmkc;
 pub mod metrics;
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -203,9 +204,9 @@ fn scratch() -> Result<PathBuf> {
 /// Runs `x2c eval`. `default_model` is the model the binary ships (name, bytes).
 pub fn run(a: EvalArgs, default_model: (&str, &[u8])) -> Result<()> {
     let r = evaluate(&a, default_model)?;
-    print!("{}", table(&r));
+    write!(std::io::stdout().lock(), "{}", table(&r))?;
     if a.json {
-        println!("{}", serde_json::to_string(&r)?);
+        writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&r)?)?;
     }
     Ok(())
 }

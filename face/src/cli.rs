@@ -1,6 +1,7 @@
 //! What `x2c face ...` and `x2c models ...` do (the `x2c` binary only parses arguments and
 //! prints).
 
+use std::io::Write;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -212,23 +213,27 @@ pub fn models_bench(
     })
 }
 
-pub fn print_bench(r: &BenchReport) {
-    println!(
+pub fn print_bench(r: &BenchReport, out: &mut dyn Write) -> std::io::Result<()> {
+    writeln!(
+        out,
         "bundle {} - {} frames, {} intra-op thread(s) per model",
         r.bundle, r.frames, r.threads
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "start (load + check + encode source): {:.0} ms (again, warm files: {:.0} ms)",
         r.load_ms, r.encode_source_ms
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "{:<42} {:>10} {:>10} {:>10}",
         "step", "p50 ms", "mean ms", "max ms"
-    );
+    )?;
     for (name, m, a, x) in &r.steps {
-        println!("{name:<42} {m:>10.2} {a:>10.2} {x:>10.2}");
+        writeln!(out, "{name:<42} {m:>10.2} {a:>10.2} {x:>10.2}")?;
     }
-    println!("{:<42} {:>10.2}", "per frame (p50)", r.total_median_ms);
+    writeln!(out, "{:<42} {:>10.2}", "per frame (p50)", r.total_median_ms)?;
+    Ok(())
 }
 
 /// What `x2c face track` reports for one decoded frame.
@@ -531,7 +536,7 @@ pub fn run_face(cmd: FaceCmd) -> Result<()> {
             threads,
         } => {
             let v = face_detect(&image, detector.as_deref(), threshold, threads)?;
-            println!("{v}");
+            writeln!(std::io::stdout().lock(), "{v}")?;
             Ok(())
         }
         FaceCmd::Track {
@@ -578,7 +583,10 @@ pub fn run_face(cmd: FaceCmd) -> Result<()> {
         FaceCmd::Calibrate { pipeline } => {
             x2c_shared::config::validate_pipeline_name(&pipeline).map_err(anyhow::Error::msg)?;
             calibrate(&pipeline)?;
-            println!("pipeline `{pipeline}`: warp stage will take the next face as neutral");
+            writeln!(
+                std::io::stdout().lock(),
+                "pipeline `{pipeline}`: warp stage will take the next face as neutral"
+            )?;
             Ok(())
         }
     }
@@ -593,9 +601,13 @@ pub fn run_models(cmd: ModelsCmd) -> Result<()> {
         } => {
             let (reports, text, ok) = models_check(&dir, provider.into())?;
             if json {
-                println!("{}", serde_json::to_string(&reports)?);
+                writeln!(
+                    std::io::stdout().lock(),
+                    "{}",
+                    serde_json::to_string(&reports)?
+                )?;
             } else {
-                print!("{text}");
+                write!(std::io::stdout().lock(), "{text}")?;
             }
             if !ok {
                 bail!(
@@ -614,15 +626,20 @@ pub fn run_models(cmd: ModelsCmd) -> Result<()> {
             json,
         } => {
             let r = models_bench(&dir, &image, detector.as_deref(), frames.max(1), threads)?;
-            print_bench(&r);
+            print_bench(&r, &mut std::io::stdout().lock())?;
             if json {
-                println!("{}", serde_json::to_string(&r)?);
+                writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&r)?)?;
             }
             Ok(())
         }
         ModelsCmd::SourceId { image } => {
             let img = SourceImage::configured(image.as_deref())?;
-            println!("{}  {}", img.identity(), img.origin);
+            writeln!(
+                std::io::stdout().lock(),
+                "{}  {}",
+                img.identity(),
+                img.origin
+            )?;
             Ok(())
         }
     }

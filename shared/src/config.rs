@@ -21,6 +21,16 @@ pub enum DeliveryMode {
     Lossless,
 }
 
+impl DeliveryMode {
+    /// The config's and the CLI's spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DeliveryMode::Realtime => "realtime",
+            DeliveryMode::Lossless => "lossless",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PipelineSection {
@@ -465,6 +475,12 @@ pub enum ConfigError {
     },
     #[error("config {path}: {message}")]
     Invalid { path: PathBuf, message: String },
+    /// The config is fine but does not fit the `--host` given ([`PipelineConfig::load_on`]).
+    #[error("{}: {source}", path.display())]
+    Host {
+        path: PathBuf,
+        source: crate::hosts::HostError,
+    },
 }
 
 impl PipelineConfig {
@@ -680,7 +696,7 @@ fn describe_toml_error(text: &str, e: &toml::de::Error) -> String {
 }
 
 /// Checks a pipeline name: it becomes part of service and file names.
-pub fn validate_pipeline_name(s: &str) -> Result<(), String> {
+pub fn validate_pipeline_name(s: &str) -> Result<(), PipelineNameError> {
     let ok = !s.is_empty()
         && s.len() <= 32
         && s.chars()
@@ -688,11 +704,15 @@ pub fn validate_pipeline_name(s: &str) -> Result<(), String> {
     if ok {
         Ok(())
     } else {
-        Err(format!(
-            "pipeline name {s:?} must be 1-32 characters of a-z, 0-9, '-', '_'"
-        ))
+        Err(PipelineNameError(s.to_string()))
     }
 }
+
+/// A pipeline name that breaks the rule (it names shared-memory services and files).
+/// Permanent: every command exits 78 on it ([`crate::exit::is_permanent`]).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("pipeline name {0:?} must be 1-32 characters of a-z, 0-9, '-', '_'")]
+pub struct PipelineNameError(pub String);
 
 fn pipeline_name<'de, D: Deserializer<'de>>(d: D) -> Result<String, D::Error> {
     let s = String::deserialize(d)?;

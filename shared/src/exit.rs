@@ -14,26 +14,37 @@
 
 use std::error::Error;
 
+/// Success, or a closed stdout.
 pub const OK: i32 = 0;
+/// A runtime failure that a restart may get past.
 pub const FAILURE: i32 = 1;
+/// A bad command line (clap's own code).
 pub const USAGE: i32 = 2;
+/// A permanent configuration error (`EX_CONFIG`): the supervisor does not restart on it.
 pub const CONFIG: i32 = 78;
 
 /// A permanent configuration error that has no typed error of its own (a missing config key
 /// that only one stage needs, say): anything in an error chain that is this exits 78.
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
-pub struct ConfigFault(pub String);
+pub struct ConfigFault(
+    /// What is wrong, naming the key or file.
+    pub String,
+);
 
 impl ConfigFault {
+    /// A fault with this message (it is the whole error text).
     pub fn new(msg: impl Into<String>) -> ConfigFault {
         ConfigFault(msg.into())
     }
 }
 
-/// The permanent error kinds `x2c-shared` knows: config files, model contracts, [`ConfigFault`].
+/// The permanent error kinds `x2c-shared` knows: config files, host and pipeline names, model
+/// contracts, [`ConfigFault`].
 pub fn is_permanent(e: &(dyn Error + 'static)) -> bool {
     e.is::<crate::config::ConfigError>()
+        || e.is::<crate::hosts::HostError>()
+        || e.is::<crate::config::PipelineNameError>()
         || matches!(
             e.downcast_ref::<crate::runtime::RuntimeError>(),
             Some(crate::runtime::RuntimeError::Config(_))
@@ -68,24 +79,41 @@ pub fn code_of<'a>(
     code
 }
 
-/// Makes a write to a closed stdout end the process quietly with exit 0 instead of a panic and
-/// a backtrace. Rust ignores SIGPIPE, so such a write fails with `EPIPE`, and `println!` panics
-/// on that; every binary's output goes through `println!`, so the one place to catch it is the
-/// panic hook. Any other panic keeps the default report.
-pub fn quiet_broken_pipe() {
-    let default = std::panic::take_hook();
-    std::panic::set_hook(Box::new(move |info| {
-        let msg = info
-            .payload()
-            .downcast_ref::<String>()
-            .map(String::as_str)
-            .or_else(|| info.payload().downcast_ref::<&str>().copied())
-            .unwrap_or("");
-        if msg.contains("failed printing to stdout") && msg.contains("Broken pipe") {
-            std::process::exit(OK);
+/// The error chain of `e`, outermost first (what [`code_of`] reads).
+pub fn chain<'a>(e: &'a (dyn Error + 'static)) -> impl Iterator<Item = &'a (dyn Error + 'static)> {
+    std::iter::successors(Some(e), |&e| e.source())
+}
+
+/// The end of every x2c binary's `main`, so that all of them keep one exit protocol: runs
+/// `run` inside the process's log `span`; on an error, logs it (all its causes, one line)
+/// unless it is a closed stdout, and exits with [`code_of`] its chain. `permanent` names the
+/// permanent error kinds of the crates above this one. Returns only on success.
+///
+/// A closed stdout (`x2c monitor --json | head -n 1`) is an error like any other here: every
+/// printer writes with `writeln!` to a locked stdout and passes the `io::Error` up, so it
+/// reaches this chain as `BrokenPipe` and exits 0 quietly (Rust ignores SIGPIPE, so the write
+/// fails with `EPIPE` instead of killing the process).
+pub fn main<E>(
+    span: tracing::Span,
+    permanent: impl Fn(&(dyn Error + 'static)) -> bool,
+    run: impl FnOnce() -> Result<(), E>,
+) where
+    E: AsRef<dyn Error + Send + Sync + 'static> + std::fmt::Display,
+{
+    let code = {
+        let _in_span = span.enter();
+        match run() {
+            Ok(()) => return,
+            Err(e) => {
+                let code = code_of(chain(e.as_ref()), permanent);
+                if code != OK {
+                    tracing::error!("{e:#}");
+                }
+                code
+            }
         }
-        default(info);
-    }));
+    };
+    std::process::exit(code);
 }
 
 #[cfg(test)]
@@ -95,16 +123,6 @@ mod tests {
     #[derive(Debug, thiserror::Error)]
     #[error("outer")]
     struct Outer(#[source] Box<dyn Error + Send + Sync>);
-
-    fn chain<'a>(e: &'a (dyn Error + 'static)) -> Vec<&'a (dyn Error + 'static)> {
-        let mut v = vec![e];
-        let mut cur = e;
-        while let Some(s) = cur.source() {
-            v.push(s);
-            cur = s;
-        }
-        v
-    }
 
     #[test]
     fn codes_by_kind() {
@@ -117,5 +135,9 @@ mod tests {
             std::io::ErrorKind::BrokenPipe,
         )));
         assert_eq!(code_of(chain(&pipe), |_| false), OK);
+        let host = Outer(Box::new(crate::hosts::HostError::BadName("Robot".into())));
+        assert_eq!(code_of(chain(&host), |_| false), CONFIG);
+        let name = Outer(Box::new(crate::config::PipelineNameError("a/b".into())));
+        assert_eq!(code_of(chain(&name), |_| false), CONFIG);
     }
 }

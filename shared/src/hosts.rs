@@ -11,11 +11,11 @@
 //!   (mutual TLS: each side proves who it is).
 
 use std::net::IpAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use crate::config::PipelineConfig;
+use crate::config::{ConfigError, PipelineConfig};
 use crate::msg::{Stage, HOST_LEN};
 
 /// One `[hosts.<name>]` table.
@@ -37,8 +37,10 @@ pub struct HostEntry {
     /// PEM files for `tls/` endpoints: the lab's CA, this host's certificate and its key.
     #[serde(default)]
     pub tls_ca: Option<PathBuf>,
+    /// This host's certificate (PEM), signed by the lab's CA (`tls_ca`).
     #[serde(default)]
     pub tls_cert: Option<PathBuf>,
+    /// The private key of `tls_cert` (PEM).
     #[serde(default)]
     pub tls_key: Option<PathBuf>,
     /// Read-only identities (monitoring tools; certificate common names on a TLS set, made by
@@ -51,8 +53,11 @@ pub struct HostEntry {
 /// A checked Zenoh endpoint.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Endpoint {
+    /// `tls/` (mutual TLS); false for `tcp/`, which is only accepted on loopback.
     pub tls: bool,
+    /// A host name or an IP address (without the brackets of an IPv6 one).
     pub host: String,
+    /// 1..=65535.
     pub port: u16,
 }
 
@@ -116,8 +121,31 @@ pub fn reset_refusal(robot_host: &str) -> String {
     )
 }
 
+/// Why a host name (`--host`, a `[hosts]` key, a monitor's name) is refused. Permanent: a
+/// restart cannot fix it, so every command exits 78 on it ([`crate::exit::is_permanent`]).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum HostError {
+    /// The name breaks the naming rule (it becomes part of Zenoh keys and shared-memory files).
+    #[error("host name {0:?} must be 1-{HOST_LEN} characters of a-z, 0-9, '-', '_'")]
+    BadName(String),
+    /// `--host` was given for a config without `[hosts]`.
+    #[error("--host {0}: this config has no [hosts] table (everything runs on one host)")]
+    NotMultiHost(String),
+    /// A multi-host config needs to know which host this machine is.
+    #[error("this config spreads the stages over several hosts; name this one with --host ({})", .0.join(", "))]
+    Unnamed(Vec<String>),
+    /// `--host` names no host of the config.
+    #[error("--host {host}: no such host in [hosts] ({})", .hosts.join(", "))]
+    Unknown {
+        /// The name given.
+        host: String,
+        /// The config's hosts, sorted.
+        hosts: Vec<String>,
+    },
+}
+
 /// Checks a host name: it becomes part of Zenoh keys and shared-memory file names.
-pub fn validate_host_name(s: &str) -> Result<(), String> {
+pub fn validate_host_name(s: &str) -> Result<(), HostError> {
     let ok = !s.is_empty()
         && s.len() <= HOST_LEN
         && s.chars()
@@ -125,9 +153,7 @@ pub fn validate_host_name(s: &str) -> Result<(), String> {
     if ok {
         Ok(())
     } else {
-        Err(format!(
-            "host name {s:?} must be 1-{HOST_LEN} characters of a-z, 0-9, '-', '_'"
-        ))
+        Err(HostError::BadName(s.to_string()))
     }
 }
 
@@ -172,6 +198,7 @@ impl PipelineConfig {
         }
     }
 
+    /// True when the config has a `[hosts]` table.
     pub fn is_multi_host(&self) -> bool {
         !self.hosts.is_empty()
     }
@@ -190,23 +217,32 @@ impl PipelineConfig {
     }
 
     /// Checks that `host` (e.g. `x2c up --host`) fits this config: none on a single-host set,
-    /// one of `[hosts]` on a multi-host one.
-    pub fn check_host(&self, host: Option<&str>) -> Result<(), String> {
+    /// one of `[hosts]` on a multi-host one. Most callers want [`PipelineConfig::load_on`],
+    /// which names the file too.
+    pub fn check_host(&self, host: Option<&str>) -> Result<(), HostError> {
+        let names = || self.host_names().into_iter().map(str::to_string).collect();
         match (self.is_multi_host(), host) {
             (false, None) => Ok(()),
-            (false, Some(h)) => Err(format!(
-                "--host {h}: this config has no [hosts] table (everything runs on one host)"
-            )),
-            (true, None) => Err(format!(
-                "this config spreads the stages over several hosts; name this one with --host ({})",
-                self.host_names().join(", ")
-            )),
+            (false, Some(h)) => Err(HostError::NotMultiHost(h.to_string())),
+            (true, None) => Err(HostError::Unnamed(names())),
             (true, Some(h)) if self.hosts.contains_key(h) => Ok(()),
-            (true, Some(h)) => Err(format!(
-                "--host {h}: no such host in [hosts] ({})",
-                self.host_names().join(", ")
-            )),
+            (true, Some(h)) => Err(HostError::Unknown {
+                host: h.to_string(),
+                hosts: names(),
+            }),
         }
+    }
+
+    /// [`PipelineConfig::load`], then [`PipelineConfig::check_host`]: the one way a command
+    /// reads a config together with `--host`, so a bad host is a [`ConfigError`] (exit 78)
+    /// from every command alike.
+    pub fn load_on(path: &Path, host: Option<&str>) -> Result<PipelineConfig, ConfigError> {
+        let cfg = PipelineConfig::load(path)?;
+        cfg.check_host(host).map_err(|source| ConfigError::Host {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(cfg)
     }
 
     /// The checked endpoint `host` listens on.
@@ -369,11 +405,16 @@ host = "robot"
         );
         assert_eq!(cfg.stages_on("robot"), vec![Stage::Actuate]);
         assert_eq!(cfg.endpoint_of("robot").expect("ep").port, 17448);
-        assert!(cfg.check_host(None).unwrap_err().contains("robot, vision"));
+        assert!(cfg
+            .check_host(None)
+            .unwrap_err()
+            .to_string()
+            .contains("robot, vision"));
         assert!(cfg.check_host(Some("robot")).is_ok());
         assert!(cfg
             .check_host(Some("gpu"))
             .unwrap_err()
+            .to_string()
             .contains("no such host"));
     }
 

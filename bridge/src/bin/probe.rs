@@ -91,11 +91,18 @@ fn config(a: &Args) -> anyhow::Result<zenoh::Config> {
 fn main() {
     x2c_shared::log::init(None);
     let a = Args::parse();
-    let report = match run(&a) {
-        Ok(r) => r,
-        Err(e) => serde_json::json!({"connected": false, "error": format!("{e:#}")}),
-    };
-    println!("{report}");
+    x2c_shared::exit::main(
+        tracing::Span::none(),
+        |_| false,
+        || {
+            let report = match run(&a) {
+                Ok(r) => r,
+                Err(e) => serde_json::json!({"connected": false, "error": format!("{e:#}")}),
+            };
+            use std::io::Write;
+            writeln!(std::io::stdout().lock(), "{report}").map_err(anyhow::Error::from)
+        },
+    );
 }
 
 /// Whether a payload is one this probe (or another) sent: it starts with stream id 0xBAD.

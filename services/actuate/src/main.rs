@@ -2,6 +2,7 @@
 //! that run the same tick loop: `--replay`, `--print-profile`, `--bench-jitter`, and the
 //! e-stop / reset commands for a running actuator.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -98,29 +99,24 @@ const TOOL_FLAGS: [&str; 7] = [
 ];
 
 fn main() {
-    x2c_shared::exit::quiet_broken_pipe();
     x2c_shared::log::init(None);
     let tool = std::env::args().any(|a| {
         TOOL_FLAGS
             .iter()
             .any(|f| a == *f || a.starts_with(&format!("{f}=")))
     });
-    let result = if tool {
-        dispatch(Cli::parse())
+    if tool {
+        let cli = Cli::parse();
+        x2c_shared::exit::main(tracing::Span::none(), x2c_actuate::is_permanent, || {
+            dispatch(cli)
+        });
     } else {
         let cli = StageCli::parse();
         let span = x2c_shared::log::process_span(Stage::Actuate.as_str(), cli.args.generation);
-        let _in_span = span.enter();
-        StageRuntime::start(Stage::Actuate, &cli.args)
-            .map_err(anyhow::Error::from)
-            .and_then(|mut rt| service::run(&mut rt))
-    };
-    if let Err(e) = result {
-        let code = x2c_shared::exit::code_of(e.chain(), x2c_actuate::is_permanent);
-        if code != x2c_shared::exit::OK {
-            tracing::error!("{e:#}");
-        }
-        std::process::exit(code);
+        x2c_shared::exit::main(span, x2c_actuate::is_permanent, || {
+            let mut rt = StageRuntime::start(Stage::Actuate, &cli.args)?;
+            service::run(&mut rt)
+        });
     }
 }
 
@@ -153,7 +149,11 @@ fn profile_of(cli: &Cli) -> Result<Profile> {
 
 fn print_profile(cli: &Cli) -> Result<()> {
     let p = profile_of(cli)?;
-    println!("{}", serde_json::to_string_pretty(&p.to_json())?);
+    writeln!(
+        std::io::stdout().lock(),
+        "{}",
+        serde_json::to_string_pretty(&p.to_json())?
+    )?;
     Ok(())
 }
 
@@ -272,11 +272,12 @@ fn send_estop(config: &std::path::Path, estop: bool) -> Result<()> {
     )?;
     match resp {
         Some(r) if r.ok == 1 => {
-            println!(
+            writeln!(
+                std::io::stdout().lock(),
                 "x2c-actuate: {} accepted by pid {}",
                 if estop { "e-stop" } else { "reset" },
                 r.pid
-            );
+            )?;
             Ok(())
         }
         Some(r) => bail!("the actuator (pid {}) refused the request", r.pid),
@@ -336,7 +337,8 @@ fn bench_jitter(cli: &Cli) -> Result<()> {
             r.lateness.p99_us
         )
     });
-    print!("{}", bench::table(&rows));
-    println!("{}", serde_json::to_string(&rows)?);
+    let mut out = std::io::stdout().lock();
+    write!(out, "{}", bench::table(&rows))?;
+    writeln!(out, "{}", serde_json::to_string(&rows)?)?;
     Ok(())
 }

@@ -17,7 +17,7 @@ use serde::Serialize;
 use x2c_shared::msg::{Stage, SwapKind};
 
 /// models/x2c-untrained-tiny.onnx (2 conv layers, random weights).
-const TINY_MODEL: &[u8] = include_bytes!("../models/x2c-untrained-tiny.onnx");
+const TINY_MODEL: &[u8] = include_bytes!("../../models/x2c-untrained-tiny.onnx");
 use x2c_shared::stats::percentile_sorted;
 use x2c_shared::time::monotonic_ns;
 

@@ -9,7 +9,7 @@
 //! is ready to send: for the bus after the pixels are in the loaned sample (a producer renders
 //! there anyway), for the socket right before `write` (the copy into the kernel is transport).
 
-use std::io::{Read, Write};
+use std::io::{self, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -218,6 +218,27 @@ fn set_buffers(s: &UnixStream, bytes: usize) {
 }
 
 /// The receiving process: records one-way latencies, prints them as a JSON array.
+/// The hidden `x2c bench-peer`: the receiving side of one `x2c bench bus` row, a process of
+/// its own (started by [`run_pair`]).
+#[derive(Debug, clap::Args)]
+pub struct PeerArgs {
+    #[arg(long, value_enum)]
+    transport: Transport,
+    #[arg(long)]
+    tag: String,
+    #[arg(long)]
+    bytes: usize,
+    #[arg(long)]
+    frames: usize,
+    #[arg(long)]
+    socket: std::path::PathBuf,
+}
+
+/// `x2c bench-peer`.
+pub fn peer_cli(a: PeerArgs) -> Result<()> {
+    peer(a.transport, &a.tag, a.bytes, a.frames, &a.socket)
+}
+
 pub fn peer(
     transport: Transport,
     tag: &str,
@@ -270,15 +291,16 @@ pub fn peer(
         }
     }
     tracing::info!("{} frames, checksum {checksum}", lat.len());
-    println!("{}", serde_json::to_string(&lat)?);
+    writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&lat)?)?;
     Ok(())
 }
 
-pub fn print_table(rows: &[LatencyResult]) {
-    println!(
+pub fn print_table(rows: &[LatencyResult], out: &mut dyn Write) -> io::Result<()> {
+    writeln!(
+        out,
         "{:<5} {:>8} {:>7} {:>10} {:>10} {:>10} {:>10}",
         "bus", "rate_hz", "frames", "p50_us", "p99_us", "max_us", "mean_us"
-    );
+    )?;
     for r in rows {
         let rate = if r.rate_hz > 0.0 {
             format!("{:.0}", r.rate_hz)
@@ -289,9 +311,11 @@ pub fn print_table(rows: &[LatencyResult]) {
             Transport::Bus => "bus",
             Transport::Uds => "uds",
         };
-        println!(
+        writeln!(
+            out,
             "{:<5} {:>8} {:>7} {:>10.1} {:>10.1} {:>10.1} {:>10.1}",
             t, rate, r.frames, r.p50_us, r.p99_us, r.max_us, r.mean_us
-        );
+        )?;
     }
+    Ok(())
 }

@@ -19,6 +19,7 @@
 //! processes started from a config this bench writes (capture and regress on `a`, warp and
 //! actuate on `b`: frames and control vectors cross from `a` to `b`).
 
+use std::io::{self, Write};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -80,7 +81,7 @@ pub struct HostsBench {
     pub paced: LatencyRow,
     /// Zenoh alone: a vector and a frame paced at `fps`, session to session.
     pub zenoh_alone: Vec<LatencyRow>,
-    pub wake_floor: Vec<crate::bench_wake::WakeResult>,
+    pub wake_floor: Vec<crate::bench::wake::WakeResult>,
     pub bridges: Vec<BridgeLoad>,
 }
 
@@ -537,8 +538,8 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
 
     // The floors first, while nothing else runs.
     let wake_floor = vec![
-        crate::bench_wake::run(crate::bench_wake::WakeKind::Event, messages, fps)?,
-        crate::bench_wake::run(crate::bench_wake::WakeKind::Eventfd, messages, fps)?,
+        crate::bench::wake::run(crate::bench::wake::WakeKind::Event, messages, fps)?,
+        crate::bench::wake::run(crate::bench::wake::WakeKind::Eventfd, messages, fps)?,
     ];
     let zenoh_alone = zenoh_alone(&pipeline, messages, frames, fps)?;
 
@@ -728,39 +729,43 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
     })
 }
 
-pub fn print_table(b: &HostsBench) {
-    println!("| message | path | count | p50 (us) | p99 (us) |");
-    println!("|---|---|---|---|---|");
+pub fn print_table(b: &HostsBench, out: &mut dyn Write) -> io::Result<()> {
+    writeln!(out, "| message | path | count | p50 (us) | p99 (us) |")?;
+    writeln!(out, "|---|---|---|---|---|")?;
     let rows = b
         .latency
         .iter()
         .chain([&b.paced, &b.vectors_with_frames])
         .chain(&b.zenoh_alone);
     for r in rows {
-        println!(
+        writeln!(
+            out,
             "| {} | {} | {} | {:.1} | {:.1} |",
             r.message, r.path, r.count, r.p50_us, r.p99_us
-        );
+        )?;
     }
     for w in &b.wake_floor {
-        println!(
+        writeln!(
+            out,
             "| wake-up ({}) | floor, at {} Hz | {} | {:.1} | {:.1} |",
             w.kind.as_str(),
             w.rate_hz,
             w.wakes,
             w.p50_us,
             w.p99_us
-        );
+        )?;
     }
     let r = &b.rate;
-    println!(
+    writeln!(out,
         "512x512 frames at {} fps across the bridges, lossless: {} sent, {} received, {} lost; latency p50 {:.1} us, p99 {:.1} us; both bridges {:.1} % of one core",
         r.fps, r.frames, r.received, r.lost, r.p50_us, r.p99_us, r.bridges_cpu_percent
-    );
+    )?;
     for l in &b.bridges {
-        println!(
+        writeln!(
+            out,
             "bridge {} {} ({:.1} s): {:.2} % of one core, {:.0} wake-ups/s over {} threads",
             l.host, l.phase, l.seconds, l.cpu_percent, l.wakeups_per_s, l.threads
-        );
+        )?;
     }
+    Ok(())
 }

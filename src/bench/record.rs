@@ -6,6 +6,7 @@
 //! frame into the recording service, `bus::RecordingTap`). The time is the producer's
 //! `send_with` (loan, fill, send, notify; the fill is the same every row), per frame.
 
+use std::io::{self, Write};
 use std::time::Duration;
 
 use anyhow::Result;
@@ -90,13 +91,18 @@ pub fn run(frames: usize) -> Result<Vec<RecordRow>> {
     Ok(rows)
 }
 
-pub fn print_table(rows: &[RecordRow]) {
-    println!("| producer | frames | bytes | send p50 (us) | send p99 (us) | recorded |");
-    println!("|---|---|---|---|---|---|");
+pub fn print_table(rows: &[RecordRow], out: &mut dyn Write) -> io::Result<()> {
+    writeln!(
+        out,
+        "| producer | frames | bytes | send p50 (us) | send p99 (us) | recorded |"
+    )?;
+    writeln!(out, "|---|---|---|---|---|---|")?;
     for r in rows {
-        println!(
+        writeln!(
+            out,
             "| {} | {} | {} | {:.1} | {:.1} | {} |",
             r.kind, r.frames, r.bytes, r.send_p50_us, r.send_p99_us, r.recorded
-        );
+        )?;
     }
+    Ok(())
 }

@@ -13,6 +13,7 @@
 //! so each sample is one wake-up of an idle process, never a queue. The peer prints its `t1`s;
 //! one-way latency is `t1 - t0`.
 
+use std::io::{self, Write};
 use std::os::fd::RawFd;
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -221,7 +222,7 @@ pub fn run(kind: WakeKind, wakes: usize, rate_hz: f64) -> Result<WakeResult> {
             return Err(e);
         }
     };
-    let t1: Vec<u64> = crate::bench::peer_output(&mut child, "wake peer")?;
+    let t1: Vec<u64> = crate::bench::bus::peer_output(&mut child, "wake peer")?;
     if t1.len() != t0.len() {
         bail!("wake peer saw {} wakes, {} were sent", t1.len(), t0.len());
     }
@@ -244,6 +245,27 @@ pub fn run(kind: WakeKind, wakes: usize, rate_hz: f64) -> Result<WakeResult> {
 }
 
 /// The woken process: stamps every wake, rings back, prints the stamps as a JSON array.
+/// The hidden `x2c wake-peer`: the woken side of one `x2c bench wake` row, a process of its
+/// own (started by [`run`]).
+#[derive(Debug, clap::Args)]
+pub struct PeerArgs {
+    #[arg(long, value_enum)]
+    kind: WakeKind,
+    #[arg(long)]
+    tag: String,
+    #[arg(long)]
+    wakes: usize,
+    #[arg(long)]
+    ping_fd: Option<i32>,
+    #[arg(long)]
+    pong_fd: Option<i32>,
+}
+
+/// `x2c wake-peer`.
+pub fn peer_cli(a: PeerArgs) -> Result<()> {
+    peer(a.kind, &a.tag, a.wakes, a.ping_fd, a.pong_fd)
+}
+
 pub fn peer(
     kind: WakeKind,
     tag: &str,
@@ -273,17 +295,19 @@ pub fn peer(
         t1.push(monotonic_ns());
         bell.ring()?;
     }
-    println!("{}", serde_json::to_string(&t1)?);
+    writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&t1)?)?;
     Ok(())
 }
 
-pub fn print_table(rows: &[WakeResult]) {
-    println!(
+pub fn print_table(rows: &[WakeResult], out: &mut dyn Write) -> io::Result<()> {
+    writeln!(
+        out,
         "{:<8} {:>8} {:>7} {:>10} {:>10} {:>10}",
         "wake", "rate_hz", "wakes", "p50_us", "p99_us", "max_us"
-    );
+    )?;
     for r in rows {
-        println!(
+        writeln!(
+            out,
             "{:<8} {:>8.0} {:>7} {:>10.1} {:>10.1} {:>10.1}",
             r.kind.as_str(),
             r.rate_hz,
@@ -291,8 +315,9 @@ pub fn print_table(rows: &[WakeResult]) {
             r.p50_us,
             r.p99_us,
             r.max_us
-        );
+        )?;
     }
+    Ok(())
 }
 
 /// One run of `x2c bench overhead`: the floor, then a demo, back to back.
@@ -342,8 +367,9 @@ pub fn overhead(runs: usize, frames: u64, fps: f64, wakes: usize) -> Result<Vec<
     Ok(out)
 }
 
-pub fn print_overhead(runs: &[OverheadRun]) {
-    println!(
+pub fn print_overhead(runs: &[OverheadRun], out: &mut dyn Write) -> io::Result<()> {
+    writeln!(
+        out,
         "{:>3} {:>6} {:>5} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
         "run",
         "frames",
@@ -356,10 +382,11 @@ pub fn print_overhead(runs: &[OverheadRun]) {
         "ev_p99",
         "efd_p99",
         "3xev_p99"
-    );
+    )?;
     for (i, r) in runs.iter().enumerate() {
         let h = &r.overhead_hops_ms;
-        println!(
+        writeln!(
+            out,
             "{:>3} {:>6} {:>5} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
             i,
             r.controls_actuated,
@@ -372,7 +399,8 @@ pub fn print_overhead(runs: &[OverheadRun]) {
             r.floor[0].p99_us / 1000.0,
             r.floor[1].p99_us / 1000.0,
             r.three_event_hops_p99_ms
-        );
+        )?;
     }
-    println!("(ms; oh = capture->actuate overhead, cw/wr/ra = hops, ev/efd = one wake-up of an idle process: iceoryx2 event / eventfd)");
+    writeln!(out, "(ms; oh = capture->actuate overhead, cw/wr/ra = hops, ev/efd = one wake-up of an idle process: iceoryx2 event / eventfd)")?;
+    Ok(())
 }
