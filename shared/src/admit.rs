@@ -21,6 +21,8 @@ use std::path::Path;
 
 use crate::bus::Origin;
 
+/// Decides which publishers' control vectors may drive the robot (see the module docs); the
+/// verdict is taken once per publisher port and remembered.
 pub struct Admission {
     supervisor: Option<u32>,
     /// The binary of the supervisor's child that publishes the vectors.

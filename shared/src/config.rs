@@ -21,12 +21,14 @@ pub enum DeliveryMode {
     Lossless,
 }
 
+/// `[pipeline]`: the pipeline's name, delivery mode and lossless wait bound.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PipelineSection {
     /// Pipeline name: services are `x2c/<name>/<topic>`, so pipelines can share a host.
     #[serde(deserialize_with = "pipeline_name")]
     pub name: String,
+    /// How frames and control vectors move between stages.
     pub mode: DeliveryMode,
     /// How long a producer in lossless mode waits for a full consumer before it gives up on
     /// that consumer for this message (counted as undelivered). Bounds the stall a hung
@@ -44,6 +46,7 @@ fn default_block_timeout_ms() -> u64 {
     2000
 }
 
+/// Where capture gets its frames (`capture.source`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SourceKind {
@@ -76,25 +79,31 @@ pub enum PerformerLook {
     Human,
 }
 
+/// `[capture]`: the frame source, the frame size and the rate.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CaptureSection {
     /// The `[hosts]` entry this stage runs on (required when `[hosts]` is present).
     #[serde(default)]
     pub host: Option<String>,
+    /// Which kind of source produces the frames.
     pub source: SourceKind,
     /// Target frame rate; 0 = as fast as the pipeline takes them.
     #[serde(deserialize_with = "fps")]
     pub fps: f64,
+    /// Frame width in pixels, 16..=4096 (default 512).
     #[serde(default = "default_size", deserialize_with = "frame_dim")]
     pub width: u32,
+    /// Frame height in pixels, 16..=4096 (default 512).
     #[serde(default = "default_size", deserialize_with = "frame_dim")]
     pub height: u32,
     /// Stop after this many frames (0 = endless; a folder without `loop` ends at its last file).
     #[serde(default)]
     pub frames: u64,
+    /// Folder: the folder of PNG/JPEG files (required with `source = "folder"`).
     #[serde(default)]
     pub folder: Option<PathBuf>,
+    /// `loop`: a folder, a video or a performer's animation folder starts over at its end.
     #[serde(default, rename = "loop")]
     pub looping: bool,
     /// Camera: device index (`/dev/video<N>` on Linux); default 0.
@@ -128,10 +137,15 @@ pub struct CaptureSection {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum CameraPixelFormat {
+    /// Motion JPEG (compressed).
     Mjpeg,
+    /// YUYV 4:2:2, packed.
     Yuyv,
+    /// NV12: a Y plane, then interleaved U/V at quarter resolution.
     Nv12,
+    /// 8-bit greyscale.
     Gray,
+    /// 8-bit RGB.
     Rgb,
 }
 
@@ -139,6 +153,7 @@ fn default_size() -> u32 {
     512
 }
 
+/// What the warp stage does to each frame (`warp.mode`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum WarpMode {
@@ -190,12 +205,14 @@ pub enum SourceFraming {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ExecutionProvider {
+    /// ONNX Runtime's CPU provider (the default).
     #[default]
     Cpu,
     /// NVIDIA CUDA; needs an ONNX Runtime library built with it and x2c-warp's `cuda` feature.
     Cuda,
 }
 
+/// `[warp]` (optional): how the performer's frame becomes the robot face that regress sees.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WarpSection {
@@ -219,6 +236,7 @@ pub struct WarpSection {
     /// ONNX Runtime intra-op threads per model.
     #[serde(default = "one")]
     pub threads: usize,
+    /// Where ONNX Runtime runs the warp models (default `cpu`).
     #[serde(default)]
     pub execution_provider: ExecutionProvider,
     /// Run the stitching model (keeps the transferred face inside the source's outline).
@@ -249,6 +267,7 @@ fn default_crop_smoothing() -> f32 {
     0.6
 }
 
+/// `[regress]` (optional): the mapping network that turns a warped frame into controls.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RegressSection {
@@ -292,6 +311,7 @@ impl Default for ActuateSection {
     }
 }
 
+/// Where the actuator logs the control vectors it receives (`actuate.sink`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SinkKind {
@@ -300,6 +320,7 @@ pub enum SinkKind {
     Jsonl,
 }
 
+/// `[actuate]` (optional): the robot link, the tick rate and the actuator's safety timings.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActuateSection {
@@ -390,6 +411,7 @@ pub struct SupervisorSection {
     /// neutral first). 0 = never restart: the first crash stops the set.
     #[serde(default = "default_max_restarts")]
     pub max_restarts: u32,
+    /// The window, in seconds, that `max_restarts` counts restarts in (default 60).
     #[serde(default = "default_restart_window_s")]
     pub restart_window_s: f64,
     /// First back-off before a restart; doubles with each restart in the window.
@@ -428,7 +450,9 @@ impl Default for SupervisorSection {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PipelineConfig {
+    /// `[pipeline]`.
     pub pipeline: PipelineSection,
+    /// `[capture]` (required: there is no default source).
     pub capture: CaptureSection,
     /// Optional: every key has a default (passthrough).
     #[serde(default)]
@@ -456,15 +480,25 @@ pub struct PipelineConfig {
     pub local_host: Option<String>,
 }
 
+/// Why a config file cannot be used; every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
+    /// The file could not be read.
     #[error("cannot read config {path}: {source}")]
     Read {
+        /// The config file.
         path: PathBuf,
+        /// The I/O error.
         source: std::io::Error,
     },
+    /// The file was read but is not a valid config.
     #[error("config {path}: {message}")]
-    Invalid { path: PathBuf, message: String },
+    Invalid {
+        /// The config file.
+        path: PathBuf,
+        /// What is wrong, on one line (with the line and key where the parser knows them).
+        message: String,
+    },
 }
 
 impl PipelineConfig {

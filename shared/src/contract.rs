@@ -14,14 +14,18 @@ pub const CONTRACT_KEY: &str = "x2c.contract";
 /// The contract version this build reads and writes.
 pub const CONTRACT_VERSION: u32 = 1;
 
+/// Order of the colour channels the model's input expects (frames are RGB).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum ChannelOrder {
+    /// Red, green, blue: the frame's own order.
     #[serde(rename = "RGB")]
     Rgb,
+    /// Blue, green, red (OpenCV's order): the frame's channels are swapped.
     #[serde(rename = "BGR")]
     Bgr,
 }
 
+/// The model's input tensor, and the preprocessing that makes it from an RGB frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InputSpec {
@@ -29,13 +33,17 @@ pub struct InputSpec {
     pub name: String,
     /// Only "NCHW" (float32, dynamic or fixed batch) is defined in version 1.
     pub layout: String,
+    /// Input height in pixels, 8..=1024.
     pub height: u32,
+    /// Input width in pixels, 8..=1024.
     pub width: u32,
+    /// Channel order of the input tensor.
     pub channel_order: ChannelOrder,
     /// Pixel bytes are multiplied by this first (1/255 maps 0..255 to 0..1).
     pub scale: f32,
     /// Then `(x - mean[c]) / std[c]` per channel, in `channel_order`.
     pub mean: [f32; 3],
+    /// Per-channel divisor, after the mean is subtracted (each > 0), in `channel_order`.
     pub std: [f32; 3],
     /// How the frame is resized to `height x width`: "bilinear" (the default) or "area"
     /// ([`Resize`]).
@@ -61,6 +69,7 @@ pub enum Resize {
 }
 
 impl Resize {
+    /// The mode a contract spells `s` (`bilinear`, `area`), if any.
     pub fn parse(s: &str) -> Option<Resize> {
         match s {
             "bilinear" => Some(Resize::Bilinear),
@@ -78,6 +87,7 @@ impl InputSpec {
     }
 }
 
+/// The model's output tensor: one value per control, in its own order and units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OutputSpec {
@@ -89,9 +99,11 @@ pub struct OutputSpec {
     pub units: Vec<String>,
 }
 
+/// A mapping model's contract (docs/model-contract.md), stored under [`CONTRACT_KEY`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelContract {
+    /// The contract's format version; must be [`CONTRACT_VERSION`].
     pub contract_version: u32,
     /// Short id carried in every control message (at most 48 bytes are kept).
     pub model_id: String,
@@ -109,27 +121,41 @@ pub struct ModelContract {
     /// `paste-back`; absent = `whole`, what x2c's own renders are).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub source_framing: Option<crate::config::SourceFraming>,
+    /// What the model takes, and how a frame is preprocessed into it.
     pub input: InputSpec,
+    /// What the model returns: the 30 controls, by name and unit.
     pub output: OutputSpec,
 }
 
+/// Why a model's contract is missing or unusable.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ContractError {
+    /// The model has no [`CONTRACT_KEY`] metadata.
     #[error("no `{CONTRACT_KEY}` metadata (a mapping model must carry its contract; see docs/model-contract.md)")]
     Missing,
+    /// The metadata is not contract JSON (serde's message).
     #[error("`{CONTRACT_KEY}` is not valid contract JSON: {0}")]
     Json(String),
+    /// A `contract_version` this build does not read.
     #[error("contract_version {actual}, expected {CONTRACT_VERSION}")]
-    Version { actual: u32 },
+    Version {
+        /// The version the contract states.
+        actual: u32,
+    },
+    /// A field's value is outside the contract.
     #[error("contract field `{field}`: expected {expected}, actual {actual}")]
     Field {
+        /// The field's path, e.g. `input.layout`.
         field: &'static str,
+        /// What the contract allows there.
         expected: String,
+        /// What the model's contract has.
         actual: String,
     },
 }
 
 impl ModelContract {
+    /// Parses contract JSON and [`validate`](ModelContract::validate)s it.
     pub fn from_json(s: &str) -> Result<ModelContract, ContractError> {
         let c: ModelContract =
             serde_json::from_str(s).map_err(|e| ContractError::Json(e.to_string()))?;
@@ -137,6 +163,7 @@ impl ModelContract {
         Ok(c)
     }
 
+    /// The contract as JSON, the form stored under [`CONTRACT_KEY`].
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("contract serialises")
     }

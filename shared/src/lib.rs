@@ -2,6 +2,8 @@
 //! the message layouts, the service names, the bus helpers, the pipeline config, the model
 //! contract and the stage runtime (telemetry, control channel, signals).
 
+#![warn(missing_docs)]
+
 pub mod admit;
 pub mod bus;
 pub mod config;

@@ -24,6 +24,7 @@ pub enum LogFormat {
 pub const FORMAT_ENV: &str = "X2C_LOG_FORMAT";
 
 impl LogFormat {
+    /// The spelling of `--log-format` and of [`FORMAT_ENV`]: `text` or `json`.
     pub fn as_str(self) -> &'static str {
         match self {
             LogFormat::Text => "text",

@@ -25,15 +25,21 @@ use crate::schema::NUM_CONTROLS;
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Stage {
+    /// Reads the source (camera, video, folder, virtual face) and publishes frames.
     Capture = 0,
+    /// Turns the performer's frame into the robot face (motion transfer, or passthrough).
     Warp = 1,
+    /// Runs the mapping network: warped frame in, control vector out.
     Regress = 2,
+    /// Drives the robot from control vectors, at a fixed tick rate, inside the safety envelope.
     Actuate = 3,
 }
 
 impl Stage {
+    /// Every stage, in data-flow order (the order of [`Stage::index`]).
     pub const ALL: [Stage; 4] = [Stage::Capture, Stage::Warp, Stage::Regress, Stage::Actuate];
 
+    /// Lower-case name, as in service names, config sections and the command line.
     pub fn as_str(self) -> &'static str {
         match self {
             Stage::Capture => "capture",
@@ -43,14 +49,17 @@ impl Stage {
         }
     }
 
+    /// Position in data-flow order (0..4): the index into a message's `stages`.
     pub fn index(self) -> usize {
         self as usize
     }
 
+    /// The stage at position `i` (a [`Telemetry::stage`] value); `None` out of range.
     pub fn from_index(i: u32) -> Option<Stage> {
         Stage::ALL.get(i as usize).copied()
     }
 
+    /// The stage whose [`Stage::as_str`] is `s`, if any.
     pub fn parse(s: &str) -> Option<Stage> {
         Stage::ALL.into_iter().find(|st| st.as_str() == s)
     }
@@ -73,11 +82,15 @@ impl Stage {
 #[repr(C)]
 #[type_name("x2c::StageTimes/v1")]
 pub struct StageTimes {
+    /// When the stage took the message from its input (capture: when it began the frame); 0 =
+    /// not stamped (yet).
     pub recv_ns: u64,
+    /// When the stage finished its work on the message and handed it on; 0 = not stamped (yet).
     pub done_ns: u64,
 }
 
 impl StageTimes {
+    /// The stage's own compute, ns: `done_ns - recv_ns` (0 until `done_ns` is stamped).
     pub fn compute_ns(&self) -> u64 {
         self.done_ns.saturating_sub(self.recv_ns)
     }
@@ -99,6 +112,7 @@ pub enum PixelFormat {
 }
 
 impl PixelFormat {
+    /// The format a [`FrameHeader::pixel_format`] value names; `None` for an unknown value.
     pub fn from_u32(v: u32) -> Option<PixelFormat> {
         match v {
             1 => Some(PixelFormat::Rgb8),
@@ -106,6 +120,7 @@ impl PixelFormat {
         }
     }
 
+    /// Bytes of one pixel.
     pub fn bytes_per_pixel(self) -> usize {
         match self {
             PixelFormat::Rgb8 => 3,
@@ -126,13 +141,17 @@ pub const FLAG_NO_FACE: u32 = 2;
 #[repr(C)]
 #[type_name("x2c::FrameHeader/v1")]
 pub struct FrameHeader {
+    /// The capture run the frame belongs to: new each time a capture process starts.
     pub stream_id: u64,
+    /// Frame number within the stream, from 0.
     pub seq: u64,
     /// When the source produced the frame (monotonic ns).
     pub capture_ns: u64,
     /// Per-stage times, indexed by [`Stage::index`].
     pub stages: [StageTimes; 4],
+    /// Image width in pixels.
     pub width: u32,
+    /// Image height in pixels (rows).
     pub height: u32,
     /// Bytes from one row to the next (>= width * bytes per pixel).
     pub stride: u32,
@@ -140,6 +159,7 @@ pub struct FrameHeader {
     pub pixel_format: u32,
     /// `FLAG_*` bits.
     pub flags: u32,
+    /// Explicit padding (the layout has no implicit padding); always 0.
     pub _reserved: u32,
 }
 
@@ -149,6 +169,7 @@ impl FrameHeader {
         self.stride as usize * self.height as usize
     }
 
+    /// The frame carries [`FLAG_LAST`]: its source produces no more.
     pub fn is_last(&self) -> bool {
         self.flags & FLAG_LAST != 0
     }
@@ -183,13 +204,21 @@ pub fn read_fixed_str(b: &[u8]) -> String {
 #[repr(C)]
 #[type_name("x2c::ControlMsg/v1")]
 pub struct ControlMsg {
+    /// The source frame's stream: a control vector keeps its frame's id.
     pub stream_id: u64,
+    /// The source frame's seq.
     pub seq: u64,
+    /// The source frame's capture time (monotonic ns), for end-to-end latency.
     pub capture_ns: u64,
+    /// The frame's per-stage times, with regress's own filled in (indexed by [`Stage::index`]).
     pub stages: [StageTimes; 4],
+    /// The 30 control values, canonical order and units ([`crate::schema`]).
     pub values: [f32; NUM_CONTROLS],
+    /// Bit i set: `values[i]` is usable ([`ALL_VALID`]: all are).
     pub valid_mask: u32,
+    /// `FLAG_*` bits of the source frame that still apply (regress keeps [`FLAG_LAST`]).
     pub flags: u32,
+    /// The model that produced the values (its contract's `model_id`, NUL padded).
     pub model_id: [u8; MODEL_ID_LEN],
 }
 
@@ -197,9 +226,11 @@ pub struct ControlMsg {
 pub const ALL_VALID: u32 = (1 << NUM_CONTROLS) - 1;
 
 impl ControlMsg {
+    /// Whether control `i` (canonical index) is usable.
     pub fn is_valid(&self, i: usize) -> bool {
         self.valid_mask & (1 << i) != 0
     }
+    /// The vector comes from its source's last frame ([`FLAG_LAST`]).
     pub fn is_last(&self) -> bool {
         self.flags & FLAG_LAST != 0
     }
@@ -211,8 +242,11 @@ impl ControlMsg {
 #[repr(C)]
 #[type_name("x2c::GroundTruthMsg/v1")]
 pub struct GroundTruthMsg {
+    /// The frame's stream, as in its [`FrameHeader`].
     pub stream_id: u64,
+    /// The frame's seq.
     pub seq: u64,
+    /// The controls the source rendered, canonical order and units.
     pub values: [f32; NUM_CONTROLS],
 }
 
@@ -221,17 +255,22 @@ pub struct GroundTruthMsg {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum StageState {
+    /// Started, not yet ready (loading, connecting); also what an unknown value reads as.
     Starting = 0,
     /// Loaded, connected and waiting for input.
     Ready = 1,
+    /// Working on its input.
     Running = 2,
     /// Forwarded the last frame of a finite source.
     Finished = 3,
+    /// Leaving (the actuator's stop sequence, a bridge shutting down).
     Stopping = 4,
+    /// Hit an error it cannot run on.
     Failed = 5,
 }
 
 impl StageState {
+    /// The state a [`Telemetry::state`] value names (unknown values read as `Starting`).
     pub fn from_u32(v: u32) -> StageState {
         match v {
             1 => StageState::Ready,
@@ -242,6 +281,7 @@ impl StageState {
             _ => StageState::Starting,
         }
     }
+    /// Lower-case name (the serde spelling).
     pub fn as_str(self) -> &'static str {
         match self {
             StageState::Starting => "starting",
@@ -259,9 +299,13 @@ impl StageState {
 #[repr(C)]
 #[type_name("x2c::LatencyUs/v1")]
 pub struct LatencyUs {
+    /// Median over the window, µs.
     pub p50: u32,
+    /// 99th percentile over the window, µs.
     pub p99: u32,
+    /// Largest ever recorded (not only in the window), µs.
     pub max: u32,
+    /// Samples recorded in all (saturates at `u32::MAX`).
     pub count: u32,
 }
 
@@ -274,23 +318,29 @@ pub struct Telemetry {
     pub stage: u32,
     /// [`StageState`] as u32.
     pub state: u32,
+    /// The stage's process id (on `host`).
     pub pid: u32,
     /// Incremented by the supervisor each time it (re)starts this stage.
     pub generation: u32,
+    /// When this was published (monotonic ns of the stage's host; a bridge shifts it).
     pub published_ns: u64,
     /// Messages received / published by the stage.
     pub frames_in: u64,
+    /// Messages published by the stage.
     pub frames_out: u64,
     /// Messages lost before or inside this stage (sequence gaps seen on input, plus any
     /// the stage discarded itself, e.g. newest-wins skipping in realtime mode).
     pub dropped: u64,
     /// Messages a downstream consumer could not take within the bounded wait (lossless mode).
     pub undelivered: u64,
+    /// Errors the stage logged and ran on (a failed receive, log write or publish).
     pub errors: u64,
     /// Actuator: control vectors ignored because they came from another process than the
     /// regress stage its supervisor started (a second publisher on the controls service).
     pub foreign: u64,
+    /// Messages received per second since the previous telemetry.
     pub rate_in_hz: f32,
+    /// Messages published per second since the previous telemetry.
     pub rate_out_hz: f32,
     /// The stage's own compute per message.
     pub compute: LatencyUs,
@@ -298,11 +348,16 @@ pub struct Telemetry {
     pub since_capture: LatencyUs,
     /// `since_capture` minus the upstream stages' own compute: transport and waiting.
     pub overhead: LatencyUs,
+    /// Resident memory of the stage process, bytes.
     pub rss_bytes: u64,
+    /// Stream of the message handled last.
     pub stream_id: u64,
+    /// Seq of the message handled last (0 before the first).
     pub last_seq: u64,
     /// Sequence number of the first frame this process handled (u64::MAX = none yet).
     pub first_seq: u64,
+    /// The model the stage runs (regress: its contract's id; warp: `liveportrait` or
+    /// `passthrough`), NUL padded.
     pub model_id: [u8; MODEL_ID_LEN],
     /// The host the stage runs on (`[hosts]`; empty on a single-host set): pids collide
     /// across machines, `(host, pid)` does not.
@@ -310,6 +365,7 @@ pub struct Telemetry {
 }
 
 impl Telemetry {
+    /// This process's telemetry as `stage`: state `Starting`, counters 0, no frame handled yet.
     pub fn new(stage: Stage, generation: u32) -> Telemetry {
         Telemetry {
             stage: stage as u32,
@@ -336,6 +392,7 @@ impl Telemetry {
             host: [0; HOST_LEN],
         }
     }
+    /// The `state` field as a [`StageState`].
     pub fn state(&self) -> StageState {
         StageState::from_u32(self.state)
     }
@@ -370,6 +427,7 @@ pub enum ControlKind {
     Handover = 12,
 }
 
+/// A request on a stage's control channel, answered with a [`ControlResponse`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("x2c::ControlRequest/v3")]
@@ -379,12 +437,15 @@ pub struct ControlRequest {
     /// Only the stage process with this pid acts (0 = any). During a swap two processes of
     /// one stage serve the same control service.
     pub target_pid: u32,
+    /// `Drain` and `Resume`: the handover seq (the replacement's first); 0 for the other kinds.
     pub arg: u64,
     /// The host of `target_pid` (empty = this host): pids collide across machines.
     pub target_host: [u8; HOST_LEN],
 }
 
 impl ControlRequest {
+    /// A request of `kind` for process `target_pid` (0 = any); no host named (see
+    /// [`ControlRequest::on_host`]).
     pub fn new(kind: ControlKind, target_pid: u32, arg: u64) -> ControlRequest {
         ControlRequest {
             kind: kind as u32,
@@ -403,6 +464,7 @@ impl ControlRequest {
     }
 }
 
+/// A stage's answer to a [`ControlRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("x2c::ControlResponse/v1")]
@@ -411,8 +473,11 @@ pub struct ControlResponse {
     pub ok: u32,
     /// [`StageState`] as u32.
     pub state: u32,
+    /// The answering process: during a swap two processes serve one stage.
     pub pid: u32,
+    /// Explicit padding before `last_seq`; always 0.
     pub _reserved: u32,
+    /// Seq of the message the stage handled last ([`Telemetry::last_seq`]).
     pub last_seq: u64,
 }
 
@@ -444,14 +509,18 @@ pub struct SwapRequest {
     pub path: [u8; SWAP_PATH_LEN],
 }
 
+/// The supervisor's answer to a [`SwapRequest`].
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
 #[type_name("x2c::SwapResponse/v1")]
 pub struct SwapResponse {
     /// 1 = the replacement runs, 0 = refused (the old stage keeps running).
     pub ok: u32,
+    /// The process that was replaced.
     pub old_pid: u32,
+    /// The replacement process.
     pub new_pid: u32,
+    /// The replacement's generation (its start count, as in its telemetry).
     pub generation: u32,
     /// The handover point: the replacement handles frames from this seq on.
     pub handover_seq: u64,
@@ -473,7 +542,9 @@ pub struct RelayControl {
     pub id: u64,
     /// [`Stage`] as u32.
     pub stage: u32,
+    /// Explicit padding before `req`; always 0.
     pub _reserved: u32,
+    /// The request; its `target_host` names the stage's host.
     pub req: ControlRequest,
 }
 
@@ -485,11 +556,13 @@ pub struct RelayControl {
 pub struct RelaySwap {
     /// As [`RelayControl::id`].
     pub id: u64,
+    /// The swap request for the other host's supervisor.
     pub req: SwapRequest,
 }
 
 /// The requests a relay service carries: each has an id, acted on once.
 pub trait RelayRequest: Copy {
+    /// The request's id: every copy of one request carries it, and it is acted on once.
     fn id(&self) -> u64;
 }
 
@@ -519,10 +592,13 @@ pub const RELAY_MESSAGE_LEN: usize = 240;
 #[repr(C)]
 #[type_name("x2c::RelayControlAnswer/v1")]
 pub struct RelayControlAnswer {
+    /// [`RELAY_TAKEN`] or [`RELAY_DONE`].
     pub phase: u32,
     /// 1 = `resp` is the stage's own answer; 0 = not delivered (see `message`).
     pub delivered: u32,
+    /// The stage's response (when `delivered` = 1).
     pub resp: ControlResponse,
+    /// Why it was not delivered (UTF-8, NUL padded).
     pub message: [u8; RELAY_MESSAGE_LEN],
 }
 
@@ -533,13 +609,17 @@ pub struct RelayControlAnswer {
 #[repr(C)]
 #[type_name("x2c::RelaySwapAnswer/v1")]
 pub struct RelaySwapAnswer {
+    /// [`RELAY_TAKEN`] or [`RELAY_DONE`].
     pub phase: u32,
+    /// 1 = `resp` is the other host's supervisor's own answer; 0 = not delivered.
     pub delivered: u32,
+    /// The supervisor's response, or (not delivered) a refusal whose `message` says why.
     pub resp: SwapResponse,
 }
 
 /// The answers a relay service carries: a phase and whether the far end answered.
 pub trait RelayAnswer: Copy {
+    /// [`RELAY_TAKEN`] or [`RELAY_DONE`].
     fn phase(&self) -> u32;
     /// The answer of a relay thread that could not deliver: `why`.
     fn not_delivered(why: &str) -> Self;
@@ -648,6 +728,7 @@ pub struct TickMsg {
     pub t_ns: u64,
     /// The newest control vector the command follows (`u64::MAX`: none yet).
     pub stream_id: u64,
+    /// That vector's seq; `u64::MAX` while no vector is followed ([`TickMsg::source`]).
     pub last_seq: u64,
     /// That vector's capture time stamp (capture -> actuate latency: `t_ns - capture_ns`).
     pub capture_ns: u64,
@@ -659,6 +740,7 @@ pub struct TickMsg {
     /// When this actuator started publishing ticks (CLOCK_MONOTONIC ns): a reader that
     /// subscribed before it knows that every one of its vectors is for it to see.
     pub started_ns: u64,
+    /// The actuator's process id.
     pub pid: u32,
     /// `TICK_*` bits.
     pub flags: u32,
@@ -667,9 +749,11 @@ pub struct TickMsg {
 }
 
 impl TickMsg {
+    /// The input is stale at this tick ([`TICK_STALE`]): the command eases to neutral.
     pub fn stale(&self) -> bool {
         self.flags & TICK_STALE != 0
     }
+    /// The e-stop is latched at this tick ([`TICK_ESTOP`]): the command is held.
     pub fn estop(&self) -> bool {
         self.flags & TICK_ESTOP != 0
     }
@@ -685,11 +769,15 @@ impl TickMsg {
 #[repr(C)]
 #[type_name("x2c::ActuatorTelemetry/v2")]
 pub struct ActuatorTelemetry {
+    /// The actuator's process id.
     pub pid: u32,
     /// `ACT_*` bits.
     pub flags: u32,
+    /// When this was published (monotonic ns; a bridge shifts it).
     pub published_ns: u64,
+    /// Ticks run since the actuator started.
     pub ticks: u64,
+    /// Failed writes to the link since start.
     pub link_errors: u64,
     /// `LINK_*`: what the robot actually gets.
     pub link_state: u32,
@@ -701,11 +789,13 @@ pub struct ActuatorTelemetry {
     pub log_errors: u64,
     /// Bit i: control i was clamped on the last tick / held (invalid input).
     pub clamped_mask: u32,
+    /// Bit i: control i is held at its last value (its newest input was invalid).
     pub held_mask: u32,
     /// The last command sent, canonical order and units.
     pub command: [f32; NUM_CONTROLS],
     /// The effective safety range per control (for limit markers).
     pub safety_min: [f32; NUM_CONTROLS],
+    /// The effective safety maximum per control (`safety_min` is the minimum).
     pub safety_max: [f32; NUM_CONTROLS],
     /// Link description, e.g. "serial /dev/ttyUSB0 1000000 baud".
     pub link: [u8; MODEL_ID_LEN],
@@ -725,6 +815,7 @@ pub const EVENT_TEXT_LEN: usize = 240;
 #[repr(C)]
 #[type_name("x2c::EventMsg/v2")]
 pub struct EventMsg {
+    /// When it happened (monotonic ns of the writing host; a bridge shifts it).
     pub t_ns: u64,
     /// The writing host's boot (`/proc/sys/kernel/random/boot_id`, 16 bytes).
     pub boot: [u8; 16],
@@ -732,6 +823,7 @@ pub struct EventMsg {
     pub log_id: u64,
     /// 1, 2, 3 ... within the run.
     pub index: u64,
+    /// What happened, UTF-8, NUL padded.
     pub text: [u8; EVENT_TEXT_LEN],
 }
 
@@ -782,10 +874,15 @@ pub const PREVIEW_MAX_SIDE: usize = 64;
 #[repr(C)]
 #[type_name("x2c::PreviewMsg/v1")]
 pub struct PreviewMsg {
+    /// The frame's stream.
     pub stream_id: u64,
+    /// The frame's seq.
     pub seq: u64,
+    /// The frame's capture time (monotonic ns).
     pub capture_ns: u64,
+    /// Thumbnail width in pixels, at most [`PREVIEW_MAX_SIDE`] (0: empty).
     pub width: u32,
+    /// Thumbnail height in pixels, at most [`PREVIEW_MAX_SIDE`] (0: empty).
     pub height: u32,
     /// Row-major RGB, `width * height * 3` bytes used.
     pub rgb: [u8; PREVIEW_MAX_SIDE * PREVIEW_MAX_SIDE * 3],
@@ -974,10 +1071,13 @@ mod tests {
 #[repr(C)]
 #[type_name("x2c::BridgeTelemetry/v2")]
 pub struct BridgeTelemetry {
+    /// The bridge's host (its `[hosts]` name, NUL padded).
     pub host: [u8; HOST_LEN],
+    /// The bridge's process id (on `host`).
     pub pid: u32,
     /// [`StageState`] as u32 (`Running` once every peer's clock is known well enough).
     pub state: u32,
+    /// When this was published (monotonic ns of `host`; shifted where it is carried to).
     pub published_ns: u64,
     /// Zenoh sessions to other hosts that are up now.
     pub peers: u32,
@@ -985,8 +1085,11 @@ pub struct BridgeTelemetry {
     pub streams: u32,
     /// Messages sent to / received from other hosts.
     pub sent: u64,
+    /// Messages received from other hosts.
     pub received: u64,
+    /// Bytes sent to other hosts.
     pub bytes_sent: u64,
+    /// Bytes received from other hosts.
     pub bytes_received: u64,
     /// Sequence gaps seen on arrival: messages that left the other host and never came.
     pub lost: u64,
@@ -1003,6 +1106,7 @@ pub struct BridgeTelemetry {
     /// Peer clock minus this host's clock (monotonic ns), and the estimate's uncertainty
     /// (half the best round trip): stamps from the peer are shifted by `-clock_offset_ns`.
     pub clock_offset_ns: i64,
+    /// Uncertainty of `clock_offset_ns`, ns; `u64::MAX` = no estimate yet.
     pub clock_uncertainty_ns: u64,
     /// Bytes per second sent plus received over the last telemetry period.
     pub bytes_per_s: f64,
@@ -1021,10 +1125,12 @@ pub struct BridgeTelemetry {
     /// Clock steps detected (a peer's clock jumped: suspend, VM pause): the estimate was
     /// restarted and stamped data held meanwhile.
     pub clock_steps: u32,
+    /// Explicit padding (the layout has no implicit padding); always 0.
     pub _reserved: u32,
 }
 
 impl BridgeTelemetry {
+    /// This process's telemetry as the bridge of `host`: `Starting`, counters 0, no clock estimate.
     pub fn new(host: &str) -> BridgeTelemetry {
         BridgeTelemetry {
             host: fixed_str(host),
@@ -1069,6 +1175,7 @@ pub fn shift_ns(t_ns: u64, delta_ns: i64) -> u64 {
 /// Messages that carry monotonic stamps of the host that wrote them. A bridge moves them into
 /// the receiving host's clock: two machines' monotonic clocks do not subtract.
 pub trait Stamped {
+    /// Adds `delta_ns` to every monotonic stamp of the message (0, "not stamped", stays 0).
     fn shift_stamps(&mut self, delta_ns: i64);
 }
 

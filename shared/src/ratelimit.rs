@@ -4,6 +4,7 @@
 
 use std::time::{Duration, Instant};
 
+/// Lets one log line through per `period` and counts the occurrences held back in between.
 #[derive(Debug, Clone)]
 pub struct Every {
     period: Duration,
@@ -12,6 +13,7 @@ pub struct Every {
 }
 
 impl Every {
+    /// A limiter that lets the first occurrence through at once, then one per `period`.
     pub fn new(period: Duration) -> Every {
         Every {
             period,

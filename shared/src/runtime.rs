@@ -69,10 +69,12 @@ pub fn install_signal_handlers() {
     }
 }
 
+/// True once SIGINT or SIGTERM arrived or [`request_stop`] was called.
 pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
 }
 
+/// Asks the stage loop to stop, as a signal does (it finishes the message in hand).
 pub fn request_stop() {
     STOP.store(true, Ordering::SeqCst);
 }
@@ -105,7 +107,11 @@ fn rss_of(path: &str) -> u64 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SeqVerdict {
     /// New; `gap` earlier frames of this stream never arrived.
-    New { gap: u64 },
+    New {
+        /// Seqs skipped between the newest earlier frame and this one (a stream's first
+        /// frame: every seq before it).
+        gap: u64,
+    },
     /// Already seen (e.g. sent twice during a handover): skip it.
     Duplicate,
     /// Not seen before but older than the newest: during a handover two processes publish
@@ -130,6 +136,7 @@ pub struct SeqTracker {
 }
 
 impl SeqTracker {
+    /// Classifies frame `(stream_id, seq)` and marks it seen; a new `stream_id` starts over.
     pub fn observe(&mut self, stream_id: u64, seq: u64) -> SeqVerdict {
         let Some(last) = self.last.filter(|_| stream_id == self.stream_id) else {
             self.stream_id = stream_id;
@@ -167,22 +174,33 @@ impl SeqTracker {
     }
 }
 
+/// Why a stage could not start ([`StageRuntime::start`]).
 #[derive(Debug, thiserror::Error)]
 pub enum RuntimeError {
+    /// The config file could not be loaded.
     #[error(transparent)]
     Config(#[from] ConfigError),
+    /// The bus could not be opened, or a port of it made.
     #[error(transparent)]
     Bus(#[from] BusError),
 }
 
 /// A stage's bus connection plus its telemetry and control duties.
 pub struct StageRuntime {
+    /// The stage this process runs.
     pub stage: Stage,
+    /// The pipeline config, with `local_host` set to this stage's host.
     pub config: PipelineConfig,
+    /// This process's bus connection (on its host's shared-memory domain).
     pub bus: Bus,
+    /// What the stage publishes: the stage loop updates the counters, [`StageRuntime::publish`]
+    /// the rates, latencies and memory.
     pub telemetry: Telemetry,
+    /// The stage's own compute per message (the last 4096).
     pub compute: LatencyWindow,
+    /// Capture to this stage's receipt, per message (the last 4096).
     pub since_capture: LatencyWindow,
+    /// `since_capture` minus the upstream stages' compute: transport and waiting (the last 4096).
     pub overhead: LatencyWindow,
     tx: Sender<Telemetry>,
     server: ControlServer,
@@ -213,6 +231,8 @@ impl StageRuntime {
         Ok(tx)
     }
 
+    /// Starts a stage: installs the signal handlers, loads `args.config`, opens the bus on the
+    /// stage's host and publishes its first telemetry (`Starting`).
     pub fn start(stage: Stage, args: &StageArgs) -> Result<StageRuntime, RuntimeError> {
         install_signal_handlers();
         let mut config = PipelineConfig::load(&args.config)?;
@@ -253,6 +273,7 @@ impl StageRuntime {
         Ok(rt)
     }
 
+    /// Sets the reported life-cycle state; a change is published at once.
     pub fn set_state(&mut self, s: StageState) {
         if self.telemetry.state != s as u32 {
             self.telemetry.state = s as u32;
@@ -260,6 +281,7 @@ impl StageRuntime {
         }
     }
 
+    /// Sets the model id reported in telemetry (cut to [`crate::msg::MODEL_ID_LEN`] bytes).
     pub fn set_model_id(&mut self, id: &str) {
         self.telemetry.model_id = fixed_str(id);
     }
@@ -436,6 +458,7 @@ mod tests {
 #[derive(Debug, clap::Parser)]
 #[command(about = "An x2c pipeline stage (normally started by `x2c up`)")]
 pub struct StageCli {
+    /// The options every stage takes.
     #[command(flatten)]
     pub args: StageArgs,
 }

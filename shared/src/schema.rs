@@ -19,16 +19,24 @@ const CONTROLS_CSV: &str = include_str!("../data/controls.csv");
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Group {
+    /// Eyebrows (inner and outer, left and right).
     Brow,
+    /// Upper and lower eyelids.
     Eyelid,
+    /// Gaze direction (Gaze Target Phi, Gaze Target Theta).
     Gaze,
+    /// Nose Wrinkle.
     Nose,
+    /// Jaw and lips.
     Mouth,
+    /// Head pitch, roll and yaw.
     Head,
+    /// Neck pitch and roll.
     Neck,
 }
 
 impl Group {
+    /// Lower-case name, as in controls.csv and serde.
     pub fn as_str(self) -> &'static str {
         match self {
             Group::Brow => "brow",
@@ -53,6 +61,7 @@ pub enum Unit {
 }
 
 impl Unit {
+    /// The spelling in controls.csv and model contracts (`unit`, `rad`).
     pub fn as_str(self) -> &'static str {
         match self {
             Unit::Unit => "unit",
@@ -68,18 +77,27 @@ pub struct ControlSpec {
     pub index: usize,
     /// Index in the paper's tables (Jaw Pitch = 0 ... Neck Roll = 29).
     pub paper_index: usize,
+    /// Full name, e.g. "Jaw Pitch": the key in model contracts.
     pub name: &'static str,
+    /// Short name, e.g. "JP".
     pub abbrev: &'static str,
+    /// Body part it belongs to.
     pub group: Group,
+    /// Unit of its values.
     pub unit: Unit,
     /// Legal range (the paper's), in `unit`.
     pub min: f32,
+    /// Upper end of the legal range, in `unit` (`min` is the lower end).
     pub max: f32,
+    /// Resting value (the robot's neutral pose), in `unit`.
     pub neutral: f32,
     /// Statistics of the 100,000 X2C labels (paper Table 3).
     pub mean: f32,
+    /// Standard deviation of the labels.
     pub std: f32,
+    /// Smallest value in the labels.
     pub seen_min: f32,
+    /// Largest value in the labels.
     pub seen_max: f32,
 }
 
@@ -94,6 +112,7 @@ impl ControlSpec {
         v.clamp(self.min, self.max)
     }
 
+    /// Whether `v` is finite and inside the legal range.
     pub fn contains(&self, v: f32) -> bool {
         v.is_finite() && v >= self.min && v <= self.max
     }
@@ -157,7 +176,9 @@ pub fn deg_to_rad_where_angle(v: &mut [f32; NUM_CONTROLS]) {
 #[derive(Debug, thiserror::Error)]
 #[error("controls.csv line {line}: {msg}")]
 pub struct TableError {
+    /// 1-based line of controls.csv (0: the table as a whole, e.g. a control is missing).
     pub line: usize,
+    /// What is wrong.
     pub msg: String,
 }
 

@@ -15,6 +15,7 @@ pub struct LatencyWindow {
 }
 
 impl LatencyWindow {
+    /// A window of the last `capacity` samples (at least 1), allocated now.
     pub fn new(capacity: usize) -> LatencyWindow {
         LatencyWindow {
             samples: vec![0; capacity.max(1)],
@@ -26,6 +27,7 @@ impl LatencyWindow {
         }
     }
 
+    /// Records one latency given in ns (kept as whole µs, saturating at `u32::MAX`).
     pub fn record_ns(&mut self, ns: u64) {
         let us = (ns / 1000).min(u32::MAX as u64) as u32;
         self.samples[self.next] = us;
@@ -80,6 +82,8 @@ pub struct RateMeter {
 }
 
 impl RateMeter {
+    /// Rate of `count` (a running total) since the previous call; the previous rate when no
+    /// time has passed, 0 on the first call.
     pub fn rate_hz(&mut self, count: u64, now_ns: u64) -> f32 {
         if self.last_ns != 0 && now_ns > self.last_ns {
             let dt = (now_ns - self.last_ns) as f64 / 1e9;

@@ -130,6 +130,7 @@ impl Bus {
         })
     }
 
+    /// Consumer of frame service `service`, read in place from shared memory.
     pub fn frame_receiver(&self, service: &str) -> Result<FrameReceiver, BusError> {
         let svc = self.frame_service(service)?;
         let subscriber = svc
@@ -176,6 +177,7 @@ impl FrameSender {
         )
     }
 
+    /// Consumers connected to this frame service now (iceoryx2's subscriber count).
     pub fn consumers(&self) -> usize {
         self.svc.dynamic_config().number_of_subscribers()
     }
@@ -272,6 +274,7 @@ pub struct RecordingTap {
 const RECORDER_CONNECT_WAIT: Duration = Duration::from_millis(250);
 
 impl RecordingTap {
+    /// True while at least one recorder is subscribed (only then does [`RecordingTap::copy`] copy).
     pub fn subscribed(&self) -> bool {
         self.svc.dynamic_config().number_of_subscribers() > 0
     }
@@ -323,6 +326,8 @@ pub type FrameSample = Sample<Ipc, [u8], FrameHeader>;
 
 type FramePort = RecvPort<Subscriber<Ipc, [u8], FrameHeader>>;
 
+/// Consumer of a frame service or a recording channel: sleeps on the service's event and reads
+/// frames in place.
 pub struct FrameReceiver {
     port: Rc<FramePort>,
     listener: Listener<Ipc>,
@@ -336,6 +341,8 @@ impl FrameReceiver {
         let _ = self.listener.timed_wait(|_| {}, timeout);
     }
 
+    /// Answers pending connection handshakes, then takes the oldest queued frame, if any (never
+    /// waits). The frame stays borrowed from shared memory while its [`FrameSample`] lives.
     pub fn try_recv(&self) -> Result<Option<FrameSample>, BusError> {
         self.port.answer();
         self.port

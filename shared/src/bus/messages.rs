@@ -92,6 +92,8 @@ impl Bus {
         self.make_sender(svc, service, false)
     }
 
+    /// Consumer of an advisory service ([`Bus::advisory_sender`]): when it falls behind it loses
+    /// the oldest messages; it never slows the sender.
     pub fn advisory_receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
         &self,
         service: &str,
@@ -128,6 +130,7 @@ impl Bus {
         self.latest_sender(&self.names.telemetry(stage), 1)
     }
 
+    /// Reader of `stage`'s telemetry; gets the latest at once (history 1).
     pub fn telemetry_receiver(&self, stage: Stage) -> Result<Receiver<Telemetry>, BusError> {
         self.latest_receiver(&self.names.telemetry(stage), 1)
     }
@@ -140,6 +143,7 @@ impl Bus {
         self.latest_sender(&self.names.bridge_telemetry(host), 1)
     }
 
+    /// Reader of `host`'s bridge telemetry (history 1).
     pub fn bridge_telemetry_receiver(
         &self,
         host: &str,
@@ -152,6 +156,7 @@ impl Bus {
         self.latest_sender(&self.names.actuator_telemetry(), 1)
     }
 
+    /// Reader of the actuator telemetry (history 1), for the monitor.
     pub fn actuator_telemetry_receiver(&self) -> Result<Receiver<ActuatorTelemetry>, BusError> {
         self.latest_receiver(&self.names.actuator_telemetry(), 1)
     }
@@ -162,6 +167,7 @@ impl Bus {
         self.latest_sender(&self.names.preview(), 1)
     }
 
+    /// Reader of the preview thumbnails (history 1), for the monitor's image view.
     pub fn preview_receiver(&self) -> Result<Receiver<PreviewMsg>, BusError> {
         self.latest_receiver(&self.names.preview(), 1)
     }
@@ -174,6 +180,7 @@ impl Bus {
         self.make_sender(self.tick_service()?, &name, false)
     }
 
+    /// Reader of the per-tick command stream; gets the current tick at once (history 1).
     pub fn tick_receiver(&self) -> Result<Receiver<TickMsg>, BusError> {
         let name = self.names.ticks();
         self.make_receiver(self.tick_service()?, &name, 1)
@@ -199,6 +206,7 @@ impl Bus {
         self.latest_sender(&self.names.events(), 16)
     }
 
+    /// Reader of this host's supervisor event log; gets the last 16 events on connecting.
     pub fn event_receiver(&self) -> Result<Receiver<EventMsg>, BusError> {
         self.latest_receiver(&self.names.events(), 16)
     }
@@ -208,6 +216,7 @@ impl Bus {
         self.latest_sender(&self.names.events_of(host), 16)
     }
 
+    /// Reader of `host`'s event log as this host's bridge delivers it (the last 16 on connecting).
     pub fn host_event_receiver(&self, host: &str) -> Result<Receiver<EventMsg>, BusError> {
         self.latest_receiver(&self.names.events_of(host), 16)
     }
@@ -294,6 +303,8 @@ pub struct Sender<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
 }
 
 impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
+    /// Sends one message and wakes the consumers. Lossless: waits, bounded by `block_timeout_ms`,
+    /// for a consumer to connect and for a full one to make room; otherwise never waits.
     pub fn send(&self, value: T) -> Result<(), BusError> {
         self.send_counted(value).map(|_| ())
     }
@@ -353,11 +364,14 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
             timeout,
         )
     }
+    /// Messages so far that a consumer did not take within the bounded wait, or that found no
+    /// consumer within it (lossless senders only; 0 for the others).
     pub fn undelivered(&self) -> u64 {
         self.undelivered.load(Ordering::Relaxed)
     }
 }
 
+/// Consumer of fixed-size messages: sleeps on the service's event and drains its queue.
 pub struct Receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
     port: Rc<RecvPort<Subscriber<Ipc, T, ()>>>,
     listener: Listener<Ipc>,
@@ -373,10 +387,13 @@ pub struct Receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
 pub struct Origin {
     /// The publisher port (unique on this host).
     pub port: u128,
+    /// The publishing process, if iceoryx2's registry still lists the port (`None`: unknown).
     pub pid: Option<u32>,
 }
 
 impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Receiver<T> {
+    /// Answers pending connection handshakes, then sleeps until a producer signals or `timeout`
+    /// passes (the kernel rounds the timeout up to its jiffies; see [`Receiver::wait_until_ns`]).
     pub fn wait(&self, timeout: Duration) {
         self.port.answer();
         let _ = self.listener.timed_wait(|_| {}, timeout);
@@ -414,6 +431,8 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Receiver<T> {
         }
     }
 
+    /// Answers pending connection handshakes, then takes the oldest queued message, if any
+    /// (never waits).
     pub fn try_recv(&self) -> Result<Option<T>, BusError> {
         self.port.answer();
         match self.port.subscriber.receive() {

@@ -38,6 +38,7 @@ use crate::msg::{
     SwapRequest, SwapResponse, Telemetry, TickMsg,
 };
 
+/// The iceoryx2 service flavour of every x2c port: inter-process, over shared memory.
 pub type Ipc = ipc::Service;
 
 /// Explicit limits of the frame services. The data segment of one publisher holds
@@ -57,9 +58,13 @@ pub mod limits {
     /// that a bridge that restarts (it held what was in flight to another host) is handed
     /// the recent vectors again on connecting; the consumer drops what it already has.
     pub const CONTROL_QUEUE: usize = 32;
+    /// Publishers per fixed-size-message service: a live producer plus its replacement in a swap.
     pub const SMALL_PUBLISHERS: usize = 2;
+    /// Consumers per control-vector or advisory (ground-truth) service.
     pub const SMALL_SUBSCRIBERS: usize = 4;
+    /// Queue per consumer of a realtime control-vector service (the oldest is overwritten).
     pub const SMALL_BUFFER: usize = 16;
+    /// Readers per latest-only service (telemetry, previews, events) and of the tick stream.
     pub const TELEMETRY_SUBSCRIBERS: usize = 8;
     /// Ticks a reader of the per-tick stream may fall behind before the oldest are overwritten
     /// (1.3 s at 50 Hz).
@@ -70,21 +75,39 @@ pub mod limits {
     pub const RECORDING_BUFFER: usize = 4;
     /// Every subscriber notifies `<service>/connected` (telemetry has up to 8 readers).
     pub const EVENT_NOTIFIERS: usize = 16;
+    /// Listeners per event service: the consumers that sleep on one service's wake-ups.
     pub const EVENT_LISTENERS: usize = 8;
 }
 
+/// Errors of the bus layer.
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
+    /// An iceoryx2 call failed: making or using `what` on `service`.
     #[error("iceoryx2 {what} `{service}`: {detail}")]
     Service {
+        /// The port, service or operation, e.g. `publisher`, `send`, `event service`.
         what: &'static str,
+        /// The service name (empty where the failing port does not know it).
         service: String,
+        /// iceoryx2's error, as its `Debug` text.
         detail: String,
     },
+    /// A producer's connection handshake: too few consumers of `service` connected in time.
     #[error("no consumer connected to `{service}` within {waited_ms} ms")]
-    NoConsumer { service: String, waited_ms: u64 },
+    NoConsumer {
+        /// The data service whose consumers were waited for.
+        service: String,
+        /// How long the producer waited, ms.
+        waited_ms: u64,
+    },
+    /// A frame longer than the `max_bytes` its [`FrameSender`] was made for.
     #[error("frame of {requested} bytes exceeds the {max} bytes this publisher was sized for")]
-    FrameTooLarge { requested: usize, max: usize },
+    FrameTooLarge {
+        /// Bytes asked for.
+        requested: usize,
+        /// The sender's `max_bytes`.
+        max: usize,
+    },
 }
 
 fn err<'a, E: std::fmt::Debug>(
@@ -165,6 +188,7 @@ impl Bus {
         })
     }
 
+    /// The service names of this bus's pipeline.
     pub fn names(&self) -> &ServiceNames {
         &self.names
     }
@@ -172,9 +196,11 @@ impl Bus {
     pub fn host(&self) -> Option<&str> {
         self.host.as_deref()
     }
+    /// The delivery mode every data service of this bus is made with.
     pub fn mode(&self) -> DeliveryMode {
         self.mode
     }
+    /// The iceoryx2 node, for callers that need its config or build ports of their own (tests).
     pub fn node(&self) -> &Node<Ipc> {
         &self.node
     }

@@ -9,11 +9,13 @@ pub struct ServiceNames {
 }
 
 impl ServiceNames {
+    /// The names of pipeline `pipeline` (a name [`crate::config::validate_pipeline_name`] accepts).
     pub fn new(pipeline: &str) -> ServiceNames {
         ServiceNames {
             pipeline: pipeline.to_string(),
         }
     }
+    /// The pipeline these names belong to (the `<pipeline>` of `x2c/<pipeline>/...`).
     pub fn pipeline(&self) -> &str {
         &self.pipeline
     }
@@ -36,9 +38,12 @@ impl ServiceNames {
     pub fn truth(&self) -> String {
         self.topic("truth")
     }
+    /// A stage's telemetry (`msg::Telemetry`): `x2c/<p>/telemetry/<stage>`.
     pub fn telemetry(&self, stage: Stage) -> String {
         self.topic(&format!("telemetry/{}", stage.as_str()))
     }
+    /// A stage's control channel (request-response, `msg::ControlRequest`):
+    /// `x2c/<p>/control/<stage>`.
     pub fn control(&self, stage: Stage) -> String {
         self.topic(&format!("control/{}", stage.as_str()))
     }
@@ -133,6 +138,7 @@ impl ServiceNames {
         self.topic(&format!("relay/{}", kind.as_str()))
     }
 
+    /// The event service (wake-ups) that goes with data service `data_service`.
     pub fn event(data_service: &str) -> String {
         format!("{data_service}/event")
     }
@@ -159,6 +165,8 @@ pub enum RelayKind {
 }
 
 impl RelayKind {
+    /// The `<kind>` of the relay service `x2c/<p>/relay/<kind>` and of its doorbell
+    /// `relay-<kind>.sock`.
     pub fn as_str(self) -> &'static str {
         match self {
             RelayKind::EStop => "estop",

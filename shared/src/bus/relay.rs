@@ -213,6 +213,7 @@ where
     Req: ZeroCopySend + std::fmt::Debug + Copy + 'static,
     Ans: ZeroCopySend + std::fmt::Debug + Copy + 'static,
 {
+    /// The request as the command sent it.
     pub fn request(&self) -> &Req {
         self.active.payload()
     }

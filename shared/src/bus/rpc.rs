@@ -260,6 +260,7 @@ pub struct SwapTicket {
 }
 
 impl SwapTicket {
+    /// The swap request as `x2c swap` sent it.
     pub fn request(&self) -> &SwapRequest {
         self.active.payload()
     }
