@@ -408,4 +408,52 @@ mod tests {
             Err(ContractError::Json(_))
         ));
     }
+
+    /// The fixtures the Python validator's tests run too (`train/tests/test_contract_fixtures.py`):
+    /// every valid one accepted; every invalid one refused, and where the refusal is a rule of
+    /// `validate` (not a type or shape that serde refuses) it names the field the file name
+    /// gives (`<field>--<why>.json`).
+    #[test]
+    fn the_shared_fixtures() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/contracts");
+        let read = |kind: &str| -> Vec<(String, String)> {
+            let mut v: Vec<_> = std::fs::read_dir(dir.join(kind))
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .filter(|p| p.extension().is_some_and(|x| x == "json"))
+                .map(|p| {
+                    let stem = p.file_stem().unwrap().to_string_lossy().into_owned();
+                    (stem, std::fs::read_to_string(&p).unwrap())
+                })
+                .collect();
+            v.sort();
+            v
+        };
+        let valid = read("valid");
+        assert!(valid.len() >= 4);
+        for (name, text) in &valid {
+            if let Err(e) = ModelContract::from_json(text) {
+                panic!("{name}: {e}");
+            }
+        }
+        let invalid = read("invalid");
+        assert!(invalid.len() >= 20);
+        let mut by_rule = 0;
+        for (name, text) in &invalid {
+            let field = name.split_once("--").map_or(name.as_str(), |(f, _)| f);
+            match ModelContract::from_json(text) {
+                Ok(_) => panic!("{name}: accepted"),
+                Err(ContractError::Field { field: f, .. }) => {
+                    assert_eq!(f, field, "{name}");
+                    by_rule += 1;
+                }
+                Err(ContractError::Version { .. }) => {
+                    assert_eq!(field, "contract_version", "{name}");
+                    by_rule += 1;
+                }
+                Err(ContractError::Json(_)) | Err(ContractError::Missing) => {}
+            }
+        }
+        assert!(by_rule >= 12, "{by_rule} refusals by rule");
+    }
 }

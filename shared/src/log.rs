@@ -132,7 +132,18 @@ pub fn level_of(line: &str) -> Option<tracing::Level> {
 /// Logs a line a child process wrote to stderr (the caller enters the child's span): its level
 /// and message go through this process's log, so the supervisor's stderr is one format; a line
 /// the child did not write through its log (a panic, a library's own output) is a warning.
+///
+/// In JSON, a child's own JSON line is written through whole instead: it already names its
+/// process (its `span`: pipeline, stage, pid, generation) and carries its numbers as
+/// `fields`, which re-logging its message alone would lose (the child's `RUST_LOG`, inherited,
+/// has filtered it already).
 pub fn relay(line: &str) {
+    let line = line.trim_end();
+    if FORMAT.get() == Some(&LogFormat::Json) && is_log_object(line) {
+        use std::io::Write;
+        let _ = writeln!(std::io::stderr().lock(), "{line}");
+        return;
+    }
     let msg = message_of(line);
     match level_of(line).unwrap_or(tracing::Level::WARN) {
         tracing::Level::ERROR => tracing::error!("{msg}"),
@@ -141,6 +152,15 @@ pub fn relay(line: &str) {
         tracing::Level::DEBUG => tracing::debug!("{msg}"),
         _ => tracing::trace!("{msg}"),
     }
+}
+
+/// True for one JSON object with a level, a time stamp and a span: a line of an x2c process's
+/// JSON log.
+fn is_log_object(line: &str) -> bool {
+    line.starts_with('{')
+        && serde_json::from_str::<serde_json::Value>(line).is_ok_and(|v| {
+            v["level"].is_string() && v["timestamp"].is_string() && v["span"].is_object()
+        })
 }
 
 /// The message of one stderr line of an x2c process, without time stamp, level and span (for

@@ -7,7 +7,7 @@ mod trust;
 use std::io::{Read, Write};
 use std::net::{Shutdown, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -230,6 +230,129 @@ fn status(cfg: &Path, host: &str) -> serde_json::Value {
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Every command that reads `[hosts]` (or takes `--host`) refuses a bad entry with exit 78
+/// (permanent: a restart cannot fix it), whichever command it is: a plain-tcp endpoint off
+/// loopback in the file, a `--host` the file does not name, and a host name that breaks the
+/// naming rule.
+#[test]
+fn a_bad_hosts_entry_exits_78_from_every_command_that_reads_it() {
+    let _machine = machine(Share::Half);
+    let [a, b] = free_ports::<2>();
+    let t = two_hosts("hosts-78", "lossless", 10, 30.0, None, [a, b], "");
+    let text = std::fs::read_to_string(&t.config).unwrap();
+    let lan = t.dir.join("lan.toml");
+    std::fs::write(
+        &lan,
+        text.replace(&format!("tcp/127.0.0.1:{b}"), "tcp/10.1.2.3:7447"),
+    )
+    .unwrap();
+    let model = repo().join("models/x2c-untrained-tiny.onnx");
+    let video = t.dir.join("never.mp4");
+    let bridge = std::path::Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-bridge");
+    // (what is bad, the config, the --host): each command gets all three.
+    let cases = [
+        ("plain tcp off loopback", &lan, "robot", "loopback only"),
+        (
+            "a host the file does not name",
+            &t.config,
+            "gpu",
+            "no such host",
+        ),
+    ];
+    let mut ran = 0;
+    for (what, cfg, host, says) in cases {
+        let cfg = cfg.to_str().unwrap();
+        let commands: Vec<(&str, Command)> = vec![
+            (
+                "up",
+                cmd_of(x2c(), &["up", "--config", cfg, "--host", host]),
+            ),
+            (
+                "down",
+                cmd_of(x2c(), &["down", "--config", cfg, "--host", host]),
+            ),
+            (
+                "status",
+                cmd_of(x2c(), &["status", "--config", cfg, "--host", host]),
+            ),
+            (
+                "monitor",
+                cmd_of(
+                    x2c(),
+                    &[
+                        "monitor", "--json", "--once", "--config", cfg, "--host", host,
+                    ],
+                ),
+            ),
+            (
+                "estop",
+                cmd_of(x2c(), &["estop", "--config", cfg, "--host", host]),
+            ),
+            (
+                "swap --set",
+                cmd_of(
+                    x2c(),
+                    &[
+                        "swap",
+                        "regress",
+                        "--model",
+                        model.to_str().unwrap(),
+                        "--set",
+                        cfg,
+                        "--host",
+                        host,
+                    ],
+                ),
+            ),
+            (
+                "record",
+                cmd_of(
+                    x2c(),
+                    &[
+                        "record",
+                        "--config",
+                        cfg,
+                        "--host",
+                        host,
+                        "--out",
+                        video.to_str().unwrap(),
+                        "--seconds",
+                        "1",
+                    ],
+                ),
+            ),
+            (
+                "x2c-bridge",
+                cmd_of(Command::new(&bridge), &["--config", cfg, "--host", host]),
+            ),
+        ];
+        for (name, c) in commands {
+            let out = run_with_timeout(c, Duration::from_secs(60));
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(78), "{name} with {what}: {err}");
+            assert!(err.contains(says), "{name} with {what} says why: {err}");
+            ran += 1;
+        }
+    }
+    // A host name that could not be one (upper case): the commands that take a pipeline name
+    // and a host without a config check it the same way.
+    for sub in ["down", "status"] {
+        let out = run_with_timeout(
+            cmd_of(x2c(), &[sub, "--pipeline", &t.pipeline, "--host", "Robot"]),
+            Duration::from_secs(60),
+        );
+        assert_eq!(out.status.code(), Some(78), "{sub}: {out:?}");
+        ran += 1;
+    }
+    assert_eq!(ran, 2 * 8 + 2);
+    assert!(!video.exists(), "nothing was recorded");
+}
+
+fn cmd_of(mut c: Command, args: &[&str]) -> Command {
+    c.args(args);
+    c
 }
 
 #[test]

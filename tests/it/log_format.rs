@@ -50,6 +50,32 @@ fn demo_log_format_json_makes_every_stderr_line_a_json_object_with_level_time_an
         n += 1;
     }
     assert!(n > 0, "the demo logged nothing");
+    // The actuator's line a second (and one for the part-second before it stopped) carries
+    // its numbers as fields of their own: every vector the 20 frames made is counted once.
+    let seconds: Vec<serde_json::Value> = stderr
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["fields"]["message"] == "actuator: the last second")
+        .collect();
+    assert!(!seconds.is_empty(), "no per-second line:\n{stderr}");
+    for v in &seconds {
+        assert_eq!(v["span"]["stage"], "actuate", "{v}");
+        for k in [
+            "tick",
+            "ticks",
+            "vectors",
+            "stale_ticks",
+            "tick_late_max_us",
+            "link_sent",
+        ] {
+            assert!(v["fields"][k].is_u64(), "field {k} is a number: {v}");
+        }
+    }
+    let vectors: u64 = seconds
+        .iter()
+        .map(|v| v["fields"]["vectors"].as_u64().unwrap())
+        .sum();
+    assert_eq!(vectors, 20, "{seconds:?}");
     // The actuator logs its cold start; the supervisor logs the set's start.
     assert!(stages.contains("actuate"), "{stages:?}\n{stderr}");
     // The demo's own summary on stdout is untouched.

@@ -121,16 +121,60 @@ def contract(model_id, trained, backbone, height, width, training_data_hash=None
     return c
 
 
+#: The contract's fields (shared/src/contract.rs; each struct there denies unknown fields):
+#: (required, optional) per level.
+_FIELDS = {
+    "": (("contract_version", "model_id", "trained", "backbone", "input", "output"),
+         ("training_data_hash", "source_image", "source_framing")),
+    "input": (("name", "layout", "height", "width", "channel_order", "scale", "mean", "std"),
+              ("resize",)),
+    "output": (("name", "controls", "units"), ()),
+}
+
+
+def _bad(field, expected, actual):
+    raise SchemaError(f"contract field `{field}`: expected {expected}, actual {actual}")
+
+
+def _structure(c):
+    """The shape serde checks on the Rust side: every level an object with exactly its fields,
+    numbers where numbers go, three-value mean and std."""
+    for level, (required, optional) in _FIELDS.items():
+        d = c if level == "" else c.get(level)
+        where = level or "(top level)"
+        if not isinstance(d, dict):
+            _bad(where, "an object", type(d).__name__)
+        for k in required:
+            if k not in d:
+                _bad(f"{level}.{k}" if level else k, "present", "missing")
+        for k in d:
+            if k not in required and k not in optional:
+                _bad(f"{level}.{k}" if level else k, "no such field", "present")
+    if not isinstance(c["contract_version"], int) or isinstance(c["contract_version"], bool):
+        _bad("contract_version", "an integer", repr(c["contract_version"]))
+    if not isinstance(c["trained"], bool):
+        _bad("trained", "true or false", repr(c["trained"]))
+    i = c["input"]
+    for k in ("height", "width"):
+        if not isinstance(i[k], int) or isinstance(i[k], bool):
+            _bad(f"input.{k}", "an integer", repr(i[k]))
+    if not isinstance(i["scale"], (int, float)) or isinstance(i["scale"], bool):
+        _bad("input.scale", "a number", repr(i["scale"]))
+    for k in ("mean", "std"):
+        if not isinstance(i[k], list) or len(i[k]) != 3:
+            _bad(f"input.{k}", "3 numbers", repr(i[k]))
+    o = c["output"]
+    for k in ("controls", "units"):
+        if not isinstance(o[k], list) or not all(isinstance(v, str) for v in o[k]):
+            _bad(f"output.{k}", "a list of strings", repr(o[k]))
+
+
 def validate_contract(c):
-    """The checks of ModelContract::validate (Rust), so a bad contract fails at export, not at
-    deployment. Raises SchemaError naming the field."""
-    def bad(field, expected, actual):
-        raise SchemaError(f"contract field `{field}`: expected {expected}, actual {actual}")
-    known = {"contract_version", "model_id", "trained", "backbone", "training_data_hash",
-             "source_image", "source_framing", "input", "output"}
-    extra = set(c) - known
-    if extra:
-        bad("(top level)", "only contract fields", f"unknown {sorted(extra)}")
+    """The checks of ModelContract::validate (Rust) and of its types, so a bad contract fails
+    at export, not at deployment. Raises SchemaError naming the field. Both validators run the
+    same fixtures (shared/data/contracts), so they cannot drift apart unnoticed."""
+    bad = _bad
+    _structure(c)
     if c.get("source_framing") not in (None, *SOURCE_FRAMINGS):
         bad("source_framing", " or ".join(f'"{f}"' for f in SOURCE_FRAMINGS), c["source_framing"])
     if c.get("contract_version") != CONTRACT_VERSION:
@@ -147,17 +191,23 @@ def validate_contract(c):
         bad("input.channel_order", '"RGB" or "BGR"', i["channel_order"])
     if not i["scale"] > 0:
         bad("input.scale", "a positive number", i["scale"])
-    if len(i["mean"]) != 3 or len(i["std"]) != 3 or not all(s > 0 for s in i["std"]):
+    if not all(s > 0 for s in i["std"]):
         bad("input.std", "3 positive numbers", i["std"])
     o = c["output"]
-    if sorted(o["controls"]) != sorted(names()) or len(set(o["controls"])) != NUM_CONTROLS:
-        bad("output.controls", "all 30 controls exactly once", o["controls"])
+    if len(o["controls"]) != NUM_CONTROLS:
+        bad("output.controls", f"{NUM_CONTROLS} control names", f"{len(o['controls'])} names")
+    unknown = [n for n in o["controls"] if n not in names()]
+    if unknown:
+        bad("output.controls", "only x2c control names", f"unknown {unknown[0]!r}")
+    missing = [n for n in names() if n not in o["controls"]]
+    if missing:
+        bad("output.controls", "all 30 controls", f"{missing[0]!r} missing")
+    if len(o["units"]) != len(o["controls"]):
+        bad("output.units", f"{len(o['controls'])} units", f"{len(o['units'])} units")
     unit_of = {c["name"]: c["unit"] for c in controls()}
     for n, u in zip(o["controls"], o["units"]):
         if unit_of[n] != u:
             bad("output.units", unit_of[n], f"{u!r} for {n!r}")
-    if len(o["units"]) != len(o["controls"]):
-        bad("output.units", f"{len(o['controls'])} units", f"{len(o['units'])} units")
     return c
 
 

@@ -13,6 +13,7 @@ pub mod limiter;
 pub mod link;
 pub mod profile;
 pub mod replay;
+pub mod second;
 pub mod service;
 pub mod state;
 pub mod status;

@@ -199,6 +199,10 @@ struct LiveIo<'a> {
     /// Failed writes of the JSONL log (reported as the log's own state, `ACT_LOG_FAILED`).
     log_errors: u64,
     status: StatusPublisher,
+    /// The log line a second ([`crate::second`]).
+    second: crate::second::SecondLog,
+    /// The link's counters (also the status publisher's), for that line.
+    link_stats: std::sync::Arc<crate::link::writer::LinkStats>,
     /// Ground truth for the log (closed-loop error); never read by the safety path.
     truth: Option<crate::truth::Truth>,
     /// The per-tick command stream (twin, recorder, collector); `None` if it could not be
@@ -405,6 +409,7 @@ impl Io for LiveIo<'_> {
             self.error = Some(e);
         }
         self.status.update(out, consumed, self.log_errors);
+        self.second.tick(out, consumed, &self.link_stats);
         if let Some(t) = self.ticks.as_mut() {
             if !t.publish(out, self.followed, taken) {
                 self.rt.telemetry.errors += 1;
@@ -590,6 +595,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
             pending.push((event, Some(meta)));
         }
     }
+    let link_stats = writer.stats.clone();
     let status = StatusPublisher::new(
         rt,
         &profile,
@@ -623,6 +629,8 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         error: None,
         log_errors: 0,
         status,
+        second: crate::second::SecondLog::default(),
+        link_stats,
         truth,
         ticks: match rt_ticks {
             Ok(tx) => Some(tx),
@@ -646,8 +654,13 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         rt,
         mut log,
         handover,
+        second,
+        link_stats,
         ..
     } = io;
+    if let Some(t) = &report.last {
+        second.finish(t, &link_stats);
+    }
     let last = report.last.map(|t| t.command.to_vec()).unwrap_or_default();
     if handover {
         // The final state is on disk (recorded with the last tick); release the link (its
