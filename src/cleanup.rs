@@ -76,3 +76,55 @@ pub fn shm_usage(pipeline: &str) -> ShmUsage {
     }
     u
 }
+
+/// What [`remove_leftovers`] found and removed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Leftovers {
+    /// Dead nodes whose resources were reaped.
+    pub dead_nodes: usize,
+    /// iceoryx2's global management segment was removed.
+    pub global_segment: bool,
+    /// Live nodes of other processes (a monitor, a recorder): the segment is theirs too, kept.
+    pub live_nodes: usize,
+}
+
+/// After a set has stopped (`x2c up` returning, a demo's end): removes what it leaves in its
+/// domain, so `x2c down` leaves nothing in /dev/shm or the runtime directory - the resources of
+/// dead nodes, iceoryx2's global management segment (a node counter iceoryx2 creates per
+/// prefix and never removes), the configs a swap wrote (`regress.gen<N>.toml`), and the
+/// runtime directory once that was all it held (a demo's config and log stay). The state
+/// file lives elsewhere ([`x2c_shared::config::state_dir`]): it must outlive the set.
+///
+/// Nothing is removed while any process still has a live node in the domain: the segment is
+/// shared by every node of the prefix.
+pub fn remove_leftovers(domain: &str) -> Leftovers {
+    let mut out = Leftovers {
+        dead_nodes: reap_dead_nodes(domain),
+        ..Leftovers::default()
+    };
+    out.live_nodes = nodes(domain).iter().filter(|n| n.alive).count();
+    if out.live_nodes > 0 {
+        return out;
+    }
+    // SAFETY: iceoryx2 asks that no process use the domain while its segment is removed; no
+    // live node is left in it (checked just above), and every x2c process opens a node before
+    // it uses anything else. One that starts in between makes a fresh segment (a counter at 0:
+    // node ids stay unique through their pid and creation time).
+    out.global_segment = unsafe {
+        iceoryx2::testing::remove_global_mgmt_segment::<Ipc>(&iceoryx_config(domain))
+    }
+    .unwrap_or(false);
+    let dir = x2c_shared::config::runtime_dir(domain);
+    if let Ok(entries) = std::fs::read_dir(&dir) {
+        for e in entries.flatten() {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            if name.starts_with("regress.gen") && name.ends_with(".toml") {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+    // Only if empty: whatever else is there is someone's (a demo's log, a user's file).
+    let _ = std::fs::remove_dir(&dir);
+    out
+}

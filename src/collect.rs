@@ -718,6 +718,9 @@ pub fn run(o: &CollectOptions, stop: impl Fn() -> bool) -> Result<CollectReport>
         Ok(())
     })();
     sup.stop();
+    let domain = sup.config.domain();
+    drop(sup);
+    crate::cleanup::remove_leftovers(&domain);
     result?;
     report.pairs = out.pairs;
     let (lo, hi) = io.safety.unwrap_or_else(|| {

@@ -502,6 +502,9 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
     let shm = shm_usage(&sup.config.domain());
     let model_path = sup.config.regress.model.clone();
     sup.stop();
+    let domain = sup.config.domain();
+    drop(sup);
+    crate::cleanup::remove_leftovers(&domain);
     match outcome {
         Outcome::Done => {}
         Outcome::Signal => bail!("interrupted"),

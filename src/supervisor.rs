@@ -1017,7 +1017,19 @@ pub fn cli(a: UpArgs) -> Result<()> {
 /// `x2c up`: start, supervise until a signal or a stage fails for good, stop in order.
 pub fn up(config_path: &Path, host: Option<&str>) -> Result<()> {
     install_signal_handlers();
-    let mut sup = Supervisor::start_on(config_path, true, host)?;
+    let mut sup = match Supervisor::start_on(config_path, true, host) {
+        Ok(s) => s,
+        Err(e) => {
+            // What the stages that did start made (they were stopped already).
+            if let Ok(cfg) = PipelineConfig::load_on(config_path, host) {
+                crate::cleanup::remove_leftovers(&x2c_shared::bus::domain(
+                    &cfg.pipeline.name,
+                    host,
+                ));
+            }
+            return Err(e);
+        }
+    };
     tracing::info!(
         "pipeline `{}` running ({}); Ctrl-C stops it",
         sup.config.pipeline.name,
@@ -1025,6 +1037,15 @@ pub fn up(config_path: &Path, host: Option<&str>) -> Result<()> {
     );
     let outcome = sup.supervise(|_| false);
     sup.stop();
+    let domain = sup.config.domain();
+    drop(sup);
+    let left = crate::cleanup::remove_leftovers(&domain);
+    tracing::debug!(
+        dead_nodes = left.dead_nodes,
+        live_nodes = left.live_nodes,
+        global_segment = left.global_segment,
+        "leftovers of `{domain}` removed"
+    );
     match outcome {
         Outcome::StageExited {
             stage,

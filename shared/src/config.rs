@@ -367,7 +367,7 @@ pub struct ActuateSection {
     #[serde(default = "default_future_margin_ms")]
     pub future_margin_ms: u64,
     /// Where the last command, velocity and e-stop latch persist; default
-    /// `<runtime dir>/actuate.state`.
+    /// `<state dir>/actuate.state` ([`state_dir`]: it outlives `x2c down` and a reboot).
     #[serde(default)]
     pub state_file: Option<PathBuf>,
     /// Optional first-order smoothing of the targets (time constant; 0 = off).
@@ -529,7 +529,7 @@ impl PipelineConfig {
         let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
         let mut cfg = PipelineConfig::parse(&text, &abs)?;
         if cfg.regress.model.as_os_str().is_empty() {
-            let dir = cfg.runtime_dir();
+            let dir = crate::default_model::cache_dir();
             cfg.regress.model =
                 crate::default_model::install(&dir).map_err(|e| ConfigError::Invalid {
                     path: path.to_path_buf(),
@@ -655,7 +655,16 @@ impl PipelineConfig {
         self.actuate
             .state_file
             .clone()
-            .unwrap_or_else(|| self.runtime_dir().join("actuate.state"))
+            .unwrap_or_else(|| state_dir(&self.domain()).join(ACTUATE_STATE))
+    }
+
+    /// Where builds before the state directory kept the actuator's state (the runtime
+    /// directory, which a reboot or `x2c down` empties): read once, then moved.
+    pub fn legacy_actuate_state_file(&self) -> Option<PathBuf> {
+        self.actuate
+            .state_file
+            .is_none()
+            .then(|| self.runtime_dir().join(ACTUATE_STATE))
     }
 
     /// Where a loopback multi-host set keeps its generated identities (see
@@ -701,6 +710,23 @@ pub fn runtime_dir(pipeline: &str) -> PathBuf {
         None => PathBuf::from(format!("/tmp/x2c-{}", unsafe { libc::getuid() })),
     };
     base.join(pipeline)
+}
+
+/// The actuator's state file's name in [`state_dir`].
+const ACTUATE_STATE: &str = "actuate.state";
+
+/// Where a domain keeps what must outlive the set, `x2c down` and a reboot - the actuator's
+/// last command and its e-stop latch: `$XDG_STATE_HOME/x2c/<domain>`, else
+/// `$HOME/.local/state/x2c/<domain>`, else `/var/tmp/x2c-<uid>/<domain>`. Unlike the
+/// [`runtime_dir`] (pid file, doorbells: what a running set needs), which `x2c down` empties.
+pub fn state_dir(domain: &str) -> PathBuf {
+    let base = match (std::env::var_os("XDG_STATE_HOME"), std::env::var_os("HOME")) {
+        (Some(d), _) if !d.is_empty() => PathBuf::from(d).join("x2c"),
+        (_, Some(h)) if !h.is_empty() => PathBuf::from(h).join(".local/state/x2c"),
+        // SAFETY: getuid has no preconditions.
+        _ => PathBuf::from(format!("/var/tmp/x2c-{}", unsafe { libc::getuid() })),
+    };
+    base.join(domain)
 }
 
 /// One line naming the line, the key (`section.key`, from the source at the error's span)

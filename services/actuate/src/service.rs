@@ -75,6 +75,8 @@ pub struct Settings {
     pub envelope: EnvelopeConfig,
     pub link: LinkSpec,
     pub state_file: PathBuf,
+    /// The old default place of the state file, moved to `state_file` on start.
+    pub legacy_state_file: Option<PathBuf>,
     pub log: PathBuf,
     pub stop_ease_ns: u64,
     /// Spin window before each deadline; `None` = 100 us if SCHED_FIFO was granted, else 0.
@@ -100,11 +102,30 @@ impl Settings {
             },
             link,
             state_file: cfg.actuate_state_file(),
+            legacy_state_file: cfg.legacy_actuate_state_file(),
             log: cfg.actuate_log(),
             stop_ease_ns: a.stop_ease_ms * 1_000_000,
             spin: a.spin_us.map(Duration::from_micros),
             rt_priority: a.rt_priority,
         })
+    }
+}
+
+/// A state file at the old default place (the runtime directory) and none at the new one:
+/// moved, so an upgrade keeps a latched e-stop and the robot's last command. A failure leaves
+/// it where it was and is logged (the actuator then starts from whatever the new place holds).
+fn move_legacy_state(old: &std::path::Path, new: &std::path::Path) {
+    if new.exists() || !old.exists() {
+        return;
+    }
+    let moved = new
+        .parent()
+        .map_or(Ok(()), std::fs::create_dir_all)
+        .and_then(|()| std::fs::copy(old, new))
+        .and_then(|_| std::fs::remove_file(old));
+    match moved {
+        Ok(()) => tracing::info!(from = %old.display(), to = %new.display(), "state file moved"),
+        Err(e) => tracing::warn!(from = %old.display(), to = %new.display(), "state file not moved: {e}"),
     }
 }
 
@@ -523,6 +544,9 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     } else {
         None
     };
+    if let Some(old) = &s.legacy_state_file {
+        move_legacy_state(old, &s.state_file);
+    }
     let (mut state, mut start, how) = open_state(&s.state_file, &profile, standby.is_some())?;
     if standby.as_ref().is_some_and(|sb| sb.estop) {
         start.estop = true;

@@ -264,20 +264,32 @@ where
 /// user may write to (see the module docs).
 struct Bell {
     sock: std::os::unix::net::UnixDatagram,
+    /// The socket file and its inode: removed on drop if it is still this bell's (a bridge
+    /// started after this one has bound its own).
+    path: std::path::PathBuf,
+    ino: u64,
 }
 
 impl Bell {
     fn bind(path: &std::path::Path) -> std::io::Result<Bell> {
-        use std::os::unix::fs::PermissionsExt;
+        use std::os::unix::fs::{MetadataExt, PermissionsExt};
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;
+            // The directory first: the socket is bound with the umask's mode and set to 0600
+            // only after, so only a directory nobody else may enter keeps that moment closed.
+            std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))?;
         }
         // A bridge that died left its socket file: this host has one bridge per set.
         let _ = std::fs::remove_file(path);
         let sock = std::os::unix::net::UnixDatagram::bind(path)?;
         std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600))?;
         sock.set_nonblocking(true)?;
-        Ok(Bell { sock })
+        let ino = std::fs::symlink_metadata(path)?.ino();
+        Ok(Bell {
+            sock,
+            path: path.to_path_buf(),
+            ino,
+        })
     }
 
     /// Sleeps until rung or `timeout` passes, then takes every ring.
@@ -294,6 +306,15 @@ impl Bell {
         if r > 0 {
             let mut b = [0u8; 16];
             while self.sock.recv(&mut b).is_ok() {}
+        }
+    }
+}
+
+impl Drop for Bell {
+    fn drop(&mut self) {
+        use std::os::unix::fs::MetadataExt;
+        if std::fs::symlink_metadata(&self.path).is_ok_and(|m| m.ino() == self.ino) {
+            let _ = std::fs::remove_file(&self.path);
         }
     }
 }

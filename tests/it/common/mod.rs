@@ -170,16 +170,21 @@ pub fn processes_mentioning(needle: &str) -> Vec<u32> {
     out
 }
 
-/// Shared-memory objects the pipeline left in /dev/shm, apart from iceoryx2's per-prefix
-/// global management object (16 bytes, kept by design).
+/// Shared-memory objects the pipeline left in /dev/shm: none once its set has stopped, not
+/// even iceoryx2's global management segment (`x2c::cleanup::remove_leftovers`).
 pub fn stale_shm(pipeline: &str) -> Vec<String> {
     let prefix = format!("x2c_{pipeline}_");
     std::fs::read_dir("/dev/shm")
         .unwrap()
         .flatten()
         .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.starts_with(&prefix) && !n.ends_with(".global_mgmt"))
+        .filter(|n| n.starts_with(&prefix))
         .collect()
+}
+
+/// The pipeline's runtime directory (`x2c_shared::config::runtime_dir`).
+pub fn runtime_dir(pipeline: &str) -> PathBuf {
+    x2c_shared::config::runtime_dir(pipeline)
 }
 
 pub fn wait_until(limit: Duration, mut f: impl FnMut() -> bool) -> bool {
@@ -369,6 +374,13 @@ pub fn down(pipeline: &str, up: &mut std::process::Child) {
     );
     assert!(up.wait().unwrap().success());
     assert!(stale_shm(pipeline).is_empty(), "{:?}", stale_shm(pipeline));
+    let dir = runtime_dir(pipeline);
+    assert!(
+        !dir.exists(),
+        "{} still holds {:?}",
+        dir.display(),
+        std::fs::read_dir(&dir).map(|d| d.flatten().map(|e| e.file_name()).collect::<Vec<_>>())
+    );
 }
 
 /// The machine's share a test that starts processes holds while it runs: the suite is one
