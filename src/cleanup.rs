@@ -110,10 +110,9 @@ pub fn remove_leftovers(domain: &str) -> Leftovers {
     // live node is left in it (checked just above), and every x2c process opens a node before
     // it uses anything else. One that starts in between makes a fresh segment (a counter at 0:
     // node ids stay unique through their pid and creation time).
-    out.global_segment = unsafe {
-        iceoryx2::testing::remove_global_mgmt_segment::<Ipc>(&iceoryx_config(domain))
-    }
-    .unwrap_or(false);
+    out.global_segment =
+        unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Ipc>(&iceoryx_config(domain)) }
+            .unwrap_or(false);
     let dir = x2c_shared::config::runtime_dir(domain);
     if let Ok(entries) = std::fs::read_dir(&dir) {
         for e in entries.flatten() {

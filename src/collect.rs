@@ -653,77 +653,116 @@ pub fn run(o: &CollectOptions, stop: impl Fn() -> bool) -> Result<CollectReport>
         resumed_past,
         ..Default::default()
     };
-    let result = (|| -> Result<()> {
-        if !o.out.join(NEUTRAL_IMAGE).exists() {
-            match take(o, &mut io, &mut sup, &neutral(), &stop, &mut report)? {
-                Some(Outcome1::Kept { rgb, size, .. }) => {
-                    let (w, h) = size;
-                    write_atomic(&o.out.join(NEUTRAL_IMAGE), &encode_png(&rgb, w, h)?)?;
-                    tracing::info!(
-                        "neutral pose recorded: {}",
-                        o.out.join(NEUTRAL_IMAGE).display()
-                    );
-                }
-                Some(_) => bail!("the robot did not settle at its neutral pose"),
-                None => return Ok(()),
-            }
-        }
-        for (name, anim) in &anims {
-            for (k, t) in anim.sample_times(o.dt_s).enumerate() {
-                if out.done.contains(&(name.clone(), k)) {
-                    continue;
-                }
-                let target = anim.sample(t);
-                let Some(outcome) = take(o, &mut io, &mut sup, &target, &stop, &mut report)? else {
-                    return Ok(()); // stopped
-                };
-                match outcome {
-                    Outcome1::Kept {
-                        rgb,
-                        size,
-                        command,
-                        tick,
-                        actuator_pid,
-                        capture_ns,
-                    } => match out.push(
-                        name,
-                        k,
-                        &rgb,
-                        size,
-                        &command,
-                        (tick, actuator_pid),
-                        capture_ns,
-                    )? {
-                        Some(idx) => {
-                            report.kept += 1;
-                            out.progress(name, k, "kept", Some(idx))?;
-                        }
-                        None => {
-                            report.dropped_duplicate += 1;
-                            out.progress(name, k, "duplicate", None)?;
-                        }
-                    },
-                    Outcome1::Moving => {
-                        report.dropped_moving += 1;
-                        out.progress(name, k, "moving", None)?;
-                    }
-                    Outcome1::Unsettled => {
-                        report.unsettled += 1;
-                        out.progress(name, k, "unsettled", None)?;
-                    }
-                }
-            }
-            tracing::info!("animation {name}: done ({} pairs so far)", out.pairs);
-        }
-        Ok(())
-    })();
+    let result = play(o, &anims, &mut out, &mut io, &mut sup, &stop, &mut report);
     sup.stop();
     let domain = sup.config.domain();
     drop(sup);
     crate::cleanup::remove_leftovers(&domain);
     result?;
     report.pairs = out.pairs;
-    let (lo, hi) = io.safety.unwrap_or_else(|| {
+    report.wall_s = start.elapsed().as_secs_f64();
+    write_report(o, &cfg, &out, io.safety, &mut report)?;
+    Ok(report)
+}
+
+/// The neutral pose (once), then every sample of every animation not done before; returns
+/// early (Ok) when `stop` says so.
+fn play(
+    o: &CollectOptions,
+    anims: &[(String, Animation)],
+    out: &mut Out,
+    io: &mut Io,
+    sup: &mut Supervisor,
+    stop: &impl Fn() -> bool,
+    report: &mut CollectReport,
+) -> Result<()> {
+    if !o.out.join(NEUTRAL_IMAGE).exists() {
+        match take(o, io, sup, &neutral(), stop, report)? {
+            Some(Outcome1::Kept { rgb, size, .. }) => {
+                let (w, h) = size;
+                write_atomic(&o.out.join(NEUTRAL_IMAGE), &encode_png(&rgb, w, h)?)?;
+                tracing::info!(
+                    "neutral pose recorded: {}",
+                    o.out.join(NEUTRAL_IMAGE).display()
+                );
+            }
+            Some(_) => bail!("the robot did not settle at its neutral pose"),
+            None => return Ok(()),
+        }
+    }
+    for (name, anim) in anims {
+        for (k, t) in anim.sample_times(o.dt_s).enumerate() {
+            if out.done.contains(&(name.clone(), k)) {
+                continue;
+            }
+            let target = anim.sample(t);
+            let Some(outcome) = take(o, io, sup, &target, stop, report)? else {
+                return Ok(()); // stopped
+            };
+            keep(out, report, name, k, outcome)?;
+        }
+        tracing::info!("animation {name}: done ({} pairs so far)", out.pairs);
+    }
+    Ok(())
+}
+
+/// What became of one sample: a pair in the dataset (or a duplicate of the last one), or a
+/// pose that never held still; counted and written to the progress file.
+fn keep(
+    out: &mut Out,
+    report: &mut CollectReport,
+    name: &str,
+    k: usize,
+    outcome: Outcome1,
+) -> Result<()> {
+    match outcome {
+        Outcome1::Kept {
+            rgb,
+            size,
+            command,
+            tick,
+            actuator_pid,
+            capture_ns,
+        } => match out.push(
+            name,
+            k,
+            &rgb,
+            size,
+            &command,
+            (tick, actuator_pid),
+            capture_ns,
+        )? {
+            Some(idx) => {
+                report.kept += 1;
+                out.progress(name, k, "kept", Some(idx))
+            }
+            None => {
+                report.dropped_duplicate += 1;
+                out.progress(name, k, "duplicate", None)
+            }
+        },
+        Outcome1::Moving => {
+            report.dropped_moving += 1;
+            out.progress(name, k, "moving", None)
+        }
+        Outcome1::Unsettled => {
+            report.unsettled += 1;
+            out.progress(name, k, "unsettled", None)
+        }
+    }
+}
+
+/// The coverage per control (and its chart), the report and the manifest the X2C tools read
+/// (image size, units, control and landmark names).
+fn write_report(
+    o: &CollectOptions,
+    cfg: &PipelineConfig,
+    out: &Out,
+    safety: Option<([f32; NUM_CONTROLS], [f32; NUM_CONTROLS])>,
+    report: &mut CollectReport,
+) -> Result<()> {
+    let twin = cfg.capture.source == SourceKind::Twin;
+    let (lo, hi) = safety.unwrap_or_else(|| {
         (
             std::array::from_fn(|i| controls()[i].min),
             std::array::from_fn(|i| controls()[i].max),
@@ -742,9 +781,7 @@ pub fn run(o: &CollectOptions, stop: impl Fn() -> bool) -> Result<CollectReport>
         .collect();
     report.coverage_png = o.out.join(COVERAGE_PNG);
     coverage_chart(&hist, &report.coverage_png)?;
-    report.wall_s = start.elapsed().as_secs_f64();
-    x2c_dataset::layout::write_json(&o.out.join(REPORT), &report)?;
-    // The manifest the X2C tools read (image size, units, control and landmark names).
+    x2c_dataset::layout::write_json(&o.out.join(REPORT), &*report)?;
     let (w, h) = out.size.unwrap_or((cfg.capture.width, cfg.capture.height));
     let manifest = serde_json::json!({
         "generator": "x2c collect",
@@ -765,7 +802,7 @@ pub fn run(o: &CollectOptions, stop: impl Fn() -> bool) -> Result<CollectReport>
         "landmarks": if twin { x2c_sim::LANDMARK_NAMES.to_vec() } else { Vec::new() },
     });
     x2c_dataset::layout::write_json(&o.out.join(x2c_dataset::layout::MANIFEST), &manifest)?;
-    Ok(report)
+    Ok(())
 }
 
 /// One turn of the collector's loop: the supervisor's (a stage that failed for good ends the

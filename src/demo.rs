@@ -465,28 +465,7 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
         Some(_) => Some(RemoteView::read(&sup.config, mark_ns)?),
         None => None,
     };
-    let mut stages = BTreeMap::new();
-    for st in Stage::ALL {
-        let t = sup
-            .telemetry(st)
-            .or_else(|| remote.as_ref().and_then(|r| r.stages.get(&st).copied()));
-        stages.insert(
-            st.as_str().to_string(),
-            StageReport {
-                host: sup.config.host_of(st).map(str::to_string),
-                pid: t.map(|t| t.pid).unwrap_or(0),
-                frames_in: t.map(|t| t.frames_in).unwrap_or(0),
-                frames_out: t.map(|t| t.frames_out).unwrap_or(0),
-                dropped: t.map(|t| t.dropped).unwrap_or(0),
-                undelivered: t.map(|t| t.undelivered).unwrap_or(0),
-                compute_ms_p50: t.map(|t| t.compute.p50 as f64 / 1000.0).unwrap_or(0.0),
-                rss_bytes: match sup.pid(st) {
-                    Some(pid) => x2c_shared::runtime::rss_of_pid(pid),
-                    None => t.map(|t| t.rss_bytes).unwrap_or(0),
-                },
-            },
-        );
-    }
+    let stages = stage_reports(&sup, remote.as_ref());
     let hosts = match (&remote, &vision) {
         (Some(r), Some(v)) => Some(r.hosts(std::process::id(), v.pid())),
         _ => None,
@@ -505,8 +484,36 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
     let domain = sup.config.domain();
     drop(sup);
     crate::cleanup::remove_leftovers(&domain);
+    finished(outcome)?;
+    if started.elapsed() > limit {
+        bail!("the demo did not finish within {limit:?}");
+    }
+    let run = Finished {
+        stages,
+        log_path,
+        model_path,
+        shm,
+        video,
+        hosts,
+    };
+    report_of(o, run, started)
+}
+
+/// What a finished run leaves for its report.
+struct Finished {
+    stages: BTreeMap<String, StageReport>,
+    log_path: PathBuf,
+    model_path: PathBuf,
+    shm: crate::cleanup::ShmUsage,
+    /// The recording's report (`x2c demo --video`).
+    video: Option<serde_json::Value>,
+    hosts: Option<BTreeMap<String, HostReport>>,
+}
+
+/// Why supervision ended, as the demo's error (`Done` is the one success).
+fn finished(outcome: Outcome) -> Result<()> {
     match outcome {
-        Outcome::Done => {}
+        Outcome::Done => Ok(()),
         Outcome::Signal => bail!("interrupted"),
         Outcome::StageExited {
             stage,
@@ -519,9 +526,46 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
         }
         Outcome::BridgeExited { message, .. } => bail!("{message}"),
     }
-    if started.elapsed() > limit {
-        bail!("the demo did not finish within {limit:?}");
+}
+
+/// Each stage's final telemetry (this host's from the supervisor, the other host's as its
+/// bridge carried it in).
+fn stage_reports(sup: &Supervisor, remote: Option<&RemoteView>) -> BTreeMap<String, StageReport> {
+    let mut stages = BTreeMap::new();
+    for st in Stage::ALL {
+        let t = sup
+            .telemetry(st)
+            .or_else(|| remote.and_then(|r| r.stages.get(&st).copied()));
+        stages.insert(
+            st.as_str().to_string(),
+            StageReport {
+                host: sup.config.host_of(st).map(str::to_string),
+                pid: t.map(|t| t.pid).unwrap_or(0),
+                frames_in: t.map(|t| t.frames_in).unwrap_or(0),
+                frames_out: t.map(|t| t.frames_out).unwrap_or(0),
+                dropped: t.map(|t| t.dropped).unwrap_or(0),
+                undelivered: t.map(|t| t.undelivered).unwrap_or(0),
+                compute_ms_p50: t.map(|t| t.compute.p50 as f64 / 1000.0).unwrap_or(0.0),
+                rss_bytes: match sup.pid(st) {
+                    Some(pid) => x2c_shared::runtime::rss_of_pid(pid),
+                    None => t.map(|t| t.rss_bytes).unwrap_or(0),
+                },
+            },
+        );
     }
+    stages
+}
+
+/// The report: the stages' counters, the actuator log's latencies and the closed-loop error.
+fn report_of(o: &DemoOptions, run: Finished, started: Instant) -> Result<DemoReport> {
+    let Finished {
+        stages,
+        log_path,
+        model_path,
+        shm,
+        video,
+        hosts,
+    } = run;
     let log = read_actuate_log(&log_path)?;
     let frames_captured = stages["capture"].frames_out;
     let controls_actuated = stages["actuate"].frames_in;

@@ -532,36 +532,11 @@ pub fn run(
     if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let canvas = Canvas::new(3 * PANEL_PX, PANEL_PX + CAPTION_PX);
-    let enc = Encoder::create(&o.out, canvas.width, canvas.height, o.fps)?;
-    let sidecar_path = sidecar_of(&o.out);
-    let sidecar = std::fs::File::create(&sidecar_path)
-        .with_context(|| format!("creating {}", sidecar_path.display()))?;
-    let subscribed_ns = reader.subscribed_ns;
-    let mut w = Writer {
-        report: RecordReport {
-            out: o.out.clone(),
-            sidecar: sidecar_path,
-            width: canvas.width,
-            height: canvas.height,
-            ..Default::default()
-        },
-        enc,
-        canvas,
-        twin: Twin::new(PANEL_PX)?,
-        sidecar: std::io::BufWriter::new(sidecar),
-    };
+    let mut w = Writer::open(o)?;
     subscribed();
-    let mut accounting = Accounting::default();
+    let mut follow = Follow::new(reader.subscribed_ns, o.fps);
     let (start, cpu0) = (Instant::now(), cpu_seconds());
     let mut batch: Vec<TickMsg> = Vec::new();
-    let mut last_tick: Option<u64> = None;
-    let mut last_source: Option<(u64, u64)> = None;
-    // The panels of the last vector frame (shown again in hold frames).
-    let mut shown: Option<(u64, u64)> = None;
-    let mut last_frame_ns: Option<u64> = None;
-    let mut stale_since_ns: Option<u64> = None;
-    let frame_ns = (1e9 / o.fps) as u64;
     let mut done = false;
     while !done {
         if stop()
@@ -570,7 +545,7 @@ pub fn run(
         {
             break;
         }
-        if last_tick.is_none() && start.elapsed() > o.connect_timeout {
+        if follow.last_tick.is_none() && start.elapsed() > o.connect_timeout {
             bail!(
                 "no tick from pipeline `{}` within {:?} (is it up?)",
                 o.pipeline,
@@ -589,50 +564,9 @@ pub fn run(
         }
         batch.extend(reader.ticks.try_iter());
         for t in &batch {
-            // (A new actuator - a swap, a restart - counts from 0 again: no gap then.)
-            if let Some(prev) = last_tick.filter(|&p| t.tick > p + 1) {
-                w.report.ticks_missed += t.tick - prev - 1;
-            }
-            let back_to_back = last_tick.is_some_and(|p| t.tick == p + 1);
-            last_tick = Some(t.tick);
-            w.report.ticks_seen += 1;
-            let source = t.source();
-            let new_vector = source.is_some() && source != last_source;
-            // Vectors no tick the recorder saw follows: in the ticks just before this one if
-            // it lost them (left out), else taken by this tick and never followed.
-            let unseen = accounting.unseen(t, new_vector, subscribed_ns);
-            if back_to_back {
-                w.report.not_followed += unseen;
-            } else {
-                w.report.left_out += unseen;
-            }
-            if new_vector {
-                last_source = source;
-                let id = source.unwrap_or_default();
-                match reader.panels(id) {
-                    (Some(cam), war) => {
-                        w.frame(t, Some(id.1), Some(&cam), war.as_ref(), false)?;
-                        shown = Some(id);
-                        last_frame_ns = Some(t.t_ns);
-                    }
-                    (None, _) => w.report.left_out += 1,
-                }
-            } else if last_frame_ns.is_some_and(|f| t.t_ns >= f + frame_ns) {
-                // No new vector for a frame period: keep the clock going with the command.
-                let (cam, war) = shown.map(|id| reader.panels(id)).unwrap_or_default();
-                w.frame(t, shown.map(|s| s.1), cam.as_ref(), war.as_ref(), true)?;
-                last_frame_ns = Some(t.t_ns);
-            }
-            if t.stale() {
-                let since = *stale_since_ns.get_or_insert(t.t_ns);
-                if o.until_stale_ms
-                    .is_some_and(|ms| w.report.frames > 0 && t.t_ns >= since + ms * 1_000_000)
-                {
-                    done = true;
-                    break;
-                }
-            } else {
-                stale_since_ns = None;
+            if follow.tick(t, &reader, &mut w, o.until_stale_ms)? {
+                done = true;
+                break;
             }
         }
     }
@@ -645,6 +579,119 @@ pub fn run(
     report.cpu_s = cpu_seconds() - cpu0;
     report.cpu_percent_of_core = 100.0 * report.cpu_s / report.wall_s.max(1e-9);
     Ok(report)
+}
+
+impl Writer {
+    /// The encoder, the canvas, the twin and the sidecar of `o.out` (its folder made).
+    fn open(o: &RecordOptions) -> Result<Writer> {
+        if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        let canvas = Canvas::new(3 * PANEL_PX, PANEL_PX + CAPTION_PX);
+        let enc = Encoder::create(&o.out, canvas.width, canvas.height, o.fps)?;
+        let sidecar_path = sidecar_of(&o.out);
+        let sidecar = std::fs::File::create(&sidecar_path)
+            .with_context(|| format!("creating {}", sidecar_path.display()))?;
+        Ok(Writer {
+            report: RecordReport {
+                out: o.out.clone(),
+                sidecar: sidecar_path,
+                width: canvas.width,
+                height: canvas.height,
+                ..Default::default()
+            },
+            enc,
+            canvas,
+            twin: Twin::new(PANEL_PX)?,
+            sidecar: std::io::BufWriter::new(sidecar),
+        })
+    }
+}
+
+/// Where the recording stands in the tick stream: the last tick and vector seen, the panels
+/// shown last (hold frames show them again), and since when the input has been stale.
+struct Follow {
+    accounting: Accounting,
+    subscribed_ns: u64,
+    frame_ns: u64,
+    last_tick: Option<u64>,
+    last_source: Option<(u64, u64)>,
+    shown: Option<(u64, u64)>,
+    last_frame_ns: Option<u64>,
+    stale_since_ns: Option<u64>,
+}
+
+impl Follow {
+    fn new(subscribed_ns: u64, fps: f64) -> Follow {
+        Follow {
+            accounting: Accounting::default(),
+            subscribed_ns,
+            frame_ns: (1e9 / fps) as u64,
+            last_tick: None,
+            last_source: None,
+            shown: None,
+            last_frame_ns: None,
+            stale_since_ns: None,
+        }
+    }
+
+    /// One tick: counts what the recorder missed, writes a frame for a new vector (or a hold
+    /// frame once a frame period passed without one). True once the input has been stale for
+    /// `until_stale_ms` after at least one frame: the recording is done.
+    fn tick(
+        &mut self,
+        t: &TickMsg,
+        reader: &Reader,
+        w: &mut Writer,
+        until_stale_ms: Option<u64>,
+    ) -> Result<bool> {
+        // (A new actuator - a swap, a restart - counts from 0 again: no gap then.)
+        if let Some(prev) = self.last_tick.filter(|&p| t.tick > p + 1) {
+            w.report.ticks_missed += t.tick - prev - 1;
+        }
+        let back_to_back = self.last_tick.is_some_and(|p| t.tick == p + 1);
+        self.last_tick = Some(t.tick);
+        w.report.ticks_seen += 1;
+        let source = t.source();
+        let new_vector = source.is_some() && source != self.last_source;
+        // Vectors no tick the recorder saw follows: in the ticks just before this one if
+        // it lost them (left out), else taken by this tick and never followed.
+        let unseen = self.accounting.unseen(t, new_vector, self.subscribed_ns);
+        if back_to_back {
+            w.report.not_followed += unseen;
+        } else {
+            w.report.left_out += unseen;
+        }
+        if new_vector {
+            self.last_source = source;
+            let id = source.unwrap_or_default();
+            match reader.panels(id) {
+                (Some(cam), war) => {
+                    w.frame(t, Some(id.1), Some(&cam), war.as_ref(), false)?;
+                    self.shown = Some(id);
+                    self.last_frame_ns = Some(t.t_ns);
+                }
+                (None, _) => w.report.left_out += 1,
+            }
+        } else if self
+            .last_frame_ns
+            .is_some_and(|f| t.t_ns >= f + self.frame_ns)
+        {
+            // No new vector for a frame period: keep the clock going with the command.
+            let (cam, war) = self.shown.map(|id| reader.panels(id)).unwrap_or_default();
+            w.frame(t, self.shown.map(|s| s.1), cam.as_ref(), war.as_ref(), true)?;
+            self.last_frame_ns = Some(t.t_ns);
+        }
+        if !t.stale() {
+            self.stale_since_ns = None;
+            return Ok(false);
+        }
+        let since = *self.stale_since_ns.get_or_insert(t.t_ns);
+        Ok(
+            until_stale_ms
+                .is_some_and(|ms| w.report.frames > 0 && t.t_ns >= since + ms * 1_000_000),
+        )
+    }
 }
 
 #[cfg(test)]

@@ -411,6 +411,30 @@ impl Supervisor {
         stages: &[Stage],
         host: Option<&str>,
     ) -> Result<Supervisor> {
+        let (config, stages) = Supervisor::prepare(config_path, stages, host)?;
+        let mut sup = Supervisor::new(config, config_path, &stages, host, echo_stderr)?;
+        let pidf = pid_file(&sup.config);
+        // Written only once `sup` exists, so every error path below removes it again (stop()).
+        if let Err(e) = std::fs::write(&pidf, std::process::id().to_string()) {
+            bail!("writing the pid file {}: {e}", pidf.display());
+        }
+        if let Err(e) = sup.start_all(host, echo_stderr) {
+            sup.stop();
+            return Err(e);
+        }
+        sup.plant.unexpected.clear();
+        let running = sup.running();
+        sup.event(format!("started {running}"));
+        Ok(sup)
+    }
+
+    /// The checked config (with `--host`), the stages of this host among `stages`; refuses a
+    /// set that is up already and reaps what an earlier run left.
+    fn prepare(
+        config_path: &Path,
+        stages: &[Stage],
+        host: Option<&str>,
+    ) -> Result<(PipelineConfig, Vec<Stage>)> {
         let mut config = PipelineConfig::load_on(config_path, host)?;
         config.local_host = host.map(str::to_string);
         let stages: Vec<Stage> = match host {
@@ -424,22 +448,31 @@ impl Supervisor {
             }
             None => stages.to_vec(),
         };
-        let stages = &stages[..];
         let pipeline = config.pipeline.name.clone();
-        let domain = config.domain();
         x2c_shared::log::record_pipeline(&pipeline);
-        let pidf = pid_file(&config);
-        if let Some(pid) = read_pid(&pidf) {
+        if let Some(pid) = read_pid(&pid_file(&config)) {
             if process_alive(pid) {
                 bail!(
                     "pipeline `{pipeline}` is already up (supervisor pid {pid}); `x2c down` first"
                 );
             }
         }
-        cleanup::reap_dead_nodes(&domain);
+        cleanup::reap_dead_nodes(&config.domain());
         std::fs::create_dir_all(config.runtime_dir()).context("creating the runtime directory")?;
+        Ok((config, stages))
+    }
+
+    /// The supervisor's own ports (telemetry of every stage, swap requests, events); nothing
+    /// started yet.
+    fn new(
+        config: PipelineConfig,
+        config_path: &Path,
+        stages: &[Stage],
+        host: Option<&str>,
+        echo_stderr: bool,
+    ) -> Result<Supervisor> {
         let bus = Bus::open_on(
-            &pipeline,
+            &config.pipeline.name,
             host,
             "x2c-supervisor",
             config.pipeline.mode,
@@ -453,10 +486,10 @@ impl Supervisor {
         let event_tx = bus.event_sender()?;
         let config_path =
             std::fs::canonicalize(config_path).unwrap_or_else(|_| config_path.to_path_buf());
-        let ready_timeout = ready_timeout(&config);
         let procs = Procs::new();
         let exits_rx = procs.exits().clone();
-        let mut sup = Supervisor {
+        let domain = config.domain();
+        Ok(Supervisor {
             config,
             stage_configs: std::array::from_fn(|_| config_path.clone()),
             config_path,
@@ -488,45 +521,38 @@ impl Supervisor {
             swap_ticker: crossbeam_channel::tick(SWAP_TICK),
             managed: stages.to_vec(),
             bridge: None,
-        };
-        // Written only once `sup` exists, so every error path below removes it again (stop()).
-        if let Err(e) = std::fs::write(&pidf, std::process::id().to_string()) {
-            bail!("writing the pid file {}: {e}", pidf.display());
-        }
+        })
+    }
+
+    /// The bridge (on a multi-host set), then the managed stages consumers first, each once
+    /// the previous one reported ready. The caller stops what started if this fails.
+    fn start_all(&mut self, host: Option<&str>, echo_stderr: bool) -> Result<()> {
+        let ready_timeout = ready_timeout(&self.config);
         if let Some(h) = host {
             // First: the local consumers of remote producers are its, and a local producer's
             // handshake waits for the remote consumer through it.
-            let started = crate::bridge::Keeper::start(
-                &sup.config,
-                &sup.config_path,
+            let mut k = crate::bridge::Keeper::start(
+                &self.config,
+                &self.config_path,
                 h,
                 echo_stderr,
-                &sup.plant.bus,
-            )
-            .and_then(|mut k| k.wait_ready(ready_timeout, signalled).map(|()| k));
-            match started {
-                Ok(k) => sup.bridge = Some(k),
-                Err(e) => {
-                    sup.stop();
-                    return Err(e);
-                }
-            }
+                &self.plant.bus,
+            )?;
+            let ready = k.wait_ready(ready_timeout, signalled);
+            // Kept even when it failed to get ready, so that stop() stops it.
+            self.bridge = Some(k);
+            ready?;
         }
-        for st in START_ORDER.into_iter().filter(|s| stages.contains(s)) {
-            let config = sup.stage_configs[st.index()].clone();
-            let started = sup
-                .plant
-                .spawn_stage(st, &config, 0, false)
-                .and_then(|pid| sup.wait_ready(pid, ready_timeout));
-            if let Err(e) = started {
-                sup.stop();
-                return Err(e);
-            }
+        let order: Vec<Stage> = START_ORDER
+            .into_iter()
+            .filter(|s| self.managed.contains(s))
+            .collect();
+        for st in order {
+            let config = self.stage_configs[st.index()].clone();
+            let pid = self.plant.spawn_stage(st, &config, 0, false)?;
+            self.wait_ready(pid, ready_timeout)?;
         }
-        sup.plant.unexpected.clear();
-        let running = sup.running();
-        sup.event(format!("started {running}"));
-        Ok(sup)
+        Ok(())
     }
 
     /// Sleeps until something happens: a child exits, a signal arrives, or the tick (then the

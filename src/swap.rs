@@ -335,158 +335,235 @@ impl Swap {
         }
     }
 
+    /// One step of the swap: what the current phase waits for, and where it goes next.
     fn transition(&mut self, ops: &mut dyn SwapOps, now: Instant) -> Option<Result<Swapped>> {
-        let stage = self.plan.stage;
-        let old = self.plan.old_pid;
-        let new = self.new_pid();
         match self.phase {
-            Phase::Starting { deadline } => {
-                if let Some(e) = ops.exited(new) {
-                    return self.fail_replacement(ops, now, &e.message());
-                }
-                if ready(ops.telemetry(new)) {
-                    match stage {
-                        Stage::Warp | Stage::Regress => {
-                            self.phase = Phase::FirstFrame {
-                                deadline: now + self.timeouts.first_frame,
-                            }
-                        }
-                        Stage::Actuate => return self.hand_over(ops, now),
-                        Stage::Capture => {
-                            let msg = format!(
-                                "swapped capture (break before make): pid {old} -> pid {new}"
-                            );
-                            return self.swapped(0, msg);
-                        }
-                    }
-                } else if now > deadline {
-                    let why = format!(
-                        "{} (pid {new}) did not report ready within {:?}",
-                        stage.binary(),
-                        self.timeouts.ready
-                    );
-                    return self.fail_replacement(ops, now, &why);
-                }
-            }
-            Phase::FirstFrame { deadline } => {
-                if let Some(e) = ops.exited(new) {
-                    return self.refuse(ops, &e.message());
-                }
-                let old_gone = ops.exited(old).is_some();
-                let handover = match first_seq(ops.telemetry(new)) {
-                    Some(first) => first,
-                    // No frame came: hand over after the old one's last frame, if it had any.
-                    None if now > deadline || old_gone => ops
-                        .telemetry(old)
-                        .filter(|t| first_seq(Some(*t)).is_some())
-                        .map_or(0, |t| t.last_seq + 1),
-                    None => return None,
-                };
-                return self.drain(ops, now, handover);
-            }
-            Phase::Draining { handover, deadline } => {
-                let done = ops
-                    .telemetry(old)
-                    .is_some_and(|t| t.first_seq != u64::MAX && t.last_seq + 1 >= handover);
-                if done || ops.exited(old).is_some() {
-                    return self.resume(ops, now, handover, handover);
-                }
-                if now > deadline {
-                    tracing::warn!(
-                        "{} pid {old} did not finish within {:?}; stopping it",
-                        stage.as_str(),
-                        self.timeouts.drain
-                    );
-                    ops.kill(old);
-                    return self.resume(ops, now, handover, handover);
-                }
-            }
-            Phase::Retiring { handover, deadline } => {
-                let gone = ops.exited(old).is_some();
-                if !gone && now > deadline {
-                    tracing::warn!(
-                        "{} pid {old} did not exit within {:?}; stopping it",
-                        stage.as_str(),
-                        self.timeouts.drain
-                    );
-                    ops.kill(old);
-                }
-                if gone || now > deadline {
-                    let msg = format!(
-                        "swapped {}: pid {old} -> pid {new} at frame {handover} (generation {})",
-                        stage.as_str(),
-                        self.plan.generation
-                    );
-                    return self.swapped(handover, msg);
-                }
-            }
+            Phase::Starting { deadline } => self.starting(ops, now, deadline),
+            Phase::FirstFrame { deadline } => self.first_frame(ops, now, deadline),
+            Phase::Draining { handover, deadline } => self.draining(ops, now, handover, deadline),
+            Phase::Retiring { handover, deadline } => self.retiring(ops, now, handover, deadline),
             Phase::HandingOver {
                 accepted_last,
                 deadline,
-            } => {
-                let gone = ops.exited(old).is_some();
-                if !gone && now <= deadline {
-                    return None;
-                }
-                if !gone {
-                    // It still holds the link: stop it (its state file is written every
-                    // tick, so the replacement still continues from its last command).
-                    tracing::warn!(
-                        "actuate pid {old} did not hand over within {:?}; stopping it",
-                        self.timeouts.drain
-                    );
-                    ops.kill(old);
-                }
-                // The first vector the replacement owns: after the old one's last (its final
-                // telemetry, else what it said when it accepted).
-                let first = match ops.telemetry(old) {
-                    Some(t) if t.frames_in > 0 => t.last_seq + 1,
-                    _ if accepted_last > 0 => accepted_last + 1,
-                    _ => 0,
-                };
-                match ops.control(stage, ControlKind::Resume, new, first) {
-                    Ok(Some(r)) if r.ok == 1 => {
-                        self.phase = Phase::TakingOver {
-                            first,
-                            deadline: now + self.timeouts.takeover,
-                        }
+            } => self.handing_over(ops, now, accepted_last, deadline),
+            Phase::TakingOver { first, deadline } => self.taking_over(ops, now, first, deadline),
+            Phase::Restoring { deadline } => self.restoring(ops, now, deadline),
+        }
+    }
+
+    /// The replacement is starting: ready moves it on (warp/regress: to its first frame; actuate: to the handover; capture: done), an exit or the ready deadline fails it.
+    fn starting(
+        &mut self,
+        ops: &mut dyn SwapOps,
+        now: Instant,
+        deadline: Instant,
+    ) -> Option<Result<Swapped>> {
+        let stage = self.plan.stage;
+        let old = self.plan.old_pid;
+        let new = self.new_pid();
+        if let Some(e) = ops.exited(new) {
+            return self.fail_replacement(ops, now, &e.message());
+        }
+        if ready(ops.telemetry(new)) {
+            match stage {
+                Stage::Warp | Stage::Regress => {
+                    self.phase = Phase::FirstFrame {
+                        deadline: now + self.timeouts.first_frame,
                     }
-                    _ => return self.takeover_failed(ops, now, "it did not answer Resume"),
+                }
+                Stage::Actuate => return self.hand_over(ops, now),
+                Stage::Capture => {
+                    let msg =
+                        format!("swapped capture (break before make): pid {old} -> pid {new}");
+                    return self.swapped(0, msg);
                 }
             }
-            Phase::TakingOver { first, deadline } => {
-                if ops
-                    .telemetry(new)
-                    .is_some_and(|t| t.state == StageState::Running as u32)
-                {
-                    let msg = format!(
-                        "swapped actuate: pid {old} -> pid {new} at control vector {first} (generation {})",
-                        self.plan.generation
-                    );
-                    return self.swapped(first, msg);
-                }
-                if ops.exited(new).is_some() {
-                    return self.takeover_failed(ops, now, "it exited while taking over");
-                }
-                if now > deadline {
-                    let why = format!("it did not take over within {:?}", self.timeouts.takeover);
-                    return self.takeover_failed(ops, now, &why);
+        } else if now > deadline {
+            let why = format!(
+                "{} (pid {new}) did not report ready within {:?}",
+                stage.binary(),
+                self.timeouts.ready
+            );
+            return self.fail_replacement(ops, now, &why);
+        }
+        None
+    }
+
+    /// Warp/regress: the replacement is ready; its first frame (or the deadline) sets the handover point.
+    fn first_frame(
+        &mut self,
+        ops: &mut dyn SwapOps,
+        now: Instant,
+        deadline: Instant,
+    ) -> Option<Result<Swapped>> {
+        let old = self.plan.old_pid;
+        let new = self.new_pid();
+        if let Some(e) = ops.exited(new) {
+            return self.refuse(ops, &e.message());
+        }
+        let old_gone = ops.exited(old).is_some();
+        let handover = match first_seq(ops.telemetry(new)) {
+            Some(first) => first,
+            // No frame came: hand over after the old one's last frame, if it had any.
+            None if now > deadline || old_gone => ops
+                .telemetry(old)
+                .filter(|t| first_seq(Some(*t)).is_some())
+                .map_or(0, |t| t.last_seq + 1),
+            None => return None,
+        };
+        self.drain(ops, now, handover)
+    }
+
+    /// The old process finishes the frames before the handover; then the replacement resumes from it.
+    fn draining(
+        &mut self,
+        ops: &mut dyn SwapOps,
+        now: Instant,
+        handover: u64,
+        deadline: Instant,
+    ) -> Option<Result<Swapped>> {
+        let stage = self.plan.stage;
+        let old = self.plan.old_pid;
+        let done = ops
+            .telemetry(old)
+            .is_some_and(|t| t.first_seq != u64::MAX && t.last_seq + 1 >= handover);
+        if done || ops.exited(old).is_some() {
+            return self.resume(ops, now, handover, handover);
+        }
+        if now > deadline {
+            tracing::warn!(
+                "{} pid {old} did not finish within {:?}; stopping it",
+                stage.as_str(),
+                self.timeouts.drain
+            );
+            ops.kill(old);
+            return self.resume(ops, now, handover, handover);
+        }
+        None
+    }
+
+    /// The replacement runs; the old process is waited for (and stopped past the deadline).
+    fn retiring(
+        &mut self,
+        ops: &mut dyn SwapOps,
+        now: Instant,
+        handover: u64,
+        deadline: Instant,
+    ) -> Option<Result<Swapped>> {
+        let stage = self.plan.stage;
+        let old = self.plan.old_pid;
+        let new = self.new_pid();
+        let gone = ops.exited(old).is_some();
+        if !gone && now > deadline {
+            tracing::warn!(
+                "{} pid {old} did not exit within {:?}; stopping it",
+                stage.as_str(),
+                self.timeouts.drain
+            );
+            ops.kill(old);
+        }
+        if gone || now > deadline {
+            let msg = format!(
+                "swapped {}: pid {old} -> pid {new} at frame {handover} (generation {})",
+                stage.as_str(),
+                self.plan.generation
+            );
+            return self.swapped(handover, msg);
+        }
+        None
+    }
+
+    /// Actuate: the old actuator stops ticking and exits; the replacement then gets `Resume` from the first vector it owns.
+    fn handing_over(
+        &mut self,
+        ops: &mut dyn SwapOps,
+        now: Instant,
+        accepted_last: u64,
+        deadline: Instant,
+    ) -> Option<Result<Swapped>> {
+        let stage = self.plan.stage;
+        let old = self.plan.old_pid;
+        let new = self.new_pid();
+        let gone = ops.exited(old).is_some();
+        if !gone && now <= deadline {
+            return None;
+        }
+        if !gone {
+            // It still holds the link: stop it (its state file is written every
+            // tick, so the replacement still continues from its last command).
+            tracing::warn!(
+                "actuate pid {old} did not hand over within {:?}; stopping it",
+                self.timeouts.drain
+            );
+            ops.kill(old);
+        }
+        // The first vector the replacement owns: after the old one's last (its final
+        // telemetry, else what it said when it accepted).
+        let first = match ops.telemetry(old) {
+            Some(t) if t.frames_in > 0 => t.last_seq + 1,
+            _ if accepted_last > 0 => accepted_last + 1,
+            _ => 0,
+        };
+        match ops.control(stage, ControlKind::Resume, new, first) {
+            Ok(Some(r)) if r.ok == 1 => {
+                self.phase = Phase::TakingOver {
+                    first,
+                    deadline: now + self.timeouts.takeover,
                 }
             }
-            Phase::Restoring { deadline } => {
-                let Some(pid) = self.restore_pid else {
-                    return Some(Err(anyhow!("{} (failed too)", self.failure)));
-                };
-                if ready(ops.telemetry(pid)) {
-                    return Some(Err(anyhow!("{} (ok)", self.failure)));
-                }
-                if ops.exited(pid).is_some() || now > deadline {
-                    if ops.exited(pid).is_none() {
-                        ops.kill(pid);
-                    }
-                    return Some(Err(anyhow!("{} (failed too)", self.failure)));
-                }
+            _ => return self.takeover_failed(ops, now, "it did not answer Resume"),
+        }
+        None
+    }
+
+    /// Actuate: the replacement opens the state file and the link; Running ends the swap.
+    fn taking_over(
+        &mut self,
+        ops: &mut dyn SwapOps,
+        now: Instant,
+        first: u64,
+        deadline: Instant,
+    ) -> Option<Result<Swapped>> {
+        let old = self.plan.old_pid;
+        let new = self.new_pid();
+        if ops
+            .telemetry(new)
+            .is_some_and(|t| t.state == StageState::Running as u32)
+        {
+            let msg = format!(
+                "swapped actuate: pid {old} -> pid {new} at control vector {first} (generation {})",
+                self.plan.generation
+            );
+            return self.swapped(first, msg);
+        }
+        if ops.exited(new).is_some() {
+            return self.takeover_failed(ops, now, "it exited while taking over");
+        }
+        if now > deadline {
+            let why = format!("it did not take over within {:?}", self.timeouts.takeover);
+            return self.takeover_failed(ops, now, &why);
+        }
+        None
+    }
+
+    /// The swap failed where the old process could not keep serving: the previous configuration restarts, then the swap ends with the error.
+    fn restoring(
+        &mut self,
+        ops: &mut dyn SwapOps,
+        now: Instant,
+        deadline: Instant,
+    ) -> Option<Result<Swapped>> {
+        let Some(pid) = self.restore_pid else {
+            return Some(Err(anyhow!("{} (failed too)", self.failure)));
+        };
+        if ready(ops.telemetry(pid)) {
+            return Some(Err(anyhow!("{} (ok)", self.failure)));
+        }
+        if ops.exited(pid).is_some() || now > deadline {
+            if ops.exited(pid).is_none() {
+                ops.kill(pid);
             }
+            return Some(Err(anyhow!("{} (failed too)", self.failure)));
         }
         None
     }

@@ -122,57 +122,17 @@ pub fn run_pair(
         0
     };
     let total = frames + WARMUP;
-    match transport {
-        Transport::Bus => {
-            let bus = bus.expect("bus");
-            let tx = bus.frame_sender(&format!("x2c/{tag}/frames"), bytes)?;
-            let ack = bus.receiver::<u64>(&format!("x2c/{tag}/ack"))?;
-            // Answers the peer's handshake on `ack` while it waits (see `bus::ProducerLink::handshake`).
-            tx.wait_for_consumers(1, Duration::from_secs(20))?;
-            let start = monotonic_ns();
-            for i in 0..total {
-                if period_ns > 0 {
-                    sleep_until_ns(start + i as u64 * period_ns);
-                }
-                tx.send_with(bytes, |h, px| {
-                    px.fill(i as u8);
-                    *h = FrameHeader {
-                        seq: i as u64,
-                        capture_ns: monotonic_ns(),
-                        ..FrameHeader::default()
-                    };
-                })?;
-                loop {
-                    if let Some(seq) = ack.try_recv()? {
-                        if seq == i as u64 {
-                            break;
-                        }
-                        continue;
-                    }
-                    ack.wait(Duration::from_millis(500));
-                }
-            }
+    match (bus, listener) {
+        (Some(bus), _) => {
+            send_bus(&bus, &tag, bytes, total, period_ns)?;
+            drop(bus);
         }
-        Transport::Uds => {
-            let (mut conn, _) = listener.expect("listener").accept()?;
-            set_buffers(&conn, bytes + 64);
-            let mut frame = vec![0u8; 16 + bytes];
-            let mut ackb = [0u8; 8];
-            let start = monotonic_ns();
-            for i in 0..total {
-                if period_ns > 0 {
-                    sleep_until_ns(start + i as u64 * period_ns);
-                }
-                frame[16..].fill(i as u8);
-                frame[0..8].copy_from_slice(&(i as u64).to_le_bytes());
-                frame[8..16].copy_from_slice(&monotonic_ns().to_le_bytes());
-                conn.write_all(&frame)?;
-                conn.read_exact(&mut ackb)?;
-            }
-        }
+        (None, Some(listener)) => send_uds(listener, bytes, total, period_ns)?,
+        (None, None) => unreachable!("one transport is always set up above"),
     }
     let lat = peer_output::<Vec<u64>>(&mut child, "bench peer");
     let _ = std::fs::remove_file(&sock);
+    crate::cleanup::remove_leftovers(&tag);
     let lat = lat?;
     Ok(summarize(
         transport,
@@ -180,6 +140,59 @@ pub fn run_pair(
         bytes,
         lat.into_iter().skip(WARMUP).collect(),
     ))
+}
+
+/// The bus row's sending side: each frame waits for the peer's ack of it (one in flight).
+fn send_bus(bus: &Bus, tag: &str, bytes: usize, total: usize, period_ns: u64) -> Result<()> {
+    let tx = bus.frame_sender(&format!("x2c/{tag}/frames"), bytes)?;
+    let ack = bus.receiver::<u64>(&format!("x2c/{tag}/ack"))?;
+    // Answers the peer's handshake on `ack` while it waits (see `bus::ProducerLink::handshake`).
+    tx.wait_for_consumers(1, Duration::from_secs(20))?;
+    let start = monotonic_ns();
+    for i in 0..total {
+        if period_ns > 0 {
+            sleep_until_ns(start + i as u64 * period_ns);
+        }
+        tx.send_with(bytes, |h, px| {
+            px.fill(i as u8);
+            *h = FrameHeader {
+                seq: i as u64,
+                capture_ns: monotonic_ns(),
+                ..FrameHeader::default()
+            };
+        })?;
+        loop {
+            if let Some(seq) = ack.try_recv()? {
+                if seq == i as u64 {
+                    break;
+                }
+                continue;
+            }
+            ack.wait(Duration::from_millis(500));
+        }
+    }
+    Ok(())
+}
+
+/// The socket row's sending side: the same frames (a 16-byte header: seq, stamp), each
+/// written whole and acked.
+fn send_uds(listener: UnixListener, bytes: usize, total: usize, period_ns: u64) -> Result<()> {
+    let (mut conn, _) = listener.accept()?;
+    set_buffers(&conn, bytes + 64);
+    let mut frame = vec![0u8; 16 + bytes];
+    let mut ackb = [0u8; 8];
+    let start = monotonic_ns();
+    for i in 0..total {
+        if period_ns > 0 {
+            sleep_until_ns(start + i as u64 * period_ns);
+        }
+        frame[16..].fill(i as u8);
+        frame[0..8].copy_from_slice(&(i as u64).to_le_bytes());
+        frame[8..16].copy_from_slice(&monotonic_ns().to_le_bytes());
+        conn.write_all(&frame)?;
+        conn.read_exact(&mut ackb)?;
+    }
+    Ok(())
 }
 
 /// Waits for a benchmark's peer process and parses the JSON array it printed on stdout.

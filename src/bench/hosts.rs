@@ -524,209 +524,297 @@ pub struct HostsOptions {
     pub bridge: Option<PathBuf>,
 }
 
+/// Runs the whole benchmark: the floors, the one-host baseline, then across two bridges idle,
+/// one at a time, paced and at a fixed rate with vectors in between.
 pub fn run(o: HostsOptions) -> Result<HostsBench> {
-    let (messages, frames, rate_frames, fps) = (o.messages, o.frames, o.rate_frames, o.fps);
-    let bridge_bin = match o.bridge {
-        Some(b) => b,
+    let bridge_bin = match &o.bridge {
+        Some(b) => b.clone(),
         None => crate::supervisor::bin_dir()?.join(crate::bridge::BINARY),
     };
     let pipeline = format!("bench-hosts-{}", std::process::id());
-    let timeout = Duration::from_secs(2);
-    let names = x2c_shared::bus::ServiceNames::new(&pipeline);
-    let mut latency = Vec::new();
-    let period = Duration::from_secs_f64(1.0 / fps.max(1.0));
-
     // The floors first, while nothing else runs.
     let wake_floor = vec![
-        crate::bench::wake::run(crate::bench::wake::WakeKind::Event, messages, fps)?,
-        crate::bench::wake::run(crate::bench::wake::WakeKind::Eventfd, messages, fps)?,
+        crate::bench::wake::run(crate::bench::wake::WakeKind::Event, o.messages, o.fps)?,
+        crate::bench::wake::run(crate::bench::wake::WakeKind::Eventfd, o.messages, o.fps)?,
     ];
-    let zenoh_alone = zenoh_alone(&pipeline, messages, frames, fps)?;
-
-    // Baseline: the same messages within one host's shared memory.
-    {
-        let one = Bus::open_on(
-            &pipeline,
-            Some("solo"),
-            "x2c-bench",
-            DeliveryMode::Lossless,
-            timeout,
-        )?;
-        let ctl_rx = one.receiver::<ControlMsg>(&names.controls())?;
-        let frame_rx = one.frame_receiver(&names.frames())?;
-        let ctl_tx = one.sender::<ControlMsg>(&names.controls())?;
-        let frame_tx = one.frame_sender(&names.frames(), BYTES)?;
-        connect(&ctl_tx, &frame_tx, Some(&ctl_rx), &frame_rx)?;
-        let recv = || -> Result<u64> {
-            recv_control(&ctl_rx)?;
-            Ok(monotonic_ns())
-        };
-        let io = (&ctl_tx, &recv as RecvControl, &frame_tx, &frame_rx);
-        latency.extend(one_at_a_time("one host (iceoryx2)", io, messages, frames)?);
+    let zenoh_alone = zenoh_alone(&pipeline, o.messages, o.frames, o.fps)?;
+    let mut latency = one_host(&pipeline, o.messages, o.frames)?;
+    let result = Crossing::start(&pipeline, &bridge_bin).and_then(|c| {
+        let mut bridge_loads = c.idle(o.idle_s);
+        let recv = || c.consumer.next();
+        let io = (&c.ctl_tx, &recv as RecvControl, &c.frame_tx, &c.frame_rx);
+        latency.extend(one_at_a_time(
+            "across the bridges (Zenoh, loopback)",
+            io,
+            o.messages,
+            o.frames,
+        )?);
+        let paced = c.paced(o.messages, o.fps)?;
+        let (rate, at_rate, vectors_with_frames) = c.fixed_rate(&o)?;
+        bridge_loads.extend(at_rate);
+        Ok(HostsBench {
+            latency,
+            rate,
+            vectors_with_frames,
+            paced,
+            zenoh_alone,
+            wake_floor,
+            bridges: bridge_loads,
+        })
+    });
+    for h in ["a", "b", "solo"] {
+        crate::cleanup::remove_leftovers(&x2c_shared::bus::domain(&pipeline, Some(h)));
     }
-
-    // Across the bridges: the consumers on host b first (their bridge waits for them).
-    let config = write_config(&pipeline, "bench-hosts.toml")?;
-    let consumer = ControlConsumer::start(&pipeline, timeout)?;
-    let bus_b = Bus::open_on(
-        &pipeline,
-        Some("b"),
-        "x2c-bench-b",
-        DeliveryMode::Lossless,
-        timeout,
-    )?;
-    let frame_rx = bus_b.frame_receiver(&names.frames())?;
-    let bridges = [
-        Bridge::start(&bridge_bin, &config, "b")?,
-        Bridge::start(&bridge_bin, &config, "a")?,
-    ];
-    let bus_a = Bus::open_on(
-        &pipeline,
-        Some("a"),
-        "x2c-bench-a",
-        DeliveryMode::Lossless,
-        timeout,
-    )?;
-    let ctl_tx = bus_a.sender::<ControlMsg>(&names.controls())?;
-    let frame_tx = bus_a.frame_sender(&names.frames(), BYTES)?;
-    connect(&ctl_tx, &frame_tx, None, &frame_rx)?;
-    let mut bridge_loads = Vec::new();
-    let hosts = ["b", "a"];
-
-    // Idle: connected, nothing to carry, once the start-up traffic is over.
-    std::thread::sleep(IDLE_SETTLE);
-    let before: Vec<Snapshot> = bridges.iter().map(snapshot).collect();
-    std::thread::sleep(Duration::from_secs_f64(o.idle_s));
-    for (k, b) in bridges.iter().enumerate() {
-        bridge_loads.push(load(hosts[k], "idle", &before[k], &snapshot(b)));
-    }
-
-    let recv = || consumer.next();
-    let io = (&ctl_tx, &recv as RecvControl, &frame_tx, &frame_rx);
-    latency.extend(one_at_a_time(
-        "across the bridges (Zenoh, loopback)",
-        io,
-        messages,
-        frames,
-    )?);
-
-    // Vectors at the pipeline's rate.
-    let mut ns = Vec::new();
-    let mut next = Instant::now();
-    for i in 0..messages {
-        next += period;
-        std::thread::sleep(next.saturating_duration_since(Instant::now()));
-        let t0 = monotonic_ns();
-        ctl_tx.send(control(10_000 + i as u64))?;
-        ns.push(consumer.next()?.saturating_sub(t0));
-    }
-    let paced = row(
-        "control vector",
-        &format!("across the bridges, paced at {fps} Hz"),
-        std::mem::size_of::<ControlMsg>(),
-        ns,
-    );
-
-    // A fixed rate, lossless: the producer sends on its schedule, the consumer drains; a
-    // vector 2 ms after each frame, while that frame crosses.
-    let before: Vec<Snapshot> = bridges.iter().map(snapshot).collect();
-    let first = frames as u64;
-    let mut next = Instant::now();
-    let mut sent = 0u64;
-    let mut received = 0u64;
-    let mut gaps = 0u64;
-    let mut expect = first;
-    let mut ns = Vec::new();
-    let mut sent_ns = std::collections::HashMap::new();
-    let mut vector_due: Option<Instant> = None;
-    let mut vectors_sent = std::collections::HashMap::new();
-    let mut vector_ns = Vec::new();
-    let tick = crossbeam_channel::tick(Duration::from_millis(1));
-    let end_limit =
-        Instant::now() + Duration::from_secs_f64(rate_frames as f64 / fps.max(1.0) + 30.0);
-    let vector_seq = |k: u64| 20_000 + k;
-    let done = |sent,
-                received: u64,
-                gaps,
-                due: &Option<Instant>,
-                vs: &std::collections::HashMap<u64, u64>| {
-        sent == rate_frames && received + gaps >= rate_frames && due.is_none() && vs.is_empty()
-    };
-    while !done(sent, received, gaps, &vector_due, &vectors_sent) {
-        if sent < rate_frames && Instant::now() >= next {
-            // A loop that fell behind sends the last frame's vector before the next frame.
-            if vector_due.take().is_some() {
-                vectors_sent.insert(vector_seq(sent), monotonic_ns());
-                ctl_tx.send(control(vector_seq(sent)))?;
-            }
-            sent_ns.insert(first + sent, monotonic_ns());
-            frame(&frame_tx, first + sent)?;
-            sent += 1;
-            next += period;
-            vector_due = Some(Instant::now() + Duration::from_millis(2));
-        }
-        if vector_due.is_some_and(|d| Instant::now() >= d) {
-            vector_due = None;
-            vectors_sent.insert(vector_seq(sent), monotonic_ns());
-            ctl_tx.send(control(vector_seq(sent)))?;
-        }
-        while let Some(s) = frame_rx.try_recv()? {
-            let h = s.user_header();
-            if let Some(t) = sent_ns.remove(&h.seq) {
-                ns.push(monotonic_ns().saturating_sub(t));
-            }
-            gaps += h.seq.saturating_sub(expect);
-            expect = h.seq + 1;
-            received += 1;
-        }
-        while let Ok((seq, t)) = consumer.arrivals.try_recv() {
-            if let Some(t0) = vectors_sent.remove(&seq) {
-                vector_ns.push(t.saturating_sub(t0));
-            }
-        }
-        if Instant::now() > end_limit {
-            break;
-        }
-        let _ = tick.recv();
-    }
-    let at_rate: Vec<BridgeLoad> = bridges
-        .iter()
-        .enumerate()
-        .map(|(k, b)| load(hosts[k], &format!("{fps} fps"), &before[k], &snapshot(b)))
-        .collect();
-    let mut sorted = ns.clone();
-    sorted.sort_unstable();
-    let rate = RateRow {
-        frames: sent,
-        fps,
-        bytes: BYTES,
-        received,
-        lost: rate_frames - received,
-        p50_us: percentile_sorted(&sorted, 50.0) as f64 / 1e3,
-        p99_us: percentile_sorted(&sorted, 99.0) as f64 / 1e3,
-        bridges_cpu_percent: at_rate.iter().map(|l| l.cpu_percent).sum(),
-    };
-    bridge_loads.extend(at_rate);
-    let vectors_with_frames = row(
-        "control vector",
-        &format!("across the bridges, 2 ms after each frame at {fps} fps"),
-        std::mem::size_of::<ControlMsg>(),
-        vector_ns,
-    );
-    drop(consumer);
-    drop(bridges);
-    crate::cleanup::reap_dead_nodes(&x2c_shared::bus::domain(&pipeline, Some("a")));
-    crate::cleanup::reap_dead_nodes(&x2c_shared::bus::domain(&pipeline, Some("b")));
     let _ = std::fs::remove_dir_all(x2c_shared::config::runtime_dir(&pipeline));
-    Ok(HostsBench {
-        latency,
-        rate,
-        vectors_with_frames,
-        paced,
-        zenoh_alone,
-        wake_floor,
-        bridges: bridge_loads,
-    })
+    result
+}
+
+/// The baseline: the same messages within one host's shared memory (domain `solo`).
+fn one_host(pipeline: &str, messages: usize, frames: usize) -> Result<Vec<LatencyRow>> {
+    let names = x2c_shared::bus::ServiceNames::new(pipeline);
+    let one = Bus::open_on(
+        pipeline,
+        Some("solo"),
+        "x2c-bench",
+        DeliveryMode::Lossless,
+        BUS_TIMEOUT,
+    )?;
+    let ctl_rx = one.receiver::<ControlMsg>(&names.controls())?;
+    let frame_rx = one.frame_receiver(&names.frames())?;
+    let ctl_tx = one.sender::<ControlMsg>(&names.controls())?;
+    let frame_tx = one.frame_sender(&names.frames(), BYTES)?;
+    connect(&ctl_tx, &frame_tx, Some(&ctl_rx), &frame_rx)?;
+    let recv = || -> Result<u64> {
+        recv_control(&ctl_rx)?;
+        Ok(monotonic_ns())
+    };
+    let io = (&ctl_tx, &recv as RecvControl, &frame_tx, &frame_rx);
+    Ok(one_at_a_time("one host (iceoryx2)", io, messages, frames)?.into())
+}
+
+/// How long a bench port waits for a full consumer.
+const BUS_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Two hosts `a` (producers) and `b` (consumers) on this machine, a bridge each. Field order
+/// is drop order: the ports before the bridges, the bridges before the consumer.
+struct Crossing {
+    ctl_tx: x2c_shared::bus::Sender<ControlMsg>,
+    frame_tx: x2c_shared::bus::FrameSender,
+    _bus_a: Bus,
+    bridges: [Bridge; 2],
+    frame_rx: x2c_shared::bus::FrameReceiver,
+    _bus_b: Bus,
+    consumer: ControlConsumer,
+}
+
+/// The bridges' hosts, in the order of `Crossing::bridges`.
+const HOSTS: [&str; 2] = ["b", "a"];
+
+impl Crossing {
+    /// The consumers on host b first (their bridge waits for them), then both bridges, then
+    /// the producers on host a, connected end to end.
+    fn start(pipeline: &str, bridge_bin: &std::path::Path) -> Result<Crossing> {
+        let names = x2c_shared::bus::ServiceNames::new(pipeline);
+        let config = write_config(pipeline, "bench-hosts.toml")?;
+        let consumer = ControlConsumer::start(pipeline, BUS_TIMEOUT)?;
+        let bus_b = Bus::open_on(
+            pipeline,
+            Some("b"),
+            "x2c-bench-b",
+            DeliveryMode::Lossless,
+            BUS_TIMEOUT,
+        )?;
+        let frame_rx = bus_b.frame_receiver(&names.frames())?;
+        let bridges = [
+            Bridge::start(bridge_bin, &config, HOSTS[0])?,
+            Bridge::start(bridge_bin, &config, HOSTS[1])?,
+        ];
+        let bus_a = Bus::open_on(
+            pipeline,
+            Some("a"),
+            "x2c-bench-a",
+            DeliveryMode::Lossless,
+            BUS_TIMEOUT,
+        )?;
+        let ctl_tx = bus_a.sender::<ControlMsg>(&names.controls())?;
+        let frame_tx = bus_a.frame_sender(&names.frames(), BYTES)?;
+        connect(&ctl_tx, &frame_tx, None, &frame_rx)?;
+        Ok(Crossing {
+            ctl_tx,
+            frame_tx,
+            _bus_a: bus_a,
+            bridges,
+            frame_rx,
+            _bus_b: bus_b,
+            consumer,
+        })
+    }
+
+    fn snapshots(&self) -> Vec<Snapshot> {
+        self.bridges.iter().map(snapshot).collect()
+    }
+
+    fn loads(&self, phase: &str, before: &[Snapshot]) -> Vec<BridgeLoad> {
+        self.bridges
+            .iter()
+            .enumerate()
+            .map(|(k, b)| load(HOSTS[k], phase, &before[k], &snapshot(b)))
+            .collect()
+    }
+
+    /// Connected, nothing to carry, once the start-up traffic is over.
+    fn idle(&self, idle_s: f64) -> Vec<BridgeLoad> {
+        std::thread::sleep(IDLE_SETTLE);
+        let before = self.snapshots();
+        std::thread::sleep(Duration::from_secs_f64(idle_s));
+        self.loads("idle", &before)
+    }
+
+    /// Vectors at the pipeline's rate, each timed to its arrival on host b.
+    fn paced(&self, messages: usize, fps: f64) -> Result<LatencyRow> {
+        let period = Duration::from_secs_f64(1.0 / fps.max(1.0));
+        let mut ns = Vec::new();
+        let mut next = Instant::now();
+        for i in 0..messages {
+            next += period;
+            std::thread::sleep(next.saturating_duration_since(Instant::now()));
+            let t0 = monotonic_ns();
+            self.ctl_tx.send(control(10_000 + i as u64))?;
+            ns.push(self.consumer.next()?.saturating_sub(t0));
+        }
+        Ok(row(
+            "control vector",
+            &format!("across the bridges, paced at {fps} Hz"),
+            std::mem::size_of::<ControlMsg>(),
+            ns,
+        ))
+    }
+
+    /// A fixed rate, lossless: the producer sends on its schedule, the consumer drains; a
+    /// vector 2 ms after each frame, while that frame crosses.
+    fn fixed_rate(&self, o: &HostsOptions) -> Result<(RateRow, Vec<BridgeLoad>, LatencyRow)> {
+        let before = self.snapshots();
+        let mut run = RateRun::new(o.frames as u64, o.rate_frames);
+        let period = Duration::from_secs_f64(1.0 / o.fps.max(1.0));
+        let mut next = Instant::now();
+        let tick = crossbeam_channel::tick(Duration::from_millis(1));
+        let end_limit =
+            Instant::now() + Duration::from_secs_f64(o.rate_frames as f64 / o.fps.max(1.0) + 30.0);
+        while !run.done() {
+            if run.sent < o.rate_frames && Instant::now() >= next {
+                run.send_frame(self)?;
+                next += period;
+            }
+            if run.vector_due.is_some_and(|d| Instant::now() >= d) {
+                run.vector_due = None;
+                run.send_vector(self)?;
+            }
+            run.drain(self)?;
+            if Instant::now() > end_limit {
+                break;
+            }
+            let _ = tick.recv();
+        }
+        let at_rate = self.loads(&format!("{} fps", o.fps), &before);
+        let mut sorted = run.frame_ns.clone();
+        sorted.sort_unstable();
+        let rate = RateRow {
+            frames: run.sent,
+            fps: o.fps,
+            bytes: BYTES,
+            received: run.received,
+            lost: o.rate_frames - run.received,
+            p50_us: percentile_sorted(&sorted, 50.0) as f64 / 1e3,
+            p99_us: percentile_sorted(&sorted, 99.0) as f64 / 1e3,
+            bridges_cpu_percent: at_rate.iter().map(|l| l.cpu_percent).sum(),
+        };
+        let vectors = row(
+            "control vector",
+            &format!("across the bridges, 2 ms after each frame at {} fps", o.fps),
+            std::mem::size_of::<ControlMsg>(),
+            run.vector_ns,
+        );
+        Ok((rate, at_rate, vectors))
+    }
+}
+
+/// The fixed-rate run's state: what was sent when, what arrived, what is still due.
+struct RateRun {
+    first: u64,
+    frames: u64,
+    sent: u64,
+    received: u64,
+    gaps: u64,
+    expect: u64,
+    frame_ns: Vec<u64>,
+    sent_ns: std::collections::HashMap<u64, u64>,
+    vector_due: Option<Instant>,
+    vectors_sent: std::collections::HashMap<u64, u64>,
+    vector_ns: Vec<u64>,
+}
+
+impl RateRun {
+    fn new(first: u64, frames: u64) -> RateRun {
+        RateRun {
+            first,
+            frames,
+            sent: 0,
+            received: 0,
+            gaps: 0,
+            expect: first,
+            frame_ns: Vec::new(),
+            sent_ns: Default::default(),
+            vector_due: None,
+            vectors_sent: Default::default(),
+            vector_ns: Vec::new(),
+        }
+    }
+
+    fn done(&self) -> bool {
+        self.sent == self.frames
+            && self.received + self.gaps >= self.frames
+            && self.vector_due.is_none()
+            && self.vectors_sent.is_empty()
+    }
+
+    /// The vector of the frame sent last (seq 20,000 + frames sent so far).
+    fn send_vector(&mut self, c: &Crossing) -> Result<()> {
+        let seq = 20_000 + self.sent;
+        self.vectors_sent.insert(seq, monotonic_ns());
+        c.ctl_tx.send(control(seq))?;
+        Ok(())
+    }
+
+    fn send_frame(&mut self, c: &Crossing) -> Result<()> {
+        // A loop that fell behind sends the last frame's vector before the next frame.
+        if self.vector_due.take().is_some() {
+            self.send_vector(c)?;
+        }
+        self.sent_ns.insert(self.first + self.sent, monotonic_ns());
+        frame(&c.frame_tx, self.first + self.sent)?;
+        self.sent += 1;
+        self.vector_due = Some(Instant::now() + Duration::from_millis(2));
+        Ok(())
+    }
+
+    /// Takes every frame and vector that arrived on host b.
+    fn drain(&mut self, c: &Crossing) -> Result<()> {
+        while let Some(s) = c.frame_rx.try_recv()? {
+            let h = s.user_header();
+            if let Some(t) = self.sent_ns.remove(&h.seq) {
+                self.frame_ns.push(monotonic_ns().saturating_sub(t));
+            }
+            self.gaps += h.seq.saturating_sub(self.expect);
+            self.expect = h.seq + 1;
+            self.received += 1;
+        }
+        while let Ok((seq, t)) = c.consumer.arrivals.try_recv() {
+            if let Some(t0) = self.vectors_sent.remove(&seq) {
+                self.vector_ns.push(t.saturating_sub(t0));
+            }
+        }
+        Ok(())
+    }
 }
 
 pub fn print_table(b: &HostsBench, out: &mut dyn Write) -> io::Result<()> {

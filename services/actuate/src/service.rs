@@ -125,7 +125,9 @@ fn move_legacy_state(old: &std::path::Path, new: &std::path::Path) {
         .and_then(|_| std::fs::remove_file(old));
     match moved {
         Ok(()) => tracing::info!(from = %old.display(), to = %new.display(), "state file moved"),
-        Err(e) => tracing::warn!(from = %old.display(), to = %new.display(), "state file not moved: {e}"),
+        Err(e) => {
+            tracing::warn!(from = %old.display(), to = %new.display(), "state file not moved: {e}")
+        }
     }
 }
 
