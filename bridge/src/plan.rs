@@ -92,105 +92,123 @@ pub struct Plan {
     pub reports_in: Vec<ReportStream>,
 }
 
-impl Plan {
-    pub fn new(cfg: &PipelineConfig, host: &str) -> Plan {
-        let names = ServiceNames::new(&cfg.pipeline.name);
-        let place = |s: Stage| cfg.host_of(s).unwrap_or_default().to_string();
-        let c = &cfg.capture;
-        let frame_bytes = c.width as usize * c.height as usize * 3;
-        let flowing = if cfg.pipeline.mode == DeliveryMode::Lossless {
-            Delivery::Credited
+/// The data streams that cross hosts, split into those `host` sends and those it receives.
+fn data_streams(cfg: &PipelineConfig, host: &str) -> (Vec<DataStream>, Vec<DataStream>) {
+    let names = ServiceNames::new(&cfg.pipeline.name);
+    let place = |s: Stage| cfg.host_of(s).unwrap_or_default().to_string();
+    let c = &cfg.capture;
+    let frame_bytes = c.width as usize * c.height as usize * 3;
+    let flowing = if cfg.pipeline.mode == DeliveryMode::Lossless {
+        Delivery::Credited
+    } else {
+        Delivery::Newest
+    };
+    let all = [
+        (
+            names.frames(),
+            Stage::Capture,
+            Stage::Warp,
+            Payload::Frames {
+                max_bytes: frame_bytes,
+            },
+            flowing,
+        ),
+        (
+            names.warped(),
+            Stage::Warp,
+            Stage::Regress,
+            Payload::Frames {
+                max_bytes: frame_bytes.max(WARPED_MIN_BYTES),
+            },
+            flowing,
+        ),
+        (
+            names.controls(),
+            Stage::Regress,
+            Stage::Actuate,
+            Payload::Controls,
+            flowing,
+        ),
+        (
+            names.truth(),
+            Stage::Capture,
+            Stage::Actuate,
+            Payload::Truth,
+            Delivery::Fifo,
+        ),
+    ];
+    let mut data_out = Vec::new();
+    let mut data_in = Vec::new();
+    for (service, p, q, payload, delivery) in all {
+        let (from, to) = (place(p), place(q));
+        if from == to {
+            continue;
+        }
+        let s = DataStream {
+            service,
+            from: from.clone(),
+            to: to.clone(),
+            payload,
+            delivery,
+        };
+        if from == host {
+            data_out.push(s);
+        } else if to == host {
+            data_in.push(s);
+        }
+    }
+    (data_out, data_in)
+}
+
+/// Every report of the set, split into those `host` writes and those it reads from others.
+fn report_streams(cfg: &PipelineConfig, host: &str) -> (Vec<ReportStream>, Vec<ReportStream>) {
+    let names = ServiceNames::new(&cfg.pipeline.name);
+    let place = |s: Stage| cfg.host_of(s).unwrap_or_default().to_string();
+    let mut reports_out = Vec::new();
+    let mut reports_in = Vec::new();
+    let mut report = |r: Report, service: String, from: String| {
+        let s = ReportStream {
+            report: r,
+            service,
+            from: from.clone(),
+        };
+        if from == host {
+            reports_out.push(s);
         } else {
-            Delivery::Newest
-        };
-        let all = [
-            (
-                names.frames(),
-                Stage::Capture,
-                Stage::Warp,
-                Payload::Frames {
-                    max_bytes: frame_bytes,
-                },
-                flowing,
-            ),
-            (
-                names.warped(),
-                Stage::Warp,
-                Stage::Regress,
-                Payload::Frames {
-                    max_bytes: frame_bytes.max(WARPED_MIN_BYTES),
-                },
-                flowing,
-            ),
-            (
-                names.controls(),
-                Stage::Regress,
-                Stage::Actuate,
-                Payload::Controls,
-                flowing,
-            ),
-            (
-                names.truth(),
-                Stage::Capture,
-                Stage::Actuate,
-                Payload::Truth,
-                Delivery::Fifo,
-            ),
-        ];
-        let mut data_out = Vec::new();
-        let mut data_in = Vec::new();
-        for (service, p, q, payload, delivery) in all {
-            let (from, to) = (place(p), place(q));
-            if from == to {
-                continue;
-            }
-            let s = DataStream {
-                service,
-                from: from.clone(),
-                to: to.clone(),
-                payload,
-                delivery,
-            };
-            if from == host {
-                data_out.push(s);
-            } else if to == host {
-                data_in.push(s);
-            }
+            reports_in.push(s);
         }
-        let mut reports_out = Vec::new();
-        let mut reports_in = Vec::new();
-        let mut report = |r: Report, service: String, from: String| {
-            let s = ReportStream {
-                report: r,
-                service,
-                from: from.clone(),
-            };
-            if from == host {
-                reports_out.push(s);
-            } else {
-                reports_in.push(s);
-            }
-        };
-        for st in Stage::ALL {
-            report(Report::Stage(st), names.telemetry(st), place(st));
-        }
-        report(
-            Report::Actuator,
-            names.actuator_telemetry(),
-            place(Stage::Actuate),
-        );
-        report(Report::Ticks, names.ticks(), place(Stage::Actuate));
-        report(Report::Preview, names.preview(), place(Stage::Regress));
+    };
+    for st in Stage::ALL {
+        report(Report::Stage(st), names.telemetry(st), place(st));
+    }
+    report(
+        Report::Actuator,
+        names.actuator_telemetry(),
+        place(Stage::Actuate),
+    );
+    report(Report::Ticks, names.ticks(), place(Stage::Actuate));
+    report(Report::Preview, names.preview(), place(Stage::Regress));
+    for h in cfg.host_names() {
+        report(Report::Bridge, names.bridge_telemetry(h), h.to_string());
+        report(Report::Events, names.events_of(h), h.to_string());
+    }
+    (reports_out, reports_in)
+}
+
+impl Plan {
+    /// What `host`'s bridge carries for the set `cfg`: every data stream whose ends are on two
+    /// hosts (out if it is produced here, in if consumed here) and every report (out from the
+    /// host that writes it, in everywhere else).
+    pub fn new(cfg: &PipelineConfig, host: &str) -> Plan {
+        let place = |s: Stage| cfg.host_of(s).unwrap_or_default().to_string();
+        let (data_out, data_in) = data_streams(cfg, host);
+        let (reports_out, reports_in) = report_streams(cfg, host);
         let peers: Vec<String> = cfg
             .host_names()
             .into_iter()
             .filter(|h| *h != host)
             .map(str::to_string)
             .collect();
-        for h in cfg.host_names() {
-            report(Report::Bridge, names.bridge_telemetry(h), h.to_string());
-            report(Report::Events, names.events_of(h), h.to_string());
-        }
         Plan {
             pipeline: cfg.pipeline.name.clone(),
             host: host.to_string(),

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use crossbeam_channel::{bounded, RecvTimeoutError};
-use x2c_shared::bus::{Receiver, Sender};
+use x2c_shared::bus::{Bus, Receiver, Sender};
 use x2c_shared::msg::{
     as_bytes, from_bytes, ActuatorTelemetry, BridgeTelemetry, EventDedup, EventMsg, PreviewMsg,
     Stamped, Telemetry, TickMsg,
@@ -200,7 +200,6 @@ pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
 /// every host's events.
 pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
     let bus = ctx.bus("in-reports")?;
-    type Publish = Box<dyn FnMut(&[u8], i64) -> bool>;
     let (tx, rx) = bounded::<(usize, u64, Vec<u8>)>(256);
     let mut publish: Vec<(String, Publish)> = Vec::new();
     let mut subs = Vec::new();
@@ -208,51 +207,8 @@ pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> 
     // service's history to its late readers (the monitor) now and then.
     let mut offers: Vec<Box<dyn Fn()>> = Vec::new();
     let mut offered = Instant::now();
-    fn with_offer<T: Msg>(
-        out: Sender<T>,
-        offers: &mut Vec<Box<dyn Fn()>>,
-    ) -> std::rc::Rc<Sender<T>> {
-        let out = std::rc::Rc::new(out);
-        let o = out.clone();
-        offers.push(Box::new(move || o.offer_history()));
-        out
-    }
     for (i, s) in streams.into_iter().enumerate() {
-        let p: Publish = match s.report {
-            Report::Stage(st) => {
-                let out = with_offer(bus.telemetry_sender(st)?, &mut offers);
-                Box::new(move |b, d| deliver_latest::<Telemetry>(&out, b, d))
-            }
-            Report::Actuator => {
-                let out = with_offer(bus.actuator_telemetry_sender()?, &mut offers);
-                Box::new(move |b, d| deliver_latest::<ActuatorTelemetry>(&out, b, d))
-            }
-            Report::Bridge => {
-                let out = with_offer(bus.bridge_telemetry_sender(&s.from)?, &mut offers);
-                Box::new(move |b, d| deliver_latest::<BridgeTelemetry>(&out, b, d))
-            }
-            Report::Preview => {
-                let out = with_offer(bus.preview_sender()?, &mut offers);
-                Box::new(move |b, d| deliver_latest::<PreviewMsg>(&out, b, d))
-            }
-            Report::Ticks => {
-                let out = with_offer(bus.tick_sender()?, &mut offers);
-                Box::new(move |b, d| deliver_latest::<TickMsg>(&out, b, d))
-            }
-            Report::Events => {
-                let out = with_offer(bus.host_event_sender(&s.from)?, &mut offers);
-                // A restarted sending bridge replays its host's last 16 events (the log's
-                // history), and every bridge repeats them for late joiners: deliver each
-                // event once, by its log (boot, supervisor run) and index - not by its stamp,
-                // which starts again near 0 on a rebooted host.
-                let mut seen = EventDedup::default();
-                Box::new(move |b, d| match from_bytes::<EventMsg>(b) {
-                    Some(e) if !seen.fresh(&e) => true,
-                    Some(_) => deliver_latest::<EventMsg>(&out, b, d),
-                    None => false,
-                })
-            }
-        };
+        let p = publisher_of(&bus, s.report, &s.from, &mut offers)?;
         let tx = tx.clone();
         let stats = ctx.stats.clone();
         subs.push(
@@ -290,27 +246,90 @@ pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> 
                 Err(RecvTimeoutError::Disconnected) => break,
             };
         let (from, p) = &mut publish[i];
-        match ctx.clocks.delta_for(from, &ctx.view) {
-            // Reports are newest-only or repeated: one "from the future" (a clock step) is
-            // dropped rather than mistranslated, and the clock checked now.
-            Some(d) => match Clocks::judge(sent_ns, d, x2c_shared::time::monotonic_ns()) {
-                Fit::Fits => {
-                    p(&b, d);
-                }
-                Fit::Late => {
-                    ctx.clocks.want();
-                    p(&b, d);
-                }
-                Fit::Future => {
-                    ctx.clocks.want();
-                    add(&ctx.stats.unsynced, 1);
-                }
-            },
-            None => add(&ctx.stats.unsynced, 1),
-        }
+        deliver(&ctx, from, p, sent_ns, &b);
     }
     drop(subs);
     Ok(())
+}
+
+/// Publishes one report on this host's bus (stamps shifted by the clock delta); false if it
+/// could not be.
+type Publish = Box<dyn FnMut(&[u8], i64) -> bool>;
+
+/// The local publisher of one kind of report from host `from`; its history is offered to late
+/// readers through `offers`.
+fn publisher_of(
+    bus: &Bus,
+    report: Report,
+    from: &str,
+    offers: &mut Vec<Box<dyn Fn()>>,
+) -> Result<Publish> {
+    fn with_offer<T: Msg>(
+        out: Sender<T>,
+        offers: &mut Vec<Box<dyn Fn()>>,
+    ) -> std::rc::Rc<Sender<T>> {
+        let out = std::rc::Rc::new(out);
+        let o = out.clone();
+        offers.push(Box::new(move || o.offer_history()));
+        out
+    }
+    Ok(match report {
+        Report::Stage(st) => {
+            let out = with_offer(bus.telemetry_sender(st)?, offers);
+            Box::new(move |b, d| deliver_latest::<Telemetry>(&out, b, d))
+        }
+        Report::Actuator => {
+            let out = with_offer(bus.actuator_telemetry_sender()?, offers);
+            Box::new(move |b, d| deliver_latest::<ActuatorTelemetry>(&out, b, d))
+        }
+        Report::Bridge => {
+            let out = with_offer(bus.bridge_telemetry_sender(from)?, offers);
+            Box::new(move |b, d| deliver_latest::<BridgeTelemetry>(&out, b, d))
+        }
+        Report::Preview => {
+            let out = with_offer(bus.preview_sender()?, offers);
+            Box::new(move |b, d| deliver_latest::<PreviewMsg>(&out, b, d))
+        }
+        Report::Ticks => {
+            let out = with_offer(bus.tick_sender()?, offers);
+            Box::new(move |b, d| deliver_latest::<TickMsg>(&out, b, d))
+        }
+        Report::Events => {
+            let out = with_offer(bus.host_event_sender(from)?, offers);
+            // A restarted sending bridge replays its host's last 16 events (the log's
+            // history), and every bridge repeats them for late joiners: deliver each
+            // event once, by its log (boot, supervisor run) and index - not by its stamp,
+            // which starts again near 0 on a rebooted host.
+            let mut seen = EventDedup::default();
+            Box::new(move |b, d| match from_bytes::<EventMsg>(b) {
+                Some(e) if !seen.fresh(&e) => true,
+                Some(_) => deliver_latest::<EventMsg>(&out, b, d),
+                None => false,
+            })
+        }
+    })
+}
+
+/// One report through the clock translation: reports are newest-only or repeated, so one
+/// "from the future" (a clock step) is dropped rather than mistranslated, and the clock
+/// checked now.
+fn deliver(ctx: &Ctx, from: &str, p: &mut Publish, sent_ns: u64, b: &[u8]) {
+    match ctx.clocks.delta_for(from, &ctx.view) {
+        Some(d) => match Clocks::judge(sent_ns, d, x2c_shared::time::monotonic_ns()) {
+            Fit::Fits => {
+                p(b, d);
+            }
+            Fit::Late => {
+                ctx.clocks.want();
+                p(b, d);
+            }
+            Fit::Future => {
+                ctx.clocks.want();
+                add(&ctx.stats.unsynced, 1);
+            }
+        },
+        None => add(&ctx.stats.unsynced, 1),
+    }
 }
 
 fn deliver_latest<T: Stamped + Msg>(out: &Sender<T>, b: &[u8], delta_ns: i64) -> bool {

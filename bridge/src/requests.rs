@@ -58,6 +58,51 @@ fn remote_may(kind: u32) -> bool {
 /// Where a request goes: the Zenoh key and the payload, or why it goes nowhere.
 type Route<'a, Req> = Box<dyn Fn(&Req) -> Result<(String, Vec<u8>), String> + 'a>;
 
+/// A forwarded request: its ticket, the channel its reply comes on, its deadline, its key.
+type InFlight<Req, Ans> = (
+    x2c_shared::bus::RelayTicket<Req, Ans>,
+    zenoh::handlers::FifoChannelHandler<Reply>,
+    Instant,
+    String,
+);
+
+/// Answers every forwarded request whose reply came, whose deadline passed or whose peer
+/// went away; the others stay in flight.
+fn finish_answered<Req, Ans>(
+    server: &RelayServer<Req, Ans>,
+    in_flight: &mut Vec<InFlight<Req, Ans>>,
+    timeout: Duration,
+    answer: &impl Fn(Result<Vec<u8>, String>) -> Ans,
+) where
+    Req: iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + Copy + RelayRequest + 'static,
+    Ans: iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + Copy + RelayAnswer + 'static,
+{
+    let mut i = 0;
+    while i < in_flight.len() {
+        let (_, replies, deadline, key) = &in_flight[i];
+        let done = match replies.try_recv() {
+            Ok(Some(reply)) => Some(match reply.result() {
+                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+                Err(e) => Err(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
+            }),
+            Ok(None) if Instant::now() > *deadline => {
+                Some(Err(format!("no answer on {key} within {timeout:?}")))
+            }
+            Ok(None) => None,
+            Err(_) => Some(Err(format!(
+                "no answer on {key}: the other host's bridge is not connected"
+            ))),
+        };
+        match done {
+            Some(r) => {
+                let (t, ..) = in_flight.swap_remove(i);
+                server.finish(t, answer(r));
+            }
+            None => i += 1,
+        }
+    }
+}
+
 /// Serves one relay service until the bridge stops (see the module docs).
 fn relay<Req, Ans>(
     ctx: &Ctx,
@@ -72,12 +117,6 @@ where
 {
     let bus = ctx.bus(&format!("relay-{}", kind.as_str()))?;
     let server: RelayServer<Req, Ans> = bus.relay_server(kind)?;
-    type InFlight<Req, Ans> = (
-        x2c_shared::bus::RelayTicket<Req, Ans>,
-        zenoh::handlers::FifoChannelHandler<Reply>,
-        Instant,
-        String,
-    );
     let mut in_flight: Vec<InFlight<Req, Ans>> = Vec::new();
     let mut take_failures = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
     while !ctx.stopped() {
@@ -127,30 +166,7 @@ where
                 Err(e) => server.finish(t, Ans::not_delivered(&format!("zenoh: {e}"))),
             }
         }
-        let mut i = 0;
-        while i < in_flight.len() {
-            let (_, replies, deadline, key) = &in_flight[i];
-            let done = match replies.try_recv() {
-                Ok(Some(reply)) => Some(match reply.result() {
-                    Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
-                    Err(e) => Err(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
-                }),
-                Ok(None) if Instant::now() > *deadline => {
-                    Some(Err(format!("no answer on {key} within {timeout:?}")))
-                }
-                Ok(None) => None,
-                Err(_) => Some(Err(format!(
-                    "no answer on {key}: the other host's bridge is not connected"
-                ))),
-            };
-            match done {
-                Some(r) => {
-                    let (t, ..) = in_flight.swap_remove(i);
-                    server.finish(t, answer(r));
-                }
-                None => i += 1,
-            }
-        }
+        finish_answered(&server, &mut in_flight, timeout, &answer);
         // A command rings the relay's doorbell (a Unix datagram socket,
         // `x2c_shared::bus::relay`) with its request and with each resend every 10 ms until
         // this thread has it, so an idle relay sleeps until rung. (It used to look every 5 ms

@@ -116,94 +116,23 @@ struct Grants {
 pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     let bus = ctx.bus(&format!("out-{}", topic(&s.service)))?;
     let credited = s.delivery == Delivery::Credited;
-    let publisher = ctx
-        .session
-        .declare_publisher(s.service.clone())
-        .priority(priority_of(s.payload))
-        .congestion_control(if credited {
-            CongestionControl::Block
-        } else {
-            CongestionControl::Drop
-        })
-        .express(s.payload == Payload::Controls)
-        .wait()
-        .map_err(zerr)?;
-    let grants = Arc::new(Grants::default());
-    let (bell_tx, bell) = bounded::<()>(1);
-    let g = grants.clone();
-    let _credits = ctx
-        .session
-        .declare_subscriber(ctx.plan.credit_key(&s))
-        .callback(move |sample| {
-            if let Some(Credit(c)) = Credit::decode(&sample.payload().to_bytes()) {
-                if let Ok(mut slot) = g.newest.lock() {
-                    *slot = Some(c);
-                }
-                let _ = bell_tx.try_send(());
-            }
-        })
-        .wait()
-        .map_err(zerr)?;
+    let mut out = Outlet::open(&ctx, &s)?;
     let mut state = credit::Sender::<ZBytes>::new(ctx.epoch);
-    let take_grant = |state: &mut credit::Sender<ZBytes>| {
-        if let Some(g) = grants.newest.lock().ok().and_then(|mut g| g.take()) {
-            state.on_grant(g, x2c_shared::time::monotonic_ns());
-        }
-    };
-    if credited {
-        tracing::info!(stream = %s.service, to = %s.to, "waiting for the consumer on host {}", s.to);
-        while !state.ready() {
-            if ctx.stopped() {
-                return Ok(());
-            }
-            let _ = bell.recv_timeout(HEARTBEAT);
-            take_grant(&mut state);
-        }
-        tracing::info!(stream = %s.service, to = %s.to, "consumer on host {} ready", s.to);
-        ctx.awaiting_consumers.fetch_sub(1, Ordering::Relaxed);
+    if credited && !out.wait_for_consumer(&ctx, &s, &mut state) {
+        return Ok(()); // stopped first
     }
-    // A put that fails (the session to the peer is going down) is not the bridge's end: a
-    // credited message stays unacknowledged and is resent once the receiver is back; an
-    // uncredited one is a gap the receiver counts.
-    let mut put_failures = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
-    let mut put = |bytes: ZBytes, h: Header| {
-        let n = bytes.len() as u64;
-        let meta = Meta {
-            epoch: h.epoch,
-            seq: h.seq,
-            oldest: h.oldest,
-            sent_ns: ctx.view.now_ns(),
-        };
-        match publisher.put(bytes).attachment(meta.encode()).wait() {
-            Ok(()) => {
-                add(&ctx.stats.sent, 1);
-                add(&ctx.stats.bytes_sent, n);
-            }
-            Err(e) => {
-                if let Some(held) = put_failures.allow() {
-                    tracing::warn!(
-                        stream = %s.service,
-                        seq = h.seq,
-                        "sending to host {} failed: {e}{}",
-                        s.to,
-                        x2c_shared::ratelimit::held_note(held)
-                    );
-                }
-            }
-        }
-    };
     let mut source = Source::open(&ctx, &bus, &s)?;
     let mut seq = 0u64;
     while !ctx.stopped() {
         if credited {
-            take_grant(&mut state);
+            out.take_grant(&mut state);
             while let Some((h, b)) = state.next_resend(x2c_shared::time::monotonic_ns()) {
                 let b = b.clone();
-                put(b, h);
+                out.put(&ctx, &s, b, h);
                 add(&ctx.stats.resent, 1);
             }
             if !state.can_take() {
-                let _ = bell.recv_timeout(IDLE);
+                let _ = out.bell.recv_timeout(IDLE);
                 continue;
             }
         }
@@ -233,7 +162,118 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
                 oldest: seq,
             }
         };
-        put(bytes, h);
+        out.put(&ctx, &s, bytes, h);
     }
     Ok(())
+}
+
+/// A stream's Zenoh side on the sending host: its publisher, the subscriber of the
+/// receiver's credits (the newest grant kept, a bell rung on each) and the put-failure
+/// rate limit.
+struct Outlet {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    _credits: zenoh::pubsub::Subscriber<()>,
+    grants: Arc<Grants>,
+    bell: crossbeam_channel::Receiver<()>,
+    put_failures: x2c_shared::ratelimit::Every,
+}
+
+impl Outlet {
+    fn open(ctx: &Ctx, s: &DataStream) -> Result<Outlet> {
+        let credited = s.delivery == Delivery::Credited;
+        let publisher = ctx
+            .session
+            .declare_publisher(s.service.clone())
+            .priority(priority_of(s.payload))
+            .congestion_control(if credited {
+                CongestionControl::Block
+            } else {
+                CongestionControl::Drop
+            })
+            .express(s.payload == Payload::Controls)
+            .wait()
+            .map_err(zerr)?;
+        let grants = Arc::new(Grants::default());
+        let (bell_tx, bell) = bounded::<()>(1);
+        let g = grants.clone();
+        let credits = ctx
+            .session
+            .declare_subscriber(ctx.plan.credit_key(s))
+            .callback(move |sample| {
+                if let Some(Credit(c)) = Credit::decode(&sample.payload().to_bytes()) {
+                    if let Ok(mut slot) = g.newest.lock() {
+                        *slot = Some(c);
+                    }
+                    let _ = bell_tx.try_send(());
+                }
+            })
+            .wait()
+            .map_err(zerr)?;
+        Ok(Outlet {
+            publisher,
+            _credits: credits,
+            grants,
+            bell,
+            // A put that fails (the session to the peer is going down) is not the bridge's
+            // end: a credited message stays unacknowledged and is resent once the receiver is
+            // back; an uncredited one is a gap the receiver counts.
+            put_failures: x2c_shared::ratelimit::Every::new(Duration::from_secs(5)),
+        })
+    }
+
+    /// Hands the newest grant (if one came) to the credit state.
+    fn take_grant(&self, state: &mut credit::Sender<ZBytes>) {
+        if let Some(g) = self.grants.newest.lock().ok().and_then(|mut g| g.take()) {
+            state.on_grant(g, x2c_shared::time::monotonic_ns());
+        }
+    }
+
+    /// Credited: waits until the receiving bridge's consumer exists (its first grant). False
+    /// if the bridge stopped first.
+    fn wait_for_consumer(
+        &self,
+        ctx: &Ctx,
+        s: &DataStream,
+        state: &mut credit::Sender<ZBytes>,
+    ) -> bool {
+        tracing::info!(stream = %s.service, to = %s.to, "waiting for the consumer on host {}", s.to);
+        while !state.ready() {
+            if ctx.stopped() {
+                return false;
+            }
+            let _ = self.bell.recv_timeout(HEARTBEAT);
+            self.take_grant(state);
+        }
+        tracing::info!(stream = %s.service, to = %s.to, "consumer on host {} ready", s.to);
+        ctx.awaiting_consumers.fetch_sub(1, Ordering::Relaxed);
+        true
+    }
+
+    /// One message to the consuming host, with its credit header and send stamp attached.
+    fn put(&mut self, ctx: &Ctx, s: &DataStream, bytes: ZBytes, h: Header) {
+        let n = bytes.len() as u64;
+        let meta = Meta {
+            epoch: h.epoch,
+            seq: h.seq,
+            oldest: h.oldest,
+            sent_ns: ctx.view.now_ns(),
+        };
+        match self.publisher.put(bytes).attachment(meta.encode()).wait() {
+            Ok(()) => {
+                add(&ctx.stats.sent, 1);
+                add(&ctx.stats.bytes_sent, n);
+            }
+            Err(e) => {
+                if let Some(held) = self.put_failures.allow() {
+                    tracing::warn!(
+                        stream = %s.service,
+                        seq = h.seq,
+                        "sending to host {} failed: {e}{}",
+                        s.to,
+                        x2c_shared::ratelimit::held_note(held)
+                    );
+                }
+            }
+        }
+    }
 }

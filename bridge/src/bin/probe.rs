@@ -168,39 +168,12 @@ fn run(a: &Args) -> anyhow::Result<serde_json::Value> {
         }
         sent += 1;
         if let Some(k) = &a.put {
-            let m = hostile(u64::from(put));
-            let meta = x2c_bridge::wire::Meta {
-                epoch: 0xBAD,
-                seq: u64::from(put) + 1,
-                oldest: 1,
-                sent_ns: x2c_shared::time::monotonic_ns(),
-            };
-            if session
-                .put(k.clone(), x2c_shared::msg::as_bytes(&m).to_vec())
-                .attachment(meta.encode())
-                .wait()
-                .is_ok()
-            {
-                put += 1;
-            }
+            put += u32::from(put_hostile(&session, k, put));
         }
         if let Some(k) = &a.get {
-            if let Ok(rx) = session
-                .get(k.clone())
-                .consolidation(zenoh::query::ConsolidationMode::None)
-                .timeout(gap.max(Duration::from_millis(200)))
-                .wait()
-            {
-                while let Ok(reply) = rx.recv() {
-                    replies += 1;
-                    if reply
-                        .result()
-                        .is_ok_and(|s| marked(&s.payload().to_bytes()))
-                    {
-                        marked_replies += 1;
-                    }
-                }
-            }
+            let (n, m) = get_once(&session, k, gap.max(Duration::from_millis(200)));
+            replies += n;
+            marked_replies += m;
         }
     }
     let peers =
@@ -217,6 +190,46 @@ fn run(a: &Args) -> anyhow::Result<serde_json::Value> {
     });
     let _ = session.close().wait();
     Ok(out)
+}
+
+/// One hostile control vector on `key`, with a credit header as a bridge would attach it;
+/// true if Zenoh took it.
+fn put_hostile(session: &zenoh::Session, key: &str, n: u32) -> bool {
+    let m = hostile(u64::from(n));
+    let meta = x2c_bridge::wire::Meta {
+        epoch: 0xBAD,
+        seq: u64::from(n) + 1,
+        oldest: 1,
+        sent_ns: x2c_shared::time::monotonic_ns(),
+    };
+    session
+        .put(key.to_string(), x2c_shared::msg::as_bytes(&m).to_vec())
+        .attachment(meta.encode())
+        .wait()
+        .is_ok()
+}
+
+/// One query on `key`: (replies, replies carrying this probe's mark).
+fn get_once(session: &zenoh::Session, key: &str, timeout: Duration) -> (u64, u64) {
+    let Ok(rx) = session
+        .get(key.to_string())
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(timeout)
+        .wait()
+    else {
+        return (0, 0);
+    };
+    let (mut replies, mut marked_replies) = (0, 0);
+    while let Ok(reply) = rx.recv() {
+        replies += 1;
+        if reply
+            .result()
+            .is_ok_and(|s| marked(&s.payload().to_bytes()))
+        {
+            marked_replies += 1;
+        }
+    }
+    (replies, marked_replies)
 }
 
 /// What an attacker would send: every value far out of range, a stamp 10 s ahead.

@@ -553,41 +553,15 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     if standby.as_ref().is_some_and(|sb| sb.estop) {
         start.estop = true;
     }
-    let mut realtime = false;
-    if let Some(prio) = s.rt_priority {
-        // Before the link thread starts, so it inherits the policy. Not fatal: without it
-        // ticks jitter more under load, but every limit still holds (they use the nominal dt).
-        match ticker::set_realtime(prio) {
-            Ok(()) => {
-                realtime = true;
-                tracing::info!("tick loop under SCHED_FIFO priority {prio}");
-            }
-            Err(e) => tracing::warn!("SCHED_FIFO priority {prio} refused ({e}); normal scheduling"),
-        }
-    }
-    // At normal priority spinning makes the tail worse (BENCHMARKS.md): spin only under FIFO.
-    let spin = s.spin.unwrap_or(if realtime {
-        DEFAULT_RT_SPIN
-    } else {
-        Duration::ZERO
-    });
+    // Before the link thread starts, so it inherits the policy.
+    let spin = scheduling(&s);
     let writer = LinkWriter::for_spec(&s.link, &profile)
         .with_context(|| format!("link {}", s.link.describe()))?;
-    if let Some(dir) = s.log.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
     // A swap replacement or a restart continues the set's log; a fresh start begins a new one.
     let append = standby.is_some() || rt.telemetry.generation > 0;
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .write(true)
-        .append(append)
-        .truncate(!append)
-        .open(&s.log)
-        .with_context(|| format!("actuate log {}", s.log.display()))?;
-    let mut log = std::io::BufWriter::new(file);
-    write_line(
-        &mut log,
+    let log = open_log(
+        &s,
+        append,
         &serde_json::json!({
             "event": "start",
             "controls": names().collect::<Vec<_>>(),
@@ -599,7 +573,6 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
             "generation": rt.telemetry.generation,
         }),
     )?;
-    log.flush()?;
     // A replacement says Running once it holds the state file and the link: the supervisor
     // waits for that to call the swap done.
     rt.set_state(if standby.is_some() {
@@ -613,14 +586,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         Envelope::new((*profile).clone(), s.envelope, start)
     };
     // What the replacement received in standby and the old actuator did not command.
-    let mut pending = Vec::new();
-    let mut seq = SeqTracker::default();
-    for (m, recv_ns) in standby.map(|sb| sb.held).unwrap_or_default() {
-        if seq.observe(m.stream_id, m.seq) != SeqVerdict::Duplicate {
-            let (event, meta) = meta_of(&m, recv_ns);
-            pending.push((event, Some(meta)));
-        }
-    }
+    let (pending, seq) = held_events(standby.map(|sb| sb.held).unwrap_or_default());
     let link_stats = writer.stats.clone();
     let status = StatusPublisher::new(
         rt,
@@ -676,6 +642,78 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         Some(&mut state),
         cfg,
     );
+    finish(io, report, &env, sinks, state)
+}
+
+/// SCHED_FIFO for the tick loop if the config asks (not fatal: without it ticks jitter more
+/// under load, but every limit still holds, they use the nominal dt); the clock's spin.
+fn scheduling(s: &Settings) -> Duration {
+    let mut realtime = false;
+    if let Some(prio) = s.rt_priority {
+        match ticker::set_realtime(prio) {
+            Ok(()) => {
+                realtime = true;
+                tracing::info!("tick loop under SCHED_FIFO priority {prio}");
+            }
+            Err(e) => tracing::warn!("SCHED_FIFO priority {prio} refused ({e}); normal scheduling"),
+        }
+    }
+    // At normal priority spinning makes the tail worse (BENCHMARKS.md): spin only under FIFO.
+    s.spin.unwrap_or(if realtime {
+        DEFAULT_RT_SPIN
+    } else {
+        Duration::ZERO
+    })
+}
+
+/// The JSONL log (appended to, or begun anew), its first line `start` written and flushed.
+fn open_log(
+    s: &Settings,
+    append: bool,
+    start: &serde_json::Value,
+) -> Result<std::io::BufWriter<std::fs::File>> {
+    if let Some(dir) = s.log.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(append)
+        .truncate(!append)
+        .open(&s.log)
+        .with_context(|| format!("actuate log {}", s.log.display()))?;
+    let mut log = std::io::BufWriter::new(file);
+    write_line(&mut log, start)?;
+    log.flush()?;
+    Ok(log)
+}
+
+/// The vectors a replacement held in standby, as tick events (duplicates dropped), and the
+/// sequence tracker that saw them.
+fn held_events(
+    held: impl IntoIterator<Item = (ControlMsg, u64)>,
+) -> (Vec<(Event, Option<Meta>)>, SeqTracker) {
+    let mut pending = Vec::new();
+    let mut seq = SeqTracker::default();
+    for (m, recv_ns) in held {
+        if seq.observe(m.stream_id, m.seq) != SeqVerdict::Duplicate {
+            let (event, meta) = meta_of(&m, recv_ns);
+            pending.push((event, Some(meta)));
+        }
+    }
+    (pending, seq)
+}
+
+/// After the tick loop: the last part-second's line; on a handover, the link and the state
+/// file released and `handover` logged; on a stop, `stop` logged (and a warning if the robot
+/// did not reach neutral), the link closed, the final telemetry published.
+fn finish(
+    io: LiveIo<'_>,
+    report: ticker::LoopReport,
+    env: &Envelope,
+    sinks: Vec<Sink>,
+    state: StateFile,
+) -> Result<()> {
     let LiveIo {
         rt,
         mut log,
