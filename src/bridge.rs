@@ -13,8 +13,8 @@ use x2c_shared::bus::{Bus, Receiver};
 use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::{BridgeTelemetry, StageState};
 
+use crate::procs::{bin_dir, STOP_GRACE};
 use crate::procs::{Bridge, Exit, Proc, Procs};
-use crate::supervisor::{bin_dir, Outcome, STOP_GRACE};
 
 /// The bridge's executable.
 pub const BINARY: &str = "x2c-bridge";
@@ -40,6 +40,15 @@ pub fn require_binary() -> Result<PathBuf> {
     Ok(bin)
 }
 
+/// Why this host's bridge is down for good: supervision of the set ends with it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Ended {
+    /// What happened, on one line.
+    pub message: String,
+    /// It exited 78 (its configuration cannot work): restarting would not help.
+    pub permanent: bool,
+}
+
 pub struct Keeper {
     procs: Procs<Bridge>,
     proc: Option<Proc<Bridge>>,
@@ -55,7 +64,7 @@ pub struct Keeper {
     telemetry: Receiver<BridgeTelemetry>,
     /// Newest telemetry of the running bridge.
     pub latest: Option<BridgeTelemetry>,
-    outcome: Option<Outcome>,
+    outcome: Option<Ended>,
 }
 
 impl Keeper {
@@ -159,7 +168,7 @@ impl Keeper {
             format!("{BINARY} (pid {}) {}: {}", e.pid, e.how, e.last_err)
         };
         if e.permanent() {
-            self.outcome = Some(Outcome::BridgeExited {
+            self.outcome = Some(Ended {
                 message: why,
                 permanent: true,
             });
@@ -170,7 +179,7 @@ impl Keeper {
             .retain(|t| now.duration_since(*t) < self.restart_window);
         self.crashes.push(now);
         if self.crashes.len() as u32 > self.max_restarts {
-            self.outcome = Some(Outcome::BridgeExited {
+            self.outcome = Some(Ended {
                 message: format!(
                     "{why}; not restarted ({} exits within {:?})",
                     self.crashes.len(),
@@ -200,7 +209,7 @@ impl Keeper {
                 self.pid().unwrap_or(0)
             )),
             Err(e) => {
-                self.outcome = Some(Outcome::BridgeExited {
+                self.outcome = Some(Ended {
                     message: format!("restarting {BINARY}: {e:#}"),
                     permanent: false,
                 });
@@ -209,7 +218,7 @@ impl Keeper {
         }
     }
 
-    pub fn outcome(&mut self) -> Option<Outcome> {
+    pub fn outcome(&mut self) -> Option<Ended> {
         self.outcome.take()
     }
 

@@ -869,7 +869,7 @@ fn take(
             // Settled: the command follows a vector of this attempt and has not changed for
             // `settle_ms` (the envelope is still slewing towards the target otherwise).
             let follows = last.stream_id == io.stream_id
-                && last.source().is_some_and(|(_, seq)| seq >= first_seq);
+                && last.source().is_some_and(|id| id.seq >= first_seq);
             let since = io.changed_ns;
             if !follows || last.t_ns < since + settle_ns {
                 continue;

@@ -10,7 +10,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
-use x2c_shared::config::{runtime_dir, DeliveryMode};
+use x2c_shared::config::{
+    runtime_dir, CaptureSection, DeliveryMode, PerformerLook, PipelineConfig, SourceKind, WarpMode,
+};
+use x2c_shared::hosts::HostEntry;
 use x2c_shared::msg::{Stage, StageState};
 use x2c_shared::stats::percentile_sorted;
 
@@ -313,40 +316,35 @@ pub fn write_demo_config(o: &DemoOptions) -> Result<PathBuf> {
             p
         }
     };
-    let text = format!(
-        "# written by `x2c demo`\n[pipeline]\nname = \"{}\"\nmode = \"{}\"\n\n[capture]\nsource = \"performer\"\nlook = \"robot\"\nfps = {}\nwidth = {}\nheight = {}\nframes = {}\n\n[warp]\nmode = \"passthrough\"\n\n[regress]\nmodel = {:?}\n\n[actuate]\nsink = \"jsonl\"\nlog = {:?}\n",
-        o.pipeline, o.mode.as_str(), o.fps, o.width, o.height, o.frames, model.display().to_string(), dir.join("actuate.jsonl").display().to_string()
-    );
-    let text = if o.two_hosts {
+    let mut capture = CaptureSection::new(SourceKind::Performer, o.fps);
+    capture.look = PerformerLook::Robot;
+    (capture.width, capture.height, capture.frames) = (o.width, o.height, o.frames);
+    let mut cfg = PipelineConfig::new(&o.pipeline, o.mode, capture)?;
+    cfg.warp.mode = WarpMode::Passthrough;
+    cfg.regress.model = model;
+    cfg.actuate.log = Some(dir.join("actuate.jsonl"));
+    if o.two_hosts {
         // Each demo run makes its set's logins afresh (the folder is the demo's, like its log).
         let _ = std::fs::remove_dir_all(dir.join("demo.credentials"));
+        // Two hosts on this machine: Zenoh over loopback.
         let [vision, robot] = free_loopback_ports::<2>()?;
-        let with_host = |t: String, section: &str, host: &str| {
-            t.replacen(
-                &format!("[{section}]\n"),
-                &format!("[{section}]\nhost = \"{host}\"\n"),
-                1,
-            )
-        };
-        let mut t = text;
-        for s in ["capture", "warp", "regress"] {
-            t = with_host(t, s, "vision");
+        for (host, port) in [("vision", vision), ("robot", robot)] {
+            cfg.hosts.insert(
+                host.to_string(),
+                HostEntry::at(&format!("tcp/127.0.0.1:{port}")),
+            );
         }
-        t = with_host(t, "actuate", "robot");
-        format!(
-            "{t}\n# Two hosts on this machine: Zenoh over loopback.\n[hosts.vision]\nzenoh = \"tcp/127.0.0.1:{vision}\"\n\n[hosts.robot]\nzenoh = \"tcp/127.0.0.1:{robot}\"\n"
-        )
+        let vision = Some("vision".to_string());
+        cfg.capture.host = vision.clone();
+        cfg.warp.host = vision.clone();
+        cfg.regress.host = vision;
+        cfg.actuate.host = Some("robot".to_string());
     } else if o.video.is_some() {
         // Every tick the robot would get, to hold the video's twin against.
-        format!(
-            "{text}link = {:?}\n",
-            format!("jsonl:{}", dir.join("ticks.jsonl").display())
-        )
-    } else {
-        text
-    };
+        cfg.actuate.link = Some(format!("jsonl:{}", dir.join("ticks.jsonl").display()));
+    }
     let path = dir.join("demo.toml");
-    std::fs::write(&path, text)?;
+    cfg.write(&path, "written by `x2c demo`")?;
     Ok(path)
 }
 

@@ -13,6 +13,7 @@ use anyhow::{bail, Result};
 use x2c_shared::bus::Bus;
 use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::{ControlKind, ControlRequest, Stage};
+use x2c_shared::time::CONTROL_REQUEST_TIMEOUT;
 
 /// `x2c estop`'s flags.
 #[derive(Debug, clap::Args)]
@@ -53,10 +54,15 @@ pub fn run(config: &Path, host: Option<&str>, reset: bool) -> Result<()> {
             cfg.pipeline.mode,
             Duration::from_millis(cfg.pipeline.block_timeout_ms),
         )?;
-        bus.control_request(Stage::Actuate, req, Duration::from_secs(3))
+        bus.control_request(Stage::Actuate, req, CONTROL_REQUEST_TIMEOUT)
             .map_err(anyhow::Error::from)
             .and_then(|r| {
-                r.ok_or_else(|| anyhow::anyhow!("the actuator did not answer within 3 s"))
+                r.ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "the actuator did not answer within {} s",
+                        CONTROL_REQUEST_TIMEOUT.as_secs()
+                    )
+                })
             })
     } else {
         crate::relay::control(&cfg, host.unwrap_or_default(), Stage::Actuate, req)

@@ -400,7 +400,7 @@ pub fn snapshot(st: &MonitorState) -> Snapshot {
         tick: st.tick.map(|t| TickSnapshot {
             tick: t.tick,
             pid: t.pid,
-            last_seq: t.source().map(|(_, seq)| seq),
+            last_seq: t.source().map(|id| id.seq),
             stale: t.stale(),
             estop: t.estop(),
         }),

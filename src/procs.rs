@@ -18,7 +18,7 @@
 use std::io::{BufRead, BufReader};
 use std::os::fd::{FromRawFd, OwnedFd, RawFd};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -27,6 +27,23 @@ use anyhow::{Context, Result};
 use crossbeam_channel::{Receiver, Sender};
 use x2c_shared::exit;
 use x2c_shared::msg::Stage;
+
+/// Grace period after SIGTERM before SIGKILL; the actuator gets more for its stop sequence.
+pub const STOP_GRACE: Duration = Duration::from_secs(3);
+/// The actuator's grace: its stop sequence eases the robot to neutral before it exits.
+pub const ACTUATE_STOP_GRACE: Duration = Duration::from_secs(6);
+
+/// Directory holding the stage binaries: `X2C_BIN_DIR`, else beside this executable.
+pub fn bin_dir() -> Result<PathBuf> {
+    if let Some(d) = std::env::var_os("X2C_BIN_DIR") {
+        return Ok(PathBuf::from(d));
+    }
+    let exe = std::env::current_exe().context("locating the x2c executable")?;
+    Ok(exe
+        .parent()
+        .context("x2c executable has no directory")?
+        .to_path_buf())
+}
 
 /// Longest wait for an exited child's stderr to reach end of file.
 const STDERR_EOF_WAIT: Duration = Duration::from_millis(500);

@@ -21,7 +21,7 @@
 //! The recorder lowers its own priority (nice 10; its ffmpeg inherits it) and reports the CPU
 //! time it and ffmpeg used.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -30,6 +30,7 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use x2c_shared::bus::{Bus, FrameReceiver};
 use x2c_shared::config::DeliveryMode;
+use x2c_shared::frame_id::{FrameId, Recent};
 use x2c_shared::msg::{PixelFormat, TickMsg};
 use x2c_video::{Canvas, Encoder, Twin};
 
@@ -116,11 +117,13 @@ struct FrameLine {
     latency_ms: Option<f64>,
 }
 
-/// The camera-side panels of recent frames, by (stream, seq).
-#[derive(Default)]
-struct Panels {
-    by_id: HashMap<(u64, u64), Vec<u8>>,
-    order: VecDeque<(u64, u64)>,
+/// The panels of recent frames (the last [`KEEP_FRAMES`]), by frame.
+struct Panels(Recent<Vec<u8>>);
+
+impl Default for Panels {
+    fn default() -> Panels {
+        Panels(Recent::new(KEEP_FRAMES))
+    }
 }
 
 impl Panels {
@@ -144,20 +147,12 @@ impl Panels {
                 PANEL_PX,
                 PANEL_PX,
             );
-            let id = (h.stream_id, h.seq);
-            if self.by_id.insert(id, c.rgb).is_none() {
-                self.order.push_back(id);
-            }
-            while self.order.len() > KEEP_FRAMES {
-                if let Some(old) = self.order.pop_front() {
-                    self.by_id.remove(&old);
-                }
-            }
+            self.0.insert(h.id(), c.rgb);
         }
     }
 
-    fn get(&self, id: (u64, u64)) -> Option<&Vec<u8>> {
-        self.by_id.get(&id)
+    fn get(&self, id: FrameId) -> Option<&Vec<u8>> {
+        self.0.get(id)
     }
 }
 
@@ -298,7 +293,7 @@ impl Reader {
     }
 
     /// Copies of the panels of frame `id` (camera, warped): the lock is held for the copy only.
-    fn panels(&self, id: (u64, u64)) -> (Option<Vec<u8>>, Option<Vec<u8>>) {
+    fn panels(&self, id: FrameId) -> (Option<Vec<u8>>, Option<Vec<u8>>) {
         let p = self.shared.lock().unwrap_or_else(|e| e.into_inner());
         (p.0.get(id).cloned(), p.1.get(id).cloned())
     }
@@ -615,8 +610,8 @@ struct Follow {
     subscribed_ns: u64,
     frame_ns: u64,
     last_tick: Option<u64>,
-    last_source: Option<(u64, u64)>,
-    shown: Option<(u64, u64)>,
+    last_source: Option<FrameId>,
+    shown: Option<FrameId>,
     last_frame_ns: Option<u64>,
     stale_since_ns: Option<u64>,
 }
@@ -662,12 +657,11 @@ impl Follow {
         } else {
             w.report.left_out += unseen;
         }
-        if new_vector {
+        if let Some(id) = source.filter(|_| new_vector) {
             self.last_source = source;
-            let id = source.unwrap_or_default();
             match reader.panels(id) {
                 (Some(cam), war) => {
-                    w.frame(t, Some(id.1), Some(&cam), war.as_ref(), false)?;
+                    w.frame(t, Some(id.seq), Some(&cam), war.as_ref(), false)?;
                     self.shown = Some(id);
                     self.last_frame_ns = Some(t.t_ns);
                 }
@@ -679,7 +673,13 @@ impl Follow {
         {
             // No new vector for a frame period: keep the clock going with the command.
             let (cam, war) = self.shown.map(|id| reader.panels(id)).unwrap_or_default();
-            w.frame(t, self.shown.map(|s| s.1), cam.as_ref(), war.as_ref(), true)?;
+            w.frame(
+                t,
+                self.shown.map(|s| s.seq),
+                cam.as_ref(),
+                war.as_ref(),
+                true,
+            )?;
             self.last_frame_ns = Some(t.t_ns);
         }
         if !t.stale() {

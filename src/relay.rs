@@ -14,10 +14,12 @@ use x2c_shared::msg::{
 
 /// How long this host's bridge has to take a request: past it, nothing was sent anywhere.
 pub const TAKE_TIMEOUT: Duration = Duration::from_millis(500);
-/// How long the far end has to answer a relayed control request, once the bridge has it.
-pub const CONTROL_ANSWER_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long the far end has to answer a relayed control request, once the bridge has it: the
+/// stage's own limit, the bridge's second on top (`bridge/src/requests.rs`) and one more.
+pub const CONTROL_ANSWER_TIMEOUT: Duration =
+    x2c_shared::time::CONTROL_REQUEST_TIMEOUT.saturating_add(Duration::from_secs(2));
 /// ... and a relayed swap (the supervisor's own limit is below it).
-pub const SWAP_ANSWER_TIMEOUT: Duration = Duration::from_secs(180);
+pub const SWAP_ANSWER_TIMEOUT: Duration = x2c_shared::time::SWAP_REQUEST_TIMEOUT;
 
 fn bus_of(cfg: &PipelineConfig, here: &str, what: &str) -> Result<Bus> {
     Ok(Bus::open_on(

@@ -28,17 +28,10 @@ use x2c_shared::msg::{
 };
 
 use crate::cleanup;
+pub use crate::procs::{bin_dir, ACTUATE_STOP_GRACE, STOP_GRACE};
 use crate::procs::{Exit, Proc, Procs};
 use crate::swap::{self, Desk, Plan, SwapOps, Timeouts};
 
-/// Stop order: the source first, the actuator last so it can finish its stop sequence.
-pub const STOP_ORDER: [Stage; 4] = [Stage::Capture, Stage::Warp, Stage::Regress, Stage::Actuate];
-/// Start order: consumers first, so each producer finds its consumer.
-pub const START_ORDER: [Stage; 4] = [Stage::Actuate, Stage::Regress, Stage::Warp, Stage::Capture];
-
-/// Grace period after SIGTERM before SIGKILL; the actuator gets more for its stop sequence.
-pub const STOP_GRACE: Duration = Duration::from_secs(3);
-pub const ACTUATE_STOP_GRACE: Duration = Duration::from_secs(6);
 /// How long a SIGKILLed child may take to be reaped.
 const KILL_WAIT: Duration = Duration::from_secs(5);
 /// How often the loop reads the bus (telemetry, swap requests), which has no wake-up for it.
@@ -90,18 +83,6 @@ pub fn install_signal_handlers() {
 
 pub fn signalled() -> bool {
     SIGNALLED.load(Ordering::SeqCst)
-}
-
-/// Directory holding the stage binaries: `X2C_BIN_DIR`, else beside this executable.
-pub fn bin_dir() -> Result<PathBuf> {
-    if let Some(d) = std::env::var_os("X2C_BIN_DIR") {
-        return Ok(PathBuf::from(d));
-    }
-    let exe = std::env::current_exe().context("locating the x2c executable")?;
-    Ok(exe
-        .parent()
-        .context("x2c executable has no directory")?
-        .to_path_buf())
 }
 
 /// The supervisor's pid file of `cfg`'s domain.
@@ -392,11 +373,11 @@ impl Supervisor {
         echo_stderr: bool,
         host: Option<&str>,
     ) -> Result<Supervisor> {
-        Supervisor::start_stages_on(config_path, echo_stderr, &START_ORDER, host)
+        Supervisor::start_stages_on(config_path, echo_stderr, &Stage::START_ORDER, host)
     }
 
     /// Like [`Supervisor::start`], for some of the stages (`x2c collect` runs capture and
-    /// actuate and is itself the producer of control vectors). They start in [`START_ORDER`].
+    /// actuate and is itself the producer of control vectors). They start in [`Stage::START_ORDER`].
     pub fn start_stages(
         config_path: &Path,
         echo_stderr: bool,
@@ -543,7 +524,7 @@ impl Supervisor {
             self.bridge = Some(k);
             ready?;
         }
-        let order: Vec<Stage> = START_ORDER
+        let order: Vec<Stage> = Stage::START_ORDER
             .into_iter()
             .filter(|s| self.managed.contains(s))
             .collect();
@@ -712,8 +693,11 @@ impl Supervisor {
                 if let Some(msg) = restarted {
                     self.event(msg);
                 }
-                if let Some(out) = out {
-                    return out;
+                if let Some(end) = out {
+                    return Outcome::BridgeExited {
+                        message: end.message,
+                        permanent: end.permanent,
+                    };
                 }
             }
             self.serve_swaps(now);
@@ -931,14 +915,14 @@ impl Supervisor {
         None
     }
 
-    /// Stops the stages in [`STOP_ORDER`] (SIGTERM, grace, then SIGKILL), reaps what any dead
+    /// Stops the stages in [`Stage::STOP_ORDER`] (SIGTERM, grace, then SIGKILL), reaps what any dead
     /// stage left in shared memory and removes the pid file.
     pub fn stop(&mut self) {
         if let Some(ticket) = self.swaps.abandon() {
             ticket.answer(swap::refusal("the supervisor is stopping"));
         }
         self.restarts.clear();
-        for st in STOP_ORDER {
+        for st in Stage::STOP_ORDER {
             while let Some(pid) = self.plant.pid(st) {
                 self.plant.stop(pid, grace_of(st));
             }

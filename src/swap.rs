@@ -45,6 +45,7 @@ use x2c_shared::msg::{
     fixed_str, read_fixed_str, ControlKind, ControlResponse, Stage, StageState, SwapKind,
     SwapRequest, SwapResponse, Telemetry,
 };
+use x2c_shared::time::SWAP_REQUEST_TIMEOUT;
 
 use crate::procs::Exit;
 
@@ -762,37 +763,21 @@ impl<T> Desk<T> {
     }
 }
 
-/// Writes `base` with `regress.model` replaced (absolute), as `out`.
+/// Writes `base` with `regress.model` replaced, as `out`: read as a stage reads it (relative
+/// paths resolved against `base`'s folder, every rule checked), written typed, checked again.
 pub fn config_with_model(base: &Path, model: &Path, out: &Path) -> Result<PathBuf> {
     let text =
         std::fs::read_to_string(base).with_context(|| format!("reading {}", base.display()))?;
-    let mut doc: toml::Table = text
-        .parse()
-        .with_context(|| format!("parsing {}", base.display()))?;
-    let regress = doc
-        .entry("regress")
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-        .as_table_mut()
-        .context("`regress` in the config is not a table")?;
-    regress.insert(
-        "model".into(),
-        toml::Value::String(model.display().to_string()),
-    );
-    // Keep relative paths of the base config meaningful: resolve them against its directory.
-    let base_dir = base.parent().map(Path::to_path_buf).unwrap_or_default();
-    for (section, key) in [("capture", "folder"), ("actuate", "log")] {
-        if let Some(v) = doc
-            .get_mut(section)
-            .and_then(|t| t.as_table_mut())
-            .and_then(|t| t.get_mut(key))
-        {
-            if let Some(p) = v.as_str().map(PathBuf::from).filter(|p| p.is_relative()) {
-                *v = toml::Value::String(base_dir.join(p).display().to_string());
-            }
-        }
-    }
-    std::fs::write(out, toml::to_string(&doc)?)
-        .with_context(|| format!("writing {}", out.display()))?;
+    let abs = std::fs::canonicalize(base).unwrap_or_else(|_| base.to_path_buf());
+    let mut cfg = PipelineConfig::parse(&text, &abs)?;
+    cfg.regress.model = std::path::absolute(model).unwrap_or_else(|_| model.to_path_buf());
+    cfg.write(
+        out,
+        &format!(
+            "written by `x2c swap --model`: {} with another model",
+            base.display()
+        ),
+    )?;
     Ok(out.to_path_buf())
 }
 
@@ -852,7 +837,7 @@ pub fn request_on(
             x2c_shared::config::DeliveryMode::Lossless,
             Duration::from_secs(1),
         )?;
-        bus.swap_request(req, Duration::from_secs(180))?
+        bus.swap_request(req, SWAP_REQUEST_TIMEOUT)?
             .with_context(|| format!("no answer from the supervisor of host {here} (is it up?)"))?
     } else {
         crate::relay::swap(cfg, here, req)?
@@ -922,7 +907,7 @@ pub fn request(pipeline: &str, stage: Stage, kind: SwapKind, path: &Path) -> Res
         Duration::from_secs(1),
     )?;
     let req = swap_request_of(stage, kind, path)?;
-    match bus.swap_request(req, Duration::from_secs(180))? {
+    match bus.swap_request(req, SWAP_REQUEST_TIMEOUT)? {
         None => bail!("no answer from the supervisor of pipeline `{pipeline}` (is it up?)"),
         Some(r) if r.ok == 1 => Ok(r),
         Some(r) => bail!("swap refused: {}", read_fixed_str(&r.message)),

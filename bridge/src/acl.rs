@@ -27,6 +27,7 @@ use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::Stage;
 
 use crate::plan::{Plan, Report};
+use crate::topology;
 
 /// What one identity may do, by key.
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
@@ -97,26 +98,14 @@ pub fn monitor_rights(cfg: &PipelineConfig) -> Rights {
     r
 }
 
-/// Every monitor identity of the set.
-pub fn monitors(cfg: &PipelineConfig) -> Vec<String> {
-    let mut m: Vec<String> = cfg
-        .hosts
-        .values()
-        .flat_map(|h| h.monitors.iter().cloned())
-        .collect();
-    m.sort();
-    m.dedup();
-    m
-}
-
 /// How this node recognises an identity (see the module docs).
 fn subjects_of(cfg: &PipelineConfig, me: &str, name: &str) -> Result<Vec<serde_json::Value>> {
-    if crate::session::is_tls(cfg) {
+    if topology::is_tls(cfg) {
         return Ok(vec![
             serde_json::json!({"id": name, "cert_common_names": [name]}),
         ]);
     }
-    if crate::session::dials(me, name) {
+    if topology::dials(me, name) {
         let login = crate::credentials::login(cfg, name)?;
         return Ok(vec![serde_json::json!({"id": name, "zids": [login.zid()]})]);
     }
@@ -152,7 +141,7 @@ pub fn access_control(cfg: &PipelineConfig, me: &str) -> Result<serde_json::Valu
         add(h, &host_rights(cfg, h))?;
     }
     let m = monitor_rights(cfg);
-    for name in monitors(cfg) {
+    for name in topology::monitors(cfg) {
         add(&name, &m)?;
     }
     Ok(serde_json::json!({

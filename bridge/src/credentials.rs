@@ -68,7 +68,7 @@ impl Login {
 /// Every identity the set needs: its hosts and its monitors.
 pub fn names(cfg: &PipelineConfig) -> Vec<String> {
     let mut n: Vec<String> = cfg.host_names().iter().map(|h| h.to_string()).collect();
-    n.extend(crate::acl::monitors(cfg));
+    n.extend(crate::topology::monitors(cfg));
     n
 }
 

@@ -23,12 +23,14 @@ pub mod requests;
 pub mod send;
 pub mod session;
 pub mod streams;
+pub mod topology;
 pub mod wire;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use x2c_shared::time::TELEMETRY_PERIOD;
 
 use anyhow::Result;
 use x2c_shared::bus::RelayKind;
@@ -56,8 +58,6 @@ const CLOCK_PERIOD_FAST: Duration = Duration::from_millis(20);
 /// the period back to `CLOCK_PERIOD` within a telemetry period. Clock traffic was most of an
 /// idle bridge's Zenoh wake-ups (issue 31).
 const CLOCK_PERIOD_IDLE: Duration = Duration::from_secs(1);
-/// How often this bridge publishes its telemetry.
-const TELEMETRY_PERIOD: Duration = Duration::from_millis(250);
 
 #[derive(Debug, clap::Parser)]
 #[command(
@@ -228,14 +228,14 @@ fn start_threads(
         let c = ctx.clone();
         spawn(
             format!("out {}", s.service),
-            Box::new(move || streams::send_stream(c, s)),
+            Box::new(move || send::send_stream(c, s)),
         )?;
     }
     for s in plan.data_in.clone() {
         let c = ctx.clone();
         spawn(
             format!("in {}", s.service),
-            Box::new(move || streams::receive_stream(c, s)),
+            Box::new(move || receive::receive_stream(c, s)),
         )?;
     }
     let (c, r) = (ctx.clone(), plan.reports_out.clone());

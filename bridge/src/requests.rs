@@ -30,10 +30,10 @@ use zenoh::Wait;
 
 use crate::streams::{zerr, Ctx};
 
-/// How long a relayed control request may take: the stage answers between messages.
-pub const CONTROL_TIMEOUT: Duration = Duration::from_secs(3);
-/// How long a swap may take, end to end (the supervisor's own limit is below it).
-pub const SWAP_TIMEOUT: Duration = Duration::from_secs(180);
+/// How long a relayed control request may take at the stage: as long as one on its own host.
+pub const CONTROL_TIMEOUT: Duration = x2c_shared::time::CONTROL_REQUEST_TIMEOUT;
+/// How long a swap may take, end to end: as long as one on its own host.
+pub const SWAP_TIMEOUT: Duration = x2c_shared::time::SWAP_REQUEST_TIMEOUT;
 /// Queries in flight per relay kind; more are answered "busy" at once.
 pub const FORWARDED: usize = 16;
 /// Requests queued per kind on the receiving side; more are answered "busy" at once.

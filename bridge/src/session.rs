@@ -16,6 +16,7 @@ use anyhow::{Context, Result};
 use x2c_shared::config::PipelineConfig;
 
 use crate::plan::{Payload, Plan};
+use crate::topology;
 
 /// Zenoh link lease: a silent peer (cable pulled, host dead) is declared gone after this, and
 /// its reconnection starts.
@@ -60,27 +61,10 @@ pub enum Identity {
     Login(crate::credentials::Login),
 }
 
-/// Whether the set runs over TLS (else: loopback TCP with logins).
-pub fn is_tls(cfg: &PipelineConfig) -> bool {
-    cfg.host_names()
-        .iter()
-        .any(|h| cfg.endpoint_of(h).is_some_and(|e| e.tls))
-}
-
-/// Whether `host` dials `peer`: each pair connects one way, the name that sorts first dials.
-/// Loopback logins need it (`credentials`: only the dialling side is checked by password). TLS
-/// sets do it too: with both sides dialling, every start and every reconnection ran two TLS
-/// handshakes for one pair, one of them redundant, and Zenoh 1.10's TLS link is unsound under
-/// concurrency (eclipse-zenoh/zenoh#2557). (A TLS set once did not connect within 90 s on CI
-/// while both sides dialled; its logs were not kept, so that cause is not proven.)
-pub fn dials(host: &str, peer: &str) -> bool {
-    host < peer
-}
-
 /// Where `name`'s identity is: the lab's files for a `tls/` set, the set's login for a
 /// loopback set (made now if missing).
 pub fn identity_of(cfg: &PipelineConfig, name: &str) -> Result<Identity> {
-    if !is_tls(cfg) {
+    if !topology::is_tls(cfg) {
         return Ok(Identity::Login(crate::credentials::login(cfg, name)?));
     }
     let entry = cfg.hosts.get(name).with_context(|| {
@@ -156,7 +140,7 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
     let connect: Vec<String> = cfg
         .host_names()
         .into_iter()
-        .filter(|h| dials(host, h))
+        .filter(|h| topology::dials(host, h))
         .filter_map(|h| cfg.reach_of(h))
         .map(|e| e.to_string())
         .collect();
@@ -314,7 +298,7 @@ mod tests {
             );
         assert!(text.contains("tls/127.0.0.1:17447") && text.contains("tls/127.0.0.1:17448"));
         let cfg = PipelineConfig::parse(&text, std::path::Path::new("/t/h2.toml")).expect("config");
-        assert!(is_tls(&cfg));
+        assert!(topology::is_tls(&cfg));
         let robot = zenoh_config(&cfg, "robot").expect("config");
         let connect = robot.get_json("connect/endpoints").expect("connect");
         assert!(connect.contains("tls/127.0.0.1:17447"), "{connect}");

@@ -103,6 +103,3 @@ pub fn zerr(e: zenoh::Error) -> anyhow::Error {
 pub fn topic(service: &str) -> &str {
     service.rsplit('/').next().unwrap_or(service)
 }
-
-pub use crate::receive::receive_stream;
-pub use crate::send::send_stream;

@@ -12,7 +12,7 @@ pub mod ssim;
 pub mod stats;
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use x2c_shared::schema::controls;
@@ -108,45 +108,8 @@ pub enum DatasetCmd {
 /// Runs one `x2c dataset` command.
 pub fn run(cmd: DatasetCmd) -> Result<()> {
     match cmd {
-        DatasetCmd::Sample { anim, dt } => {
-            if !(dt > 0.0 && dt.is_finite()) {
-                bail!("--dt must be a positive number of seconds, got {dt}");
-            }
-            let a = Animation::load(&anim)?;
-            let mut out = std::io::BufWriter::new(std::io::stdout().lock());
-            for t in a.sample_times(dt) {
-                let v = a.sample(t);
-                let mut ctl = serde_json::Map::new();
-                for c in controls() {
-                    // Shortest f32 text (0.46, not 0.46000000834465027).
-                    let x: f64 = v[c.index].to_string().parse()?;
-                    ctl.insert(c.name.to_string(), serde_json::json!(x));
-                }
-                let t = (t * 1e9).round() / 1e9;
-                use std::io::Write;
-                writeln!(
-                    out,
-                    "{{\"t\": {}, \"controls\": {}}}",
-                    serde_json::json!(t),
-                    serde_json::Value::Object(ctl)
-                )?;
-            }
-            Ok(())
-        }
-        DatasetCmd::Ssim { a, b } => {
-            let (pa, wa, ha) = make::read_rgb(&a)?;
-            let (pb, wb, hb) = make::read_rgb(&b)?;
-            if (wa, ha) != (wb, hb) {
-                bail!(
-                    "{} is {wa}x{ha} but {} is {wb}x{hb}",
-                    a.display(),
-                    b.display()
-                );
-            }
-            let s = ssim::Ssim::new().rgb(&pa, &pb, wa, ha)?;
-            writeln!(std::io::stdout().lock(), "{s:.6}")?;
-            Ok(())
-        }
+        DatasetCmd::Sample { anim, dt } => sample(&anim, dt),
+        DatasetCmd::Ssim { a, b } => ssim(&a, &b),
         DatasetCmd::Render {
             animations,
             random,
@@ -159,105 +122,168 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             threshold,
             jobs,
             raw,
-        } => {
-            let source = match (animations, random) {
-                (Some(d), _) => Source::Folder(d),
-                (None, Some(n)) => Source::Random(n),
-                (None, None) => bail!("give --animations DIR or --random N"),
-            };
-            let rep = make::render(&RenderOptions {
-                source,
-                seed,
-                out: out.clone(),
-                width: size,
-                height: height.unwrap_or(size),
-                look,
-                dt_s: dt,
-                threshold,
-                jobs,
-                progress: true,
-                raw,
-            })?;
-            writeln!(std::io::stdout().lock(),
-                "{}: {} animations, {} frames sampled, {} kept, {} dropped as duplicates (SSIM > {threshold}); train {} / test {}; {:.1} images/s on {} workers",
-                out.display(),
-                rep.animations,
-                rep.sampled,
-                rep.kept,
-                rep.dropped,
-                rep.train,
-                rep.test,
-                rep.images_per_s,
-                rep.workers
-            )?;
-            writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&rep)?)?;
-            Ok(())
-        }
+        } => render(&RenderOptions {
+            source: source(animations, random)?,
+            seed,
+            out,
+            width: size,
+            height: height.unwrap_or(size),
+            look,
+            dt_s: dt,
+            threshold,
+            jobs,
+            progress: true,
+            raw,
+        }),
         DatasetCmd::Stats {
             dir,
             json,
             png,
             angles,
-        } => {
-            let d = Dataset::open(&dir, angles)?;
-            if d.is_empty() {
-                bail!("{} holds no records", dir.display());
-            }
-            let s = stats::compute(&d.controls);
-            let png = png.unwrap_or_else(|| dir.join("stats.png"));
-            stats::distribution_chart(&d.controls, &s, &png)?;
-            if json {
-                writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&s)?)?;
-            } else {
-                write!(std::io::stdout().lock(), "{}", stats::table(&s))?;
-                writeln!(std::io::stdout().lock(), "chart: {}", png.display())?;
-            }
-            Ok(())
-        }
+        } => stats(&dir, json, png, angles),
         DatasetCmd::Show {
             dir,
             idx,
             out,
             angles,
-        } => {
-            let d = Dataset::open(&dir, angles)?;
-            let path = d.image_path(idx)?;
-            let (rgb, w, h) = make::read_rgb(&path)?;
-            let out = out.unwrap_or_else(|| dir.join(format!("show_{idx}.png")));
-            let title = format!("#{idx} {}", d.files[idx].replace('_', "-"));
-            stats::show_chart(&rgb, w, h, &d.controls[idx], &title, &out)
-                .with_context(|| format!("showing {}", path.display()))?;
-            writeln!(std::io::stdout().lock(), "{}", out.display())?;
-            Ok(())
-        }
+        } => show(&dir, idx, out, angles),
         DatasetCmd::Bench {
             frames,
             dataset_frames,
             json,
-        } => {
-            let r = bench::run(frames, dataset_frames, !json)?;
-            writeln!(std::io::stdout().lock(),
-                "renderer 512x512, one core: robot {:.0} frames/s (p50 {:.2} ms), human {:.0} frames/s",
-                r.render_fps_robot, r.render_ms_p50_robot, r.render_fps_human
-            )?;
-            writeln!(
-                std::io::stdout().lock(),
-                "SSIM 512x512 pair: {:.2} ms (luma given), {:.2} ms (from RGB)",
-                r.ssim_ms,
-                r.ssim_rgb_ms
-            )?;
-            writeln!(std::io::stdout().lock(),
-                "dataset render: {} sampled -> {} kept, {:.1} images/s ({:.1} sampled frames/s) on {} workers",
-                r.dataset_sampled,
-                r.dataset_kept,
-                r.dataset_images_per_s,
-                r.dataset_sampled_per_s,
-                r.dataset_workers
-            )?;
-            if json {
-                writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&r)?)?;
-            }
-            Ok(())
-        }
+        } => bench(frames, dataset_frames, json),
     }
+}
+
+/// `sample`: the animation's controls every `dt_s` seconds as JSON lines, in the shortest
+/// text that reads back as the same f32 (what the Python side prints).
+fn sample(anim: &Path, dt_s: f64) -> Result<()> {
+    if !(dt_s > 0.0 && dt_s.is_finite()) {
+        bail!("--dt must be a positive number of seconds, got {dt_s}");
+    }
+    let a = Animation::load(anim)?;
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    for t in a.sample_times(dt_s) {
+        let v = a.sample(t);
+        let mut ctl = serde_json::Map::new();
+        for c in controls() {
+            // Shortest f32 text (0.46, not 0.46000000834465027).
+            let x: f64 = v[c.index].to_string().parse()?;
+            ctl.insert(c.name.to_string(), serde_json::json!(x));
+        }
+        let t = (t * 1e9).round() / 1e9;
+        writeln!(
+            out,
+            "{{\"t\": {}, \"controls\": {}}}",
+            serde_json::json!(t),
+            serde_json::Value::Object(ctl)
+        )?;
+    }
+    Ok(())
+}
+
+/// `ssim`: the mean SSIM of two images of the same size.
+fn ssim(a: &Path, b: &Path) -> Result<()> {
+    let (pa, wa, ha) = make::read_rgb(a)?;
+    let (pb, wb, hb) = make::read_rgb(b)?;
+    if (wa, ha) != (wb, hb) {
+        bail!(
+            "{} is {wa}x{ha} but {} is {wb}x{hb}",
+            a.display(),
+            b.display()
+        );
+    }
+    let s = ssim::Ssim::new().rgb(&pa, &pb, wa, ha)?;
+    writeln!(std::io::stdout().lock(), "{s:.6}")?;
+    Ok(())
+}
+
+/// Where `render` takes its animations from: --animations DIR or --random N.
+fn source(animations: Option<PathBuf>, random: Option<usize>) -> Result<Source> {
+    Ok(match (animations, random) {
+        (Some(d), _) => Source::Folder(d),
+        (None, Some(n)) => Source::Random(n),
+        (None, None) => bail!("give --animations DIR or --random N"),
+    })
+}
+
+/// `render`: renders the dataset, then prints what the run did as a line and as JSON.
+fn render(o: &RenderOptions) -> Result<()> {
+    let rep = make::render(o)?;
+    writeln!(std::io::stdout().lock(),
+        "{}: {} animations, {} frames sampled, {} kept, {} dropped as duplicates (SSIM > {}); train {} / test {}; {:.1} images/s on {} workers",
+        o.out.display(),
+        rep.animations,
+        rep.sampled,
+        rep.kept,
+        rep.dropped,
+        o.threshold,
+        rep.train,
+        rep.test,
+        rep.images_per_s,
+        rep.workers
+    )?;
+    writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&rep)?)?;
+    Ok(())
+}
+
+/// `stats`: the per-control table (or JSON) and the distribution chart (default DIR/stats.png).
+fn stats(dir: &Path, json: bool, png: Option<PathBuf>, angles: AngleUnit) -> Result<()> {
+    let d = Dataset::open(dir, angles)?;
+    if d.is_empty() {
+        bail!("{} holds no records", dir.display());
+    }
+    let s = stats::compute(&d.controls);
+    let png = png.unwrap_or_else(|| dir.join("stats.png"));
+    stats::distribution_chart(&d.controls, &s, &png)?;
+    if json {
+        writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&s)?)?;
+    } else {
+        write!(std::io::stdout().lock(), "{}", stats::table(&s))?;
+        writeln!(std::io::stdout().lock(), "chart: {}", png.display())?;
+    }
+    Ok(())
+}
+
+/// `show`: record `idx` as a chart (default DIR/show_<IDX>.png); prints where it went.
+fn show(dir: &Path, idx: usize, out: Option<PathBuf>, angles: AngleUnit) -> Result<()> {
+    let d = Dataset::open(dir, angles)?;
+    let path = d.image_path(idx)?;
+    let (rgb, w, h) = make::read_rgb(&path)?;
+    let out = out.unwrap_or_else(|| dir.join(format!("show_{idx}.png")));
+    let title = format!("#{idx} {}", d.files[idx].replace('_', "-"));
+    stats::show_chart(&rgb, w, h, &d.controls[idx], &title, &out)
+        .with_context(|| format!("showing {}", path.display()))?;
+    writeln!(std::io::stdout().lock(), "{}", out.display())?;
+    Ok(())
+}
+
+/// `bench`: renderer, SSIM and dataset throughput as lines (and as JSON with `json`).
+fn bench(frames: usize, dataset_frames: usize, json: bool) -> Result<()> {
+    let r = bench::run(frames, dataset_frames, !json)?;
+    writeln!(
+        std::io::stdout().lock(),
+        "renderer 512x512, one core: robot {:.0} frames/s (p50 {:.2} ms), human {:.0} frames/s",
+        r.render_fps_robot,
+        r.render_ms_p50_robot,
+        r.render_fps_human
+    )?;
+    writeln!(
+        std::io::stdout().lock(),
+        "SSIM 512x512 pair: {:.2} ms (luma given), {:.2} ms (from RGB)",
+        r.ssim_ms,
+        r.ssim_rgb_ms
+    )?;
+    writeln!(std::io::stdout().lock(),
+        "dataset render: {} sampled -> {} kept, {:.1} images/s ({:.1} sampled frames/s) on {} workers",
+        r.dataset_sampled,
+        r.dataset_kept,
+        r.dataset_images_per_s,
+        r.dataset_sampled_per_s,
+        r.dataset_workers
+    )?;
+    if json {
+        writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&r)?)?;
+    }
+    Ok(())
 }

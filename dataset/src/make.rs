@@ -276,16 +276,7 @@ fn work(
 
 /// Renders a dataset; see the module docs.
 pub fn render(o: &RenderOptions) -> Result<RenderReport> {
-    if !(o.dt_s > 0.0 && o.dt_s.is_finite()) {
-        bail!("--dt must be a positive number of seconds, got {}", o.dt_s);
-    }
-    if !(0.0..=1.0).contains(&o.threshold) {
-        bail!("--threshold must lie in 0..=1, got {}", o.threshold);
-    }
-    let raw = o
-        .raw
-        .map(|side| RawImages::new(o.width, o.height, side))
-        .transpose()?;
+    let raw = check(o)?;
     let started = std::time::Instant::now();
     let jobs = load_jobs(o)?;
     let total: usize = jobs.iter().map(|j| j.frames).sum();
@@ -299,90 +290,19 @@ pub fn render(o: &RenderOptions) -> Result<RenderReport> {
         n => n,
     }
     .min(jobs.len().max(1));
-    let bar = if o.progress {
-        ProgressBar::new(total as u64)
-    } else {
-        ProgressBar::hidden()
+    let bar = progress_bar(o.progress, total);
+    let work = Work {
+        o,
+        raw,
+        jobs: &jobs,
+        bar: &bar,
     };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let next = AtomicUsize::new(0);
-    let (tx, rx) = mpsc::sync_channel::<Result<Done>>(2 * workers);
-    let (w, h) = (o.width as usize, o.height as usize);
-    let mut sampled = 0;
-    std::thread::scope(|s| -> Result<()> {
-        for _ in 0..workers {
-            let tx = tx.clone();
-            let (jobs, next, bar) = (&jobs, &next, &bar);
-            s.spawn(move || loop {
-                let j = next.fetch_add(1, Ordering::Relaxed);
-                let Some(job) = jobs.get(j) else { break };
-                let r = work(o, raw, j, job, bar);
-                let failed = r.is_err();
-                if tx.send(r).is_err() || failed {
-                    // Stop handing out work: the run is failing.
-                    next.store(jobs.len(), Ordering::Relaxed);
-                    break;
-                }
-            });
-        }
-        drop(tx);
-        // Write in animation order as results arrive.
-        let mut pending = BTreeMap::new();
-        let mut want = 0;
-        let mut prev_last: Option<Vec<f32>> = None;
-        let mut ssim = Ssim::new();
-        for r in rx.iter() {
-            let d = r?;
-            pending.insert(d.job, d);
-            while let Some(d) = pending.remove(&want) {
-                sampled += d.sampled;
-                let mut skip_first = false;
-                if let (Some(prev), false) = (&prev_last, d.kept.is_empty()) {
-                    skip_first = ssim.luma(prev, &d.first_luma, w, h)? > o.threshold;
-                }
-                for k in d.kept.iter().skip(skip_first as usize) {
-                    writer.push(&k.image, &k.controls, &k.landmarks)?;
-                }
-                if d.kept.len() > skip_first as usize {
-                    prev_last = Some(d.last_luma);
-                }
-                want += 1;
-            }
-        }
-        if want != jobs.len() {
-            bail!("render stopped after {want} of {} animations", jobs.len());
-        }
-        Ok(())
-    })?;
+    let sampled = work.run(workers, &mut writer)?;
     bar.finish_and_clear();
     let kept = writer.finish()?;
     let sp = split(kept, o.seed, 0.2);
     write_json(&o.out.join(SPLIT), &sp)?;
-    let manifest = Manifest {
-        generator: "x2c dataset render",
-        source: match &o.source {
-            Source::Folder(d) => format!("animations {}", d.display()),
-            Source::Random(n) => format!("random {n}"),
-        },
-        seed: o.seed,
-        width: o.width,
-        height: o.height,
-        look: o.look,
-        appearance: Appearance::of(o.look),
-        dt_s: o.dt_s,
-        ssim_threshold: o.threshold,
-        sampled,
-        kept,
-        angle_unit: "rad",
-        file_name_includes_folder: true,
-        controls: names().collect(),
-        landmarks: &LANDMARK_NAMES,
-        raw,
-    };
-    write_json(&o.out.join(MANIFEST), &manifest)?;
+    write_json(&o.out.join(MANIFEST), &Manifest::of(o, raw, sampled, kept))?;
     let seconds = started.elapsed().as_secs_f64();
     Ok(RenderReport {
         animations: jobs.len(),
@@ -396,6 +316,169 @@ pub fn render(o: &RenderOptions) -> Result<RenderReport> {
         sampled_per_s: sampled as f64 / seconds,
         workers,
     })
+}
+
+/// Refuses options no render can use before anything is written; returns the raw layout
+/// when `raw` is set.
+fn check(o: &RenderOptions) -> Result<Option<RawImages>> {
+    if !(o.dt_s > 0.0 && o.dt_s.is_finite()) {
+        bail!("--dt must be a positive number of seconds, got {}", o.dt_s);
+    }
+    if !(0.0..=1.0).contains(&o.threshold) {
+        bail!("--threshold must lie in 0..=1, got {}", o.threshold);
+    }
+    o.raw
+        .map(|side| RawImages::new(o.width, o.height, side))
+        .transpose()
+}
+
+/// A progress bar over `total` frames, or a hidden one without `progress`.
+fn progress_bar(progress: bool, total: usize) -> ProgressBar {
+    let bar = if progress {
+        ProgressBar::new(total as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+/// What the workers share: the options, the jobs and the progress bar.
+struct Work<'a> {
+    o: &'a RenderOptions,
+    raw: Option<RawImages>,
+    jobs: &'a [Job],
+    bar: &'a ProgressBar,
+}
+
+impl Work<'_> {
+    /// Renders every job on `workers` threads and writes the results to `writer` in
+    /// animation order; returns the number of frames sampled.
+    fn run(&self, workers: usize, writer: &mut Writer) -> Result<usize> {
+        let next = AtomicUsize::new(0);
+        let (tx, rx) = mpsc::sync_channel::<Result<Done>>(2 * workers);
+        let mut order = InOrder::new(self.o);
+        std::thread::scope(|s| -> Result<()> {
+            for _ in 0..workers {
+                let tx = tx.clone();
+                let next = &next;
+                s.spawn(move || self.worker(next, tx));
+            }
+            drop(tx);
+            // Write in animation order as results arrive.
+            for r in rx.iter() {
+                order.accept(r?, writer)?;
+            }
+            if order.want != self.jobs.len() {
+                bail!(
+                    "render stopped after {} of {} animations",
+                    order.want,
+                    self.jobs.len()
+                );
+            }
+            Ok(())
+        })?;
+        Ok(order.sampled)
+    }
+
+    /// One worker: takes the next job until none is left or the run is failing.
+    fn worker(&self, next: &AtomicUsize, tx: mpsc::SyncSender<Result<Done>>) {
+        loop {
+            let j = next.fetch_add(1, Ordering::Relaxed);
+            let Some(job) = self.jobs.get(j) else { break };
+            let r = work(self.o, self.raw, j, job, self.bar);
+            let failed = r.is_err();
+            if tx.send(r).is_err() || failed {
+                // Stop handing out work: the run is failing.
+                next.store(self.jobs.len(), Ordering::Relaxed);
+                break;
+            }
+        }
+    }
+}
+
+/// The writer's side of the run: results arrive in any order and are written in animation
+/// order, each animation's first kept frame dropped when it repeats the last frame written.
+struct InOrder {
+    threshold: f64,
+    width: usize,
+    height: usize,
+    /// Results that arrived before the animations ahead of them.
+    pending: BTreeMap<usize, Done>,
+    /// The next animation to write.
+    want: usize,
+    /// Centred luma of the last frame written.
+    prev_last: Option<Vec<f32>>,
+    ssim: Ssim,
+    sampled: usize,
+}
+
+impl InOrder {
+    fn new(o: &RenderOptions) -> InOrder {
+        InOrder {
+            threshold: o.threshold,
+            width: o.width as usize,
+            height: o.height as usize,
+            pending: BTreeMap::new(),
+            want: 0,
+            prev_last: None,
+            ssim: Ssim::new(),
+            sampled: 0,
+        }
+    }
+
+    /// Takes one animation's result and writes every result that is now next in order.
+    fn accept(&mut self, d: Done, writer: &mut Writer) -> Result<()> {
+        self.pending.insert(d.job, d);
+        while let Some(d) = self.pending.remove(&self.want) {
+            self.sampled += d.sampled;
+            let mut skip_first = false;
+            if let (Some(prev), false) = (&self.prev_last, d.kept.is_empty()) {
+                skip_first = self
+                    .ssim
+                    .luma(prev, &d.first_luma, self.width, self.height)?
+                    > self.threshold;
+            }
+            for k in d.kept.iter().skip(skip_first as usize) {
+                writer.push(&k.image, &k.controls, &k.landmarks)?;
+            }
+            if d.kept.len() > skip_first as usize {
+                self.prev_last = Some(d.last_luma);
+            }
+            self.want += 1;
+        }
+        Ok(())
+    }
+}
+
+impl Manifest<'static> {
+    /// The manifest of a finished run.
+    fn of(o: &RenderOptions, raw: Option<RawImages>, sampled: usize, kept: usize) -> Self {
+        Manifest {
+            generator: "x2c dataset render",
+            source: match &o.source {
+                Source::Folder(d) => format!("animations {}", d.display()),
+                Source::Random(n) => format!("random {n}"),
+            },
+            seed: o.seed,
+            width: o.width,
+            height: o.height,
+            look: o.look,
+            appearance: Appearance::of(o.look),
+            dt_s: o.dt_s,
+            ssim_threshold: o.threshold,
+            sampled,
+            kept,
+            angle_unit: "rad",
+            file_name_includes_folder: true,
+            controls: names().collect(),
+            landmarks: &LANDMARK_NAMES,
+            raw,
+        }
+    }
 }
 
 /// Renders one pose to PNG bytes (used by `bench` and tests).

@@ -24,6 +24,9 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 use x2c_dataset::layout::{self, AngleUnit, Dataset};
 use x2c_model::MappingModel;
+use x2c_shared::contract::ModelContract;
+use x2c_shared::schema::NUM_CONTROLS;
+use x2c_sim::Pt;
 
 use crate::baselines::Baselines;
 use crate::lmkc::LmkcModel;
@@ -194,11 +197,33 @@ fn split_of(d: &Dataset, seed: u64) -> Result<layout::Split> {
     Ok(layout::split(d.len(), seed, 0.2))
 }
 
-/// A scratch directory for this process (the embedded models are written there).
-fn scratch() -> Result<PathBuf> {
-    let d = std::env::temp_dir().join(format!("x2c-eval-{}", std::process::id()));
-    std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
-    Ok(d)
+/// This process's scratch directory (the embedded models are written there). A guard: the
+/// directory goes when it drops, so an evaluation that stops early with an error removes it
+/// as a finished one does.
+struct Scratch {
+    dir: PathBuf,
+}
+
+impl Scratch {
+    fn create() -> Result<Scratch> {
+        let dir = std::env::temp_dir().join(format!("x2c-eval-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Scratch { dir })
+    }
+
+    /// Writes an embedded model (`name`, `bytes`) into the directory, so that what loads
+    /// models from files (ONNX Runtime, the Python side of --bench) can read it.
+    fn write(&self, name: &str, bytes: &[u8]) -> Result<PathBuf> {
+        let p = self.dir.join(name);
+        std::fs::write(&p, bytes).with_context(|| format!("writing {}", p.display()))?;
+        Ok(p)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
 }
 
 /// Runs `x2c eval`. `default_model` is the model the binary ships (name, bytes).
@@ -214,17 +239,9 @@ pub fn run(a: EvalArgs, default_model: (&str, &[u8])) -> Result<()> {
 /// The evaluation behind `x2c eval` (also used by the tests).
 pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport> {
     let started = Instant::now();
-    let tmp = scratch()?;
-    let (model_path, shipped) = match &a.model {
-        Some(m) => (m.clone(), false),
-        None => {
-            let p = tmp.join(default_model.0);
-            std::fs::write(&p, default_model.1)
-                .with_context(|| format!("writing {}", p.display()))?;
-            (p, true)
-        }
-    };
-    let mut model = MappingModel::load(&model_path, a.threads)?;
+    let tmp = Scratch::create()?;
+    let file = ModelFile::resolve(a, default_model, &tmp)?;
+    let mut model = MappingModel::load(&file.path, a.threads)?;
     let ct = model.contract.clone();
     let mut notes = Vec::new();
     if !ct.trained {
@@ -233,6 +250,119 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
             ct.model_id
         ));
     }
+    let sel = select(a, &ct, &mut notes)?;
+    let (pool, pool_name) = baseline_pool(a, &sel, &mut notes)?;
+    let mut base = Baselines::new(pool, a.seed)?;
+    let mut lmkc = Lmkcs::load(a, &file, &ct, &sel.d, &tmp, &mut notes)?;
+
+    let (methods, input_desc) = score(&sel, &mut model, &mut base, &mut lmkc)?;
+    let model_summary = methods.model.summary();
+    let baselines = methods.baselines(&lmkc);
+    let png = png_path(a);
+    write_chart(
+        &model_summary,
+        &baselines,
+        lmkc.detector.is_some(),
+        sel.idx.len(),
+        &png,
+    )?;
+
+    let bench = a
+        .bench
+        .map(|n| run_bench(a, &sel.d, &sel.idx, n, &mut model, &file.path, &tmp.dir))
+        .transpose()?;
+    drop(tmp);
+    Ok(EvalReport {
+        data: a.data.clone(),
+        data_hash: sel.data_hash,
+        split: a.split,
+        seed: a.seed,
+        n: sel.idx.len(),
+        model_info: file.info(default_model.0, &ct, input_desc),
+        model: model_summary,
+        baselines,
+        baseline_pool: pool_name,
+        lmkc_model: lmkc.main.map(|l| l.path),
+        lmkc_detector_model: lmkc.detector.map(|l| l.path),
+        notes,
+        png,
+        seconds: started.elapsed().as_secs_f64(),
+        bench,
+    })
+}
+
+/// The mapping model under test: its file, and whether it is the binary's shipped default
+/// (which decides where the LMKC baselines come from and how the report names the model).
+struct ModelFile {
+    path: PathBuf,
+    shipped: bool,
+}
+
+impl ModelFile {
+    /// --model, or the shipped default written to the scratch directory.
+    fn resolve(a: &EvalArgs, default_model: (&str, &[u8]), tmp: &Scratch) -> Result<ModelFile> {
+        Ok(match &a.model {
+            Some(m) => ModelFile {
+                path: m.clone(),
+                shipped: false,
+            },
+            None => ModelFile {
+                path: tmp.write(default_model.0, default_model.1)?,
+                shipped: true,
+            },
+        })
+    }
+
+    /// Where one LMKC baseline comes from: `given` explicitly, else the shipped one
+    /// (`shipped` = name, bytes) with the shipped model, else the file beside the model with
+    /// extension `beside_ext` when there is one.
+    fn lmkc(
+        &self,
+        given: Option<&PathBuf>,
+        shipped: (&str, &[u8]),
+        beside_ext: &str,
+        tmp: &Scratch,
+    ) -> Result<Option<PathBuf>> {
+        match (given, self.shipped) {
+            (Some(p), _) => Ok(Some(p.clone())),
+            (None, true) => tmp.write(shipped.0, shipped.1).map(Some),
+            (None, false) => {
+                let p = self.path.with_extension(beside_ext);
+                Ok(p.is_file().then_some(p))
+            }
+        }
+    }
+
+    /// The report's description of the model (the shipped one named as such, not by the
+    /// scratch path it was loaded from).
+    fn info(&self, default_name: &str, ct: &ModelContract, input_desc: String) -> ModelInfo {
+        ModelInfo {
+            path: if self.shipped {
+                PathBuf::from(format!("(shipped) {default_name}"))
+            } else {
+                self.path.clone()
+            },
+            model_id: ct.model_id.clone(),
+            trained: ct.trained,
+            backbone: ct.backbone.clone(),
+            input: input_desc,
+            training_data_hash: ct.training_data_hash.clone(),
+        }
+    }
+}
+
+/// The records under evaluation, with what the later steps need to know about their dataset.
+struct Selection {
+    d: Dataset,
+    /// Hash of DATA's metadata.jsonl (compared with the model's training data).
+    data_hash: String,
+    split: layout::Split,
+    /// The records of --split, at most --limit of them.
+    idx: Vec<usize>,
+}
+
+/// Opens DATA and picks the records to evaluate; notes when the model was trained on them.
+fn select(a: &EvalArgs, ct: &ModelContract, notes: &mut Vec<String>) -> Result<Selection> {
     let d = Dataset::open(&a.data, a.angles)?;
     if d.is_empty() {
         bail!("{} holds no records", a.data.display());
@@ -263,7 +393,22 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
             SplitArg::Test => {}
         }
     }
-    let (pool, pool_name) = match &a.train_data {
+    Ok(Selection {
+        d,
+        data_hash,
+        split,
+        idx,
+    })
+}
+
+/// The samples RT draws from and MEAN averages (--train-data's train split, else DATA's own),
+/// and how the report names them.
+fn baseline_pool(
+    a: &EvalArgs,
+    sel: &Selection,
+    notes: &mut Vec<String>,
+) -> Result<(Vec<[f32; NUM_CONTROLS]>, String)> {
+    Ok(match &a.train_data {
         Some(t) => {
             let td = Dataset::open(t, a.angles)?;
             let ts = split_of(&td, a.seed)?;
@@ -274,7 +419,7 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
             )
         }
         None => {
-            let pool: Vec<_> = split.train.iter().map(|&i| d.controls[i]).collect();
+            let pool: Vec<_> = sel.split.train.iter().map(|&i| sel.d.controls[i]).collect();
             if a.split != SplitArg::Test {
                 notes.push("RT/MEAN draw from DATA's own train split, which this split also evaluates; give --train-data".into());
             }
@@ -283,124 +428,154 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
                 format!(
                     "{} (train split, {} samples)",
                     a.data.display(),
-                    split.train.len()
+                    sel.split.train.len()
                 ),
             )
         }
-    };
-    let mut base = Baselines::new(pool, a.seed)?;
+    })
+}
 
-    // LMKC: explicit, beside the model, or shipped with the shipped model.
-    let lmkc_path = match (&a.lmkc, shipped) {
-        (Some(p), _) => Some(p.clone()),
-        (None, true) => {
-            let p = tmp.join(DEFAULT_LMKC_NAME);
-            std::fs::write(&p, DEFAULT_LMKC).with_context(|| format!("writing {}", p.display()))?;
-            Some(p)
-        }
-        (None, false) => {
-            let p = model_path.with_extension("lmkc.onnx");
-            p.is_file().then_some(p)
-        }
-    };
-    let marks = d.landmarks()?;
-    let mut lmkc = match (&lmkc_path, &marks) {
-        (Some(p), Some(_)) => Some(load_lmkc(p, &ct, &mut notes)?),
-        (None, _) => {
-            notes.push("no LMKC model (give --lmkc): LMKC not evaluated".into());
-            None
-        }
-        (Some(_), None) => {
-            notes.push(format!(
-                "{} has no {}: LMKC not evaluated",
-                a.data.display(),
-                layout::LANDMARKS
-            ));
-            None
-        }
-    };
-    // The detector-resolution LMKC: explicit, beside the model, or shipped with the shipped model.
-    let det_path = match (&a.lmkc_detector, shipped) {
-        (Some(p), _) => Some(p.clone()),
-        (None, true) => {
-            let p = tmp.join(DEFAULT_LMKC_DETECTOR_NAME);
-            std::fs::write(&p, DEFAULT_LMKC_DETECTOR)
-                .with_context(|| format!("writing {}", p.display()))?;
-            Some(p)
-        }
-        (None, false) => {
-            let p = model_path.with_extension("lmkc-q8.onnx");
-            p.is_file().then_some(p)
-        }
-    };
-    let mut lmkc_det = match (&det_path, &marks) {
-        (Some(p), Some(_)) => {
-            let m = load_lmkc(p, &ct, &mut notes)?;
-            if m.quantize_px() == 0 {
-                bail!(
-                    "--lmkc-detector {}: its input.quantize_px is 0 (exact landmarks); train it with `python -m x2c_train lmkc --quantize-px 8`",
-                    p.display()
-                );
+/// The LMKC baselines that can run on this dataset, and the landmarks they read.
+struct Lmkcs {
+    /// LMKC as its metadata says to feed it (exact or snapped landmarks); None without a
+    /// model or without landmarks.
+    main: Option<LmkcModel>,
+    /// The dedicated detector-resolution LMKC (--lmkc-detector or its default).
+    detector: Option<LmkcModel>,
+    marks: Option<Vec<Vec<Pt>>>,
+}
+
+impl Lmkcs {
+    /// Finds and loads both LMKC models (explicit, beside the model, or shipped with the
+    /// shipped model); notes why LMKC is not evaluated when it is not.
+    fn load(
+        a: &EvalArgs,
+        file: &ModelFile,
+        ct: &ModelContract,
+        d: &Dataset,
+        tmp: &Scratch,
+        notes: &mut Vec<String>,
+    ) -> Result<Lmkcs> {
+        let shipped = (DEFAULT_LMKC_NAME, DEFAULT_LMKC);
+        let lmkc_path = file.lmkc(a.lmkc.as_ref(), shipped, "lmkc.onnx", tmp)?;
+        let marks = d.landmarks()?;
+        let main = match (&lmkc_path, &marks) {
+            (Some(p), Some(_)) => Some(load_lmkc(p, ct, notes)?),
+            (None, _) => {
+                notes.push("no LMKC model (give --lmkc): LMKC not evaluated".into());
+                None
             }
-            Some(m)
-        }
-        _ => None,
-    };
+            (Some(_), None) => {
+                notes.push(format!(
+                    "{} has no {}: LMKC not evaluated",
+                    a.data.display(),
+                    layout::LANDMARKS
+                ));
+                None
+            }
+        };
+        let shipped = (DEFAULT_LMKC_DETECTOR_NAME, DEFAULT_LMKC_DETECTOR);
+        let det_path = file.lmkc(a.lmkc_detector.as_ref(), shipped, "lmkc-q8.onnx", tmp)?;
+        let detector = match (&det_path, &marks) {
+            (Some(p), Some(_)) => {
+                let m = load_lmkc(p, ct, notes)?;
+                if m.quantize_px() == 0 {
+                    bail!(
+                        "--lmkc-detector {}: its input.quantize_px is 0 (exact landmarks); train it with `python -m x2c_train lmkc --quantize-px 8`",
+                        p.display()
+                    );
+                }
+                Some(m)
+            }
+            _ => None,
+        };
+        Ok(Lmkcs {
+            main,
+            detector,
+            marks,
+        })
+    }
+}
 
-    let mut acc_model = Accumulator::default();
-    let (mut acc_rc, mut acc_rt, mut acc_mean, mut acc_lmkc, mut acc_det) = (
-        Accumulator::default(),
-        Accumulator::default(),
-        Accumulator::default(),
-        Accumulator::default(),
-        Accumulator::default(),
-    );
+/// Every method's errors, accumulated in one pass over the records.
+#[derive(Default)]
+struct Methods {
+    model: Accumulator,
+    rc: Accumulator,
+    rt: Accumulator,
+    mean: Accumulator,
+    lmkc: Accumulator,
+    lmkc_detector: Accumulator,
+}
+
+impl Methods {
+    /// The baselines' rows. LMKC on exact landmarks is also the oracle row; the detector row
+    /// is the dedicated detector LMKC, or LMKC itself when that one snaps its landmarks.
+    fn baselines(&self, lmkc: &Lmkcs) -> Baseline4 {
+        let row = |name: &str, acc: &Accumulator| MethodReport {
+            name: name.to_string(),
+            summary: acc.summary(),
+        };
+        Baseline4 {
+            rc: row("RC", &self.rc),
+            rt: row("RT", &self.rt),
+            mean: row("MEAN", &self.mean),
+            lmkc: lmkc.main.is_some().then(|| row("LMKC", &self.lmkc)),
+            lmkc_oracle: lmkc
+                .main
+                .as_ref()
+                .filter(|l| l.quantize_px() == 0)
+                .map(|_| row("LMKC oracle", &self.lmkc)),
+            lmkc_detector: match (&lmkc.detector, &lmkc.main) {
+                (Some(_), _) => Some(row("LMKC detector", &self.lmkc_detector)),
+                (None, Some(l)) if l.quantize_px() > 0 => Some(row("LMKC detector", &self.lmkc)),
+                _ => None,
+            },
+        }
+    }
+}
+
+/// Runs the model and every baseline on each selected record. Returns their errors and the
+/// model's input as the report describes it (first image's size -> the contract's input).
+fn score(
+    sel: &Selection,
+    model: &mut MappingModel,
+    base: &mut Baselines,
+    lmkc: &mut Lmkcs,
+) -> Result<(Methods, String)> {
+    let mut acc = Methods::default();
     let mut input_desc = String::new();
-    for &i in &idx {
-        let path = d.image_path(i)?;
+    for &i in &sel.idx {
+        let path = sel.d.image_path(i)?;
         let (rgb, w, h) = x2c_dataset::make::read_rgb(&path)?;
         if input_desc.is_empty() {
+            let input = &model.contract.input;
             input_desc = format!(
                 "{w}x{h} -> {}x{} {:?}, {} resize",
-                ct.input.width, ct.input.height, ct.input.channel_order, ct.input.resize
+                input.width, input.height, input.channel_order, input.resize
             );
         }
-        let truth = &d.controls[i];
+        let truth = &sel.d.controls[i];
         let pred = model
             .infer(&rgb, w, h, 3 * w)
             .with_context(|| format!("{}", path.display()))?;
-        acc_model.add(&pred, truth);
-        acc_rc.add(&base.rc(), truth);
-        acc_rt.add(&base.rt(), truth);
-        acc_mean.add(&base.mean(), truth);
-        if let (Some(l), Some(m)) = (lmkc.as_mut(), marks.as_ref()) {
-            acc_lmkc.add(&l.infer(&m[i], w, h)?, truth);
+        acc.model.add(&pred, truth);
+        acc.rc.add(&base.rc(), truth);
+        acc.rt.add(&base.rt(), truth);
+        acc.mean.add(&base.mean(), truth);
+        if let (Some(l), Some(m)) = (lmkc.main.as_mut(), lmkc.marks.as_ref()) {
+            acc.lmkc.add(&l.infer(&m[i], w, h)?, truth);
         }
-        if let (Some(l), Some(m)) = (lmkc_det.as_mut(), marks.as_ref()) {
-            acc_det.add(&l.infer(&m[i], w, h)?, truth);
+        if let (Some(l), Some(m)) = (lmkc.detector.as_mut(), lmkc.marks.as_ref()) {
+            acc.lmkc_detector.add(&l.infer(&m[i], w, h)?, truth);
         }
     }
-    let row = |name: &str, acc: &Accumulator| MethodReport {
-        name: name.to_string(),
-        summary: acc.summary(),
-    };
-    let model_summary = acc_model.summary();
-    let baselines = Baseline4 {
-        rc: row("RC", &acc_rc),
-        rt: row("RT", &acc_rt),
-        mean: row("MEAN", &acc_mean),
-        lmkc: lmkc.is_some().then(|| row("LMKC", &acc_lmkc)),
-        lmkc_oracle: lmkc
-            .as_ref()
-            .filter(|l| l.quantize_px() == 0)
-            .map(|_| row("LMKC oracle", &acc_lmkc)),
-        lmkc_detector: match (&lmkc_det, &lmkc) {
-            (Some(_), _) => Some(row("LMKC detector", &acc_det)),
-            (None, Some(l)) if l.quantize_px() > 0 => Some(row("LMKC detector", &acc_lmkc)),
-            _ => None,
-        },
-    };
-    let png = a.png.clone().unwrap_or_else(|| {
+    Ok((acc, input_desc))
+}
+
+/// --png, or DATA/eval_<split>.png.
+fn png_path(a: &EvalArgs) -> PathBuf {
+    a.png.clone().unwrap_or_else(|| {
         a.data.join(format!(
             "eval_{}.png",
             match a.split {
@@ -409,64 +584,33 @@ pub fn evaluate(a: &EvalArgs, default_model: (&str, &[u8])) -> Result<EvalReport
                 SplitArg::Train => "train",
             }
         ))
-    });
-    let mut methods: Vec<(&str, &Summary)> = vec![("MODEL", &model_summary)];
+    })
+}
+
+/// The per-control error chart of the model and every baseline that ran (the detector LMKC
+/// only when it is a model of its own: otherwise it is the LMKC bar).
+fn write_chart(
+    model: &Summary,
+    baselines: &Baseline4,
+    detector_ran: bool,
+    n: usize,
+    png: &Path,
+) -> Result<()> {
+    let mut methods: Vec<(&str, &Summary)> = vec![("MODEL", model)];
     if let Some(l) = &baselines.lmkc {
         methods.push(("LMKC", &l.summary));
     }
-    if let (Some(l), Some(_)) = (&baselines.lmkc_detector, &lmkc_det) {
+    if let (Some(l), true) = (&baselines.lmkc_detector, detector_ran) {
         methods.push(("LMKC-DET", &l.summary));
     }
     methods.push(("MEAN", &baselines.mean.summary));
     methods.push(("RT", &baselines.rt.summary));
     methods.push(("RC", &baselines.rc.summary));
-    chart::per_control_chart(
-        &methods,
-        &format!("PER-CONTROL ERROR  N={}", idx.len()),
-        &png,
-    )?;
-
-    let bench = match a.bench {
-        None => None,
-        Some(n) => Some(run_bench(a, &d, &idx, n, &mut model, &model_path, &tmp)?),
-    };
-    let _ = std::fs::remove_dir_all(&tmp);
-    Ok(EvalReport {
-        data: a.data.clone(),
-        data_hash,
-        split: a.split,
-        seed: a.seed,
-        n: idx.len(),
-        model_info: ModelInfo {
-            path: if shipped {
-                PathBuf::from(format!("(shipped) {}", default_model.0))
-            } else {
-                model_path.clone()
-            },
-            model_id: ct.model_id.clone(),
-            trained: ct.trained,
-            backbone: ct.backbone.clone(),
-            input: input_desc,
-            training_data_hash: ct.training_data_hash.clone(),
-        },
-        model: model_summary,
-        baselines,
-        baseline_pool: pool_name,
-        lmkc_model: lmkc.map(|l| l.path),
-        lmkc_detector_model: lmkc_det.map(|l| l.path),
-        notes,
-        png,
-        seconds: started.elapsed().as_secs_f64(),
-        bench,
-    })
+    chart::per_control_chart(&methods, &format!("PER-CONTROL ERROR  N={n}"), png)
 }
 
 /// Loads an LMKC model and notes how it reads its landmarks and what it was trained on.
-fn load_lmkc(
-    p: &Path,
-    ct: &x2c_shared::contract::ModelContract,
-    notes: &mut Vec<String>,
-) -> Result<LmkcModel> {
+fn load_lmkc(p: &Path, ct: &ModelContract, notes: &mut Vec<String>) -> Result<LmkcModel> {
     let m = LmkcModel::load(p)?;
     if m.quantize_px() > 0 {
         notes.push(format!(
@@ -532,8 +676,41 @@ fn ci(s: &Summary) -> String {
 
 /// The paper's Table 2 layout, then per group and per control.
 pub fn table(r: &EvalReport) -> String {
-    use std::fmt::Write;
     let mut o = String::new();
+    let rows = table_rows(r);
+    write_methods(&mut o, r, &rows);
+    write_per_group(&mut o, r, &rows);
+    write_per_control(&mut o, r);
+    if let Some(b) = &r.bench {
+        write_bench(&mut o, b);
+    }
+    write_footer(&mut o, r);
+    o
+}
+
+/// The table's methods in their order (baselines, then the model), each with its label: the
+/// method table and the per-group table show the same rows.
+fn table_rows(r: &EvalReport) -> Vec<(String, &Summary)> {
+    let mut rows: Vec<(String, &Summary)> = vec![
+        ("RC".into(), &r.baselines.rc.summary),
+        ("RT".into(), &r.baselines.rt.summary),
+        ("MEAN".into(), &r.baselines.mean.summary),
+    ];
+    match (&r.baselines.lmkc_oracle, &r.baselines.lmkc) {
+        (Some(l), _) => rows.push(("LMKC (oracle)".into(), &l.summary)),
+        (None, Some(l)) => rows.push(("LMKC".into(), &l.summary)),
+        _ => {}
+    }
+    if let Some(l) = &r.baselines.lmkc_detector {
+        rows.push(("LMKC (detector)".into(), &l.summary));
+    }
+    rows.push((format!("model ({})", r.model_info.backbone), &r.model));
+    rows
+}
+
+/// The title line and Table 2: MAE, SD, SEM, 95 % CI and the normalised measures per method.
+fn write_methods(o: &mut String, r: &EvalReport, rows: &[(String, &Summary)]) {
+    use std::fmt::Write;
     let mi = &r.model_info;
     let _ = writeln!(
         o,
@@ -552,22 +729,7 @@ pub fn table(r: &EvalReport) -> String {
         "{:<22} {:>8} {:>8} {:>8} {:>20} {:>10} {:>8}",
         "method", "MAE", "SD", "SEM", "95% CI", "MAE/range", "SD_ctl"
     );
-    let mut rows: Vec<(&str, &Summary)> = vec![
-        ("RC", &r.baselines.rc.summary),
-        ("RT", &r.baselines.rt.summary),
-        ("MEAN", &r.baselines.mean.summary),
-    ];
-    match (&r.baselines.lmkc_oracle, &r.baselines.lmkc) {
-        (Some(l), _) => rows.push(("LMKC (oracle)", &l.summary)),
-        (None, Some(l)) => rows.push(("LMKC", &l.summary)),
-        _ => {}
-    }
-    if let Some(l) = &r.baselines.lmkc_detector {
-        rows.push(("LMKC (detector)", &l.summary));
-    }
-    let label = format!("model ({})", mi.backbone);
-    rows.push((&label, &r.model));
-    for (n, s) in &rows {
+    for (n, s) in rows {
         let _ = writeln!(
             o,
             "{:<22} {:>8.4} {:>8.4} {:>8.4} {:>20} {:>10.4} {:>8.4}",
@@ -580,19 +742,29 @@ pub fn table(r: &EvalReport) -> String {
             s.sd_controls
         );
     }
+}
+
+/// MAE per control group, one column per method.
+fn write_per_group(o: &mut String, r: &EvalReport, rows: &[(String, &Summary)]) {
+    use std::fmt::Write;
     let _ = writeln!(o, "MAE per group:");
     let _ = write!(o, "{:<8}", "");
-    for (n, _) in &rows {
+    for (n, _) in rows {
         let _ = write!(o, " {:>9}", &n[..n.len().min(9)]);
     }
     let _ = writeln!(o);
     for g in r.model.per_group.keys() {
         let _ = write!(o, "{g:<8}");
-        for (_, s) in &rows {
+        for (_, s) in rows {
             let _ = write!(o, " {:>9.4}", s.per_group[g]);
         }
         let _ = writeln!(o);
     }
+}
+
+/// Per control: the model's MAE (plain and over the control's range), then the baselines'.
+fn write_per_control(o: &mut String, r: &EvalReport) {
+    use std::fmt::Write;
     let _ = writeln!(
         o,
         "per control (model MAE, MAE/range; then the baselines' MAE):"
@@ -623,31 +795,39 @@ pub fn table(r: &EvalReport) -> String {
             b(&r.baselines.rc.summary)
         );
     }
-    if let Some(b) = &r.bench {
+}
+
+/// The --bench timings: the medians, then each round's split into preprocess and inference.
+fn write_bench(o: &mut String, b: &BenchReport) {
+    use std::fmt::Write;
+    let _ = writeln!(
+        o,
+        "regress per frame ({} frames of {}, {} rounds, {} thread(s)): x2c (Rust) p50 {:.3} ms vs Python onnxruntime p50 {:.3} ms",
+        b.rust.first().map(|s| s.frames).unwrap_or(0),
+        b.frame,
+        b.rust.len(),
+        b.rust.first().map(|s| s.threads).unwrap_or(1),
+        b.rust_total_p50_ms,
+        b.python_total_p50_ms
+    );
+    for (k, (rs, py)) in b.rust.iter().zip(&b.python).enumerate() {
         let _ = writeln!(
             o,
-            "regress per frame ({} frames of {}, {} rounds, {} thread(s)): x2c (Rust) p50 {:.3} ms vs Python onnxruntime p50 {:.3} ms",
-            b.rust.first().map(|s| s.frames).unwrap_or(0),
-            b.frame,
-            b.rust.len(),
-            b.rust.first().map(|s| s.threads).unwrap_or(1),
-            b.rust_total_p50_ms,
-            b.python_total_p50_ms
+            "  round {}: rust preprocess {:.3} + inference {:.3} = {:.3} ms | python preprocess {:.3} + inference {:.3} = {:.3} ms (p50)",
+            k + 1,
+            rs.preprocess_ms.p50,
+            rs.inference_ms.p50,
+            rs.total_ms.p50,
+            py.preprocess_ms.p50,
+            py.inference_ms.p50,
+            py.total_ms.p50
         );
-        for (k, (rs, py)) in b.rust.iter().zip(&b.python).enumerate() {
-            let _ = writeln!(
-                o,
-                "  round {}: rust preprocess {:.3} + inference {:.3} = {:.3} ms | python preprocess {:.3} + inference {:.3} = {:.3} ms (p50)",
-                k + 1,
-                rs.preprocess_ms.p50,
-                rs.inference_ms.p50,
-                rs.total_ms.p50,
-                py.preprocess_ms.p50,
-                py.inference_ms.p50,
-                py.total_ms.p50
-            );
-        }
     }
+}
+
+/// What SD means here, the notes, and where the baseline pool and the chart are.
+fn write_footer(o: &mut String, r: &EvalReport) {
+    use std::fmt::Write;
     let _ = writeln!(
         o,
         "SD: over per-sample errors (SEM and CI use it); SD_ctl: over individual control errors (the paper's SD/MAE ratios)"
@@ -661,5 +841,4 @@ pub fn table(r: &EvalReport) -> String {
         r.baseline_pool,
         r.png.display()
     );
-    o
 }

@@ -86,78 +86,103 @@ pub struct LmkcModel {
     out_to_canon: [usize; NUM_CONTROLS],
 }
 
-impl LmkcModel {
-    pub fn load(path: &Path) -> Result<LmkcModel, LmkcError> {
-        let p = path.to_path_buf();
-        if !path.is_file() {
-            return Err(LmkcError::Missing { path: p });
-        }
-        let rt = |msg: String| LmkcError::Runtime {
-            path: p.clone(),
+/// An ONNX Runtime session on the model: one thread, no spinning (LMKC is a tiny MLP run
+/// beside the mapping model).
+fn open_session(path: &Path) -> Result<Session, LmkcError> {
+    let env = x2c_model::ortlib::environment().map_err(|msg| LmkcError::runtime(path, msg))?;
+    (|| -> ort::Result<Session> {
+        let b = Session::builder(env)?.with_intra_threads(1)?;
+        let mut b = b.with_intra_op_spinning(false)?;
+        b.commit_from_file(path)
+    })()
+    .map_err(|e| LmkcError::runtime(path, e.to_string()))
+}
+
+impl LmkcError {
+    fn runtime(path: &Path, msg: String) -> LmkcError {
+        LmkcError::Runtime {
+            path: path.to_path_buf(),
             msg,
-        };
-        let env = x2c_model::ortlib::environment().map_err(rt)?;
-        let session = (|| -> ort::Result<Session> {
-            let b = Session::builder(env)?.with_intra_threads(1)?;
-            let mut b = b.with_intra_op_spinning(false)?;
-            b.commit_from_file(path)
-        })()
-        .map_err(|e| rt(e.to_string()))?;
-        let json = {
-            let m = session
-                .metadata()
-                .map_err(|e| rt(format!("metadata: {e}")))?;
-            m.custom(LMKC_KEY)
-        };
-        let Some(json) = json else {
-            return Err(LmkcError::NoMetadata { path: p });
-        };
-        let meta: LmkcMeta = serde_json::from_str(&json).map_err(|e| LmkcError::Field {
-            path: p.clone(),
-            field: LMKC_KEY,
-            expected: "LMKC metadata JSON".into(),
-            actual: e.to_string(),
-        })?;
-        let field = |field, expected: String, actual: String| LmkcError::Field {
-            path: p.clone(),
+        }
+    }
+
+    fn field(path: &Path, field: &'static str, expected: String, actual: String) -> LmkcError {
+        LmkcError::Field {
+            path: path.to_path_buf(),
             field,
             expected,
             actual,
+        }
+    }
+}
+
+impl LmkcMeta {
+    /// Reads and parses the [`LMKC_KEY`] metadata of a loaded model.
+    fn of(session: &Session, path: &Path) -> Result<LmkcMeta, LmkcError> {
+        let json = {
+            let m = session
+                .metadata()
+                .map_err(|e| LmkcError::runtime(path, format!("metadata: {e}")))?;
+            m.custom(LMKC_KEY)
         };
-        if meta.lmkc_version != LMKC_VERSION {
-            return Err(field(
+        let Some(json) = json else {
+            return Err(LmkcError::NoMetadata {
+                path: path.to_path_buf(),
+            });
+        };
+        serde_json::from_str(&json).map_err(|e| {
+            LmkcError::field(path, LMKC_KEY, "LMKC metadata JSON".into(), e.to_string())
+        })
+    }
+
+    /// The input side of the contract: this version, the normalisation and the renderer's
+    /// landmarks in order, which is what [`LmkcModel::infer`] feeds.
+    fn check_input(&self, path: &Path) -> Result<(), LmkcError> {
+        if self.lmkc_version != LMKC_VERSION {
+            return Err(LmkcError::field(
+                path,
                 "lmkc_version",
                 LMKC_VERSION.to_string(),
-                meta.lmkc_version.to_string(),
+                self.lmkc_version.to_string(),
             ));
         }
-        if meta.input.normalization != NORMALIZATION {
-            return Err(field(
+        if self.input.normalization != NORMALIZATION {
+            return Err(LmkcError::field(
+                path,
                 "input.normalization",
                 format!("{NORMALIZATION:?}"),
-                format!("{:?}", meta.input.normalization),
+                format!("{:?}", self.input.normalization),
             ));
         }
-        if meta.input.landmarks != LANDMARK_NAMES {
-            return Err(field(
+        if self.input.landmarks != LANDMARK_NAMES {
+            return Err(LmkcError::field(
+                path,
                 "input.landmarks",
                 format!("the renderer's {} landmarks in order", LANDMARK_NAMES.len()),
-                format!("{} names", meta.input.landmarks.len()),
+                format!("{} names", self.input.landmarks.len()),
             ));
         }
-        let c = &meta.output.controls;
+        Ok(())
+    }
+
+    /// The output side: every control once with its unit. Returns where each output lands in
+    /// the canonical order.
+    fn control_order(&self, path: &Path) -> Result<[usize; NUM_CONTROLS], LmkcError> {
+        let c = &self.output.controls;
         let mut out_to_canon = [0usize; NUM_CONTROLS];
         let mut seen = [false; NUM_CONTROLS];
-        if c.len() != NUM_CONTROLS || meta.output.units.len() != NUM_CONTROLS {
-            return Err(field(
+        if c.len() != NUM_CONTROLS || self.output.units.len() != NUM_CONTROLS {
+            return Err(LmkcError::field(
+                path,
                 "output.controls",
                 format!("{NUM_CONTROLS} control names and units"),
-                format!("{} names, {} units", c.len(), meta.output.units.len()),
+                format!("{} names, {} units", c.len(), self.output.units.len()),
             ));
         }
-        for (j, (n, u)) in c.iter().zip(&meta.output.units).enumerate() {
+        for (j, (n, u)) in c.iter().zip(&self.output.units).enumerate() {
             let Some(k) = schema::index_of(n).filter(|&k| !seen[k]) else {
-                return Err(field(
+                return Err(LmkcError::field(
+                    path,
                     "output.controls",
                     "each x2c control once".into(),
                     format!("{n:?}"),
@@ -165,7 +190,8 @@ impl LmkcModel {
             };
             let want = schema::controls()[k].unit.as_str();
             if u != want {
-                return Err(field(
+                return Err(LmkcError::field(
+                    path,
                     "output.units",
                     want.into(),
                     format!("{u:?} for {n:?}"),
@@ -174,29 +200,52 @@ impl LmkcModel {
             seen[k] = true;
             out_to_canon[j] = k;
         }
-        if !session.inputs().iter().any(|o| o.name() == meta.input.name) {
-            return Err(field(
+        Ok(out_to_canon)
+    }
+
+    /// The tensors the metadata names exist in the graph.
+    fn check_tensors(&self, session: &Session, path: &Path) -> Result<(), LmkcError> {
+        if !session.inputs().iter().any(|o| o.name() == self.input.name) {
+            return Err(LmkcError::field(
+                path,
                 "input tensor",
-                format!("`{}`", meta.input.name),
+                format!("`{}`", self.input.name),
                 "absent".into(),
             ));
         }
         if !session
             .outputs()
             .iter()
-            .any(|o| o.name() == meta.output.name)
+            .any(|o| o.name() == self.output.name)
         {
-            return Err(field(
+            return Err(LmkcError::field(
+                path,
                 "output tensor",
-                format!("`{}`", meta.output.name),
+                format!("`{}`", self.output.name),
                 "absent".into(),
             ));
         }
+        Ok(())
+    }
+}
+
+impl LmkcModel {
+    pub fn load(path: &Path) -> Result<LmkcModel, LmkcError> {
+        if !path.is_file() {
+            return Err(LmkcError::Missing {
+                path: path.to_path_buf(),
+            });
+        }
+        let session = open_session(path)?;
+        let meta = LmkcMeta::of(&session, path)?;
+        meta.check_input(path)?;
+        let out_to_canon = meta.control_order(path)?;
+        meta.check_tensors(&session, path)?;
         let k2 = 2 * LANDMARK_NAMES.len();
         let input = Tensor::from_array(([1usize, k2], vec![0f32; k2]))
-            .map_err(|e| rt(format!("input tensor: {e}")))?;
+            .map_err(|e| LmkcError::runtime(path, format!("input tensor: {e}")))?;
         Ok(LmkcModel {
-            path: p,
+            path: path.to_path_buf(),
             meta,
             session,
             input,

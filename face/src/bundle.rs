@@ -18,6 +18,15 @@ pub const APPEARANCE: &str = "appearance_feature_extractor.onnx";
 pub const MOTION: &str = "motion_extractor.onnx";
 pub const WARPING: &str = "warping_spade.onnx";
 pub const STITCHING: &str = "stitching.onnx";
+
+/// The bundle's face models (InsightFace's, as LivePortrait ships them): the detector, the
+/// 106-point model and the 203-point landmark model ([`crate::landmarks`] runs them).
+pub const DETECTOR: &str = "retinaface_det_static.onnx";
+/// The 106-point face model of the bundle.
+pub const POSE106: &str = "face_2dpose_106_static.onnx";
+/// The 203-point landmark model of the bundle.
+pub const LANDMARK: &str = "landmark.onnx";
+
 /// FasterLivePortrait's TensorRT variant of warping_spade: its GridSample3D is a TensorRT plugin
 /// op, which ONNX Runtime has no kernel for.
 pub const WARPING_TRT: &str = "warping_spade-fix.onnx";
@@ -108,7 +117,7 @@ pub const SPECS: [ModelSpec; 6] = [
 /// and lip normalisation can run ([`crate::landmarks`]).
 pub const FACE_SPECS: [ModelSpec; 3] = [
     ModelSpec {
-        file: crate::landmarks::DETECTOR,
+        file: DETECTOR,
         required: false,
         inputs: &[("input.1", &[1, 3, 512, 512])],
         outputs: &[
@@ -125,14 +134,14 @@ pub const FACE_SPECS: [ModelSpec; 3] = [
         role: "face detector (SCRFD): scores, boxes, 5 keypoints at strides 8/16/32",
     },
     ModelSpec {
-        file: crate::landmarks::POSE106,
+        file: POSE106,
         required: false,
         inputs: &[("data", &[1, 3, 192, 192])],
         outputs: &[("#0", &[1, 212])],
         role: "106 face landmarks from the detected box",
     },
     ModelSpec {
-        file: crate::landmarks::LANDMARK,
+        file: LANDMARK,
         required: false,
         inputs: &[("input", &[1, 3, 224, 224])],
         outputs: &[("#0", &[]), ("#1", &[]), ("#2", &[1, 406])],
@@ -232,44 +241,12 @@ pub fn check_signature(
     outs: &[TensorDesc],
     float16: bool,
 ) -> Result<(), BundleError> {
-    let mismatch = |what: String, expected: String, actual: String| BundleError::Mismatch {
-        path: path.to_path_buf(),
-        what,
-        expected,
-        actual,
-    };
+    let check = SignatureCheck { path };
     // Element types first: an fp16 export has the right names and shapes.
-    for (kind, list) in [("input", ins), ("output", outs)] {
-        if let Some(t) = list
-            .iter()
-            .find(|t| t.dtype != "float32" && !(float16 && t.dtype == "float16"))
-        {
-            return Err(BundleError::Dtype {
-                path: path.to_path_buf(),
-                kind,
-                tensor: t.name.clone(),
-                dtype: t.dtype.clone(),
-            });
-        }
-    }
-    for (name, want) in spec.inputs {
-        let Some(t) = ins.iter().find(|t| t.name == *name) else {
-            return Err(mismatch(
-                "input".into(),
-                format!("`{name}`{}", fmt_dims(want)),
-                list(ins),
-            ));
-        };
-        if !dims_match(want, &t.dims) {
-            return Err(mismatch(
-                format!("input `{name}` shape"),
-                fmt_dims(want),
-                fmt_dims(&t.dims),
-            ));
-        }
-    }
+    check.dtypes(ins, outs, float16)?;
+    check.named("input", spec.inputs, ins)?;
     if ins.len() != spec.inputs.len() {
-        return Err(mismatch(
+        return Err(check.mismatch(
             "number of inputs".into(),
             spec.inputs.len().to_string(),
             list(ins),
@@ -277,64 +254,129 @@ pub fn check_signature(
     }
     match spec.outputs {
         positional if positional.iter().all(|(n, _)| n.starts_with('#')) => {
-            if outs.len() < positional.len() {
-                return Err(mismatch(
-                    "number of outputs".into(),
-                    format!("at least {}", positional.len()),
-                    list(outs),
-                ));
-            }
-            for (i, (_, want)) in positional.iter().enumerate() {
-                if want.is_empty() {
-                    continue;
-                }
-                let n = |d: &[i64]| -> i64 {
-                    d.iter()
-                        .enumerate()
-                        .map(|(k, &v)| if k == 0 && v < 0 { 1 } else { v })
-                        .product()
-                };
-                if n(want) != n(&outs[i].dims) {
-                    return Err(mismatch(
-                        format!("output {i} (`{}`) size", outs[i].name),
-                        format!("{} values {}", n(want), fmt_dims(want)),
-                        fmt_dims(&outs[i].dims),
-                    ));
-                }
-            }
+            check.positional_outputs(positional, outs)
         }
-        [("", want)] => {
-            if outs.len() != 1 {
-                return Err(mismatch("number of outputs".into(), "1".into(), list(outs)));
-            }
-            if !dims_match(want, &outs[0].dims) {
-                return Err(mismatch(
-                    format!("output `{}` shape", outs[0].name),
-                    fmt_dims(want),
-                    fmt_dims(&outs[0].dims),
-                ));
-            }
-        }
-        named => {
-            for (name, want) in named {
-                let Some(t) = outs.iter().find(|t| t.name == *name) else {
-                    return Err(mismatch(
-                        "output".into(),
-                        format!("`{name}`{}", fmt_dims(want)),
-                        list(outs),
-                    ));
-                };
-                if !dims_match(want, &t.dims) {
-                    return Err(mismatch(
-                        format!("output `{name}` shape"),
-                        fmt_dims(want),
-                        fmt_dims(&t.dims),
-                    ));
-                }
-            }
+        [("", want)] => check.single_output(want, outs),
+        named => check.named("output", named, outs),
+    }
+}
+
+/// The steps of [`check_signature`], one per way a spec binds tensors; each names the model's
+/// file in its error.
+struct SignatureCheck<'a> {
+    path: &'a Path,
+}
+
+impl SignatureCheck<'_> {
+    fn mismatch(&self, what: String, expected: String, actual: String) -> BundleError {
+        BundleError::Mismatch {
+            path: self.path.to_path_buf(),
+            what,
+            expected,
+            actual,
         }
     }
-    Ok(())
+
+    /// Refuses the first tensor, inputs before outputs, that is neither float32 nor (when
+    /// `float16`) float16.
+    fn dtypes(
+        &self,
+        ins: &[TensorDesc],
+        outs: &[TensorDesc],
+        float16: bool,
+    ) -> Result<(), BundleError> {
+        for (kind, list) in [("input", ins), ("output", outs)] {
+            if let Some(t) = list
+                .iter()
+                .find(|t| t.dtype != "float32" && !(float16 && t.dtype == "float16"))
+            {
+                return Err(BundleError::Dtype {
+                    path: self.path.to_path_buf(),
+                    kind,
+                    tensor: t.name.clone(),
+                    dtype: t.dtype.clone(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Tensors bound by name (`kind`: "input" or "output"): each wanted name is present with
+    /// its shape. Extra tensors are not this step's concern.
+    fn named(
+        &self,
+        kind: &str,
+        wanted: &[(&str, &[i64])],
+        have: &[TensorDesc],
+    ) -> Result<(), BundleError> {
+        for (name, want) in wanted {
+            let Some(t) = have.iter().find(|t| t.name == *name) else {
+                return Err(self.mismatch(
+                    kind.into(),
+                    format!("`{name}`{}", fmt_dims(want)),
+                    list(have),
+                ));
+            };
+            if !dims_match(want, &t.dims) {
+                return Err(self.mismatch(
+                    format!("{kind} `{name}` shape"),
+                    fmt_dims(want),
+                    fmt_dims(&t.dims),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Outputs bound by position (`"#0"`, `"#1"`, ...): at least that many, each with the
+    /// wanted number of elements (a negative batch axis counts as 1; no dims = any).
+    fn positional_outputs(
+        &self,
+        positional: &[(&str, &[i64])],
+        outs: &[TensorDesc],
+    ) -> Result<(), BundleError> {
+        if outs.len() < positional.len() {
+            return Err(self.mismatch(
+                "number of outputs".into(),
+                format!("at least {}", positional.len()),
+                list(outs),
+            ));
+        }
+        for (i, (_, want)) in positional.iter().enumerate() {
+            if want.is_empty() {
+                continue;
+            }
+            let n = |d: &[i64]| -> i64 {
+                d.iter()
+                    .enumerate()
+                    .map(|(k, &v)| if k == 0 && v < 0 { 1 } else { v })
+                    .product()
+            };
+            if n(want) != n(&outs[i].dims) {
+                return Err(self.mismatch(
+                    format!("output {i} (`{}`) size", outs[i].name),
+                    format!("{} values {}", n(want), fmt_dims(want)),
+                    fmt_dims(&outs[i].dims),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// One unnamed output: exactly one, with the wanted shape.
+    fn single_output(&self, want: &[i64], outs: &[TensorDesc]) -> Result<(), BundleError> {
+        if outs.len() != 1 {
+            return Err(self.mismatch("number of outputs".into(), "1".into(), list(outs)));
+        }
+        if !dims_match(want, &outs[0].dims) {
+            return Err(self.mismatch(
+                format!("output `{}` shape", outs[0].name),
+                fmt_dims(want),
+                fmt_dims(&outs[0].dims),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// One model of a bundle, loaded and checked.

@@ -29,14 +29,10 @@ use ort::value::Tensor;
 use crate::blazeface::Face;
 use crate::bundle::{load_one, BundleError, Loaded, FACE_SPECS};
 use crate::crop::CropBox;
+use crate::error::WarpError;
 use crate::image::{warp_affine, Layout, Normalize, Rgb};
-use crate::liveportrait::WarpError;
 use crate::precision;
 use crate::session::RunOptions;
-
-pub const DETECTOR: &str = "retinaface_det_static.onnx";
-pub const POSE106: &str = "face_2dpose_106_static.onnx";
-pub const LANDMARK: &str = "landmark.onnx";
 
 const DET_PX: usize = 512;
 const DET_STRIDES: [usize; 3] = [8, 16, 32];

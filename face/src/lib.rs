@@ -13,6 +13,7 @@ pub mod blazeface;
 pub mod bundle;
 pub mod cli;
 pub mod crop;
+pub mod error;
 pub mod image;
 pub mod landmarks;
 pub mod liveportrait;

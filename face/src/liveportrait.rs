@@ -28,6 +28,8 @@ use crate::pasteback::{self, PasteBack};
 use crate::precision;
 use crate::session::RunOptions;
 use crate::source::{SourceError, SourceImage};
+
+pub use crate::error::WarpError;
 use x2c_shared::config::SourceFraming;
 
 /// Side of the warping network's output image (px).
@@ -35,22 +37,6 @@ pub const OUTPUT_PX: usize = 512;
 /// Bytes of one output frame (RGB8, packed rows).
 pub const OUTPUT_BYTES: usize = OUTPUT_PX * OUTPUT_PX * 3;
 const FEATURE_DIMS: [usize; 5] = [1, 32, 16, 64, 64];
-
-#[derive(Debug, thiserror::Error)]
-pub enum WarpError {
-    #[error(transparent)]
-    Bundle(#[from] BundleError),
-    #[error(transparent)]
-    Detect(#[from] DetectError),
-    #[error(transparent)]
-    Motion(#[from] MotionError),
-    #[error(transparent)]
-    Image(#[from] ImageError),
-    #[error(transparent)]
-    Source(#[from] SourceError),
-    #[error("{model}: {msg}")]
-    Run { model: String, msg: String },
-}
 
 fn run_err(model: &Path) -> impl Fn(String) -> WarpError + '_ {
     move |msg| WarpError::Run {

@@ -10,6 +10,7 @@ pub mod config;
 pub mod contract;
 pub mod default_model;
 pub mod exit;
+pub mod frame_id;
 pub mod hosts;
 pub mod log;
 pub mod msg;

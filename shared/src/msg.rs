@@ -7,6 +7,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+use crate::frame_id::FrameId;
 use crate::schema::NUM_CONTROLS;
 
 /// The pipeline stages, in data-flow order.
@@ -38,6 +39,13 @@ pub enum Stage {
 impl Stage {
     /// Every stage, in data-flow order (the order of [`Stage::index`]).
     pub const ALL: [Stage; 4] = [Stage::Capture, Stage::Warp, Stage::Regress, Stage::Actuate];
+    /// The order a supervisor starts a set in: consumers first, so each producer finds its
+    /// consumer (lossless mode waits for one).
+    pub const START_ORDER: [Stage; 4] =
+        [Stage::Actuate, Stage::Regress, Stage::Warp, Stage::Capture];
+    /// The order a supervisor stops a set in: the source first, the actuator last so it can
+    /// finish its stop sequence (ease to neutral) on the vectors already sent.
+    pub const STOP_ORDER: [Stage; 4] = Stage::ALL;
 
     /// Lower-case name, as in service names, config sections and the command line.
     pub fn as_str(self) -> &'static str {
@@ -164,6 +172,10 @@ pub struct FrameHeader {
 }
 
 impl FrameHeader {
+    /// The frame's identity.
+    pub fn id(&self) -> FrameId {
+        FrameId::new(self.stream_id, self.seq)
+    }
     /// Bytes of pixel data the header describes (`stride * height`).
     pub fn payload_len(&self) -> usize {
         self.stride as usize * self.height as usize
@@ -226,6 +238,10 @@ pub struct ControlMsg {
 pub const ALL_VALID: u32 = (1 << NUM_CONTROLS) - 1;
 
 impl ControlMsg {
+    /// The identity of the frame it came from.
+    pub fn id(&self) -> FrameId {
+        FrameId::new(self.stream_id, self.seq)
+    }
     /// Whether control `i` (canonical index) is usable.
     pub fn is_valid(&self, i: usize) -> bool {
         self.valid_mask & (1 << i) != 0
@@ -248,6 +264,13 @@ pub struct GroundTruthMsg {
     pub seq: u64,
     /// The controls the source rendered, canonical order and units.
     pub values: [f32; NUM_CONTROLS],
+}
+
+impl GroundTruthMsg {
+    /// The identity of the frame it is the truth of.
+    pub fn id(&self) -> FrameId {
+        FrameId::new(self.stream_id, self.seq)
+    }
 }
 
 /// Life-cycle state of a stage, as its telemetry reports it.
@@ -757,9 +780,9 @@ impl TickMsg {
     pub fn estop(&self) -> bool {
         self.flags & TICK_ESTOP != 0
     }
-    /// The vector it follows, if any.
-    pub fn source(&self) -> Option<(u64, u64)> {
-        (self.last_seq != u64::MAX).then_some((self.stream_id, self.last_seq))
+    /// The vector it follows, if any (the wire's `u64::MAX` sentinel ends here).
+    pub fn source(&self) -> Option<FrameId> {
+        (self.last_seq != u64::MAX).then_some(FrameId::new(self.stream_id, self.last_seq))
     }
 }
 
@@ -964,6 +987,38 @@ impl PreviewMsg {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_set_starts_consumers_first_and_stops_the_source_first() {
+        let mut reversed = Stage::START_ORDER;
+        reversed.reverse();
+        assert_eq!(reversed, Stage::ALL);
+        assert_eq!(Stage::STOP_ORDER.first(), Some(&Stage::Capture));
+        assert_eq!(Stage::STOP_ORDER.last(), Some(&Stage::Actuate));
+    }
+
+    #[test]
+    fn a_tick_without_a_vector_follows_no_frame() {
+        let t = TickMsg {
+            tick: 0,
+            t_ns: 0,
+            stream_id: 0,
+            last_seq: u64::MAX,
+            capture_ns: 0,
+            vectors: 0,
+            started_ns: 0,
+            pid: 0,
+            flags: 0,
+            command: [0.0; NUM_CONTROLS],
+        };
+        assert_eq!(t.source(), None);
+        let t = TickMsg {
+            stream_id: 4,
+            last_seq: 2,
+            ..t
+        };
+        assert_eq!(t.source(), Some(FrameId::new(4, 2)));
+    }
 
     #[test]
     fn preview_box_filters_and_keeps_the_aspect() {

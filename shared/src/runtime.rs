@@ -9,10 +9,8 @@ use crate::bus::{Bus, BusError, ControlServer, FrameSender, Sender};
 use crate::config::{ConfigError, PipelineConfig};
 use crate::msg::{fixed_str, ControlKind, ControlResponse, Stage, StageState, Telemetry};
 use crate::stats::{LatencyWindow, RateMeter};
-use crate::time::monotonic_ns;
+use crate::time::{monotonic_ns, TELEMETRY_PERIOD_NS};
 
-/// How often a stage publishes telemetry.
-pub const TELEMETRY_PERIOD_NS: u64 = 250_000_000;
 /// How long a stage sleeps on its input before it looks at signals and its control channel.
 pub const IDLE_WAIT: Duration = Duration::from_millis(50);
 /// How long a producer waits for its first consumer at start.

@@ -1,6 +1,23 @@
 //! Time: every time stamp in x2c is CLOCK_MONOTONIC nanoseconds, so stamps taken in different
 //! processes on one host compare directly (one-way latencies need no clock sync).
 
+use std::time::Duration;
+
+// The periods and timeouts more than one process agrees on: one home, so a stage, the
+// supervisor, the bridge and the commands cannot drift apart.
+
+/// How often a stage, the actuator's status and a bridge publish telemetry: the monitor's
+/// refresh, and the granularity of `x2c status`.
+pub const TELEMETRY_PERIOD: Duration = Duration::from_millis(250);
+/// [`TELEMETRY_PERIOD`] in nanoseconds (for comparisons with [`monotonic_ns`] stamps).
+pub const TELEMETRY_PERIOD_NS: u64 = TELEMETRY_PERIOD.as_nanos() as u64;
+/// How long a control request (e-stop, reset, ...) waits for the stage on its own host: the
+/// stage answers between messages, so this bounds one message's work with a wide margin.
+pub const CONTROL_REQUEST_TIMEOUT: Duration = Duration::from_secs(3);
+/// How long a swap request waits for the supervisor: a swap starts a replacement stage and
+/// waits for its model to load (the supervisor's own limits are below it).
+pub const SWAP_REQUEST_TIMEOUT: Duration = Duration::from_secs(180);
+
 /// Nanoseconds of CLOCK_MONOTONIC.
 pub fn monotonic_ns() -> u64 {
     let mut ts = libc::timespec {

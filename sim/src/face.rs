@@ -349,9 +349,126 @@ impl Face {
     /// Computes the face for `controls` (canonical order and units) in a `width` x `height`
     /// image. Out-of-range values are clamped, non-finite ones read as neutral.
     pub fn compute(c: &[f32; NUM_CONTROLS], width: u32, height: u32) -> Face {
+        let rig = Rig::new(c, width, height);
+        let scale_px = rig.pose.scale_px;
+        let outline = rig.pose.silhouette(rig.jaw_shift, rig.jaw_drop);
+        let neck = rig.neck();
+        let brows: [Brow; 2] = std::array::from_fn(|s| rig.brow(s));
+        let eyes = [rig.eye(0), rig.eye(1)];
+        let nose = rig.nose();
+        let mouth = rig.mouth();
+        let mut face = Face {
+            outline,
+            neck,
+            brow_top: brows.map(|b| b.top),
+            brow_bottom: brows.map(|b| b.bottom),
+            eyes,
+            nose: nose.outline,
+            nostrils: nose.nostrils,
+            nostril_r_px: 0.035 * scale_px,
+            wrinkles: nose.wrinkles,
+            wrinkle_px: 0.018 * scale_px,
+            wrinkle_amount: nose.wrinkle,
+            upper_inner: mouth.upper_inner,
+            upper_outer: mouth.upper_outer,
+            lower_inner: mouth.lower_inner,
+            lower_outer: mouth.lower_outer,
+            teeth: mouth.teeth,
+            scale_px,
+            landmarks: [Pt::default(); NUM_LANDMARKS],
+        };
+        face.landmarks = face.collect_landmarks();
+        face
+    }
+
+    /// The landmarks, read off the finished shapes so that every landmark lies on what the
+    /// renderer draws; the order is [`LANDMARK_NAMES`]'.
+    fn collect_landmarks(&self) -> [Pt; NUM_LANDMARKS] {
+        let mut landmarks = [Pt::default(); NUM_LANDMARKS];
+        let mut n = 0;
+        let mut push = |p: Pt| {
+            landmarks[n] = p;
+            n += 1;
+        };
+        for s in 0..2 {
+            for k in 0..3 {
+                push(mid(self.brow_top[s][k], self.brow_bottom[s][k]));
+            }
+        }
+        for e in &self.eyes {
+            push(e.inner);
+            push(e.outer);
+            push(quad_mid(e.inner, e.upper_ctrl, e.outer));
+            push(quad_mid(e.inner, e.lower_ctrl, e.outer));
+            push(e.iris);
+        }
+        push(self.nose[0]);
+        push(self.nose[2]);
+        push(self.nostrils[0]);
+        push(self.nostrils[1]);
+        // The mouth corners: the face's left at the end of every lip line, its right at the start.
+        push(self.upper_inner[4]);
+        push(self.upper_inner[0]);
+        for pos in [3, 2, 1] {
+            push(self.upper_inner[pos]);
+        }
+        for pos in [3, 2, 1] {
+            push(self.lower_inner[pos]);
+        }
+        push(self.upper_outer[2]);
+        push(self.lower_outer[2]);
+        // The chin.
+        push(self.outline[OUTLINE_POINTS / 2]);
+        for k in 0..16 {
+            push(self.outline[2 * k]);
+        }
+        debug_assert_eq!(n, NUM_LANDMARKS);
+        landmarks
+    }
+}
+
+/// What every feature's geometry reads: the controls, the head's pose and the jaw's opening
+/// (the lips and the outline both follow the jaw). One per [`Face::compute`].
+struct Rig<'a> {
+    c: &'a [f32; NUM_CONTROLS],
+    ix: &'static Ix,
+    pose: Pose,
+    /// How far the chin and the lower lip drop, and their sideways shift (face units).
+    jaw_drop: f32,
+    jaw_shift: f32,
+}
+
+/// One brow band: top edge inner -> outer, bottom edge inner -> outer.
+#[derive(Clone, Copy)]
+struct Brow {
+    top: [Pt; 3],
+    bottom: [Pt; 3],
+}
+
+/// The nose's shapes, which the wrinkle control moves together.
+struct Nose {
+    outline: [Pt; 4],
+    nostrils: [Pt; 2],
+    wrinkles: [[Pt; 2]; 3],
+    /// The Nose Wrinkle value.
+    wrinkle: f32,
+}
+
+/// The four lip lines (corner, right, middle, left, corner) and the teeth's lower edge.
+struct Mouth {
+    upper_inner: [Pt; 5],
+    upper_outer: [Pt; 5],
+    lower_inner: [Pt; 5],
+    lower_outer: [Pt; 5],
+    teeth: [Pt; 3],
+}
+
+impl<'a> Rig<'a> {
+    /// Resolves the pose (head and neck rotations about their pivots, the image mapping) and
+    /// the jaw once, so that each feature below is only its own arithmetic.
+    fn new(c: &'a [f32; NUM_CONTROLS], width: u32, height: u32) -> Rig<'a> {
         let ix = ix();
         let (w, h) = (width as f32, height as f32);
-        let scale_px = 0.25 * w.min(h);
         let pose = Pose {
             head: rotation(
                 val(c, ix.head_pitch),
@@ -365,193 +482,179 @@ impl Face {
                 x: 0.5 * w,
                 y: 0.44 * h,
             },
-            scale_px,
+            scale_px: 0.25 * w.min(h),
         };
-        // Features sit on the head ellipsoid's front surface; `z` is given relative to a
-        // surface depth of 0.5 (so 0.95 for the nose tip means 0.45 in front of the surface).
-        let ph = |x: f32, y: f32, z: f32| {
-            let [a, b, c] = HEAD_AXES;
-            let inside = (1.0 - (x / a).powi(2) - (y / b).powi(2)).max(0.0);
-            let surface = HEAD_CENTRE[2] + 0.97 * c * inside.sqrt();
-            pose.project_head([x, y, surface + (z - 0.5)])
-        };
+        Rig {
+            c,
+            ix,
+            pose,
+            jaw_drop: (1.0 - val(c, ix.jaw_pitch)) * 0.34,
+            jaw_shift: dev(c, ix.jaw_yaw) * 0.36,
+        }
+    }
 
-        // Jaw: how far the chin and the lower lip drop, and their sideways shift (face units).
-        let jaw_drop = (1.0 - val(c, ix.jaw_pitch)) * 0.34;
-        let jaw_shift = dev(c, ix.jaw_yaw) * 0.36;
+    #[inline]
+    fn val(&self, i: usize) -> f32 {
+        val(self.c, i)
+    }
 
-        let outline = pose.silhouette(jaw_shift, jaw_drop);
+    #[inline]
+    fn dev(&self, i: usize) -> f32 {
+        dev(self.c, i)
+    }
+
+    /// A feature point on the head: features sit on the head ellipsoid's front surface; `z` is
+    /// given relative to a surface depth of 0.5 (so 0.95 for the nose tip means 0.45 in front
+    /// of the surface).
+    #[inline]
+    fn ph(&self, x: f32, y: f32, z: f32) -> Pt {
+        let [a, b, c] = HEAD_AXES;
+        let inside = (1.0 - (x / a).powi(2) - (y / b).powi(2)).max(0.0);
+        let surface = HEAD_CENTRE[2] + 0.97 * c * inside.sqrt();
+        self.pose.project_head([x, y, surface + (z - 0.5)])
+    }
+
+    /// The neck: its top follows the neck's rotation, its base stays put in the image.
+    fn neck(&self) -> [Pt; 4] {
+        let pose = &self.pose;
         let neck_top = [[-0.5, 1.0, -0.4], [0.5, 1.0, -0.4]];
-        let neck = [
+        [
             pose.project_neck(neck_top[0]),
             pose.project_neck(neck_top[1]),
             pose.image_point([0.62, 3.0]),
             pose.image_point([-0.62, 3.0]),
-        ];
+        ]
+    }
 
-        let mut brow_top = [[Pt::default(); 3]; 2];
-        let mut brow_bottom = [[Pt::default(); 3]; 2];
-        let mut eyes = [Eye::default(); 2];
-        for s in 0..2 {
-            let sx = if s == 0 { 1.0 } else { -1.0 };
-            // Brows: each end rises with its control (0.3 face units over the range).
-            let yi = -0.56 - dev(c, ix.brow_inner[s]) * 0.30;
-            let yo = -0.60 - dev(c, ix.brow_outer[s]) * 0.30;
-            let ym = 0.5 * (yi + yo) - 0.07;
-            let pts = [(0.20, yi, 0.1), (0.45, ym, 0.075), (0.72, yo, 0.05)];
-            for (k, &(x, y, thick)) in pts.iter().enumerate() {
-                brow_top[s][k] = ph(sx * x, y - thick * 0.5, 0.55);
-                brow_bottom[s][k] = ph(sx * x, y + thick * 0.5, 0.55);
-            }
-
-            let (cx, cy) = (sx * 0.42, -0.28);
-            let half_h = 0.13;
-            let open_up = half_h * (val(c, ix.lid_upper[s]) + 1.0) / 3.0;
-            let open_lo = 0.8 * half_h * (val(c, ix.lid_lower[s]) + 1.0) / 3.0;
-            let inner = ph(cx - sx * 0.21, cy + 0.01, 0.5);
-            let outer = ph(cx + sx * 0.21, cy - 0.01, 0.5);
-            // A quadratic through both corners peaks halfway to its control point.
-            let upper_ctrl = ph(cx, cy - 2.0 * open_up, 0.5);
-            let lower_ctrl = ph(cx, cy + 2.0 * open_lo, 0.5);
-            let crease_ctrl = ph(cx, cy - 2.0 * open_up - 0.09, 0.5);
-            let gx = 0.12 * val(c, ix.gaze_phi) / 2.3;
-            let gy = -0.075 * val(c, ix.gaze_theta) / 1.1;
-            let iris = ph(cx + gx, cy + gy, 0.52);
-            let mut socket = [Pt::default(); 6];
-            for (k, p) in socket.iter_mut().enumerate() {
-                let a = k as f32 / 6.0 * std::f32::consts::TAU;
-                *p = ph(cx + 0.3 * a.cos(), cy - 0.02 + 0.2 * a.sin(), 0.48);
-            }
-            eyes[s] = Eye {
-                inner,
-                outer,
-                upper_ctrl,
-                lower_ctrl,
-                crease_ctrl,
-                iris,
-                iris_r_px: 0.085 * scale_px,
-                pupil_r_px: 0.038 * scale_px,
-                socket,
-            };
+    /// Side `s`'s brow: each end rises with its control (0.3 face units over the range).
+    fn brow(&self, s: usize) -> Brow {
+        let ix = self.ix;
+        let sx = if s == 0 { 1.0 } else { -1.0 };
+        let yi = -0.56 - self.dev(ix.brow_inner[s]) * 0.30;
+        let yo = -0.60 - self.dev(ix.brow_outer[s]) * 0.30;
+        let ym = 0.5 * (yi + yo) - 0.07;
+        let pts = [(0.20, yi, 0.1), (0.45, ym, 0.075), (0.72, yo, 0.05)];
+        let mut brow = Brow {
+            top: [Pt::default(); 3],
+            bottom: [Pt::default(); 3],
+        };
+        for (k, &(x, y, thick)) in pts.iter().enumerate() {
+            brow.top[k] = self.ph(sx * x, y - thick * 0.5, 0.55);
+            brow.bottom[k] = self.ph(sx * x, y + thick * 0.5, 0.55);
         }
+        brow
+    }
 
-        // Nose: the wrinkle lifts the wings and nostrils and creases the bridge.
-        let nw = val(c, ix.nose_wrinkle);
+    /// Side `s`'s eye: lids opened by their controls, the iris moved by the gaze.
+    fn eye(&self, s: usize) -> Eye {
+        let ix = self.ix;
+        let scale_px = self.pose.scale_px;
+        let sx = if s == 0 { 1.0 } else { -1.0 };
+        let (cx, cy) = (sx * 0.42, -0.28);
+        let half_h = 0.13;
+        let open_up = half_h * (self.val(ix.lid_upper[s]) + 1.0) / 3.0;
+        let open_lo = 0.8 * half_h * (self.val(ix.lid_lower[s]) + 1.0) / 3.0;
+        let inner = self.ph(cx - sx * 0.21, cy + 0.01, 0.5);
+        let outer = self.ph(cx + sx * 0.21, cy - 0.01, 0.5);
+        // A quadratic through both corners peaks halfway to its control point.
+        let upper_ctrl = self.ph(cx, cy - 2.0 * open_up, 0.5);
+        let lower_ctrl = self.ph(cx, cy + 2.0 * open_lo, 0.5);
+        let crease_ctrl = self.ph(cx, cy - 2.0 * open_up - 0.09, 0.5);
+        let gx = 0.12 * self.val(ix.gaze_phi) / 2.3;
+        let gy = -0.075 * self.val(ix.gaze_theta) / 1.1;
+        let iris = self.ph(cx + gx, cy + gy, 0.52);
+        let mut socket = [Pt::default(); 6];
+        for (k, p) in socket.iter_mut().enumerate() {
+            let a = k as f32 / 6.0 * std::f32::consts::TAU;
+            *p = self.ph(cx + 0.3 * a.cos(), cy - 0.02 + 0.2 * a.sin(), 0.48);
+        }
+        Eye {
+            inner,
+            outer,
+            upper_ctrl,
+            lower_ctrl,
+            crease_ctrl,
+            iris,
+            iris_r_px: 0.085 * scale_px,
+            pupil_r_px: 0.038 * scale_px,
+            socket,
+        }
+    }
+
+    /// The nose: the wrinkle lifts the wings and nostrils and creases the bridge.
+    fn nose(&self) -> Nose {
+        let nw = self.val(self.ix.nose_wrinkle);
         let lift = 0.05 * nw;
-        let nose = [
-            ph(0.0, -0.18, 0.7),
-            ph(-0.16 - 0.03 * nw, 0.23 - lift, 0.62),
-            ph(0.0, 0.27 - 0.5 * lift, 0.95),
-            ph(0.16 + 0.03 * nw, 0.23 - lift, 0.62),
+        let outline = [
+            self.ph(0.0, -0.18, 0.7),
+            self.ph(-0.16 - 0.03 * nw, 0.23 - lift, 0.62),
+            self.ph(0.0, 0.27 - 0.5 * lift, 0.95),
+            self.ph(0.16 + 0.03 * nw, 0.23 - lift, 0.62),
         ];
-        let nostrils = [ph(0.075, 0.25 - lift, 0.75), ph(-0.075, 0.25 - lift, 0.75)];
+        let nostrils = [
+            self.ph(0.075, 0.25 - lift, 0.75),
+            self.ph(-0.075, 0.25 - lift, 0.75),
+        ];
         let mut wrinkles = [[Pt::default(); 2]; 3];
         for (k, wr) in wrinkles.iter_mut().enumerate() {
             let y = -0.13 + 0.055 * k as f32 - 0.02 * nw;
             let half = (0.05 + 0.03 * k as f32) * nw;
-            *wr = [ph(-half, y, 0.72), ph(half, y, 0.72)];
+            *wr = [self.ph(-half, y, 0.72), self.ph(half, y, 0.72)];
         }
+        Nose {
+            outline,
+            nostrils,
+            wrinkles,
+            wrinkle: nw,
+        }
+    }
 
-        // Mouth. Index order along every lip line: face's right corner (image left), right,
-        // middle, left, face's left corner.
+    /// The mouth: corners, lip lines and teeth, all following the jaw. Index order along every
+    /// lip line: face's right corner (image left), right, middle, left, face's left corner.
+    fn mouth(&self) -> Mouth {
+        let ix = self.ix;
+        let (jaw_drop, jaw_shift) = (self.jaw_drop, self.jaw_shift);
         let corner: [Pt; 2] = std::array::from_fn(|s| {
             let sx = if s == 0 { 1.0 } else { -1.0 };
-            let x = sx * (0.34 + 0.24 * dev(c, ix.corner_stretch[s])) + 0.3 * jaw_shift;
-            let y = 0.63 - 0.30 * dev(c, ix.corner_raise[s]) + 0.25 * jaw_drop;
-            ph(x, y, 0.5)
+            let x = sx * (0.34 + 0.24 * self.dev(ix.corner_stretch[s])) + 0.3 * jaw_shift;
+            let y = 0.63 - 0.30 * self.dev(ix.corner_raise[s]) + 0.25 * jaw_drop;
+            self.ph(x, y, 0.5)
         });
         // Lip-point side order L, M, R -> line positions 3, 2, 1.
         let xs = [0.15f32, 0.0, -0.15];
-        let top_curl = 0.035 + 0.07 * val(c, ix.lip_top_curl);
-        let bottom_curl = 0.04 + 0.08 * val(c, ix.lip_bottom_curl);
-        let mut upper_inner = [Pt::default(); 5];
-        let mut upper_outer = [Pt::default(); 5];
-        let mut lower_inner = [Pt::default(); 5];
-        let mut lower_outer = [Pt::default(); 5];
-        let mut teeth = [Pt::default(); 3];
+        let top_curl = 0.035 + 0.07 * self.val(ix.lip_top_curl);
+        let bottom_curl = 0.04 + 0.08 * self.val(ix.lip_bottom_curl);
+        let mut m = Mouth {
+            upper_inner: [Pt::default(); 5],
+            upper_outer: [Pt::default(); 5],
+            lower_inner: [Pt::default(); 5],
+            lower_outer: [Pt::default(); 5],
+            teeth: [Pt::default(); 3],
+        };
         for k in 0..3 {
             let pos = 3 - k;
             let x = xs[k];
-            let yu = 0.615 - 0.22 * dev(c, ix.lip_top_raise[k]);
-            let yl = 0.625 + jaw_drop + 0.25 * dev(c, ix.lip_bottom_depress[k]);
+            let yu = 0.615 - 0.22 * self.dev(ix.lip_top_raise[k]);
+            let yl = 0.625 + jaw_drop + 0.25 * self.dev(ix.lip_bottom_depress[k]);
             let xl = x + jaw_shift * 0.9;
             let z = if k == 1 { 0.66 } else { 0.62 };
             let taper = if k == 1 { 1.0 } else { 0.85 };
-            upper_inner[pos] = ph(x, yu, z);
-            upper_outer[pos] = ph(x, yu - top_curl * taper, z);
-            lower_inner[pos] = ph(xl, yl.max(yu + 0.004), z);
-            lower_outer[pos] = ph(xl, yl.max(yu + 0.004) + bottom_curl * taper, z);
+            m.upper_inner[pos] = self.ph(x, yu, z);
+            m.upper_outer[pos] = self.ph(x, yu - top_curl * taper, z);
+            m.lower_inner[pos] = self.ph(xl, yl.max(yu + 0.004), z);
+            m.lower_outer[pos] = self.ph(xl, yl.max(yu + 0.004) + bottom_curl * taper, z);
             let gap = (yl - yu).max(0.0);
-            teeth[2 - k] = ph(x, yu + (0.6 * gap).min(0.05), z - 0.02);
+            m.teeth[2 - k] = self.ph(x, yu + (0.6 * gap).min(0.05), z - 0.02);
         }
         for line in [
-            &mut upper_inner,
-            &mut upper_outer,
-            &mut lower_inner,
-            &mut lower_outer,
+            &mut m.upper_inner,
+            &mut m.upper_outer,
+            &mut m.lower_inner,
+            &mut m.lower_outer,
         ] {
             line[0] = corner[1];
             line[4] = corner[0];
         }
-        let chin = outline[OUTLINE_POINTS / 2];
-
-        let mut landmarks = [Pt::default(); NUM_LANDMARKS];
-        let mut n = 0;
-        let mut push = |p: Pt| {
-            landmarks[n] = p;
-            n += 1;
-        };
-        for s in 0..2 {
-            for k in 0..3 {
-                push(mid(brow_top[s][k], brow_bottom[s][k]));
-            }
-        }
-        for e in &eyes {
-            push(e.inner);
-            push(e.outer);
-            push(quad_mid(e.inner, e.upper_ctrl, e.outer));
-            push(quad_mid(e.inner, e.lower_ctrl, e.outer));
-            push(e.iris);
-        }
-        push(nose[0]);
-        push(nose[2]);
-        push(nostrils[0]);
-        push(nostrils[1]);
-        push(corner[0]);
-        push(corner[1]);
-        for pos in [3, 2, 1] {
-            push(upper_inner[pos]);
-        }
-        for pos in [3, 2, 1] {
-            push(lower_inner[pos]);
-        }
-        push(upper_outer[2]);
-        push(lower_outer[2]);
-        push(chin);
-        for k in 0..16 {
-            push(outline[2 * k]);
-        }
-        debug_assert_eq!(n, NUM_LANDMARKS);
-
-        Face {
-            outline,
-            neck,
-            brow_top,
-            brow_bottom,
-            eyes,
-            nose,
-            nostrils,
-            nostril_r_px: 0.035 * scale_px,
-            wrinkles,
-            wrinkle_px: 0.018 * scale_px,
-            wrinkle_amount: nw,
-            upper_inner,
-            upper_outer,
-            lower_inner,
-            lower_outer,
-            teeth,
-            scale_px,
-            landmarks,
-        }
+        m
     }
 }

@@ -216,27 +216,46 @@ impl Renderer {
     /// Renders `controls` (canonical order and units) and returns the landmarks of the frame.
     pub fn render(&mut self, controls: &[f32; NUM_CONTROLS]) -> &[Pt; NUM_LANDMARKS] {
         let f = Face::compute(controls, self.width(), self.height());
-        let p = self.palette;
-        let s = f.scale_px;
-        self.pixmap.fill(p.background);
+        let frame = Frame {
+            centroid: centroid(&f.outline),
+            face: &f,
+        };
+        self.pixmap.fill(self.palette.background);
+        // Back to front: every layer covers the edges of the ones before it.
+        self.draw_back_hair(&frame);
+        self.draw_neck(&frame);
+        self.draw_skin(&frame);
+        self.draw_sockets_and_brows(&frame);
+        self.draw_eyes(&frame);
+        self.draw_nose(&frame);
+        self.draw_mouth(&frame);
+        self.draw_fringe(&frame);
+        self.landmarks = f.landmarks;
+        &self.landmarks
+    }
 
-        let centroid = f.outline.iter().fold(Pt::default(), |a, q| Pt {
-            x: a.x + q.x / f.outline.len() as f32,
-            y: a.y + q.y / f.outline.len() as f32,
-        });
-        if let Some(hair) = p.hair {
-            // Hair behind the head: the outline pushed out on top, pulled in below.
-            let mut back = f.outline;
-            for (k, q) in back.iter_mut().enumerate() {
-                let top = !(9..=23).contains(&k);
-                *q = push_from(*q, centroid, if top { 0.13 * s } else { -0.15 * s });
-            }
-            self.fill(hair, false, |pb| closed_curve(pb, &back));
+    /// Hair behind the head (human look only): the outline pushed out on top, pulled in
+    /// below, so that it shows around the skull but not beside the jaw.
+    fn draw_back_hair(&mut self, frame: &Frame) {
+        let Some(hair) = self.palette.hair else {
+            return;
+        };
+        let s = frame.face.scale_px;
+        let mut back = frame.face.outline;
+        for (k, q) in back.iter_mut().enumerate() {
+            let top = !(9..=23).contains(&k);
+            *q = push_from(*q, frame.centroid, if top { 0.13 * s } else { -0.15 * s });
         }
+        self.fill(hair, false, |pb| closed_curve(pb, &back));
+    }
+
+    /// Neck and shoulders, one shape, drawn before the face so that the chin covers its top.
+    fn draw_neck(&mut self, frame: &Frame) {
+        let s = frame.face.scale_px;
         let (w, h) = (self.width() as f32, self.height() as f32);
         let shoulder_y = 0.44 * h + 2.7 * s;
-        let neck = f.neck;
-        self.fill(p.neck, false, |pb| {
+        let neck = frame.face.neck;
+        self.fill(self.palette.neck, false, |pb| {
             if let Some(r) = tiny_skia::Rect::from_xywh(
                 0.5 * w - 2.0 * s,
                 shoulder_y - 0.8 * s,
@@ -247,8 +266,14 @@ impl Renderer {
             }
             polygon(pb, &neck);
         });
+    }
 
-        // Face with a key light: lit centre toward the light, shaded rim.
+    /// The face with a key light: lit centre toward the light, shaded rim. (The one shape
+    /// with a gradient, and the frame's one allocation: its stops.)
+    fn draw_skin(&mut self, frame: &Frame) {
+        let p = self.palette;
+        let s = frame.face.scale_px;
+        let centroid = frame.centroid;
         let light = Point::from_xy(
             centroid.x + self.appearance.light_x.clamp(-1.0, 1.0) * 0.45 * s,
             centroid.y - 0.35 * s,
@@ -265,33 +290,51 @@ impl Renderer {
             Transform::identity(),
         )
         .unwrap_or(Shader::SolidColor(p.skin_lit));
-        let outline = f.outline;
+        let outline = frame.face.outline;
         self.fill_shader(shader, |pb| closed_curve(pb, &outline));
+    }
 
+    /// Eye-socket shading, then the brows over it.
+    fn draw_sockets_and_brows(&mut self, frame: &Frame) {
+        let f = frame.face;
         for e in &f.eyes {
             let socket = e.socket;
-            self.fill(p.socket, false, |pb| closed_curve(pb, &socket));
+            self.fill(self.palette.socket, false, |pb| closed_curve(pb, &socket));
         }
         for side in 0..2 {
             let (t, b) = (f.brow_top[side], f.brow_bottom[side]);
-            self.fill(p.brow, false, |pb| band(pb, &t, &b));
+            self.fill(self.palette.brow, false, |pb| band(pb, &t, &b));
         }
+    }
 
-        // Eyes: whites, then irises clipped to the lid aperture, then lids over the edges.
+    /// Eyes: whites, then irises clipped to the lid aperture, then lids over the edges.
+    fn draw_eyes(&mut self, frame: &Frame) {
+        self.draw_whites(frame);
+        self.draw_irises(frame);
+        self.draw_lids(frame);
+    }
+
+    /// The whites of both eyes; their apertures also become the clip mask for the irises.
+    fn draw_whites(&mut self, frame: &Frame) {
         self.mask.clear();
-        for e in &f.eyes {
+        for e in &frame.face.eyes {
             let e = *e;
             let pb = self.take_builder();
             let path = aperture(pb, &e);
             if let Some(path) = path {
                 self.mask
                     .fill_path(&path, FillRule::Winding, true, Transform::identity());
-                self.fill_path(&path, p.white, false);
+                self.fill_path(&path, self.palette.white, false);
                 self.spare = Some(path.clear());
             }
         }
+    }
+
+    /// Iris rings, pupil and glint, each clipped to the eye's aperture.
+    fn draw_irises(&mut self, frame: &Frame) {
+        let p = self.palette;
         let robot = self.appearance.look == Look::Robot;
-        for e in &f.eyes {
+        for e in &frame.face.eyes {
             let e = *e;
             self.fill(p.iris_outer, true, |pb| {
                 pb.push_circle(e.iris.x, e.iris.y, e.iris_r_px)
@@ -308,9 +351,14 @@ impl Renderer {
                 pb.push_circle(e.iris.x - g, e.iris.y - g, 0.25 * e.pupil_r_px)
             });
         }
-        for e in &f.eyes {
+    }
+
+    /// Lid between crease and lid edge, a lash line on the edge, a thin lower lid.
+    fn draw_lids(&mut self, frame: &Frame) {
+        let p = self.palette;
+        let s = frame.face.scale_px;
+        for e in &frame.face.eyes {
             let e = *e;
-            // Lid between crease and lid edge, a lash line on the edge, a thin lower lid.
             self.fill(p.lid, false, |pb| {
                 quad_band(pb, e.inner, e.crease_ctrl, e.upper_ctrl, e.outer)
             });
@@ -323,7 +371,13 @@ impl Renderer {
                 quad_band(pb, e.inner, e.lower_ctrl, lower, e.outer)
             });
         }
+    }
 
+    /// The nose, its nostrils and, when Nose Wrinkle is on, the wrinkles across its bridge
+    /// (as opaque as the control is strong).
+    fn draw_nose(&mut self, frame: &Frame) {
+        let p = self.palette;
+        let f = frame.face;
         let nose = f.nose;
         self.fill(p.nose, false, |pb| closed_curve(pb, &nose));
         for n in f.nostrils {
@@ -354,7 +408,12 @@ impl Renderer {
                 });
             }
         }
+    }
 
+    /// The mouth's inside, the upper teeth, then both lips over their edges.
+    fn draw_mouth(&mut self, frame: &Frame) {
+        let p = self.palette;
+        let f = frame.face;
         let (ui, uo, li, lo, teeth) = (
             f.upper_inner,
             f.upper_outer,
@@ -367,24 +426,27 @@ impl Renderer {
         self.fill(p.teeth, false, |pb| band(pb, &teeth_top, &teeth));
         self.fill(p.lip_top, false, |pb| band(pb, &uo, &ui));
         self.fill(p.lip_bottom, false, |pb| band(pb, &li, &lo));
+    }
 
-        if let Some(hair) = p.hair {
-            // Fringe: the top arc of the outline and the same arc pulled a quarter inward.
-            let mut fringe = [Pt::default(); 22];
-            let arc: [usize; 11] = [27, 28, 29, 30, 31, 0, 1, 2, 3, 4, 5];
-            for (k, &i) in arc.iter().enumerate() {
-                let q = push_from(f.outline[i], centroid, 0.02 * s);
-                fringe[k] = q;
-                let inward = Pt {
-                    x: q.x + (centroid.x - q.x) * 0.22,
-                    y: q.y + (centroid.y - q.y) * 0.22,
-                };
-                fringe[21 - k] = inward;
-            }
-            self.fill(hair, false, |pb| closed_curve(pb, &fringe));
+    /// The fringe (human look only), last, over the forehead: the top arc of the outline and
+    /// the same arc pulled a quarter inward.
+    fn draw_fringe(&mut self, frame: &Frame) {
+        let Some(hair) = self.palette.hair else {
+            return;
+        };
+        let (s, centroid) = (frame.face.scale_px, frame.centroid);
+        let mut fringe = [Pt::default(); 22];
+        let arc: [usize; 11] = [27, 28, 29, 30, 31, 0, 1, 2, 3, 4, 5];
+        for (k, &i) in arc.iter().enumerate() {
+            let q = push_from(frame.face.outline[i], centroid, 0.02 * s);
+            fringe[k] = q;
+            let inward = Pt {
+                x: q.x + (centroid.x - q.x) * 0.22,
+                y: q.y + (centroid.y - q.y) * 0.22,
+            };
+            fringe[21 - k] = inward;
         }
-        self.landmarks = f.landmarks;
-        &self.landmarks
+        self.fill(hair, false, |pb| closed_curve(pb, &fringe));
     }
 
     fn take_builder(&mut self) -> PathBuilder {
@@ -433,6 +495,21 @@ impl Renderer {
         self.pixmap
             .fill_path(path, &paint, FillRule::Winding, Transform::identity(), mask);
     }
+}
+
+/// One frame's geometry and what several layers place themselves by.
+struct Frame<'a> {
+    face: &'a Face,
+    /// Mean of the outline's points: the hair and the key light are placed around it.
+    centroid: Pt,
+}
+
+/// Mean of `outline`'s points (summed as scaled terms, in order, so the value never changes).
+fn centroid(outline: &[Pt]) -> Pt {
+    outline.iter().fold(Pt::default(), |a, q| Pt {
+        x: a.x + q.x / outline.len() as f32,
+        y: a.y + q.y / outline.len() as f32,
+    })
 }
 
 fn offset(p: Pt, dx: f32, dy: f32) -> Pt {

@@ -26,7 +26,8 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use x2c_shared::bus::{Bus, FrameReceiver, FrameSender, Receiver, Sender};
-use x2c_shared::config::DeliveryMode;
+use x2c_shared::config::{CaptureSection, DeliveryMode, PipelineConfig, SourceKind};
+use x2c_shared::hosts::HostEntry;
 use x2c_shared::msg::{ControlMsg, FrameHeader, StageTimes, ALL_VALID, MODEL_ID_LEN};
 use x2c_shared::schema::NUM_CONTROLS;
 use x2c_shared::stats::percentile_sorted;
@@ -177,12 +178,20 @@ fn write_config(pipeline: &str, name: &str) -> Result<PathBuf> {
     let dir = x2c_shared::config::runtime_dir(pipeline);
     std::fs::create_dir_all(&dir)?;
     let ports = crate::demo::free_loopback_ports::<2>()?;
-    let text = format!(
-        "# written by `x2c bench hosts`\n[pipeline]\nname = \"{pipeline}\"\nmode = \"lossless\"\n\n[hosts.a]\nzenoh = \"tcp/127.0.0.1:{}\"\n\n[hosts.b]\nzenoh = \"tcp/127.0.0.1:{}\"\n\n[capture]\nhost = \"a\"\nsource = \"synthetic\"\nfps = 30\nwidth = {W}\nheight = {H}\n\n[warp]\nhost = \"b\"\n\n[regress]\nhost = \"a\"\nmodel = \"unused.onnx\"\n\n[actuate]\nhost = \"b\"\n",
-        ports[0], ports[1]
-    );
+    let mut capture = CaptureSection::new(SourceKind::Synthetic, 30.0);
+    (capture.width, capture.height) = (W, H);
+    capture.host = Some("a".into());
+    let mut cfg = PipelineConfig::new(pipeline, DeliveryMode::Lossless, capture)?;
+    for (host, port) in [("a", ports[0]), ("b", ports[1])] {
+        cfg.hosts
+            .insert(host.into(), HostEntry::at(&format!("tcp/127.0.0.1:{port}")));
+    }
+    cfg.warp.host = Some("b".into());
+    cfg.regress.host = Some("a".into());
+    cfg.regress.model = "unused.onnx".into();
+    cfg.actuate.host = Some("b".into());
     let path = dir.join(name);
-    std::fs::write(&path, text)?;
+    cfg.write(&path, "written by `x2c bench hosts`")?;
     Ok(path)
 }
 
@@ -458,7 +467,7 @@ fn zenoh_alone(
     fps: f64,
 ) -> Result<Vec<LatencyRow>> {
     let config = write_config(pipeline, "bench-hosts-zenoh.toml")?;
-    let bin = crate::supervisor::bin_dir()?.join(crate::bridge::BINARY);
+    let bin = crate::procs::bin_dir()?.join(crate::bridge::BINARY);
     let mut cmd = std::process::Command::new(&bin);
     cmd.args(["--host", "a", "--config"])
         .arg(&config)
@@ -529,7 +538,7 @@ pub struct HostsOptions {
 pub fn run(o: HostsOptions) -> Result<HostsBench> {
     let bridge_bin = match &o.bridge {
         Some(b) => b.clone(),
-        None => crate::supervisor::bin_dir()?.join(crate::bridge::BINARY),
+        None => crate::procs::bin_dir()?.join(crate::bridge::BINARY),
     };
     let pipeline = format!("bench-hosts-{}", std::process::id());
     // The floors first, while nothing else runs.

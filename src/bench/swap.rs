@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
+use x2c_shared::config::{CaptureSection, DeliveryMode, PipelineConfig, SourceKind, WarpMode};
 use x2c_shared::msg::{Stage, SwapKind};
 
 /// models/x2c-untrained-tiny.onnx (2 conv layers, random weights).
@@ -113,15 +114,18 @@ fn write_bench_config(
     std::fs::write(&model, TINY_MODEL)?;
     let log = dir.join("actuate.jsonl");
     let cfg = dir.join("bench.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "[pipeline]\nname = \"{pipeline}\"\nmode = \"lossless\"\n\n[capture]\nsource = \"synthetic\"\nfps = {fps}\nwidth = 512\nheight = 512\n\n[warp]\nmode = \"passthrough\"\n\n[regress]\nmodel = {:?}\n\n[actuate]\nsink = \"jsonl\"\nlog = {:?}\n\n[supervisor]\nmax_restarts = {}\nrestart_window_s = 600\nrestart_backoff_ms = 0\n",
-            model.display().to_string(),
-            log.display().to_string(),
-            kills + 1
-        ),
+    let mut c = PipelineConfig::new(
+        pipeline,
+        DeliveryMode::Lossless,
+        CaptureSection::new(SourceKind::Synthetic, fps),
     )?;
+    c.warp.mode = WarpMode::Passthrough;
+    c.regress.model = model.clone();
+    c.actuate.log = Some(log.clone());
+    c.supervisor.max_restarts = kills as u32 + 1;
+    c.supervisor.restart_window_s = 600.0;
+    c.supervisor.restart_backoff_ms = 0;
+    c.write(&cfg, "written by `x2c bench swap`")?;
     Ok((model, log, cfg))
 }
 

@@ -268,7 +268,7 @@ fn send_estop(config: &std::path::Path, estop: bool) -> Result<()> {
     let resp = bus.control_request(
         Stage::Actuate,
         ControlRequest::new(kind, 0, 0),
-        Duration::from_secs(3),
+        x2c_shared::time::CONTROL_REQUEST_TIMEOUT,
     )?;
     match resp {
         Some(r) if r.ok == 1 => {

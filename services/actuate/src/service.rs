@@ -10,6 +10,7 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use x2c_shared::bus::Receiver;
 use x2c_shared::config::PipelineConfig;
+use x2c_shared::frame_id::FrameId;
 use x2c_shared::msg::{
     hops_ns, read_fixed_str, ControlKind, ControlMsg, Stage, StageState, StageTimes,
 };
@@ -231,8 +232,8 @@ struct LiveIo<'a> {
     /// The per-tick command stream (twin, recorder, collector); `None` if it could not be
     /// opened (logged once: the robot does not depend on it).
     ticks: Option<crate::ticks::TickPublisher>,
-    /// The newest vector a command followed: (stream, seq, capture stamp).
-    followed: (u64, u64, u64),
+    /// The newest vector a command followed.
+    followed: Option<crate::ticks::Followed>,
     /// Who may drive the robot ([`x2c_shared::admit`]).
     admission: x2c_shared::admit::Admission,
 }
@@ -333,9 +334,15 @@ impl LiveIo<'_> {
                 .sum();
             let commanded = Some(k) == newest;
             if commanded {
-                self.followed = (m.stream_id, m.seq, m.capture_ns);
+                self.followed = Some(crate::ticks::Followed {
+                    id: FrameId::new(m.stream_id, m.seq),
+                    capture_ns: m.capture_ns,
+                });
             }
-            let truth = self.truth.as_mut().and_then(|t| t.take(m.stream_id, m.seq));
+            let truth = self
+                .truth
+                .as_mut()
+                .and_then(|t| t.take(FrameId::new(m.stream_id, m.seq)));
             let written = write_line(
                 &mut self.log,
                 &LogLine {
@@ -366,9 +373,8 @@ impl LiveIo<'_> {
             finished |= m.last;
         }
         let late = self.truth.as_mut().map(|t| t.late()).unwrap_or_default();
-        for (stream_id, seq, v) in &late {
-            if let Err(e) = write_line(&mut self.log, &crate::truth::late_line(*stream_id, *seq, v))
-            {
+        for (id, v) in &late {
+            if let Err(e) = write_line(&mut self.log, &crate::truth::late_line(*id, v)) {
                 log_err.get_or_insert(e);
             }
         }
@@ -557,21 +563,15 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let spin = scheduling(&s);
     let writer = LinkWriter::for_spec(&s.link, &profile)
         .with_context(|| format!("link {}", s.link.describe()))?;
-    // A swap replacement or a restart continues the set's log; a fresh start begins a new one.
-    let append = standby.is_some() || rt.telemetry.generation > 0;
     let log = open_log(
         &s,
-        append,
-        &serde_json::json!({
-            "event": "start",
-            "controls": names().collect::<Vec<_>>(),
-            "start": how,
-            "estop": start.estop,
-            "profile": profile.name,
-            "link": s.link.describe(),
-            "rate_hz": s.envelope.rate_hz,
-            "generation": rt.telemetry.generation,
-        }),
+        &StartEvent {
+            how,
+            estop: start.estop,
+            profile: &profile.name,
+            generation: rt.telemetry.generation,
+            took_over: standby.is_some(),
+        },
     )?;
     // A replacement says Running once it holds the state file and the link: the supervisor
     // waits for that to call the swap done.
@@ -595,18 +595,10 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         &s.link.describe(),
         how == "cold",
     );
-    let rt_ticks = crate::ticks::TickPublisher::open(&rt.bus);
+    let rt_ticks = tick_stream(rt);
     let mut sinks = vec![Sink::Threaded(writer)];
     let mut clock = MonotonicClock::new(spin);
-    let cfg = LoopConfig {
-        rate_hz: s.envelope.rate_hz,
-        start_ns: None,
-        stop_ease_ns: s.stop_ease_ns,
-        // Input is listened for (`Receiver::wait_until_ns`, an hrtimer) up to 50 us before the
-        // deadline; the clock's own wait (and spin, under SCHED_FIFO) takes the rest. A vector
-        // that arrives in those 50 us waits for the tick's `take`, at most that long.
-        idle_margin_ns: 50_000,
-    };
+    let cfg = loop_config(&s);
     let supervisor_pid = rt.supervisor_pid;
     let controls_publisher = x2c_shared::admit::controls_publisher(&rt.config);
     let mut io = LiveIo {
@@ -624,14 +616,8 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         second: crate::second::SecondLog::default(),
         link_stats,
         truth,
-        ticks: match rt_ticks {
-            Ok(tx) => Some(tx),
-            Err(e) => {
-                tracing::warn!("per-tick command stream unavailable: {e}");
-                None
-            }
-        },
-        followed: (0, u64::MAX, 0),
+        ticks: rt_ticks,
+        followed: None,
         admission: x2c_shared::admit::Admission::new(supervisor_pid, controls_publisher),
     };
     let report = ticker::run(
@@ -667,11 +653,9 @@ fn scheduling(s: &Settings) -> Duration {
 }
 
 /// The JSONL log (appended to, or begun anew), its first line `start` written and flushed.
-fn open_log(
-    s: &Settings,
-    append: bool,
-    start: &serde_json::Value,
-) -> Result<std::io::BufWriter<std::fs::File>> {
+fn open_log(s: &Settings, ev: &StartEvent) -> Result<std::io::BufWriter<std::fs::File>> {
+    // A swap replacement or a restart continues the set's log; a fresh start begins a new one.
+    let append = ev.took_over || ev.generation > 0;
     if let Some(dir) = s.log.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -683,9 +667,54 @@ fn open_log(
         .open(&s.log)
         .with_context(|| format!("actuate log {}", s.log.display()))?;
     let mut log = std::io::BufWriter::new(file);
-    write_line(&mut log, start)?;
+    let start = serde_json::json!({
+        "event": "start",
+        "controls": names().collect::<Vec<_>>(),
+        "start": ev.how,
+        "estop": ev.estop,
+        "profile": ev.profile,
+        "link": s.link.describe(),
+        "rate_hz": s.envelope.rate_hz,
+        "generation": ev.generation,
+    });
+    write_line(&mut log, &start)?;
     log.flush()?;
     Ok(log)
+}
+
+/// The tick loop's timing from the settings.
+fn loop_config(s: &Settings) -> LoopConfig {
+    LoopConfig {
+        rate_hz: s.envelope.rate_hz,
+        start_ns: None,
+        stop_ease_ns: s.stop_ease_ns,
+        // Input is listened for (`Receiver::wait_until_ns`, an hrtimer) up to 50 us before the
+        // deadline; the clock's own wait (and spin, under SCHED_FIFO) takes the rest. A vector
+        // that arrives in those 50 us waits for the tick's `take`, at most that long.
+        idle_margin_ns: 50_000,
+    }
+}
+
+/// What the log's first line says about this start.
+struct StartEvent<'a> {
+    /// How the state was opened ("cold", "warm", ...).
+    how: &'a str,
+    estop: bool,
+    profile: &'a str,
+    generation: u32,
+    /// A swap replacement taking over from a running actuator.
+    took_over: bool,
+}
+
+/// The per-tick command stream; the loop runs without it (and says so) when it cannot open.
+fn tick_stream(rt: &StageRuntime) -> Option<crate::ticks::TickPublisher> {
+    match crate::ticks::TickPublisher::open(&rt.bus) {
+        Ok(tx) => Some(tx),
+        Err(e) => {
+            tracing::warn!(error = %e, "per-tick command stream unavailable");
+            None
+        }
+    }
 }
 
 /// The vectors a replacement held in standby, as tick events (duplicates dropped), and the

@@ -8,9 +8,10 @@ use x2c_shared::msg::{
     fixed_str, ActuatorTelemetry, ACT_COLD_START, ACT_ESTOP, ACT_LINK_UP, ACT_LOG_FAILED,
     ACT_STALE, LINK_UP,
 };
-use x2c_shared::runtime::{StageRuntime, TELEMETRY_PERIOD_NS};
+use x2c_shared::runtime::StageRuntime;
 use x2c_shared::stats::RateMeter;
 use x2c_shared::time::monotonic_ns;
+use x2c_shared::time::TELEMETRY_PERIOD_NS;
 use x2c_shared::NUM_CONTROLS;
 
 use crate::envelope::{Event, TickOut, FLAG_STALE};

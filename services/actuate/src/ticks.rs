@@ -4,14 +4,24 @@
 //! measured by `--bench-jitter` ("+ tick stream" rows).
 
 use x2c_shared::bus::{Bus, BusError, Sender};
+use x2c_shared::frame_id::FrameId;
 use x2c_shared::msg::{TickMsg, TICK_ESTOP, TICK_STALE, TICK_STOPPING};
 
 use crate::envelope::{TickOut, FLAG_ESTOP, FLAG_STALE, FLAG_STOPPING};
 
-/// The message of one tick; `followed` is (stream, seq, capture stamp) of the newest vector
-/// the command follows (seq `u64::MAX`: none yet). `vectors` and `started_ns` are zero: the
+/// The newest control vector a tick's command follows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Followed {
+    /// Its frame.
+    pub id: FrameId,
+    /// Its capture stamp (capture -> actuate latency).
+    pub capture_ns: u64,
+}
+
+/// The message of one tick; `followed` is the newest vector the command follows (`None`: no
+/// vector yet, `seq` `u64::MAX` on the wire). `vectors` and `started_ns` are zero: the
 /// publisher fills them in.
-pub fn tick_msg(out: &TickOut, followed: (u64, u64, u64)) -> TickMsg {
+pub fn tick_msg(out: &TickOut, followed: Option<Followed>) -> TickMsg {
     let mut flags = 0;
     if out.flags & FLAG_ESTOP != 0 {
         flags |= TICK_ESTOP;
@@ -22,7 +32,10 @@ pub fn tick_msg(out: &TickOut, followed: (u64, u64, u64)) -> TickMsg {
     if out.flags & FLAG_STOPPING != 0 {
         flags |= TICK_STOPPING;
     }
-    let (stream_id, last_seq, capture_ns) = followed;
+    let (stream_id, last_seq, capture_ns) = match followed {
+        Some(f) => (f.id.stream, f.id.seq, f.capture_ns),
+        None => (0, u64::MAX, 0),
+    };
     TickMsg {
         tick: out.tick,
         t_ns: out.t_ns,
@@ -59,7 +72,7 @@ impl TickPublisher {
     /// Publishes one tick that took `taken` control vectors from the input (the newest of
     /// them, if the gate passed it, is `followed`; the others were superseded within the tick
     /// or refused); false if the send failed.
-    pub fn publish(&mut self, out: &TickOut, followed: (u64, u64, u64), taken: u64) -> bool {
+    pub fn publish(&mut self, out: &TickOut, followed: Option<Followed>, taken: u64) -> bool {
         let mut m = tick_msg(out, followed);
         self.vectors += taken;
         m.vectors = self.vectors;
@@ -87,14 +100,18 @@ mod tests {
             flags: FLAG_ESTOP | FLAG_STALE,
         };
         out.command[3] = 0.75;
-        let m = tick_msg(&out, (9, 41, 500));
+        let followed = Followed {
+            id: FrameId::new(9, 41),
+            capture_ns: 500,
+        };
+        let m = tick_msg(&out, Some(followed));
         assert_eq!(
             (m.tick, m.t_ns, m.stream_id, m.last_seq, m.capture_ns),
             (7, 1_000, 9, 41, 500)
         );
         assert!(m.estop() && m.stale() && m.flags & TICK_STOPPING == 0);
         assert_eq!(m.command[3], 0.75);
-        assert_eq!(m.source(), Some((9, 41)));
-        assert_eq!(tick_msg(&out, (0, u64::MAX, 0)).source(), None);
+        assert_eq!(m.source(), Some(FrameId::new(9, 41)));
+        assert_eq!(tick_msg(&out, None).source(), None);
     }
 }

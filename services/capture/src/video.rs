@@ -13,7 +13,7 @@
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, ChildStderr, Command, Stdio};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
 use std::time::Duration;
 
@@ -131,37 +131,89 @@ impl VideoSource {
             });
         }
         ffmpeg_available()?;
-        let count = if looping {
-            None
-        } else {
-            let n = count_frames(path, fps)?;
-            if n == 0 {
-                return Err(VideoError::Empty {
-                    path: path.to_path_buf(),
-                });
-            }
-            Some(n)
-        };
-        let mut cmd = Command::new("ffmpeg");
-        cmd.args(["-nostdin", "-v", "error"]);
-        if looping {
-            cmd.args(["-stream_loop", "-1"]);
-        }
-        cmd.arg("-i")
-            .arg(path)
-            .args(["-map", "0:v:0", "-vf", &filter(width, height, fps)])
-            .args(["-pix_fmt", "rgb24", "-f", "rawvideo", "pipe:1"])
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        let mut child = cmd.spawn().map_err(|e| VideoError::NoFfmpeg {
-            detail: e.to_string(),
-        })?;
+        let count = clip_length(path, fps, looping)?;
+        let frame_len = width as usize * height as usize * 3;
+        let mut decoder = Decoder::spawn(path, width, height, fps, looping)?;
+        let first = decoder.first_frame(path)?;
+        decoder.drain_stderr();
+        Ok(VideoSource {
+            path: path.to_path_buf(),
+            width,
+            height,
+            child: decoder.child,
+            frames: decoder.frames,
+            first: Some(first),
+            last: vec![0u8; frame_len],
+            count,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+/// The frame count of a finite clip (None for a looping one), so that the capture loop can
+/// flag its real last frame; a clip with no frames is refused here.
+fn clip_length(path: &Path, fps: f64, looping: bool) -> Result<Option<u64>, VideoError> {
+    if looping {
+        return Ok(None);
+    }
+    let n = count_frames(path, fps)?;
+    if n == 0 {
+        return Err(VideoError::Empty {
+            path: path.to_path_buf(),
+        });
+    }
+    Ok(Some(n))
+}
+
+/// The ffmpeg command line that decodes `path` to raw RGB24 frames of `width` x `height` on
+/// its stdout (restarting the clip forever when `looping`).
+fn decoder_command(path: &Path, width: u32, height: u32, fps: f64, looping: bool) -> Command {
+    let mut cmd = Command::new("ffmpeg");
+    cmd.args(["-nostdin", "-v", "error"]);
+    if looping {
+        cmd.args(["-stream_loop", "-1"]);
+    }
+    cmd.arg("-i")
+        .arg(path)
+        .args(["-map", "0:v:0", "-vf", &filter(width, height, fps)])
+        .args(["-pix_fmt", "rgb24", "-f", "rawvideo", "pipe:1"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    cmd
+}
+
+/// A running ffmpeg child while [`VideoSource::open`] checks that it decodes: the frames its
+/// reader thread delivers, its stderr (for the error message), the child itself. (Fields in
+/// the order they are dropped on an error: the reader stops, then the pipe closes.)
+struct Decoder {
+    frames: Receiver<Vec<u8>>,
+    stderr: Option<ChildStderr>,
+    child: Child,
+}
+
+impl Decoder {
+    /// Starts ffmpeg and the reader thread that keeps up to two decoded frames ready.
+    fn spawn(
+        path: &Path,
+        width: u32,
+        height: u32,
+        fps: f64,
+        looping: bool,
+    ) -> Result<Decoder, VideoError> {
+        let mut child = decoder_command(path, width, height, fps, looping)
+            .spawn()
+            .map_err(|e| VideoError::NoFfmpeg {
+                detail: e.to_string(),
+            })?;
         let mut stdout = child.stdout.take().ok_or_else(|| VideoError::Ffmpeg {
             path: path.to_path_buf(),
             message: "no stdout pipe".into(),
         })?;
-        let mut stderr = child.stderr.take();
+        let stderr = child.stderr.take();
         let frame_len = width as usize * height as usize * 3;
         let (tx, rx) = sync_channel::<Vec<u8>>(2);
         std::thread::Builder::new()
@@ -176,23 +228,33 @@ impl VideoSource {
                 path: path.to_path_buf(),
                 message: format!("reader thread: {e}"),
             })?;
-        let first = match rx.recv_timeout(FIRST_FRAME_TIMEOUT) {
-            Ok(f) => f,
+        Ok(Decoder {
+            frames: rx,
+            stderr,
+            child,
+        })
+    }
+
+    /// The first decoded frame: it proves the file decodes before the stage reports ready.
+    /// No frame in time, or ffmpeg's exit, is an error that carries ffmpeg's own message.
+    fn first_frame(&mut self, path: &Path) -> Result<Vec<u8>, VideoError> {
+        match self.frames.recv_timeout(FIRST_FRAME_TIMEOUT) {
+            Ok(f) => Ok(f),
             Err(RecvTimeoutError::Timeout) => {
-                let _ = child.kill();
-                let _ = child.wait();
-                return Err(VideoError::Ffmpeg {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                Err(VideoError::Ffmpeg {
                     path: path.to_path_buf(),
                     message: format!("no frame within {FIRST_FRAME_TIMEOUT:?}"),
-                });
+                })
             }
             Err(RecvTimeoutError::Disconnected) => {
-                let _ = child.wait();
+                let _ = self.child.wait();
                 let mut msg = Vec::new();
-                if let Some(e) = stderr.as_mut() {
+                if let Some(e) = self.stderr.as_mut() {
                     let _ = e.read_to_end(&mut msg);
                 }
-                return Err(if msg.is_empty() {
+                Err(if msg.is_empty() {
                     VideoError::Empty {
                         path: path.to_path_buf(),
                     }
@@ -201,11 +263,15 @@ impl VideoSource {
                         path: path.to_path_buf(),
                         message: one_line(&msg),
                     }
-                });
+                })
             }
-        };
-        // Keep draining stderr so a chatty ffmpeg never blocks on a full pipe.
-        if let Some(mut e) = stderr {
+        }
+    }
+
+    /// Keeps draining stderr so a chatty ffmpeg never blocks on a full pipe (what it says is
+    /// logged as one warning, in the caller's span).
+    fn drain_stderr(&mut self) {
+        if let Some(mut e) = self.stderr.take() {
             let span = tracing::Span::current();
             std::thread::spawn(move || {
                 let mut sink = Vec::new();
@@ -215,20 +281,6 @@ impl VideoSource {
                 }
             });
         }
-        Ok(VideoSource {
-            path: path.to_path_buf(),
-            width,
-            height,
-            child,
-            frames: rx,
-            first: Some(first),
-            last: vec![0u8; frame_len],
-            count,
-        })
-    }
-
-    pub fn path(&self) -> &Path {
-        &self.path
     }
 }
 

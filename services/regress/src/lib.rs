@@ -7,9 +7,10 @@
 use std::time::Duration;
 
 use anyhow::Result;
+use x2c_shared::bus::{FrameReceiver, FrameSample, Sender};
 use x2c_shared::msg::{
     fixed_str, ControlMsg, PreviewMsg, Stage, StageState, StageTimes, ALL_VALID, FLAG_LAST,
-    PREVIEW_PERIOD_NS,
+    MODEL_ID_LEN, PREVIEW_PERIOD_NS,
 };
 use x2c_shared::runtime::{
     drain_frames_holding, wait_for_consumer, SeqTracker, StageRuntime, IDLE_WAIT,
@@ -31,6 +32,20 @@ pub fn validity(values: &[f32; x2c_shared::NUM_CONTROLS]) -> u32 {
 }
 
 pub fn run(rt: &mut StageRuntime) -> Result<()> {
+    let model = load_model(rt)?;
+    let mut stage = Regressor::connect(rt, model)?;
+    rt.set_state(StageState::Ready);
+    let tx = &stage.controls.tx;
+    if !wait_for_consumer(rt, || tx.wait_for_consumers(1, Duration::ZERO).is_ok()) {
+        return Ok(());
+    }
+    rt.set_state(StageState::Running);
+    stage.serve(rt)
+}
+
+/// Loads the configured model (checked against its contract) and runs it once, so that the
+/// stage reports ready only when it can take frames at full speed.
+fn load_model(rt: &mut StageRuntime) -> Result<MappingModel> {
     let cfg = rt.config.regress.clone();
     let mut model = MappingModel::load(&cfg.model, cfg.threads)?;
     if !model.contract.trained {
@@ -46,93 +61,160 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         rt.config.capture.height as usize,
     );
     model.infer(&vec![0u8; ww * wh * 3], ww, wh, ww * 3)?;
-    let model_id = fixed_str(model.model_id());
-    rt.set_model_id(&model.contract.model_id.clone());
-    let names = rt.bus.names().clone();
-    let rx = rt.bus.frame_receiver(&names.warped())?;
-    let tx = rt.bus.sender::<ControlMsg>(&names.controls())?;
-    // The monitor's image view; a failure here costs the preview, never the stage.
-    let preview = rt
-        .bus
-        .preview_sender()
-        .map_err(|e| tracing::warn!("preview unavailable: {e}"))
-        .ok();
-    let mut last_preview_ns = 0u64;
-    rt.set_state(StageState::Ready);
-    if !wait_for_consumer(rt, || tx.wait_for_consumers(1, Duration::ZERO).is_ok()) {
-        return Ok(());
-    }
-    rt.set_state(StageState::Running);
-    let mut seq = SeqTracker::default();
-    let mut held: Option<x2c_shared::bus::FrameSample> = None;
-    let mut drain_now = false;
-    loop {
-        if !drain_now {
-            rx.wait(IDLE_WAIT);
-        }
-        let mut sent = false;
-        let finished = drain_frames_holding::<anyhow::Error>(
-            rt,
-            &rx,
-            &mut seq,
-            &mut held,
-            |rt, sample, recv_ns| {
-                let h = *sample.user_header();
-                let values = model.infer(
-                    sample.payload(),
-                    h.width as usize,
-                    h.height as usize,
-                    h.stride as usize,
-                )?;
-                let mut stages = h.stages;
-                stages[Stage::Regress.index()] = StageTimes {
-                    recv_ns,
-                    done_ns: monotonic_ns(),
-                };
-                rt.record_times(h.capture_ns, &stages);
-                tx.send(ControlMsg {
-                    stream_id: h.stream_id,
-                    seq: h.seq,
-                    capture_ns: h.capture_ns,
-                    stages,
-                    values,
-                    valid_mask: validity(&values),
-                    flags: h.flags & FLAG_LAST,
-                    model_id,
-                })?;
-                rt.telemetry.frames_out += 1;
-                rt.telemetry.undelivered = tx.undelivered();
-                sent = true;
-                // Keep the frame for a preview thumbnail when one is due (made below, later).
-                let due = preview.is_some()
-                    && monotonic_ns().saturating_sub(last_preview_ns) >= PREVIEW_PERIOD_NS;
-                Ok(due)
+    Ok(model)
+}
+
+/// The running stage: where frames come from, what turns them into control vectors, and the
+/// monitor's thumbnails. Separate parts so that the frame handler can borrow two of them while
+/// the loop holds the receiver.
+struct Regressor {
+    rx: FrameReceiver,
+    controls: Controls,
+    preview: Preview,
+}
+
+/// The model and the control vectors' service: all that handling one frame needs.
+struct Controls {
+    model: MappingModel,
+    model_id: [u8; MODEL_ID_LEN],
+    tx: Sender<ControlMsg>,
+}
+
+/// The monitor's image view, at most one thumbnail per `PREVIEW_PERIOD_NS`.
+struct Preview {
+    /// None when the service could not be opened: a failure here costs the preview, never
+    /// the stage.
+    tx: Option<Sender<PreviewMsg>>,
+    last_ns: u64,
+}
+
+impl Regressor {
+    /// Opens the stage's services (warped frames in, controls out, the preview) and names the
+    /// model to the runtime.
+    fn connect(rt: &mut StageRuntime, model: MappingModel) -> Result<Regressor> {
+        let model_id = fixed_str(model.model_id());
+        rt.set_model_id(&model.contract.model_id.clone());
+        let names = rt.bus.names().clone();
+        let rx = rt.bus.frame_receiver(&names.warped())?;
+        let tx = rt.bus.sender::<ControlMsg>(&names.controls())?;
+        let preview = rt
+            .bus
+            .preview_sender()
+            .map_err(|e| tracing::warn!("preview unavailable: {e}"))
+            .ok();
+        Ok(Regressor {
+            rx,
+            controls: Controls {
+                model,
+                model_id,
+                tx,
             },
-        )?;
-        drain_now = false;
-        if sent {
-            // The control vector is out and its consumer, the actuator, is being woken. On a
-            // small machine the kernel often wakes it onto this CPU, where it waits until this
-            // process sleeps: so sleep first (until the next frame or `CONSUMER_FIRST`), then
-            // the preview and the telemetry. Without this the preview's box filter, every
-            // 200 ms, made the regress->actuate hop's p99 1.5-1.8 ms (BENCHMARKS, "Pipeline
-            // overhead"). The wait may consume a new frame's wake-up: drain at once after it.
-            rx.wait(CONSUMER_FIRST);
-            drain_now = true;
+            preview: Preview {
+                tx: preview,
+                last_ns: 0,
+            },
+        })
+    }
+
+    /// The frame loop: every warped frame becomes a control vector; the preview and the
+    /// telemetry wait until the actuator has had its chance to run.
+    fn serve(&mut self, rt: &mut StageRuntime) -> Result<()> {
+        let Regressor {
+            rx,
+            controls,
+            preview,
+        } = self;
+        let mut seq = SeqTracker::default();
+        let mut held: Option<FrameSample> = None;
+        let mut drain_now = false;
+        loop {
+            if !drain_now {
+                rx.wait(IDLE_WAIT);
+            }
+            let mut sent = false;
+            let finished = drain_frames_holding::<anyhow::Error>(
+                rt,
+                rx,
+                &mut seq,
+                &mut held,
+                |rt, sample, recv_ns| {
+                    controls.regress(rt, sample, recv_ns)?;
+                    sent = true;
+                    // Keep the frame for a preview thumbnail when one is due (made below, later).
+                    Ok(preview.due())
+                },
+            )?;
+            drain_now = false;
+            if sent {
+                // The control vector is out and its consumer, the actuator, is being woken. On
+                // a small machine the kernel often wakes it onto this CPU, where it waits until
+                // this process sleeps: so sleep first (until the next frame or
+                // `CONSUMER_FIRST`), then the preview and the telemetry. Without this the
+                // preview's box filter, every 200 ms, made the regress->actuate hop's p99
+                // 1.5-1.8 ms (BENCHMARKS, "Pipeline overhead"). The wait may consume a new
+                // frame's wake-up: drain at once after it.
+                rx.wait(CONSUMER_FIRST);
+                drain_now = true;
+            }
+            preview.send(held.take());
+            if finished {
+                rt.set_state(StageState::Finished);
+            }
+            if rt.housekeeping() {
+                break;
+            }
         }
-        if let (Some(sample), Some(p)) = (held.take(), preview.as_ref()) {
-            last_preview_ns = monotonic_ns();
-            // A 64 x 64 thumbnail (docs: the copy), off the control vector's path.
+        Ok(())
+    }
+}
+
+impl Controls {
+    /// Runs the model on one warped frame and sends its control vector, with this stage's
+    /// times added to the frame's.
+    fn regress(&mut self, rt: &mut StageRuntime, sample: &FrameSample, recv_ns: u64) -> Result<()> {
+        let h = *sample.user_header();
+        let values = self.model.infer(
+            sample.payload(),
+            h.width as usize,
+            h.height as usize,
+            h.stride as usize,
+        )?;
+        let mut stages = h.stages;
+        stages[Stage::Regress.index()] = StageTimes {
+            recv_ns,
+            done_ns: monotonic_ns(),
+        };
+        rt.record_times(h.capture_ns, &stages);
+        self.tx.send(ControlMsg {
+            stream_id: h.stream_id,
+            seq: h.seq,
+            capture_ns: h.capture_ns,
+            stages,
+            values,
+            valid_mask: validity(&values),
+            flags: h.flags & FLAG_LAST,
+            model_id: self.model_id,
+        })?;
+        rt.telemetry.frames_out += 1;
+        rt.telemetry.undelivered = self.tx.undelivered();
+        Ok(())
+    }
+}
+
+impl Preview {
+    /// Whether the next frame should be kept for a thumbnail.
+    fn due(&self) -> bool {
+        self.tx.is_some() && monotonic_ns().saturating_sub(self.last_ns) >= PREVIEW_PERIOD_NS
+    }
+
+    /// Sends the held frame's 64 x 64 thumbnail (docs: the copy), off the control vector's
+    /// path; the frame is released either way.
+    fn send(&mut self, held: Option<FrameSample>) {
+        if let (Some(sample), Some(p)) = (held, self.tx.as_ref()) {
+            self.last_ns = monotonic_ns();
             let _ = p.send(PreviewMsg::from_rgb(sample.user_header(), sample.payload()));
         }
-        if finished {
-            rt.set_state(StageState::Finished);
-        }
-        if rt.housekeeping() {
-            break;
-        }
     }
-    Ok(())
 }
 
 /// How long regress sleeps after sending a control vector before its own follow-up work

@@ -128,10 +128,11 @@ mod names;
 mod relay;
 mod rpc;
 
+pub use crate::config::domain;
 pub use frames::{FrameReceiver, FrameSample, FrameSender, RecordingTap};
 use handshake::OwnReceivers;
 pub use messages::{Origin, Receiver, Sender};
-pub use names::{domain, iceoryx_config, shm_prefix, RelayKind, ServiceNames};
+pub use names::{iceoryx_config, shm_prefix, RelayKind, ServiceNames};
 pub use relay::{relay_id, RelayOutcome, RelayServer, RelayTicket, RELAY_IN_FLIGHT};
 pub use rpc::{ControlClient, ControlServer, SupervisorServer, SwapTicket};
 

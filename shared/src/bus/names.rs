@@ -176,17 +176,6 @@ impl RelayKind {
     }
 }
 
-/// The shared-memory domain of a pipeline on one host: the pipeline's name, plus `@<host>` on
-/// a multi-host set. `@` cannot occur in pipeline or host names, so two hosts of one set run
-/// on one machine (tests, demos) without seeing each other's objects, and no pipeline's
-/// prefix is another host's.
-pub fn domain(pipeline: &str, host: Option<&str>) -> String {
-    match host {
-        Some(h) => format!("{pipeline}@{h}"),
-        None => pipeline.to_string(),
-    }
-}
-
 /// iceoryx2 configuration of a pipeline's domain (see [`domain`]): its own file prefix under
 /// /dev/shm, so that its shared memory can be accounted (`x2c status`) and cleaned without
 /// touching other pipelines or other hosts.

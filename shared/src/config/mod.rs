@@ -9,6 +9,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Deserializer};
 
+mod hosts;
+
 /// How frames move between stages.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -32,7 +34,7 @@ impl DeliveryMode {
 }
 
 /// `[pipeline]`: the pipeline's name, delivery mode and lossless wait bound.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PipelineSection {
     /// Pipeline name: services are `x2c/<name>/<topic>`, so pipelines can share a host.
@@ -57,7 +59,7 @@ fn default_block_timeout_ms() -> u64 {
 }
 
 /// Where capture gets its frames (`capture.source`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SourceKind {
     /// A moving test pattern (no camera needed).
@@ -90,7 +92,7 @@ pub enum PerformerLook {
 }
 
 /// `[capture]`: the frame source, the frame size and the rate.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct CaptureSection {
     /// The `[hosts]` entry this stage runs on (required when `[hosts]` is present).
@@ -144,7 +146,7 @@ pub struct CaptureSection {
 }
 
 /// Pixel formats a camera can be asked for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum CameraPixelFormat {
     /// Motion JPEG (compressed).
@@ -164,7 +166,7 @@ fn default_size() -> u32 {
 }
 
 /// What the warp stage does to each frame (`warp.mode`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum WarpMode {
     /// Forward the capture frame unchanged (one copy into the warp stage's own sample).
@@ -223,7 +225,7 @@ pub enum ExecutionProvider {
 }
 
 /// `[warp]` (optional): how the performer's frame becomes the robot face that regress sees.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct WarpSection {
     /// The `[hosts]` entry this stage runs on (required when `[hosts]` is present).
@@ -278,7 +280,7 @@ fn default_crop_smoothing() -> f32 {
 }
 
 /// `[regress]` (optional): the mapping network that turns a warped frame into controls.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct RegressSection {
     /// The `[hosts]` entry this stage runs on (required when `[hosts]` is present).
@@ -322,7 +324,7 @@ impl Default for ActuateSection {
 }
 
 /// Where the actuator logs the control vectors it receives (`actuate.sink`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SinkKind {
     /// One JSON line per command the actuator would send.
@@ -331,7 +333,7 @@ pub enum SinkKind {
 }
 
 /// `[actuate]` (optional): the robot link, the tick rate and the actuator's safety timings.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActuateSection {
     /// The `[hosts]` entry this stage runs on (required when `[hosts]` is present).
@@ -414,7 +416,7 @@ fn rate_hz<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
 }
 
 /// Supervision policy of `x2c up`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct SupervisorSection {
     /// Restarts allowed within `restart_window_s` before the set is stopped (robot eased to
@@ -456,8 +458,19 @@ impl Default for SupervisorSection {
     }
 }
 
+/// The shared-memory domain of a pipeline on one host: the pipeline's name, plus `@<host>` on
+/// a multi-host set. `@` cannot occur in pipeline or host names, so two hosts of one set run
+/// on one machine (tests, demos) without seeing each other's objects, and no pipeline's
+/// prefix is another host's.
+pub fn domain(pipeline: &str, host: Option<&str>) -> String {
+    match host {
+        Some(h) => format!("{pipeline}@{h}"),
+        None => pipeline.to_string(),
+    }
+}
+
 /// A whole pipeline config file.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PipelineConfig {
     /// `[pipeline]`.
@@ -478,7 +491,7 @@ pub struct PipelineConfig {
     pub supervisor: SupervisorSection,
     /// Optional: the machines of a multi-host set, by name (see [`crate::hosts`]). Absent,
     /// everything runs on one host and no Zenoh session exists.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     pub hosts: std::collections::BTreeMap<String, crate::hosts::HostEntry>,
     /// The file this was read from (absolute), set by [`PipelineConfig::load`].
     #[serde(skip)]
@@ -509,6 +522,14 @@ pub enum ConfigError {
         /// What is wrong, on one line (with the line and key where the parser knows them).
         message: String,
     },
+    /// A config made in code could not be written ([`PipelineConfig::write`]).
+    #[error("cannot write config {path}: {source}")]
+    Write {
+        /// The config file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
     /// The config is fine but does not fit the `--host` given ([`PipelineConfig::load_on`]).
     #[error("{}: {source}", path.display())]
     Host {
@@ -519,7 +540,81 @@ pub enum ConfigError {
     },
 }
 
+impl CaptureSection {
+    /// A `[capture]` of `source` at `fps`, every other key at its default (512 x 512, endless,
+    /// on no particular host).
+    pub fn new(source: SourceKind, fps: f64) -> CaptureSection {
+        CaptureSection {
+            host: None,
+            source,
+            fps,
+            width: default_size(),
+            height: default_size(),
+            frames: 0,
+            folder: None,
+            looping: false,
+            device: None,
+            pixel_format: None,
+            video: None,
+            animations: None,
+            look: PerformerLook::default(),
+            seed: 0,
+            twin_lag_ms: 0,
+        }
+    }
+}
+
 impl PipelineConfig {
+    /// A config made in code (`x2c demo`, the benches): `[pipeline]` and `[capture]` given,
+    /// every other section at its defaults. Why typed and not a TOML string: a key renamed or
+    /// a rule added then breaks the build (or [`PipelineConfig::write`]'s check), not a run.
+    pub fn new(
+        name: &str,
+        mode: DeliveryMode,
+        capture: CaptureSection,
+    ) -> Result<PipelineConfig, PipelineNameError> {
+        validate_pipeline_name(name)?;
+        Ok(PipelineConfig {
+            pipeline: PipelineSection {
+                name: name.to_string(),
+                mode,
+                block_timeout_ms: default_block_timeout_ms(),
+                credentials: None,
+            },
+            capture,
+            warp: WarpSection::default(),
+            regress: RegressSection::default(),
+            actuate: ActuateSection::default(),
+            supervisor: SupervisorSection::default(),
+            hosts: Default::default(),
+            source_path: None,
+            local_host: None,
+        })
+    }
+
+    /// The config as a TOML file's text, every key written (defaults included), `header`
+    /// first as a comment (who wrote it).
+    pub fn to_toml(&self, header: &str) -> Result<String, ConfigError> {
+        let body = toml::to_string(self).map_err(|e| ConfigError::Invalid {
+            path: self.source_path.clone().unwrap_or_default(),
+            message: format!("cannot be written as TOML: {e}"),
+        })?;
+        Ok(format!("# {header}\n{body}"))
+    }
+
+    /// Writes the config to `path` ([`PipelineConfig::to_toml`]), then parses what it wrote
+    /// the way a stage will, so a config made in code obeys every rule a file does (an
+    /// invalid one fails here, in the command that made it, and names the rule).
+    pub fn write(&self, path: &Path, header: &str) -> Result<(), ConfigError> {
+        let text = self.to_toml(header)?;
+        std::fs::write(path, &text).map_err(|source| ConfigError::Write {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+        PipelineConfig::parse(&text, &abs).map(|_| ())
+    }
+
     /// Reads, validates and resolves a config file.
     pub fn load(path: &Path) -> Result<PipelineConfig, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
@@ -630,7 +725,7 @@ impl PipelineConfig {
                 "key `capture.folder` is required when `capture.source = \"folder\"`".into(),
             ));
         }
-        crate::hosts::validate(&cfg, text).map_err(invalid)?;
+        hosts::validate(&cfg, text).map_err(invalid)?;
         if cfg.regress.threads == 0 || cfg.regress.threads > 64 {
             return Err(invalid(format!(
                 "key `regress.threads` = {} is outside 1..=64",
@@ -645,9 +740,9 @@ impl PipelineConfig {
         runtime_dir(&self.domain())
     }
 
-    /// The shared-memory domain of this process's host ([`crate::bus::domain`]).
+    /// The shared-memory domain of this process's host ([`domain`]).
     pub fn domain(&self) -> String {
-        crate::bus::domain(&self.pipeline.name, self.local_host.as_deref())
+        domain(&self.pipeline.name, self.local_host.as_deref())
     }
 
     /// Where the actuator persists its last command and e-stop latch.
@@ -805,6 +900,48 @@ fn frame_dim<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A config written by [`PipelineConfig::to_toml`] reads back as the same config: the
+    /// typed configs of `x2c demo` and the benches are what their stages run.
+    #[test]
+    fn a_written_config_reads_back_the_same() {
+        let dir = std::env::temp_dir().join(format!("x2c-cfg-rt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let two_hosts = include_str!("../../docs/two-hosts.toml");
+        for (name, text) in [("good", GOOD), ("two-hosts", two_hosts)] {
+            let path = dir.join(format!("{name}.toml"));
+            let first = PipelineConfig::parse(text, &path).unwrap();
+            let written = first.to_toml("round trip").unwrap();
+            assert!(written.starts_with("# round trip\n"), "{written}");
+            let again = PipelineConfig::parse(&written, &path).unwrap();
+            assert_eq!(again.to_toml("round trip").unwrap(), written, "{name}");
+            assert_eq!(again.hosts.len(), first.hosts.len(), "{name}");
+        }
+        let mut cfg = PipelineConfig::new(
+            "t-made",
+            DeliveryMode::Realtime,
+            CaptureSection::new(SourceKind::Synthetic, 25.0),
+        )
+        .unwrap();
+        cfg.actuate.rate_hz = 100.0;
+        let path = dir.join("made.toml");
+        cfg.write(&path, "made in code").unwrap();
+        let back = PipelineConfig::parse(&std::fs::read_to_string(&path).unwrap(), &path).unwrap();
+        assert_eq!(
+            (
+                back.pipeline.name.as_str(),
+                back.capture.fps,
+                back.actuate.rate_hz
+            ),
+            ("t-made", 25.0, 100.0)
+        );
+        // A rule broken in code fails in `write`, naming the key, as a file would.
+        cfg.actuate.rate_hz = 5.0;
+        let e = cfg.write(&path, "made in code").unwrap_err().to_string();
+        assert!(e.contains("rate 5 Hz is outside 10..=500"), "{e}");
+        assert!(PipelineConfig::new("bad name!", DeliveryMode::Realtime, cfg.capture).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     const GOOD: &str = r#"
 [pipeline]
