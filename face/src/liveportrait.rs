@@ -12,8 +12,8 @@ use std::time::Instant;
 
 use ort::value::Tensor;
 
-use crate::blazeface::{BlazeFace, DetectError, Face};
-use crate::bundle::{Bundle, BundleError, MOTION_OUTPUTS};
+use crate::blazeface::{BlazeFace, Face};
+use crate::bundle::{Bundle, MOTION_OUTPUTS};
 use crate::crop::{
     CropBox, DrivingCropper, CROP_PX, DRIVING_SCALE, DRIVING_VX, DRIVING_VY, SOURCE_SCALE,
     SOURCE_VX, SOURCE_VY,
@@ -21,8 +21,8 @@ use crate::crop::{
 use crate::image::{letterbox, nchw_to_rgb8, warp_affine, ImageError, Layout, Normalize, Rgb};
 use crate::landmarks::{LandmarkFace, LandmarkModels};
 use crate::motion::{
-    apply_stitching, rebase, relative, stitching_input, to_row_major, Keypoints, Motion,
-    MotionError, RawMotion, NUM_KP,
+    apply_stitching, rebase, relative, stitching_input, to_row_major, Keypoints, Motion, RawMotion,
+    NUM_KP,
 };
 use crate::pasteback::{self, PasteBack};
 use crate::precision;

@@ -179,7 +179,7 @@ fn write_config(pipeline: &str, name: &str) -> Result<PathBuf> {
     std::fs::create_dir_all(&dir)?;
     let ports = crate::demo::free_loopback_ports::<2>()?;
     let mut capture = CaptureSection::new(SourceKind::Synthetic, 30.0);
-    (capture.width, capture.height) = (W, H);
+    (capture.width, capture.height) = (W as u32, H as u32);
     capture.host = Some("a".into());
     let mut cfg = PipelineConfig::new(pipeline, DeliveryMode::Lossless, capture)?;
     for (host, port) in [("a", ports[0]), ("b", ports[1])] {

@@ -136,7 +136,11 @@ impl Io for BenchIo {
 
     fn after_tick(&mut self, _: &Envelope, out: &TickOut, _: &[(Event, Option<Verdict>)]) -> Flow {
         if let Some(t) = self.stream.as_mut() {
-            t.publish(out, (1, out.tick, out.t_ns), 1);
+            let followed = crate::ticks::Followed {
+                id: x2c_shared::frame_id::FrameId::new(1, out.tick),
+                capture_ns: out.t_ns,
+            };
+            t.publish(out, Some(followed), 1);
         }
         self.deadlines.push(out.t_ns);
         self.woke.push(out.woke_ns);

@@ -907,7 +907,7 @@ mod tests {
     fn a_written_config_reads_back_the_same() {
         let dir = std::env::temp_dir().join(format!("x2c-cfg-rt-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let two_hosts = include_str!("../../docs/two-hosts.toml");
+        let two_hosts = include_str!("../../../docs/two-hosts.toml");
         for (name, text) in [("good", GOOD), ("two-hosts", two_hosts)] {
             let path = dir.join(format!("{name}.toml"));
             let first = PipelineConfig::parse(text, &path).unwrap();
