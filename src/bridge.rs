@@ -189,7 +189,14 @@ impl Keeper {
             });
             return;
         }
-        tracing::warn!("{why}; restarting it in {:?}", self.backoff);
+        tracing::warn!(
+            process = %BINARY,
+            pid = e.pid,
+            exit = %e.how,
+            last_error = (!e.last_err.is_empty()).then_some(e.last_err.as_str()),
+            backoff_ms = self.backoff.as_millis() as u64,
+            "the bridge exited; restarting it after a back-off"
+        );
         self.restart_at = Some(now + self.backoff);
     }
 
@@ -271,8 +278,10 @@ impl Keeper {
             }
         }
         tracing::warn!(
-            "{BINARY} (pid {}) did not stop within {STOP_GRACE:?}; killing it",
-            p.pid
+            process = %BINARY,
+            pid = p.pid,
+            grace_ms = STOP_GRACE.as_millis() as u64,
+            "did not stop within its grace period; killing it"
         );
         p.signal(libc::SIGKILL);
         let _ = self.procs.exits().recv_timeout(Duration::from_secs(5));

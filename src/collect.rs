@@ -682,8 +682,8 @@ fn play(
                 let (w, h) = size;
                 write_atomic(&o.out.join(NEUTRAL_IMAGE), &encode_png(&rgb, w, h)?)?;
                 tracing::info!(
-                    "neutral pose recorded: {}",
-                    o.out.join(NEUTRAL_IMAGE).display()
+                    path = %o.out.join(NEUTRAL_IMAGE).display(),
+                    "neutral pose recorded"
                 );
             }
             Some(_) => bail!("the robot did not settle at its neutral pose"),
@@ -701,7 +701,7 @@ fn play(
             };
             keep(out, report, name, k, outcome)?;
         }
-        tracing::info!("animation {name}: done ({} pairs so far)", out.pairs);
+        tracing::info!(animation = %name, pairs = out.pairs, "animation done");
     }
     Ok(())
 }

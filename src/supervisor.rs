@@ -63,7 +63,7 @@ pub fn install_signal_handlers() {
         let mut signals = match signals {
             Ok(s) => s,
             Err(e) => {
-                tracing::warn!("installing the SIGINT/SIGTERM handlers: {e}");
+                tracing::warn!(error = %e, "installing the SIGINT/SIGTERM handlers failed");
                 return;
             }
         };
@@ -76,7 +76,7 @@ pub fn install_signal_handlers() {
                 }
             });
         if let Err(e) = spawned {
-            tracing::warn!("starting the signal thread: {e}");
+            tracing::warn!(error = %e, "starting the signal thread failed");
         }
     });
 }
@@ -252,14 +252,18 @@ impl Plant {
             return;
         }
         tracing::warn!(
-            "{} (pid {pid}) did not stop within {grace:?}; killing it",
-            p.stage.binary()
+            process = %p.stage.binary(),
+            pid,
+            grace_ms = grace.as_millis() as u64,
+            "did not stop within its grace period; killing it"
         );
         p.signal(libc::SIGKILL);
         if !self.wait_gone(pid, Instant::now() + KILL_WAIT) {
             tracing::error!(
-                "{} (pid {pid}) outlived SIGKILL for {KILL_WAIT:?}",
-                p.stage.binary()
+                process = %p.stage.binary(),
+                pid,
+                wait_ms = KILL_WAIT.as_millis() as u64,
+                "outlived SIGKILL"
             );
         }
     }
@@ -724,7 +728,11 @@ impl Supervisor {
         };
         match why {
             Ok(backoff) => {
-                tracing::debug!(stage = dead.stage.as_str(), "restarting in {backoff:?}");
+                tracing::debug!(
+                    stage = dead.stage.as_str(),
+                    backoff_ms = backoff.as_millis() as u64,
+                    "restarting after a back-off"
+                );
                 self.restarts.push(Restart {
                     dead,
                     at: now + backoff,
@@ -1041,9 +1049,9 @@ pub fn up(config_path: &Path, host: Option<&str>) -> Result<()> {
         }
     };
     tracing::info!(
-        "pipeline `{}` running ({}); Ctrl-C stops it",
-        sup.config.pipeline.name,
-        sup.running()
+        pipeline = %sup.config.pipeline.name,
+        pids = sup.running(),
+        "pipeline running; Ctrl-C stops it"
     );
     let outcome = sup.supervise(|_| false);
     sup.stop();
@@ -1054,7 +1062,8 @@ pub fn up(config_path: &Path, host: Option<&str>) -> Result<()> {
         dead_nodes = left.dead_nodes,
         live_nodes = left.live_nodes,
         global_segment = left.global_segment,
-        "leftovers of `{domain}` removed"
+        domain = %domain,
+        "leftovers of the pipeline's domain removed"
     );
     match outcome {
         Outcome::StageExited {

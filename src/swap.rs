@@ -299,7 +299,11 @@ impl Swap {
         match ops.spawn(p.stage, &p.previous_config, p.previous_generation, false) {
             Ok(pid) => self.restore_pid = Some(pid),
             Err(e) => {
-                tracing::warn!("restarting the previous {}: {e:#}", p.stage.as_str());
+                tracing::warn!(
+                    stage = p.stage.as_str(),
+                    error = %format!("{e:#}"),
+                    "restarting the previous configuration failed"
+                );
                 self.restore_pid = None;
             }
         }
@@ -433,9 +437,10 @@ impl Swap {
         }
         if now > deadline {
             tracing::warn!(
-                "{} pid {old} did not finish within {:?}; stopping it",
-                stage.as_str(),
-                self.timeouts.drain
+                stage = stage.as_str(),
+                pid = old,
+                drain_ms = self.timeouts.drain.as_millis() as u64,
+                "the old process did not finish its frames within the drain timeout; stopping it"
             );
             ops.kill(old);
             return self.resume(ops, now, handover, handover);
@@ -457,9 +462,10 @@ impl Swap {
         let gone = ops.exited(old).is_some();
         if !gone && now > deadline {
             tracing::warn!(
-                "{} pid {old} did not exit within {:?}; stopping it",
-                stage.as_str(),
-                self.timeouts.drain
+                stage = stage.as_str(),
+                pid = old,
+                drain_ms = self.timeouts.drain.as_millis() as u64,
+                "the old process did not exit within the drain timeout; stopping it"
             );
             ops.kill(old);
         }
@@ -493,8 +499,10 @@ impl Swap {
             // It still holds the link: stop it (its state file is written every
             // tick, so the replacement still continues from its last command).
             tracing::warn!(
-                "actuate pid {old} did not hand over within {:?}; stopping it",
-                self.timeouts.drain
+                stage = "actuate",
+                pid = old,
+                drain_ms = self.timeouts.drain.as_millis() as u64,
+                "the old actuator did not hand over within the drain timeout; stopping it"
             );
             ops.kill(old);
         }
@@ -663,8 +671,9 @@ impl Swap {
             None => {
                 if ops.exited(old).is_none() {
                     tracing::warn!(
-                        "{} pid {old} did not answer Drain; stopping it",
-                        stage.as_str()
+                        stage = stage.as_str(),
+                        pid = old,
+                        "the old process did not answer Drain; stopping it"
                     );
                     ops.kill(old);
                 }

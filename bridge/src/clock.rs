@@ -149,7 +149,7 @@ impl Clocks {
                     tracing::warn!(
                         peer,
                         step_ns = s.offset_ns.saturating_sub(e.offset_ns),
-                        "the clock of host {peer} stepped; stamped data waits for a new estimate"
+                        "the clock of a peer host stepped; stamped data waits for a new estimate"
                     );
                     p.samples.clear();
                     p.since_step = 0;

@@ -351,9 +351,9 @@ fn supervise(
         if refused != refused_seen {
             tracing::warn!(
                 refused_peers = refused,
-                "refused {} connection(s) at connect: {}",
-                refused - refused_seen,
-                refusals.last()
+                newly_refused = refused - refused_seen,
+                last_reason = %refusals.last(),
+                "refused connections at connect"
             );
             refused_seen = refused;
         }
@@ -383,7 +383,7 @@ fn supervise(
                 failed = Some(e.context(format!("stream {name}")));
                 break;
             }
-            Ok((name, Ok(()))) => tracing::debug!("thread {name} ended"),
+            Ok((name, Ok(()))) => tracing::debug!(thread = %name, "thread ended"),
             Err(_) => {}
         }
     }

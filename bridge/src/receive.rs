@@ -506,9 +506,9 @@ impl Core {
                 tracing::warn!(
                     stream = %s.service,
                     epoch,
-                    "refused a second sending bridge of host {} while the first is alive{}",
-                    s.from,
-                    x2c_shared::ratelimit::held_note(held)
+                    from = %s.from,
+                    held_back = (held > 0).then_some(held),
+                    "refused a second sending bridge of a host while the first is alive"
                 );
             }
         }

@@ -128,9 +128,10 @@ where
                 Err(e) => {
                     if let Some(held) = take_failures.allow() {
                         tracing::warn!(
-                            "relay {}: {e}{}",
-                            kind.as_str(),
-                            x2c_shared::ratelimit::held_note(held)
+                            relay = kind.as_str(),
+                            error = %e,
+                            held_back = (held > 0).then_some(held),
+                            "taking a relay request failed"
                         );
                     }
                     break;
@@ -382,7 +383,7 @@ pub fn serve_control(bus: &Bus, queries: &Chan<(Stage, Query)>, stop: &dyn Fn() 
             None => q.reply_err("not a ControlRequest").wait(),
         };
         if let Err(e) = sent {
-            tracing::warn!("answering a control request: {e}");
+            tracing::warn!(error = %e, "answering a control request failed");
         }
     }
 }
@@ -412,7 +413,7 @@ pub fn serve_swaps(bus: &Bus, queries: &Chan<Query>, stop: &dyn Fn() -> bool) {
             Err(e) => q.reply_err(e).wait(),
         };
         if let Err(e) = sent {
-            tracing::warn!("answering a swap request: {e}");
+            tracing::warn!(error = %e, "answering a swap request failed");
         }
     }
 }

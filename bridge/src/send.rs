@@ -236,7 +236,7 @@ impl Outlet {
         s: &DataStream,
         state: &mut credit::Sender<ZBytes>,
     ) -> bool {
-        tracing::info!(stream = %s.service, to = %s.to, "waiting for the consumer on host {}", s.to);
+        tracing::info!(stream = %s.service, to = %s.to, "waiting for the consumer host");
         while !state.ready() {
             if ctx.stopped() {
                 return false;
@@ -244,7 +244,7 @@ impl Outlet {
             let _ = self.bell.recv_timeout(HEARTBEAT);
             self.take_grant(state);
         }
-        tracing::info!(stream = %s.service, to = %s.to, "consumer on host {} ready", s.to);
+        tracing::info!(stream = %s.service, to = %s.to, "consumer host ready");
         ctx.awaiting_consumers.fetch_sub(1, Ordering::Relaxed);
         true
     }
@@ -268,9 +268,10 @@ impl Outlet {
                     tracing::warn!(
                         stream = %s.service,
                         seq = h.seq,
-                        "sending to host {} failed: {e}{}",
-                        s.to,
-                        x2c_shared::ratelimit::held_note(held)
+                        to = %s.to,
+                        error = %e,
+                        held_back = (held > 0).then_some(held),
+                        "sending to the consumer host failed"
                     );
                 }
             }

@@ -577,7 +577,7 @@ pub fn run_face(cmd: FaceCmd) -> Result<()> {
                 }
                 Ok(())
             })?;
-            tracing::info!("{n} frames tracked");
+            tracing::info!(frames = n, "frames tracked");
             Ok(())
         }
         FaceCmd::Calibrate { pipeline } => {

@@ -222,8 +222,8 @@ impl Engine {
         };
         let Some(face) = lm.find(&src.rgb())? else {
             tracing::warn!(
-                "lip normalisation off: the face models found no face in the source image {}",
-                src.origin
+                source = %src.origin,
+                "lip normalisation off: the face models found no face in the source image"
             );
             return Ok(());
         };
@@ -231,7 +231,8 @@ impl Engine {
         self.source_lip_ratio = Some(ratio);
         if ratio < LIP_NORMALIZE_THRESHOLD {
             tracing::info!(
-                "lip normalisation: the source's mouth is closed (lip ratio {ratio:.3})"
+                lip_ratio = ratio,
+                "lip normalisation: the source's mouth is closed"
             );
             return Ok(());
         }
@@ -250,7 +251,9 @@ impl Engine {
         let delta = precision::output_f32(&out[0]).map_err(|x| e(format!("output: {x}")))?;
         self.lip_delta = Some(crate::motion::keypoints("stitching_lip output", &delta)?);
         tracing::info!(
-            "lip normalisation on: source lip ratio {ratio:.3} -> {LIP_NORMALIZE_TARGET}"
+            lip_ratio = ratio,
+            target_lip_ratio = LIP_NORMALIZE_TARGET,
+            "lip normalisation on"
         );
         Ok(())
     }

@@ -79,10 +79,11 @@ impl Admission {
             });
             if !ok {
                 tracing::warn!(
-                    "ignoring control vectors from publisher {:x} (pid {}): not the {} supervisor {sup} started",
-                    origin.port,
-                    origin.pid.map_or("unknown".into(), |p| p.to_string()),
-                    self.publisher
+                    publisher_port = %format!("{:x}", origin.port),
+                    pid = origin.pid,
+                    expected = %self.publisher,
+                    supervisor_pid = sup,
+                    "ignoring control vectors from a publisher the supervisor did not start"
                 );
             }
             ok

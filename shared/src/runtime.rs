@@ -224,7 +224,11 @@ impl StageRuntime {
         let mut tx = self.bus.frame_sender(service, max_bytes)?;
         match self.bus.recording_tap(service, max_bytes) {
             Ok(tap) => tx.attach_recording(tap),
-            Err(e) => tracing::warn!("recording side channel of {service} unavailable: {e}"),
+            Err(e) => tracing::warn!(
+                service = %service,
+                error = %e,
+                "recording side channel unavailable"
+            ),
         }
         Ok(tx)
     }
@@ -314,7 +318,7 @@ impl StageRuntime {
     ) -> bool {
         if monotonic_ns().saturating_sub(self.last_publish_ns) >= TELEMETRY_PERIOD_NS {
             if let Err(e) = self.publish() {
-                tracing::warn!("telemetry: {e}");
+                tracing::warn!(error = %e, "telemetry not published");
             }
         }
         let state = self.telemetry.state;
@@ -472,8 +476,8 @@ pub fn wait_for_consumer(rt: &mut StageRuntime, mut connected: impl FnMut() -> b
         }
         if start.elapsed() > CONNECT_TIMEOUT && report.allow().is_some() {
             tracing::warn!(
-                "still waiting for a consumer after {:.0} s",
-                start.elapsed().as_secs_f64()
+                waited_s = start.elapsed().as_secs_f64().round() as u64,
+                "still waiting for a consumer"
             );
         }
         std::thread::sleep(Duration::from_millis(5));

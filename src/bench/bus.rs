@@ -303,7 +303,7 @@ pub fn peer(
             }
         }
     }
-    tracing::info!("{} frames, checksum {checksum}", lat.len());
+    tracing::info!(frames = lat.len(), checksum, "frames received");
     writeln!(std::io::stdout().lock(), "{}", serde_json::to_string(&lat)?)?;
     Ok(())
 }

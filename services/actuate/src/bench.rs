@@ -301,7 +301,7 @@ pub fn run(o: &BenchOptions, mut progress: impl FnMut(&Row)) -> Vec<Row> {
                     progress(&r);
                     rows.push(r);
                 }
-                Err(e) => tracing::warn!("bench: tick stream unavailable ({e}); row skipped"),
+                Err(e) => tracing::warn!(error = %e, "bench: tick stream unavailable; row skipped"),
             }
             let (d, w) = tick_loop(rate, o.seconds, o.spin, &profile, None);
             let label = format!("tick loop, abs sleep + {} us spin", o.spin.as_micros());
@@ -322,8 +322,10 @@ pub fn run(o: &BenchOptions, mut progress: impl FnMut(&Row)) -> Vec<Row> {
                         progress(&r);
                         rows.push(r);
                     }
-                    Ok(Err(e)) => tracing::warn!("bench: {label}: {e}; row skipped"),
-                    Err(_) => tracing::warn!("bench: {label}: thread panicked"),
+                    Ok(Err(e)) => {
+                        tracing::warn!(row = %label, error = %e, "bench: row failed; row skipped")
+                    }
+                    Err(_) => tracing::warn!(row = %label, "bench: the row's thread panicked"),
                 }
             }
         }

@@ -188,12 +188,12 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
     }
     let parsed = replay::load(input)?;
     for s in parsed.skipped_lines.iter().take(5) {
-        tracing::info!("replay: skipped {s}");
+        tracing::info!(detail = %s, "replay: skipped an input line");
     }
     if !parsed.unknown_names.is_empty() {
         tracing::info!(
-            "replay: ignored unknown controls {:?}",
-            parsed.unknown_names
+            controls = ?parsed.unknown_names,
+            "replay: ignored unknown controls"
         );
     }
     if parsed.lines as usize == parsed.skipped_lines.len() {
@@ -241,12 +241,13 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
         bail!("replay: {}", failed.join("; "));
     }
     tracing::info!(
-        "replay: {} lines ({} skipped), {} ticks at {rate_hz} Hz, {} vectors rejected for their time stamp{}",
-        parsed.lines,
-        parsed.skipped_lines.len(),
-        report.ticks,
-        io.rejected,
-        if env.estopped() { "; e-stop latched at the end" } else { "" }
+        lines = parsed.lines,
+        skipped_lines = parsed.skipped_lines.len(),
+        ticks = report.ticks,
+        rate_hz,
+        rejected_for_time_stamp = io.rejected,
+        estop_latched_at_end = env.estopped(),
+        "replay: done"
     );
     Ok(())
 }
@@ -323,18 +324,18 @@ fn bench_jitter(cli: &Cli) -> Result<()> {
         rt_priority: (cli.rt_priority > 0).then_some(cli.rt_priority),
     };
     tracing::info!(
-        "jitter bench, {} s per row, {} cores, {} hog threads when loaded",
-        o.seconds,
+        row_s = o.seconds,
         cores,
-        o.load_threads
+        hog_threads_when_loaded = o.load_threads,
+        "jitter bench: starting"
     );
     let rows = bench::run(&o, |r| {
         tracing::info!(
-            "  {} {} Hz {}: lateness p99 {:.1} us",
-            r.loop_kind,
-            r.rate_hz,
-            r.load,
-            r.lateness.p99_us
+            loop_kind = %r.loop_kind,
+            rate_hz = r.rate_hz,
+            load = %r.load,
+            lateness_p99_us = (r.lateness.p99_us * 10.0).round() / 10.0,
+            "jitter bench: row done"
         )
     });
     let mut out = std::io::stdout().lock();

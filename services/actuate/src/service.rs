@@ -127,7 +127,12 @@ fn move_legacy_state(old: &std::path::Path, new: &std::path::Path) {
     match moved {
         Ok(()) => tracing::info!(from = %old.display(), to = %new.display(), "state file moved"),
         Err(e) => {
-            tracing::warn!(from = %old.display(), to = %new.display(), "state file not moved: {e}")
+            tracing::warn!(
+                from = %old.display(),
+                to = %new.display(),
+                error = %e,
+                "state file not moved"
+            )
         }
     }
 }
@@ -147,43 +152,35 @@ pub fn open_state(
     let (start, how) = match persisted {
         Some(p) if taking_over => {
             tracing::info!(
-                "taking over from the previous actuator's last command ({} ms old{}){}",
-                (p.age_s * 1000.0).round(),
-                if p.profile_fingerprint == fp {
-                    ""
-                } else {
-                    ", another profile: easing into this one's limits"
-                },
-                if p.start.estop {
-                    "; E-STOP LATCHED: holding until reset"
-                } else {
-                    ""
-                }
+                age_ms = (p.age_s * 1000.0).round() as i64,
+                other_profile =
+                    (p.profile_fingerprint != fp).then_some("easing into this profile's limits"),
+                estop = p
+                    .start
+                    .estop
+                    .then_some("E-STOP LATCHED: holding until reset"),
+                "taking over from the previous actuator's last command"
             );
             (p.start, "handover")
         }
         Some(p) if p.profile_fingerprint == fp => {
             tracing::info!(
-                "resuming from {} (written {:.1} s ago){}",
-                path.display(),
-                p.age_s,
-                if p.start.estop {
-                    "; E-STOP LATCHED: holding until reset"
-                } else {
-                    ""
-                }
+                path = %path.display(),
+                age_s = (p.age_s * 10.0).round() / 10.0,
+                estop = p.start.estop.then_some("E-STOP LATCHED: holding until reset"),
+                "resuming from the persisted command"
             );
             (p.start, "resumed")
         }
         Some(_) => {
             tracing::warn!(
-                "{} was written under another robot profile: cold start from neutral",
-                path.display()
+                path = %path.display(),
+                "the state file was written under another robot profile: cold start from neutral"
             );
             (StartState::neutral(profile), "cold")
         }
         None => {
-            tracing::info!("no state in {}: cold start from neutral", path.display());
+            tracing::info!(path = %path.display(), "no persisted state: cold start from neutral");
             (StartState::neutral(profile), "cold")
         }
     };
@@ -252,7 +249,7 @@ impl LiveIo<'_> {
                 Ok(None) => break,
                 Err(e) => {
                     self.rt.telemetry.errors += 1;
-                    tracing::warn!("receive: {e}");
+                    tracing::warn!(error = %e, "receiving control vectors failed");
                     break;
                 }
             };
@@ -431,7 +428,7 @@ impl Io for LiveIo<'_> {
         if let Err(e) = self.log_batch(out, consumed) {
             // The log is not the robot: report once, keep the robot's frames flowing.
             if self.error.is_none() {
-                tracing::warn!("log: {e:#}");
+                tracing::warn!(error = %format!("{e:#}"), "writing the log failed");
             }
             self.rt.telemetry.errors += 1;
             self.log_errors += 1;
@@ -639,9 +636,13 @@ fn scheduling(s: &Settings) -> Duration {
         match ticker::set_realtime(prio) {
             Ok(()) => {
                 realtime = true;
-                tracing::info!("tick loop under SCHED_FIFO priority {prio}");
+                tracing::info!(priority = prio, "tick loop under SCHED_FIFO");
             }
-            Err(e) => tracing::warn!("SCHED_FIFO priority {prio} refused ({e}); normal scheduling"),
+            Err(e) => tracing::warn!(
+                priority = prio,
+                error = %e,
+                "SCHED_FIFO refused; normal scheduling"
+            ),
         }
     }
     // At normal priority spinning makes the tail worse (BENCHMARKS.md): spin only under FIFO.
@@ -774,7 +775,7 @@ fn finish(
         )?;
         log.flush()?;
         rt.set_state(StageState::Finished);
-        tracing::info!("handed over after {} ticks", report.ticks);
+        tracing::info!(ticks = report.ticks, "handed over");
         return Ok(());
     }
     rt.set_state(StageState::Stopping);
@@ -792,12 +793,12 @@ fn finish(
     log.flush()?;
     if !report.reached_neutral {
         tracing::warn!(
-            "stopped without reaching neutral ({})",
-            if env.estopped() {
+            reason = if env.estopped() {
                 "e-stop latched"
             } else {
                 "stop sequence timed out"
-            }
+            },
+            "stopped without reaching neutral"
         );
     }
     for sink in sinks {

@@ -41,7 +41,7 @@ impl StatusPublisher {
         let tx = match rt.bus.actuator_telemetry_sender() {
             Ok(tx) => Some(tx),
             Err(e) => {
-                tracing::warn!("actuator telemetry unavailable: {e}");
+                tracing::warn!(error = %e, "actuator telemetry unavailable");
                 None
             }
         };

@@ -48,7 +48,11 @@ impl Truth {
                 awaiting: VecDeque::new(),
             }),
             Err(e) => {
-                tracing::warn!("no ground truth ({name}: {e}); the log will not carry it");
+                tracing::warn!(
+                    service = %name,
+                    error = %e,
+                    "no ground truth; the log will not carry it"
+                );
                 None
             }
         }

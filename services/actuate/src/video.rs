@@ -88,7 +88,7 @@ impl Link for VideoSink {
         match self.encoder.take() {
             Some(enc) => {
                 let frames = enc.finish().map_err(|e| err(&self.path, e))?;
-                tracing::info!("video {}: {frames} frames", self.path);
+                tracing::info!(path = %self.path, frames, "video written");
                 Ok(())
             }
             None => Ok(()),

@@ -154,7 +154,11 @@ mod imp {
                 match self.grab() {
                     Ok(img) => break img,
                     Err(e) => {
-                        tracing::warn!("camera {} lost ({e}); reconnecting", self.index);
+                        tracing::warn!(
+                            device = self.index,
+                            error = %e,
+                            "camera lost; reconnecting"
+                        );
                         self.camera = None;
                         loop {
                             if stop_requested() {
@@ -163,7 +167,7 @@ mod imp {
                             std::thread::sleep(RECONNECT_PERIOD);
                             if self.connect().is_ok() {
                                 self.reconnects += 1;
-                                tracing::info!("camera {} reconnected", self.index);
+                                tracing::info!(device = self.index, "camera reconnected");
                                 break;
                             }
                         }

@@ -277,7 +277,9 @@ impl Decoder {
                 let mut sink = Vec::new();
                 let _ = e.read_to_end(&mut sink);
                 if !sink.is_empty() {
-                    span.in_scope(|| tracing::warn!("ffmpeg: {}", one_line(&sink)));
+                    span.in_scope(
+                        || tracing::warn!(output = %one_line(&sink), "ffmpeg wrote to stderr"),
+                    );
                 }
             });
         }

@@ -50,8 +50,8 @@ fn load_model(rt: &mut StageRuntime) -> Result<MappingModel> {
     let mut model = MappingModel::load(&cfg.model, cfg.threads)?;
     if !model.contract.trained {
         tracing::warn!(
-            "model {} has UNTRAINED weights: its controls carry no meaning",
-            model.model_id()
+            model = %model.model_id(),
+            "the model has UNTRAINED weights: its controls carry no meaning"
         );
     }
     // Warm-up: the first run of a session allocates and plans; do it before reporting ready
@@ -100,7 +100,7 @@ impl Regressor {
         let preview = rt
             .bus
             .preview_sender()
-            .map_err(|e| tracing::warn!("preview unavailable: {e}"))
+            .map_err(|e| tracing::warn!(error = %e, "preview unavailable"))
             .ok();
         Ok(Regressor {
             rx,

@@ -82,10 +82,10 @@ pub fn build_engine(rt: &StageRuntime) -> Result<Engine> {
     x2c_face::source::check_framing(cfg.source_framing, contract.source_framing, model_path)?;
     if contract.source_image.is_none() {
         tracing::info!(
-            "mapping model {} names no source image; cannot check that it was trained behind {} ({})",
-            model_path.display(),
-            source.origin,
-            source.identity()
+            model = %model_path.display(),
+            source = %source.origin,
+            source_identity = %source.identity(),
+            "the mapping model names no source image; cannot check that it was trained behind this source"
         );
     }
     let detector = cfg
@@ -203,6 +203,11 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
             rt.set_state(StageState::Finished);
         }
     }
-    tracing::info!("{}; {no_face} frames without a face", totals.line());
+    tracing::info!(
+        frames_warped = totals.frames,
+        frames_without_face = no_face,
+        "{}; {no_face} frames without a face",
+        totals.line()
+    );
     Ok(())
 }

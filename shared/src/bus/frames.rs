@@ -299,7 +299,11 @@ impl RecordingTap {
                 || self.svc.dynamic_config().number_of_subscribers(),
                 RECORDER_CONNECT_WAIT,
             ) {
-                tracing::debug!("recording tap {}: {e}", self.service);
+                tracing::debug!(
+                    service = %self.service,
+                    error = %e,
+                    "recording tap handshake failed"
+                );
             }
             self.known_subscribers.set(subscribers);
         }
@@ -316,7 +320,9 @@ impl RecordingTap {
             Ok(()) => {
                 let _ = self.link.notify();
             }
-            Err(e) => tracing::debug!("recording copy to {}: {e}", self.service),
+            Err(e) => {
+                tracing::debug!(service = %self.service, error = %e, "recording copy not sent")
+            }
         }
     }
 }

@@ -304,9 +304,9 @@ impl ControlServer {
                 // Meant for a stage of another host (a relay gone wrong): refuse without
                 // acting, whatever the pid says.
                 tracing::warn!(
-                    "refused a control request for host {:?} (this is host {:?})",
-                    crate::msg::read_fixed_str(&req.target_host),
-                    crate::msg::read_fixed_str(&self.host)
+                    target_host = %crate::msg::read_fixed_str(&req.target_host),
+                    host = %crate::msg::read_fixed_str(&self.host),
+                    "refused a control request meant for another host"
                 );
                 ControlResponse {
                     ok: 0,

@@ -165,8 +165,9 @@ fn writer_thread(
                 Ok(l) => {
                     if let Some(held) = reconnected.allow() {
                         tracing::info!(
-                            "link {name}: reconnected{}",
-                            x2c_shared::ratelimit::held_note(held)
+                            link = %name,
+                            held_back = (held > 0).then_some(held),
+                            "link reconnected"
                         );
                     }
                     stats.reconnects.fetch_add(1, Ordering::Relaxed);
@@ -181,8 +182,10 @@ fn writer_thread(
                     backoff = (backoff * 2).min(BACKOFF_MAX);
                     if let Some(held) = reconnect_failures.allow() {
                         tracing::warn!(
-                            "link {name}: reconnect failed: {e}{}",
-                            x2c_shared::ratelimit::held_note(held)
+                            link = %name,
+                            error = %e,
+                            held_back = (held > 0).then_some(held),
+                            "link reconnect failed"
                         );
                     }
                 }
@@ -204,8 +207,10 @@ fn writer_thread(
                             .store(x2c_shared::time::monotonic_ns(), Ordering::Relaxed);
                         if let Some(held) = write_failures.allow() {
                             tracing::warn!(
-                                "link {name}: {e}; reconnecting{}",
-                                x2c_shared::ratelimit::held_note(held)
+                                link = %name,
+                                error = %e,
+                                held_back = (held > 0).then_some(held),
+                                "link write failed; reconnecting"
                             );
                         }
                         link = None;
@@ -221,7 +226,7 @@ fn writer_thread(
         if closing {
             if let Some(mut l) = link.take() {
                 if let Err(e) = l.close() {
-                    tracing::warn!("link {name}: close: {e}");
+                    tracing::warn!(link = %name, error = %e, "closing the link failed");
                 }
             }
             return;
@@ -257,7 +262,7 @@ impl Sink {
                 if let Err(e) = link.write(out) {
                     *errors += 1;
                     if *errors <= 3 {
-                        tracing::warn!("sink {name}: {e}");
+                        tracing::warn!(sink = %name, error = %e, "sink write failed");
                     }
                 }
             }
