@@ -259,26 +259,7 @@ pub(crate) mod tests {
     use super::*;
     use std::path::Path;
 
-    pub(crate) const TWO: &str = r#"
-[pipeline]
-name = "h2"
-mode = "lossless"
-[hosts.vision]
-zenoh = "tcp/127.0.0.1:17447"
-[hosts.robot]
-zenoh = "tcp/127.0.0.1:17448"
-[capture]
-source = "synthetic"
-fps = 30
-host = "vision"
-[warp]
-host = "vision"
-[regress]
-model = "m.onnx"
-host = "vision"
-[actuate]
-host = "robot"
-"#;
+    pub(crate) const TWO: &str = include_str!("../../shared/data/configs/two-hosts-h2.toml");
 
     #[test]
     fn the_vision_host_sends_controls_and_truth_and_receives_the_actuators_reports() {

@@ -631,9 +631,8 @@ impl<'a> Rig<'a> {
             lower_outer: [Pt::default(); 5],
             teeth: [Pt::default(); 3],
         };
-        for k in 0..3 {
+        for (k, &x) in xs.iter().enumerate() {
             let pos = 3 - k;
-            let x = xs[k];
             let yu = 0.615 - 0.22 * self.dev(ix.lip_top_raise[k]);
             let yl = 0.625 + jaw_drop + 0.25 * self.dev(ix.lip_bottom_depress[k]);
             let xl = x + jaw_shift * 0.9;

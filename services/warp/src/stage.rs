@@ -19,7 +19,7 @@ use std::time::Duration;
 
 use anyhow::Result;
 use x2c_shared::config::DeliveryMode;
-use x2c_shared::msg::{PixelFormat, Stage, StageState, StageTimes, FLAG_NO_FACE};
+use x2c_shared::msg::{FrameHeader, PixelFormat, Stage, StageState, StageTimes, FLAG_NO_FACE};
 use x2c_shared::runtime::{
     accept_calibrate, drain_frames, take_calibrate_request, wait_for_consumer, SeqTracker,
     StageRuntime, IDLE_WAIT,
@@ -107,6 +107,23 @@ pub fn build_engine(rt: &StageRuntime) -> Result<Engine> {
     Ok(Engine::new(bundle, &detector, &source, opts)?)
 }
 
+/// The frame's pixels as the engine takes them; any format but RGB8 is refused.
+fn rgb_of<'a>(input: &FrameHeader, payload: &'a [u8]) -> Result<Rgb<'a>> {
+    if PixelFormat::from_u32(input.pixel_format) != Some(PixelFormat::Rgb8) {
+        anyhow::bail!(
+            "frame {} has pixel format {}, the warp stage takes RGB8",
+            input.seq,
+            input.pixel_format
+        );
+    }
+    Ok(Rgb::new(
+        payload,
+        input.width as usize,
+        input.height as usize,
+        input.stride as usize,
+    )?)
+}
+
 pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let mut engine = build_engine(rt)?;
     let stride = 3 * OUTPUT_PX;
@@ -136,19 +153,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         rx.wait(IDLE_WAIT);
         let finished = drain_frames::<anyhow::Error>(rt, &rx, &mut seq, |rt, sample, recv_ns| {
             let input = *sample.user_header();
-            if PixelFormat::from_u32(input.pixel_format) != Some(PixelFormat::Rgb8) {
-                anyhow::bail!(
-                    "frame {} has pixel format {}, the warp stage takes RGB8",
-                    input.seq,
-                    input.pixel_format
-                );
-            }
-            let frame = Rgb::new(
-                sample.payload(),
-                input.width as usize,
-                input.height as usize,
-                input.stride as usize,
-            )?;
+            let frame = rgb_of(&input, sample.payload())?;
             let face = engine.prepare(&frame)? == Prepared::Face;
             if !face {
                 no_face += 1;

@@ -215,32 +215,7 @@ mod tests {
     use super::*;
     use std::path::Path;
 
-    const TWO: &str = r#"
-[pipeline]
-name = "h2"
-mode = "lossless"
-
-[hosts.vision]
-zenoh = "tcp/127.0.0.1:17447"
-
-[hosts.robot]
-zenoh = "tcp/127.0.0.1:17448"
-
-[capture]
-source = "synthetic"
-fps = 30
-host = "vision"
-
-[warp]
-host = "vision"
-
-[regress]
-model = "m.onnx"
-host = "vision"
-
-[actuate]
-host = "robot"
-"#;
+    const TWO: &str = include_str!("../../data/configs/two-hosts-h2.toml");
 
     fn parse(text: &str) -> Result<PipelineConfig, String> {
         PipelineConfig::parse(text, Path::new("/cfg/h2.toml")).map_err(|e| e.to_string())
