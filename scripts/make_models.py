@@ -28,9 +28,11 @@ from onnx import TensorProto, helper, numpy_helper
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
+sys.path.insert(0, os.path.join(REPO, "train"))
+from x2c_train import schema  # noqa: E402  (the contract's one Python home)
 CONTROLS_CSV = os.path.join(HERE, "..", "shared", "data", "controls.csv")
 
-CONTRACT_KEY = "x2c.contract"
+CONTRACT_KEY = schema.CONTRACT_KEY
 NOTE_KEY = "x2c.note"
 UNTRAINED_NOTE = "untrained weights: outputs carry no meaning"
 PRODUCER = "x2c-make-models"
@@ -68,31 +70,12 @@ def load_controls(path=CONTROLS_CSV):
 
 
 def contract(controls, model_id, trained=False, backbone="tiny-cnn", input_name="image"):
-    """Contract JSON, fields in the order of shared/src/contract.rs."""
-    c = {
-        "contract_version": 1,
-        "model_id": model_id,
-        "trained": trained,
-        "backbone": backbone,
-        "training_data_hash": None,
-        "source_image": None,
-        "input": {
-            "name": input_name,
-            "layout": "NCHW",
-            "height": H,
-            "width": W,
-            "channel_order": "RGB",
-            "scale": 1.0 / 255.0,
-            "mean": [0.4885, 0.4294, 0.3233],
-            "std": [0.1382, 0.1195, 0.1087],
-            "resize": "bilinear",
-        },
-        "output": {
-            "name": "controls",
-            "controls": [c["name"] for c in controls],
-            "units": [c["unit"] for c in controls],
-        },
-    }
+    """Contract JSON, built by the training package's schema (train/x2c_train/schema.py: with
+    shared/src/contract.rs the one home of the contract's fields). `controls` may be a subset
+    or another order: the refusal fixtures need exactly that, so it replaces the schema's."""
+    c = schema.contract(model_id, trained, backbone, H, W, input_name=input_name)
+    c["output"]["controls"] = [x["name"] for x in controls]
+    c["output"]["units"] = [x["unit"] for x in controls]
     return json.dumps(c, separators=(",", ":"))
 
 

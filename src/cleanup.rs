@@ -3,7 +3,7 @@
 
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
-use x2c_shared::bus::{iceoryx_config, shm_prefix, Ipc};
+use x2c_shared::bus::{iceoryx_config, is_shm_of, Ipc};
 
 /// An iceoryx2 node of the pipeline.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -59,13 +59,12 @@ pub struct ShmUsage {
 
 pub fn shm_usage(pipeline: &str) -> ShmUsage {
     use std::os::unix::fs::MetadataExt;
-    let prefix = shm_prefix(pipeline);
     let mut u = ShmUsage::default();
     let Ok(dir) = std::fs::read_dir("/dev/shm") else {
         return u;
     };
     for e in dir.flatten() {
-        if !e.file_name().to_string_lossy().starts_with(&prefix) {
+        if !is_shm_of(&e.file_name().to_string_lossy(), pipeline) {
             continue;
         }
         if let Ok(m) = e.metadata() {
@@ -98,21 +97,15 @@ pub struct Leftovers {
 /// Nothing is removed while any process still has a live node in the domain: the segment is
 /// shared by every node of the prefix.
 pub fn remove_leftovers(domain: &str) -> Leftovers {
-    let mut out = Leftovers {
-        dead_nodes: reap_dead_nodes(domain),
-        ..Leftovers::default()
+    let swept = x2c_shared::bus::sweep::remove_unused(domain);
+    let out = Leftovers {
+        dead_nodes: swept.dead_nodes,
+        global_segment: swept.global_segment,
+        live_nodes: swept.live_nodes,
     };
-    out.live_nodes = nodes(domain).iter().filter(|n| n.alive).count();
     if out.live_nodes > 0 {
         return out;
     }
-    // SAFETY: iceoryx2 asks that no process use the domain while its segment is removed; no
-    // live node is left in it (checked just above), and every x2c process opens a node before
-    // it uses anything else. One that starts in between makes a fresh segment (a counter at 0:
-    // node ids stay unique through their pid and creation time).
-    out.global_segment =
-        unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Ipc>(&iceoryx_config(domain)) }
-            .unwrap_or(false);
     let dir = x2c_shared::config::runtime_dir(domain);
     if let Ok(entries) = std::fs::read_dir(&dir) {
         for e in entries.flatten() {

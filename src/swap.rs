@@ -260,6 +260,13 @@ impl Swap {
         self.new_pid.unwrap_or(0)
     }
 
+    /// The stage swapped, its old and its new process, and whether the old one has exited.
+    fn sides(&self, ops: &dyn SwapOps) -> (Stage, u32, u32, bool) {
+        let old = self.plan.old_pid;
+        let gone = ops.exited(old).is_some();
+        (self.plan.stage, old, self.new_pid(), gone)
+    }
+
     /// The refusal where the old process keeps serving.
     fn keeps_serving(&self, why: &str, new_pid: Option<u32>) -> String {
         let p = &self.plan;
@@ -456,10 +463,7 @@ impl Swap {
         handover: u64,
         deadline: Instant,
     ) -> Option<Result<Swapped>> {
-        let stage = self.plan.stage;
-        let old = self.plan.old_pid;
-        let new = self.new_pid();
-        let gone = ops.exited(old).is_some();
+        let (stage, old, new, gone) = self.sides(ops);
         if !gone && now > deadline {
             tracing::warn!(
                 stage = stage.as_str(),
@@ -488,10 +492,7 @@ impl Swap {
         accepted_last: u64,
         deadline: Instant,
     ) -> Option<Result<Swapped>> {
-        let stage = self.plan.stage;
-        let old = self.plan.old_pid;
-        let new = self.new_pid();
-        let gone = ops.exited(old).is_some();
+        let (stage, old, new, gone) = self.sides(ops);
         if !gone && now <= deadline {
             return None;
         }

@@ -102,7 +102,11 @@ pub fn main<E>(
 {
     let code = {
         let _in_span = span.enter();
-        match run() {
+        let result = run();
+        // Every bus and port of `run` is dropped now: what the process leaves in /dev/shm goes
+        // if it was the last of its domains' processes (`bus::sweep`).
+        crate::bus::sweep::sweep_opened();
+        match result {
             Ok(()) => return,
             Err(e) => {
                 let code = code_of(chain(e.as_ref()), permanent);

@@ -456,7 +456,8 @@ mod tests {
     }
 }
 
-/// Parses a stage's command line (`--config FILE [--generation N]`).
+/// Parses a stage's command line: [`StageArgs`] (`--config FILE`, `--generation N`, `--standby`,
+/// `--supervisor-pid PID`; the supervisor passes them, a user rarely does).
 #[derive(Debug, clap::Parser)]
 #[command(about = "An x2c pipeline stage (normally started by `x2c up`)")]
 pub struct StageCli {

@@ -22,7 +22,9 @@ fn twenty_monitor_attach_detach_cycles_drop_nothing() {
     let _machine = machine(Share::Half);
     let pipeline = &unique_pipeline("monitor");
     let dir = scratch("monitor");
-    let n = 300u64;
+    // Long enough (15 s at 60 fps) that the 20 monitor cycles below all see the set running,
+    // also on a slow machine: a cycle after the last frame sees no preview.
+    let n = 900u64;
     let cfg = write_config(
         &dir,
         pipeline,

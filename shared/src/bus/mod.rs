@@ -127,12 +127,13 @@ mod messages;
 mod names;
 mod relay;
 mod rpc;
+pub mod sweep;
 
 pub use crate::config::domain;
 pub use frames::{FrameReceiver, FrameSample, FrameSender, RecordingTap};
 use handshake::OwnReceivers;
 pub use messages::{Origin, Receiver, Sender};
-pub use names::{iceoryx_config, shm_prefix, RelayKind, ServiceNames};
+pub use names::{iceoryx_config, is_shm_of, shm_prefix, RelayKind, ServiceNames};
 pub use relay::{relay_id, RelayOutcome, RelayServer, RelayTicket, RELAY_IN_FLIGHT};
 pub use rpc::{ControlClient, ControlServer, SupervisorServer, SwapTicket};
 
@@ -171,8 +172,10 @@ impl Bus {
         mode: DeliveryMode,
         block_timeout: Duration,
     ) -> Result<Bus, BusError> {
-        let cfg = iceoryx_config(&domain(pipeline, host));
+        let dom = domain(pipeline, host);
+        let cfg = iceoryx_config(&dom);
         let name = NodeName::new(node_name).map_err(err("node name", node_name))?;
+        sweep::opened(&dom);
         let node = NodeBuilder::new()
             .name(&name)
             .config(&cfg)

@@ -187,7 +187,37 @@ pub fn iceoryx_config(domain: &str) -> Config {
     cfg
 }
 
-/// File-name prefix of every shared-memory object of a domain (see [`domain`]).
+/// File-name prefix of every shared-memory object of a domain (see [`domain`]). Not enough
+/// on its own to tell a domain's files: `x2c_a_` also begins pipeline `a_b`'s; use
+/// [`is_shm_of`].
 pub fn shm_prefix(domain: &str) -> String {
     format!("x2c_{domain}_")
+}
+
+/// Whether the `/dev/shm` file `name` belongs to `domain`: the prefix, then the 40 hex digits
+/// iceoryx2 puts after it (a hash) and `_`. Why not the prefix alone: names may hold `_`, so
+/// pipeline `a`'s prefix `x2c_a_` also begins `x2c_a_b_...` of pipeline `a_b`; a hash never
+/// holds `_`, so the rest of `a_b`'s name (`b_...`) is not 40 hex digits and a `_`.
+pub fn is_shm_of(name: &str, domain: &str) -> bool {
+    let Some(rest) = name.strip_prefix(&shm_prefix(domain)) else {
+        return false;
+    };
+    let b = rest.as_bytes();
+    b.len() > 40 && b[..40].iter().all(u8::is_ascii_hexdigit) && b[40] == b'_'
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_domain_owns_its_files_and_not_a_longer_names() {
+        let hash = "9204dd183d1c4d8e1ff592a30766ffa6765aa8b5";
+        let of_a = format!("x2c_a_{hash}_node.0_10_0.global_mgmt");
+        let of_a_b = format!("x2c_a_b_{hash}_1029966371641171286646623047574.dynamic");
+        assert!(is_shm_of(&of_a, "a"));
+        assert!(!is_shm_of(&of_a_b, "a"), "pipeline a_b's file is not a's");
+        assert!(is_shm_of(&of_a_b, "a_b"));
+        assert!(!is_shm_of("x2c_a_short", "a"));
+    }
 }

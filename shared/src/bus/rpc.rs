@@ -47,6 +47,7 @@ impl Bus {
         Ok(ControlServer {
             server,
             answered,
+            service: name,
             host: crate::msg::fixed_str(self.host().unwrap_or_default()),
             _svc: svc,
         })
@@ -175,6 +176,7 @@ impl Bus {
         Ok(SupervisorServer {
             server,
             answered: Rc::new(answered),
+            service: name,
             _svc: svc,
         })
     }
@@ -225,6 +227,8 @@ pub struct SupervisorServer {
     server: iceoryx2::port::server::Server<Ipc, SwapRequest, (), SwapResponse, ()>,
     /// Shared with the tickets: an answer given later rings it too.
     answered: Rc<Notifier<Ipc>>,
+    /// The service's name, for errors.
+    service: String,
     _svc: iceoryx2::service::port_factory::request_response::PortFactory<
         Ipc,
         SwapRequest,
@@ -244,11 +248,7 @@ impl SupervisorServer {
                 active,
                 answered: self.answered.clone(),
             })),
-            Err(e) => Err(BusError::Service {
-                what: "supervisor receive",
-                service: String::new(),
-                detail: format!("{e:?}"),
-            }),
+            Err(e) => Err(err("supervisor receive", &self.service)(e)),
         }
     }
 }
@@ -276,6 +276,8 @@ impl SwapTicket {
 pub struct ControlServer {
     server: iceoryx2::port::server::Server<Ipc, ControlRequest, (), ControlResponse, ()>,
     answered: Notifier<Ipc>,
+    /// The service's name, for errors.
+    service: String,
     /// This stage's host (all zero on a single-host set): requests for another host's
     /// stages are refused.
     host: [u8; crate::msg::HOST_LEN],
@@ -294,11 +296,11 @@ impl ControlServer {
         &self,
         mut handle: impl FnMut(&ControlRequest) -> ControlResponse,
     ) -> Result<(), BusError> {
-        while let Some(active) = self.server.receive().map_err(|e| BusError::Service {
-            what: "control receive",
-            service: String::new(),
-            detail: format!("{e:?}"),
-        })? {
+        while let Some(active) = self
+            .server
+            .receive()
+            .map_err(err("control receive", &self.service))?
+        {
             let req = active.payload();
             let resp = if req.target_host[0] != 0 && req.target_host != self.host {
                 // Meant for a stage of another host (a relay gone wrong): refuse without

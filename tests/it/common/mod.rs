@@ -173,12 +173,11 @@ pub fn processes_mentioning(needle: &str) -> Vec<u32> {
 /// Shared-memory objects the pipeline left in /dev/shm: none once its set has stopped, not
 /// even iceoryx2's global management segment (`x2c::cleanup::remove_leftovers`).
 pub fn stale_shm(pipeline: &str) -> Vec<String> {
-    let prefix = format!("x2c_{pipeline}_");
     std::fs::read_dir("/dev/shm")
         .unwrap()
         .flatten()
         .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.starts_with(&prefix))
+        .filter(|n| x2c_shared::bus::is_shm_of(n, pipeline))
         .collect()
 }
 

@@ -729,3 +729,41 @@ fn a_full_disk_under_the_log_is_its_own_state_and_the_control_counters_go_on() {
     assert!(fs_used <= 64 * 1024, "the log could not grow past the disk");
     stop(a.take());
 }
+
+/// A process that made a node and ended leaves nothing in /dev/shm once it was the last of its
+/// pipeline (`x2c_shared::bus::sweep`, run by `exit::main`): before, each such run left
+/// iceoryx2's global management segment behind, one file per pipeline name ever used.
+#[test]
+fn a_process_that_ends_last_in_its_pipeline_leaves_no_shared_memory() {
+    let pipeline = format!("it-act-sweep-{}", std::process::id());
+    let dir = scratch("sweep");
+    let cfg = dir.join("p.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[pipeline]\nname = \"{pipeline}\"\nmode = \"lossless\"\n\n[capture]\nsource = \"synthetic\"\nfps = 30\n"
+        ),
+    )
+    .unwrap();
+    // No actuator runs: the request opens a node, waits for its answer in vain and exits 1.
+    let out = actuate()
+        .arg("--estop")
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| x2c_shared::bus::is_shm_of(n, &pipeline))
+        .collect();
+    assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
