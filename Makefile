@@ -11,9 +11,13 @@ CARGO ?= cargo
 setup:
 	bash scripts/setup.sh
 
+# Sessions (MCAP: `x2c record --mcap`, `x2c session`) are the x2c command's `session` feature:
+# in everything but the demo's build (the writer, zstd and the reader are not the demo's).
+FEATURES = --features x2c/session
+
 # Everything: the command, the four stages and the bridge (multi-host sets), release.
 build: setup
-	$(CARGO) build --release --workspace --bins
+	$(CARGO) build --release --workspace --bins $(FEATURES)
 
 # The demo is a one-host set: the command and the four stages, not the bridge (Zenoh, tokio
 # and rustls are most of a release build). `x2c up` with [hosts] says how to build the bridge.
@@ -28,9 +32,9 @@ demo: setup
 # build), exactly as `cargo test` wants them, so it rebuilds nothing (a `--bins`-only build
 # made it recompile Zenoh and everything above it a second time).
 test: setup
-	$(CARGO) build --workspace --bins --tests
+	$(CARGO) build --workspace --bins --tests $(FEATURES)
 	PYTHONPATH=train .x2c/venv/bin/python -m unittest discover -s train/tests
-	$(CARGO) test --workspace
+	$(CARGO) test --workspace $(FEATURES)
 
 bench: build
 	./target/release/x2c bench bus
@@ -40,7 +44,7 @@ fmt:
 	$(CARGO) fmt --all
 
 lint:
-	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	$(CARGO) clippy --workspace --all-targets $(FEATURES) -- -D warnings
 
 # Regenerates the shipped untrained model and the test fixture models.
 models: setup

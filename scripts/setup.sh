@@ -35,6 +35,16 @@ if ! "$venv/bin/python" -c "import onnxruntime, onnx, numpy; assert onnxruntime.
   "$venv/bin/pip" install -q --disable-pip-version-check "numpy<2" "onnx>=1.15,<1.24" "onnxruntime==$ORT_VERSION"
 fi
 
+# Sessions (MCAP): the tests read what `x2c record --mcap` wrote with the field's own reader
+# (`mcap`, which brings zstandard and lz4) and check each message against its channel's JSON
+# Schema (`jsonschema`). Pinned; installed here, never at test time.
+MCAP_PY=1.6.0
+JSONSCHEMA_PY=4.26.0
+if ! "$venv/bin/python" -c "import mcap, jsonschema, importlib.metadata as m; assert m.version('mcap') == '$MCAP_PY'; assert jsonschema.__version__ == '$JSONSCHEMA_PY'" 2>/dev/null; then
+  echo "setup: installing Python packages (mcap==$MCAP_PY, jsonschema==$JSONSCHEMA_PY)"
+  "$venv/bin/pip" install -q --disable-pip-version-check "mcap==$MCAP_PY" "jsonschema==$JSONSCHEMA_PY"
+fi
+
 lib="$state/lib/libonnxruntime.so"
 if [ ! -f "$lib" ]; then
   src=$("$venv/bin/python" -c "import onnxruntime, os, glob; d=os.path.join(os.path.dirname(onnxruntime.__file__), 'capi'); print(sorted(glob.glob(os.path.join(d, 'libonnxruntime.so*')))[0])")

@@ -49,9 +49,13 @@ pub struct DemoArgs {
     /// caption) into this MP4; it ends with the input going stale after the last frame.
     #[arg(long, value_name = "FILE.mp4")]
     pub video: Option<PathBuf>,
+    /// Also record the session into this MCAP file (every frame, vector, tick, telemetry and
+    /// event: `x2c record --mcap`); it ends as the video does.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub mcap: Option<PathBuf>,
     /// Run the set as two hosts on this machine (vision: capture, warp, regress; robot:
     /// actuate), each with its own shared memory and bridge, Zenoh over 127.0.0.1.
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=2), conflicts_with = "video")]
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=2), conflicts_with_all = ["video", "mcap"])]
     pub hosts: Option<u32>,
 }
 
@@ -66,6 +70,7 @@ pub fn cli(a: DemoArgs) -> Result<()> {
         mode: a.mode,
         model: a.model,
         video: a.video,
+        mcap: a.mcap,
         ..DemoOptions::default()
     };
     crate::report::print(&run(&opts)?, crate::report::Json::also(a.json))
@@ -89,6 +94,8 @@ pub struct DemoOptions {
     pub model: Option<PathBuf>,
     /// Also record the side-by-side video (`x2c record`) into this file.
     pub video: Option<PathBuf>,
+    /// Also record the session (`x2c record --mcap`) into this file.
+    pub mcap: Option<PathBuf>,
     /// `--hosts 2`: vision (capture, warp, regress) and robot (actuate) as two hosts.
     pub two_hosts: bool,
 }
@@ -104,6 +111,7 @@ impl Default for DemoOptions {
             mode: DeliveryMode::Lossless,
             model: None,
             video: None,
+            mcap: None,
             two_hosts: false,
         }
     }
@@ -226,7 +234,7 @@ const RECORDER_START_LIMIT: Duration = Duration::from_secs(60);
 
 impl Recorder {
     /// Starts it and waits (bounded) for its first line: it is subscribed to every channel then.
-    fn start(pipeline: &str, out: &Path, fps: f64) -> Result<Recorder> {
+    fn start(pipeline: &str, out: Option<&Path>, mcap: Option<&Path>, fps: f64) -> Result<Recorder> {
         use std::io::BufRead;
         let exe = std::env::current_exe().context("locating the x2c executable")?;
         let mut child = std::process::Command::new(exe)
@@ -240,8 +248,8 @@ impl Recorder {
             ])
             .arg("--fps")
             .arg(format!("{}", if fps > 0.0 { fps } else { 30.0 }))
-            .arg("--out")
-            .arg(out)
+            .args(out.iter().flat_map(|p| [std::ffi::OsStr::new("--out"), p.as_os_str()]))
+            .args(mcap.iter().flat_map(|p| [std::ffi::OsStr::new("--mcap"), p.as_os_str()]))
             .stdin(std::process::Stdio::null())
             .stdout(std::process::Stdio::piped())
             .spawn()
@@ -423,9 +431,14 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
     let started = Instant::now();
     let config = write_demo_config(o)?;
     // The recorder subscribes before any stage starts, so it sees the first frame.
-    let mut recorder = match &o.video {
-        Some(out) => Some(Recorder::start(&o.pipeline, out, o.fps)?),
-        None => None,
+    let mut recorder = match (&o.video, &o.mcap) {
+        (None, None) => None,
+        (out, mcap) => Some(Recorder::start(
+            &o.pipeline,
+            out.as_deref(),
+            mcap.as_deref(),
+            o.fps,
+        )?),
     };
     // Two hosts: this process supervises the robot host (actuate, first: the vision host's
     // regress waits for its consumer across the bridge), a child `x2c up --host vision` the
@@ -598,7 +611,8 @@ fn report_of(o: &DemoOptions, run: Finished, started: Instant) -> Result<DemoRep
         },
         shm,
         closed_loop: x2c_eval::closed_loop::from_actuate_log(&log_path)?,
-        ticks_log: video
+        ticks_log: o
+            .video
             .is_some()
             .then(|| runtime_dir(&o.pipeline).join("ticks.jsonl")),
         video,

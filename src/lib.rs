@@ -15,6 +15,7 @@ pub mod procs;
 pub mod record;
 pub mod relay;
 pub mod report;
+pub mod session;
 pub mod status;
 pub mod supervisor;
 pub mod swap;

@@ -3,7 +3,7 @@
 //! protocol is `x2c_shared::exit::main`, the same in every binary.
 
 use clap::{Parser, Subcommand};
-use x2c::{bench, collect, demo, down, estop, monitor, record, status, supervisor, swap};
+use x2c::{bench, collect, demo, down, estop, monitor, record, session, status, supervisor, swap};
 
 #[derive(Parser)]
 #[command(
@@ -44,6 +44,11 @@ enum Cmd {
     /// Record a running pipeline as a side-by-side video: captured | warped | the robot's twin
     /// (the virtual face rendered from the commands the actuator sent), with a caption.
     Record(record::RecordArgs),
+    /// Session files (MCAP, `x2c record --mcap`): `info`.
+    Session {
+        #[command(subcommand)]
+        cmd: session::SessionCmd,
+    },
     /// Watch a running pipeline (terminal UI; `--json` for scripts).
     Monitor(monitor::MonitorArgs),
     /// Replace a running stage without stopping the robot (make before break).
@@ -81,7 +86,12 @@ fn main() {
         _ => "x2c",
     };
     let span = x2c_shared::log::process_span(role, 0);
-    x2c_shared::exit::main(span, x2c_face::is_permanent, || run(cli.cmd));
+    x2c_shared::exit::main(span, is_permanent, || run(cli.cmd));
+}
+
+/// The permanent error kinds of the crates above `x2c-shared` (exit 78).
+fn is_permanent(e: &(dyn std::error::Error + 'static)) -> bool {
+    x2c_face::is_permanent(e) || session::is_permanent(e)
 }
 
 fn run(cmd: Cmd) -> anyhow::Result<()> {
@@ -92,6 +102,7 @@ fn run(cmd: Cmd) -> anyhow::Result<()> {
         Cmd::Demo(a) => demo::cli(a),
         Cmd::Collect(a) => collect::cli(a),
         Cmd::Record(a) => record::cli(a),
+        Cmd::Session { cmd } => session::cli(cmd),
         Cmd::Monitor(a) => monitor::cli(a),
         Cmd::Swap(a) => swap::cli(a),
         Cmd::Estop(a) => estop::cli(a),

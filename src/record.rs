@@ -48,7 +48,10 @@ pub struct RecordOptions {
     /// This machine's host on a multi-host set: the recorder reads that host's shared memory
     /// (its own stages' side channels and ticks, none of another host's).
     pub host: Option<String>,
-    pub out: PathBuf,
+    /// The side-by-side video (`--out`), if asked for.
+    pub out: Option<PathBuf>,
+    /// The session file (`--mcap`, `crate::session`), if asked for.
+    pub mcap: Option<PathBuf>,
     /// Stop after this long; `None`: at SIGINT/SIGTERM (or `until_stale_ms`).
     pub seconds: Option<f64>,
     /// The video's frame rate (also the rate of hold frames while no new vector comes).
@@ -61,11 +64,12 @@ pub struct RecordOptions {
 }
 
 impl RecordOptions {
-    pub fn new(pipeline: &str, out: &Path) -> RecordOptions {
+    pub fn new(pipeline: &str) -> RecordOptions {
         RecordOptions {
             pipeline: pipeline.to_string(),
             host: None,
-            out: out.to_path_buf(),
+            out: None,
+            mcap: None,
             seconds: None,
             fps: 30.0,
             until_stale_ms: None,
@@ -77,8 +81,9 @@ impl RecordOptions {
 /// What a recording did.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct RecordReport {
-    pub out: PathBuf,
-    pub sidecar: PathBuf,
+    /// The video and its sidecar (`--out`); the counts below are the video's.
+    pub out: Option<PathBuf>,
+    pub sidecar: Option<PathBuf>,
     pub width: u32,
     pub height: u32,
     /// Video frames written: `vector_frames + hold_frames`.
@@ -102,6 +107,9 @@ pub struct RecordReport {
     /// CPU time of the recorder and its ffmpeg, and that as a share of one core.
     pub cpu_s: f64,
     pub cpu_percent_of_core: f64,
+    /// The session file (`--mcap`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub session: Option<crate::session::SessionReport>,
 }
 
 /// One sidecar line: what a video frame shows.
@@ -450,8 +458,12 @@ pub struct RecordArgs {
     #[command(flatten)]
     pub target: crate::status::TargetArgs,
     /// The MP4 to write (H.264, yuv420p); `<FILE>.frames.jsonl` says what each frame shows.
-    #[arg(long, value_name = "FILE.mp4")]
-    pub out: PathBuf,
+    #[arg(long, value_name = "FILE.mp4", required_unless_present = "mcap")]
+    pub out: Option<PathBuf>,
+    /// The session file to write (MCAP: every frame, vector, tick, telemetry and event; opens
+    /// in Foxglove); with or without `--out`.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub mcap: Option<PathBuf>,
     /// Stop after this many seconds (default: at Ctrl-C).
     #[arg(long)]
     pub seconds: Option<f64>,
@@ -471,16 +483,20 @@ pub struct RecordArgs {
 pub fn cli(a: RecordArgs) -> Result<()> {
     let t = a.target.resolve()?;
     crate::supervisor::install_signal_handlers();
-    let mut o = RecordOptions::new(&t.pipeline, &a.out);
+    let mut o = RecordOptions::new(&t.pipeline);
+    o.out = a.out.clone();
+    o.mcap = a.mcap.clone();
     o.host = t.host.clone();
     o.seconds = a.seconds;
     o.fps = a.fps;
     o.until_stale_ms = a.until_stale_ms;
     let mut started = Ok(());
     let r = run(&o, crate::supervisor::signalled, || {
-        tracing::info!(pipeline = %t.domain(), out = %a.out.display(), "recording");
+        tracing::info!(pipeline = %t.domain(), out = ?a.out, mcap = ?a.mcap, "recording");
         if a.json {
-            started = crate::report::line(serde_json::json!({"event": "recording", "out": a.out}));
+            started = crate::report::line(
+                serde_json::json!({"event": "recording", "out": a.out, "mcap": a.mcap}),
+            );
         }
     })?;
     started?;
@@ -490,10 +506,26 @@ pub fn cli(a: RecordArgs) -> Result<()> {
 impl crate::report::Report for RecordReport {
     fn human(&self, out: &mut dyn Write) -> std::io::Result<()> {
         let r = self;
+        if let Some(s) = &r.session {
+            let total: u64 = s.messages.values().sum();
+            let per: Vec<String> = s.messages.iter().map(|(t, n)| format!("{t} {n}")).collect();
+            writeln!(
+                out,
+                "{}: {total} messages ({}), {} frames dropped, {} lost on the side channels, not seen: {}",
+                s.path.display(),
+                per.join(", "),
+                s.dropped.values().sum::<u64>(),
+                s.lost.values().sum::<u64>(),
+                if s.not_seen.is_empty() { "none".to_string() } else { s.not_seen.join(" ") },
+            )?;
+        }
+        let Some(video) = &r.out else {
+            return Ok(());
+        };
         writeln!(
             out,
             "{}: {} frames ({} from control vectors, {} held), {} left out, {} never followed by the actuator, {} ticks missed; CPU {:.1} s ({:.0} % of a core)",
-            r.out.display(),
+            video.display(),
             r.frames,
             r.vector_frames,
             r.hold_frames,
@@ -516,6 +548,65 @@ pub fn run(
     if !(o.fps.is_finite() && o.fps > 0.0 && o.fps <= 120.0) {
         bail!("--fps {} is outside (0, 120]", o.fps);
     }
+    // The session reader first: it subscribes before the video's, so neither misses the start.
+    let session = match &o.mcap {
+        Some(p) => Some(crate::session::SessionRecorder::start(o, p)?),
+        None => None,
+    };
+    let mut report = match (&o.out, &session) {
+        (Some(out), _) => record_video(o, out, &stop, subscribed)?,
+        (None, Some(s)) => {
+            subscribed();
+            wait_session(o, s, &stop)?
+        }
+        (None, None) => bail!("nothing to record: give --out FILE.mp4, --mcap FILE.mcap or both"),
+    };
+    if let Some(s) = session {
+        report.session = Some(s.finish()?);
+    }
+    Ok(report)
+}
+
+/// A session recording without a video: until `stop`, `o.seconds` or the input stale for
+/// `o.until_stale_ms` (the session's reader judges that from the ticks).
+fn wait_session(
+    o: &RecordOptions,
+    s: &crate::session::SessionRecorder,
+    stop: &impl Fn() -> bool,
+) -> Result<RecordReport> {
+    let (start, cpu0) = (Instant::now(), cpu_seconds());
+    loop {
+        if stop() || o.seconds.is_some_and(|x| start.elapsed().as_secs_f64() >= x) {
+            break;
+        }
+        if s.done(Duration::from_millis(100)) {
+            break;
+        }
+        if s.ticks_seen() == 0 && start.elapsed() > o.connect_timeout {
+            bail!(
+                "no tick from pipeline `{}` within {:?} (is it up?)",
+                o.pipeline,
+                o.connect_timeout
+            );
+        }
+    }
+    let wall_s = start.elapsed().as_secs_f64();
+    let cpu_s = cpu_seconds() - cpu0;
+    Ok(RecordReport {
+        wall_s,
+        cpu_s,
+        cpu_percent_of_core: 100.0 * cpu_s / wall_s.max(1e-9),
+        ..Default::default()
+    })
+}
+
+/// The side-by-side video (`--out`).
+fn record_video(
+    o: &RecordOptions,
+    out: &Path,
+    stop: &impl Fn() -> bool,
+    subscribed: impl FnOnce(),
+) -> Result<RecordReport> {
     // The reader first, at the priority the recorder was started with; then this thread (the
     // renderer) and the ffmpeg it starts go to nice 10 (Linux: setpriority(PRIO_PROCESS, 0)
     // applies to the calling thread only).
@@ -524,10 +615,7 @@ pub fn run(
     if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) } != 0 {
         tracing::debug!("could not lower the recorder's priority");
     }
-    if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    let mut w = Writer::open(o)?;
+    let mut w = Writer::open(o, out)?;
     subscribed();
     let mut follow = Follow::new(reader.subscribed_ns, o.fps);
     let (start, cpu0) = (Instant::now(), cpu_seconds());
@@ -577,20 +665,20 @@ pub fn run(
 }
 
 impl Writer {
-    /// The encoder, the canvas, the twin and the sidecar of `o.out` (its folder made).
-    fn open(o: &RecordOptions) -> Result<Writer> {
-        if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+    /// The encoder, the canvas, the twin and the sidecar of `out` (its folder made).
+    fn open(o: &RecordOptions, out: &Path) -> Result<Writer> {
+        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
         let canvas = Canvas::new(3 * PANEL_PX, PANEL_PX + CAPTION_PX);
-        let enc = Encoder::create(&o.out, canvas.width, canvas.height, o.fps)?;
-        let sidecar_path = sidecar_of(&o.out);
+        let enc = Encoder::create(out, canvas.width, canvas.height, o.fps)?;
+        let sidecar_path = sidecar_of(out);
         let sidecar = std::fs::File::create(&sidecar_path)
             .with_context(|| format!("creating {}", sidecar_path.display()))?;
         Ok(Writer {
             report: RecordReport {
-                out: o.out.clone(),
-                sidecar: sidecar_path,
+                out: Some(out.to_path_buf()),
+                sidecar: Some(sidecar_path),
                 width: canvas.width,
                 height: canvas.height,
                 ..Default::default()

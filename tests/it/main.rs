@@ -15,6 +15,9 @@ mod hosts;
 mod log_format;
 mod monitor;
 mod refuse;
+// Sessions need the `session` feature (`make test` builds with it).
+#[cfg(feature = "session")]
+mod session;
 mod sigkill;
 mod structure;
 mod supervise;

@@ -7,7 +7,7 @@
 use std::time::Duration;
 
 use anyhow::Result;
-use x2c_shared::bus::{FrameReceiver, FrameSample, Sender};
+use x2c_shared::bus::{FrameReceiver, FrameSample, MessageTap, Sender};
 use x2c_shared::msg::{
     fixed_str, ControlMsg, PreviewMsg, Stage, StageState, StageTimes, ALL_VALID, FLAG_LAST,
     MODEL_ID_LEN, PREVIEW_PERIOD_NS,
@@ -78,6 +78,9 @@ struct Controls {
     model: MappingModel,
     model_id: [u8; MODEL_ID_LEN],
     tx: Sender<ControlMsg>,
+    /// The recording copy (`controls/rec`) for `x2c record --mcap`: None when the service could
+    /// not be opened (a failure here costs the recording, never the stage).
+    rec: Option<MessageTap<ControlMsg>>,
 }
 
 /// The monitor's image view, at most one thumbnail per `PREVIEW_PERIOD_NS`.
@@ -97,6 +100,11 @@ impl Regressor {
         let names = rt.bus.names().clone();
         let rx = rt.bus.frame_receiver(&names.warped())?;
         let tx = rt.bus.sender::<ControlMsg>(&names.controls())?;
+        let rec = rt
+            .bus
+            .message_tap::<ControlMsg>(&names.controls())
+            .map_err(|e| tracing::warn!(error = %e, "recording copy of the vectors unavailable"))
+            .ok();
         let preview = rt
             .bus
             .preview_sender()
@@ -108,6 +116,7 @@ impl Regressor {
                 model,
                 model_id,
                 tx,
+                rec,
             },
             preview: Preview {
                 tx: preview,
@@ -185,7 +194,7 @@ impl Controls {
             done_ns: monotonic_ns(),
         };
         rt.record_times(h.capture_ns, &stages);
-        self.tx.send(ControlMsg {
+        let msg = ControlMsg {
             stream_id: h.stream_id,
             seq: h.seq,
             capture_ns: h.capture_ns,
@@ -194,7 +203,12 @@ impl Controls {
             valid_mask: validity(&values),
             flags: h.flags & FLAG_LAST,
             model_id: self.model_id,
-        })?;
+        };
+        self.tx.send(msg)?;
+        // After the vector is out: the actuator is being woken while this copies.
+        if let Some(rec) = &self.rec {
+            rec.copy(msg);
+        }
         rt.telemetry.frames_out += 1;
         rt.telemetry.undelivered = self.tx.undelivered();
         Ok(())

@@ -201,6 +201,44 @@ impl Bus {
         )
     }
 
+    /// The recording copy of a message service (`<data>/rec`: the control vectors), for
+    /// [`MessageTap::copy`]: advisory, so a recorder that falls behind, stops or dies loses
+    /// the oldest copies and never holds the producer up - which a second consumer of the
+    /// lossless service itself would.
+    pub fn message_tap<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        data: &str,
+    ) -> Result<MessageTap<T>, BusError> {
+        let service = ServiceNames::recording(data);
+        let svc = self.small_service::<T>(
+            &service,
+            true,
+            0,
+            limits::RECORDING_MESSAGES,
+            limits::RECORDING_SUBSCRIBERS,
+        )?;
+        Ok(MessageTap {
+            tx: self.make_sender(svc, &service, false)?,
+            known_subscribers: std::cell::Cell::new(0),
+        })
+    }
+
+    /// A recorder's reader of `data`'s recording copy ([`Bus::message_tap`]).
+    pub fn message_tap_receiver<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        data: &str,
+    ) -> Result<Receiver<T>, BusError> {
+        let service = ServiceNames::recording(data);
+        let svc = self.small_service::<T>(
+            &service,
+            true,
+            0,
+            limits::RECORDING_MESSAGES,
+            limits::RECORDING_SUBSCRIBERS,
+        )?;
+        self.make_receiver(svc, &service, 0)
+    }
+
     /// The supervisor's event log: the last 16 events reach a late reader.
     pub fn event_sender(&self) -> Result<Sender<EventMsg>, BusError> {
         self.latest_sender(&self.names.events(), 16)
@@ -368,6 +406,42 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Sender<T> {
     /// consumer within it (lossless senders only; 0 for the others).
     pub fn undelivered(&self) -> u64 {
         self.undelivered.load(Ordering::Relaxed)
+    }
+}
+
+/// The producer side of a message service's recording copy ([`Bus::message_tap`]).
+///
+/// **A copy, on purpose**, as `RecordingTap` is for frames: one small message sent a second
+/// time, and only while a recorder is subscribed (otherwise it costs one read of the service's
+/// subscriber count).
+pub struct MessageTap<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
+    tx: Sender<T>,
+    known_subscribers: std::cell::Cell<usize>,
+}
+
+/// The longest a producer waits, once per new recorder, for it to connect (as for frames).
+const TAP_CONNECT_WAIT: Duration = Duration::from_millis(250);
+
+impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> MessageTap<T> {
+    /// Sends `value` to the recorders, if any is subscribed. Best effort: a failure is logged at
+    /// debug level and never reaches the caller's own path. The first message after a recorder
+    /// subscribed completes the connection handshake with it (bounded by 250 ms), so that the
+    /// first copies are not dropped unseen.
+    pub fn copy(&self, value: T) {
+        let subscribers = self.tx.svc.dynamic_config().number_of_subscribers();
+        if subscribers == 0 {
+            self.known_subscribers.set(0);
+            return;
+        }
+        if subscribers > self.known_subscribers.get() {
+            if let Err(e) = self.tx.wait_for_consumers(subscribers, TAP_CONNECT_WAIT) {
+                tracing::debug!(service = %self.tx.link.service, error = %e, "recording tap handshake failed");
+            }
+            self.known_subscribers.set(subscribers);
+        }
+        if let Err(e) = self.tx.send(value) {
+            tracing::debug!(service = %self.tx.link.service, error = %e, "recording copy not sent");
+        }
     }
 }
 

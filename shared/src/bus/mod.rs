@@ -73,6 +73,9 @@ pub mod limits {
     pub const RECORDING_SUBSCRIBERS: usize = 2;
     /// Frames a recorder may fall behind before the oldest are overwritten.
     pub const RECORDING_BUFFER: usize = 4;
+    /// Copies of small messages (control vectors) a recorder's reader may fall behind by: over
+    /// 8 s of vectors at 30 fps.
+    pub const RECORDING_MESSAGES: usize = 256;
     /// Every subscriber notifies `<service>/connected` (telemetry has up to 8 readers).
     pub const EVENT_NOTIFIERS: usize = 16;
     /// Listeners per event service: the consumers that sleep on one service's wake-ups.
@@ -132,7 +135,7 @@ pub mod sweep;
 pub use crate::config::domain;
 pub use frames::{FrameReceiver, FrameSample, FrameSender, RecordingTap};
 use handshake::OwnReceivers;
-pub use messages::{Origin, Receiver, Sender};
+pub use messages::{MessageTap, Origin, Receiver, Sender};
 pub use names::{iceoryx_config, is_shm_of, shm_prefix, RelayKind, ServiceNames};
 pub use relay::{relay_id, RelayOutcome, RelayServer, RelayTicket, RELAY_IN_FLIGHT};
 pub use rpc::{ControlClient, ControlServer, SupervisorServer, SwapTicket};
