@@ -13,7 +13,7 @@ setup:
 
 # Sessions (MCAP: `x2c record --mcap`, `x2c session`) are the x2c command's `session` feature:
 # in everything but the demo's build (the writer, zstd and the reader are not the demo's).
-FEATURES = --features x2c/session
+FEATURES = --features x2c/session,x2c-actuate/session,x2c-capture/session
 
 # Everything: the command, the four stages and the bridge (multi-host sets), release.
 build: setup

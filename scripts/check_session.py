@@ -29,10 +29,13 @@ from mcap.reader import make_reader
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("file")
+    ap.add_argument("--ticks-out", metavar="FILE",
+                    help="also write each tick as a JSON line {tick, pid, command} into FILE")
     ap.add_argument("--validate-images", action="store_true",
                     help="validate image messages against their schema too (slow: big strings)")
     args = ap.parse_args()
 
+    ticks_out = open(args.ticks_out, "w") if args.ticks_out else None
     with open(args.file, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -88,6 +91,9 @@ def main() -> int:
             if topic == "/regress/controls":
                 out.setdefault("control_ids", []).append([doc["stream_id"], doc["seq"]])
             if topic == "/actuate/ticks":
+                if ticks_out is not None:
+                    ticks_out.write(json.dumps({"tick": doc["tick"], "pid": doc["pid"],
+                                                "command": doc["command"]}) + "\n")
                 ticks.append((doc["pid"], doc["tick"]))
                 prev = tick_runs.get(doc["pid"])
                 if prev is not None and doc["tick"] != prev + 1:
@@ -104,6 +110,8 @@ def main() -> int:
             out["ticks"]["in_file_below_it"] = len({t for p, t in ticks if p == pid and t < n})
         for rec in reader.iter_metadata():
             out["metadata"][rec.name] = dict(rec.metadata)
+    if ticks_out is not None:
+        ticks_out.close()
     json.dump(out, sys.stdout)
     sys.stdout.write("\n")
     return 0

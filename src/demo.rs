@@ -234,7 +234,12 @@ const RECORDER_START_LIMIT: Duration = Duration::from_secs(60);
 
 impl Recorder {
     /// Starts it and waits (bounded) for its first line: it is subscribed to every channel then.
-    fn start(pipeline: &str, out: Option<&Path>, mcap: Option<&Path>, fps: f64) -> Result<Recorder> {
+    fn start(
+        pipeline: &str,
+        out: Option<&Path>,
+        mcap: Option<&Path>,
+        fps: f64,
+    ) -> Result<Recorder> {
         use std::io::BufRead;
         let exe = std::env::current_exe().context("locating the x2c executable")?;
         let mut child = std::process::Command::new(exe)
@@ -248,8 +253,14 @@ impl Recorder {
             ])
             .arg("--fps")
             .arg(format!("{}", if fps > 0.0 { fps } else { 30.0 }))
-            .args(out.iter().flat_map(|p| [std::ffi::OsStr::new("--out"), p.as_os_str()]))
-            .args(mcap.iter().flat_map(|p| [std::ffi::OsStr::new("--mcap"), p.as_os_str()]))
+            .args(
+                out.iter()
+                    .flat_map(|p| [std::ffi::OsStr::new("--out"), p.as_os_str()]),
+            )
+            .args(
+                mcap.iter()
+                    .flat_map(|p| [std::ffi::OsStr::new("--mcap"), p.as_os_str()]),
+            )
             .stdin(std::process::Stdio::null())
             .stdout(std::process::Stdio::piped())
             .spawn()

@@ -576,7 +576,10 @@ fn wait_session(
 ) -> Result<RecordReport> {
     let (start, cpu0) = (Instant::now(), cpu_seconds());
     loop {
-        if stop() || o.seconds.is_some_and(|x| start.elapsed().as_secs_f64() >= x) {
+        if stop()
+            || o.seconds
+                .is_some_and(|x| start.elapsed().as_secs_f64() >= x)
+        {
             break;
         }
         if s.done(Duration::from_millis(100)) {

@@ -120,10 +120,16 @@ impl crate::report::Report for Info {
         let state = match &i.cut {
             None if i.summary => "finished (summary and indexes)".to_string(),
             None => "no summary".to_string(),
-            Some(why) => format!("NO SUMMARY: cut short (the recorder was killed?); read up to the cut: {why}"),
+            Some(why) => format!(
+                "NO SUMMARY: cut short (the recorder was killed?); read up to the cut: {why}"
+            ),
         };
         writeln!(out, "{}: {} bytes, {state}", i.path.display(), i.bytes)?;
-        writeln!(out, "messages: {}  duration: {:.3} s", i.messages, i.duration_s)?;
+        writeln!(
+            out,
+            "messages: {}  duration: {:.3} s",
+            i.messages, i.duration_s
+        )?;
         if let Some(s) = i.session() {
             let kv: Vec<String> = s.iter().map(|(k, v)| format!("{k}={v}")).collect();
             writeln!(out, "session: {}", kv.join(" "))?;
@@ -131,7 +137,11 @@ impl crate::report::Report for Info {
         writeln!(out, "channels:")?;
         for c in &i.channels {
             let span_s = c.last_ns.saturating_sub(c.first_ns) as f64 / 1e9;
-            let hz = if span_s > 0.0 { (c.messages.saturating_sub(1)) as f64 / span_s } else { 0.0 };
+            let hz = if span_s > 0.0 {
+                (c.messages.saturating_sub(1)) as f64 / span_s
+            } else {
+                0.0
+            };
             writeln!(
                 out,
                 "  {:<22} {:<22} {:>7} msgs {:>7.2} Hz  longest gap {:>8.1} ms  {} ids missing",
@@ -143,7 +153,10 @@ impl crate::report::Report for Info {
                 let kv: Vec<String> = r.iter().map(|(k, v)| format!("{k}={v}")).collect();
                 writeln!(out, "recording: {}", kv.join(" "))
             }
-            None => writeln!(out, "recording: no end record (the recorder did not finish the file)"),
+            None => writeln!(
+                out,
+                "recording: no end record (the recorder did not finish the file)"
+            ),
         }
     }
 }

@@ -24,6 +24,9 @@ pub enum Topic {
     Controls,
     /// The actuator's per-tick commands, `x2c.Tick`.
     Ticks,
+    /// What each actuator tick took (vectors with their arrival, e-stops, resets, skipped
+    /// deadlines), `x2c.Arrival`: with the vectors, what a replay through the envelope needs.
+    Arrivals,
     /// The performer's ground truth, `x2c.GroundTruth`.
     Truth,
     /// A stage's telemetry, `x2c.StageTelemetry`.
@@ -37,7 +40,13 @@ pub enum Topic {
 impl Topic {
     /// Every topic, in the order the info lists them.
     pub fn all() -> Vec<Topic> {
-        let mut v = vec![Topic::CaptureFrames, Topic::WarpedFrames, Topic::Controls, Topic::Ticks];
+        let mut v = vec![
+            Topic::CaptureFrames,
+            Topic::WarpedFrames,
+            Topic::Controls,
+            Topic::Ticks,
+            Topic::Arrivals,
+        ];
         v.push(Topic::Truth);
         v.extend(Stage::ALL.iter().map(|&s| Topic::Telemetry(s)));
         v.push(Topic::ActuatorTelemetry);
@@ -52,6 +61,7 @@ impl Topic {
             Topic::WarpedFrames => "/warp/image".into(),
             Topic::Controls => "/regress/controls".into(),
             Topic::Ticks => "/actuate/ticks".into(),
+            Topic::Arrivals => "/actuate/arrivals".into(),
             Topic::Truth => "/capture/truth".into(),
             Topic::Telemetry(s) => format!("/{}/telemetry", s.as_str()),
             Topic::ActuatorTelemetry => "/actuate/link".into(),
@@ -70,6 +80,7 @@ impl Topic {
             Topic::CaptureFrames | Topic::WarpedFrames => "foxglove.RawImage",
             Topic::Controls => "x2c.ControlVector",
             Topic::Ticks => "x2c.Tick",
+            Topic::Arrivals => "x2c.Arrival",
             Topic::Truth => "x2c.GroundTruth",
             Topic::Telemetry(_) => "x2c.StageTelemetry",
             Topic::ActuatorTelemetry => "x2c.ActuatorTelemetry",
@@ -83,6 +94,7 @@ impl Topic {
             Topic::CaptureFrames | Topic::WarpedFrames => raw_image(),
             Topic::Controls => control_vector(),
             Topic::Ticks => tick(),
+            Topic::Arrivals => arrival(),
             Topic::Truth => ground_truth(),
             Topic::Telemetry(_) => stage_telemetry(),
             Topic::ActuatorTelemetry => actuator_telemetry(),
@@ -122,7 +134,10 @@ fn named_values() -> Value {
         .iter()
         .map(|c| (c.name.to_string(), json!({"type": "number"})))
         .collect();
-    let names: Vec<&str> = x2c_shared::schema::controls().iter().map(|c| c.name).collect();
+    let names: Vec<&str> = x2c_shared::schema::controls()
+        .iter()
+        .map(|c| c.name)
+        .collect();
     json!({"type": "object", "properties": props, "required": names, "additionalProperties": false})
 }
 
@@ -154,7 +169,17 @@ fn raw_image() -> Value {
             "capture_ns": uint(),
             "stamps": stamps()
         }),
-        &["timestamp", "frame_id", "width", "height", "encoding", "step", "data", "stream_id", "seq"],
+        &[
+            "timestamp",
+            "frame_id",
+            "width",
+            "height",
+            "encoding",
+            "step",
+            "data",
+            "stream_id",
+            "seq",
+        ],
     )
 }
 
@@ -169,7 +194,14 @@ fn control_vector() -> Value {
             "last": {"type": "boolean"},
             "stamps": stamps()
         }),
-        &["stream_id", "seq", "model_id", "values", "valid_mask", "stamps"],
+        &[
+            "stream_id",
+            "seq",
+            "model_id",
+            "values",
+            "valid_mask",
+            "stamps",
+        ],
     )
 }
 
@@ -189,7 +221,23 @@ fn tick() -> Value {
             "vectors": uint(),
             "flags": uint()
         }),
-        &["tick", "t_ns", "command", "stale", "estop", "follows", "vectors"],
+        &[
+            "tick", "t_ns", "command", "stale", "estop", "follows", "vectors",
+        ],
+    )
+}
+
+fn arrival() -> Value {
+    object(
+        "x2c.Arrival",
+        json!({
+            "pid": uint(),
+            "kind": {"type": "string", "enum": ["start", "vector", "estop", "reset", "skip"]},
+            "tick": uint(), "t_ns": uint(), "first_t_ns": uint(), "period_ns": uint(),
+            "stream_id": uint(), "seq": uint(), "capture_ns": uint(), "recv_ns": uint(),
+            "skipped": uint()
+        }),
+        &["pid", "kind", "tick", "t_ns", "first_t_ns", "period_ns"],
     )
 }
 
@@ -217,7 +265,14 @@ fn stage_telemetry() -> Value {
             "compute_us": latency(), "since_capture_us": latency(), "overhead_us": latency(),
             "last_seq": uint()
         }),
-        &["stage", "state", "pid", "published_ns", "frames_in", "frames_out"],
+        &[
+            "stage",
+            "state",
+            "pid",
+            "published_ns",
+            "frames_in",
+            "frames_out",
+        ],
     )
 }
 

@@ -3,12 +3,13 @@
 //! directions cannot drift apart.
 
 use base64::Engine;
-use x2c_shared::schema::NUM_CONTROLS;
 use serde_json::{json, Map, Value};
 use x2c_shared::msg::{
-    ActuatorTelemetry, ControlMsg, EventMsg, FrameHeader, GroundTruthMsg, Stage, StageState,
-    StageTimes, Telemetry, TickMsg, FLAG_LAST, TICK_ESTOP, TICK_STALE, TICK_STOPPING,
+    ActuatorTelemetry, ArrivalMsg, ControlMsg, EventMsg, FrameHeader, GroundTruthMsg, Stage,
+    StageState, StageTimes, Telemetry, TickMsg, ARRIVAL_ESTOP, ARRIVAL_RESET, ARRIVAL_SKIP,
+    ARRIVAL_START, ARRIVAL_VECTOR, FLAG_LAST, TICK_ESTOP, TICK_STALE, TICK_STOPPING,
 };
+use x2c_shared::schema::NUM_CONTROLS;
 
 /// A `{sec, nsec}` time from ns.
 pub fn time(ns: u64) -> Value {
@@ -134,9 +135,9 @@ pub fn control_of(v: &Value) -> Option<ControlMsg> {
 
 /// An `x2c.Tick`.
 pub fn tick(t: &TickMsg) -> Value {
-    let follows = t.source().map(|id| {
-        json!({"stream_id": id.stream, "seq": id.seq, "capture_ns": t.capture_ns})
-    });
+    let follows = t
+        .source()
+        .map(|id| json!({"stream_id": id.stream, "seq": id.seq, "capture_ns": t.capture_ns}));
     json!({
         "tick": t.tick,
         "t_ns": t.t_ns,
@@ -151,6 +152,48 @@ pub fn tick(t: &TickMsg) -> Value {
     })
 }
 
+const ARRIVAL_KINDS: [(u32, &str); 5] = [
+    (ARRIVAL_START, "start"),
+    (ARRIVAL_VECTOR, "vector"),
+    (ARRIVAL_ESTOP, "estop"),
+    (ARRIVAL_RESET, "reset"),
+    (ARRIVAL_SKIP, "skip"),
+];
+
+/// An `x2c.Arrival`.
+pub fn arrival(a: &ArrivalMsg) -> Value {
+    let kind = ARRIVAL_KINDS
+        .iter()
+        .find(|k| k.0 == a.kind)
+        .map_or("unknown", |k| k.1);
+    json!({
+        "pid": a.pid, "kind": kind, "tick": a.tick, "t_ns": a.t_ns,
+        "first_t_ns": a.first_t_ns, "period_ns": a.period_ns,
+        "stream_id": a.stream_id, "seq": a.seq, "capture_ns": a.capture_ns,
+        "recv_ns": a.recv_ns, "skipped": a.skipped,
+    })
+}
+
+/// An `x2c.Arrival` back (`None`: a field missing, or a kind this version does not know).
+pub fn arrival_of(v: &Value) -> Option<ArrivalMsg> {
+    let u = |k: &str| v.get(k).and_then(Value::as_u64);
+    let kind = v.get("kind")?.as_str()?;
+    let kind = ARRIVAL_KINDS.iter().find(|k| k.1 == kind)?.0;
+    Some(ArrivalMsg {
+        pid: u("pid")? as u32,
+        kind,
+        tick: u("tick")?,
+        t_ns: u("t_ns")?,
+        first_t_ns: u("first_t_ns")?,
+        period_ns: u("period_ns")?,
+        stream_id: u("stream_id").unwrap_or(0),
+        seq: u("seq").unwrap_or(0),
+        capture_ns: u("capture_ns").unwrap_or(0),
+        recv_ns: u("recv_ns").unwrap_or(0),
+        skipped: u("skipped").unwrap_or(0),
+    })
+}
+
 /// An `x2c.GroundTruth`.
 pub fn truth(m: &GroundTruthMsg) -> Value {
     json!({"stream_id": m.stream_id, "seq": m.seq, "values": named(&m.values)})
@@ -158,9 +201,7 @@ pub fn truth(m: &GroundTruthMsg) -> Value {
 
 /// An `x2c.StageTelemetry`.
 pub fn telemetry(t: &Telemetry) -> Value {
-    let lat = |l: &x2c_shared::msg::LatencyUs| {
-        json!({"p50": l.p50, "p99": l.p99, "max": l.max, "count": l.count})
-    };
+    let lat = |l: &x2c_shared::msg::LatencyUs| json!({"p50": l.p50, "p99": l.p99, "max": l.max, "count": l.count});
     let stage = Stage::ALL
         .iter()
         .find(|s| s.index() as u32 == t.stage)
@@ -244,8 +285,37 @@ mod tests {
         raw_image(&mut out, &h, &px, 1_500_000_000, "camera");
         let v: Value = serde_json::from_slice(&out).expect("valid JSON");
         assert_eq!(v["timestamp"], json!({"sec": 1, "nsec": 500_000_000}));
-        assert_eq!((v["stream_id"].as_u64(), v["seq"].as_u64()), (Some(7), Some(3)));
+        assert_eq!(
+            (v["stream_id"].as_u64(), v["seq"].as_u64()),
+            (Some(7), Some(3))
+        );
         assert_eq!(pixels_of(&v), Some((2, 2, 6, px)));
+    }
+
+    #[test]
+    fn an_arrival_comes_back_as_it_went() {
+        for kind in [
+            ARRIVAL_START,
+            ARRIVAL_VECTOR,
+            ARRIVAL_ESTOP,
+            ARRIVAL_RESET,
+            ARRIVAL_SKIP,
+        ] {
+            let a = ArrivalMsg {
+                pid: 3,
+                kind,
+                tick: 40,
+                t_ns: 900,
+                first_t_ns: 100,
+                period_ns: 20,
+                stream_id: 8,
+                seq: 12,
+                capture_ns: 700,
+                recv_ns: 880,
+                skipped: 2,
+            };
+            assert_eq!(arrival_of(&arrival(&a)), Some(a));
+        }
     }
 
     #[test]

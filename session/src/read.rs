@@ -99,10 +99,7 @@ impl SessionFile {
                 }
             }
         }
-        Messages {
-            messages: out,
-            cut,
-        }
+        Messages { messages: out, cut }
     }
 
     /// The metadata records that can be read (by name), up to the first unreadable byte.
@@ -194,11 +191,11 @@ impl Acc {
             Some(Topic::Ticks) => serde_json::from_slice::<Ids>(&m.data)
                 .ok()
                 .and_then(|i| Some((i.pid?, i.tick?))),
-            Some(
-                Topic::CaptureFrames | Topic::WarpedFrames | Topic::Controls | Topic::Truth,
-            ) => serde_json::from_slice::<Ids>(&m.data)
-                .ok()
-                .and_then(|i| Some((i.stream_id?, i.seq?))),
+            Some(Topic::CaptureFrames | Topic::WarpedFrames | Topic::Controls | Topic::Truth) => {
+                serde_json::from_slice::<Ids>(&m.data)
+                    .ok()
+                    .and_then(|i| Some((i.stream_id?, i.seq?)))
+            }
             _ => None,
         };
         if let Some((key, id)) = id {
@@ -223,7 +220,10 @@ impl SessionInfo {
         let channels: Vec<ChannelInfo> = acc
             .into_iter()
             .map(|(topic, a)| ChannelInfo {
-                schema: schemas.get(&topic).cloned().unwrap_or_else(|| a.schema.clone()),
+                schema: schemas
+                    .get(&topic)
+                    .cloned()
+                    .unwrap_or_else(|| a.schema.clone()),
                 messages: a.n,
                 first_ns: a.first,
                 last_ns: a.last,
@@ -351,7 +351,10 @@ mod tests {
         assert!(info.summary && info.cut.is_none(), "{:?}", info.cut);
         assert_eq!(info.messages, 199);
         let ch = &info.channels[0];
-        assert_eq!((ch.topic.as_str(), ch.schema.as_str()), ("/capture/image", "foxglove.RawImage"));
+        assert_eq!(
+            (ch.topic.as_str(), ch.schema.as_str()),
+            ("/capture/image", "foxglove.RawImage")
+        );
         assert_eq!((ch.messages, ch.missing_ids, ch.out_of_order), (199, 1, 0));
         assert_eq!(info.session().map(|m| m["pipeline"].as_str()), Some("t"));
         assert!(info.recording().is_some());
@@ -363,14 +366,21 @@ mod tests {
         let f = SessionFile::open(&cut).expect("open");
         let info = SessionInfo::of(&f);
         assert!(!info.summary && info.cut.is_some());
-        assert!(info.messages > 50 && info.messages < 199, "{}", info.messages);
+        assert!(
+            info.messages > 50 && info.messages < 199,
+            "{}",
+            info.messages
+        );
         assert_eq!(info.session().map(|m| m["pipeline"].as_str()), Some("t"));
 
         // Not MCAP at all.
         let not = dir.join("not.mcap");
         std::fs::write(&not, b"{\"hello\": 1}\n").expect("write");
         let e = SessionFile::open(&not).err().expect("refused");
-        assert!(e.is_permanent() && e.to_string().contains("not an MCAP file"), "{e}");
+        assert!(
+            e.is_permanent() && e.to_string().contains("not an MCAP file"),
+            "{e}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

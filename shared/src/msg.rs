@@ -737,6 +737,53 @@ pub const TICK_STALE: u32 = 2;
 /// `TickMsg::flags`: the stop sequence is running.
 pub const TICK_STOPPING: u32 = 4;
 
+/// [`ArrivalMsg::kind`]: a control vector the tick took.
+pub const ARRIVAL_VECTOR: u32 = 0;
+/// [`ArrivalMsg::kind`]: an e-stop the tick latched.
+pub const ARRIVAL_ESTOP: u32 = 1;
+/// [`ArrivalMsg::kind`]: an e-stop reset the tick took.
+pub const ARRIVAL_RESET: u32 = 2;
+/// [`ArrivalMsg::kind`]: the actuator's first tick (a recording that has it saw the actuator
+/// start, so a replay can begin where the actuator did).
+pub const ARRIVAL_START: u32 = 4;
+/// [`ArrivalMsg::kind`]: deadlines the loop skipped before this tick (it woke over a period
+/// late; `skipped` says how many).
+pub const ARRIVAL_SKIP: u32 = 3;
+
+/// What an actuator tick took from its input, one message each (`x2c/<pipeline>/arrivals/rec`,
+/// published only while a recorder is subscribed, `bus::MessageTap`): every control vector
+/// with the time it arrived, every e-stop and reset, every run of skipped deadlines. With the
+/// vectors' values (the controls' recording copy) this is all the envelope saw, so a session
+/// file can be run through the envelope again offline (`x2c-actuate --replay FILE.mcap`) and
+/// give the same commands, tick for tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, serde::Serialize)]
+#[repr(C)]
+#[type_name("x2c::ArrivalMsg/v1")]
+pub struct ArrivalMsg {
+    /// The actuator's process id.
+    pub pid: u32,
+    /// `ARRIVAL_*`.
+    pub kind: u32,
+    /// The tick that took it (`TickMsg::tick`).
+    pub tick: u64,
+    /// That tick's deadline (monotonic ns).
+    pub t_ns: u64,
+    /// The deadline of this actuator's first tick (the tick loop's start).
+    pub first_t_ns: u64,
+    /// The tick period (ns).
+    pub period_ns: u64,
+    /// A vector: its frame's stream and seq, capture stamp and when the actuator received it.
+    pub stream_id: u64,
+    /// See `stream_id`.
+    pub seq: u64,
+    /// See `stream_id`.
+    pub capture_ns: u64,
+    /// See `stream_id`.
+    pub recv_ns: u64,
+    /// A skip: how many deadlines.
+    pub skipped: u64,
+}
+
 /// One message per actuator tick on `x2c/<pipeline>/ticks`: exactly what the link got at that
 /// tick (after the safety envelope), and which control vector it came from - so a frame can
 /// be matched to the command it caused (the twin, `x2c record`, `x2c collect`). Safe overflow:

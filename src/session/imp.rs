@@ -13,8 +13,8 @@ use x2c_session::{SessionClock, SessionWriter, Topic};
 use x2c_shared::bus::{Bus, FrameReceiver};
 use x2c_shared::config::DeliveryMode;
 use x2c_shared::msg::{
-    ActuatorTelemetry, ControlMsg, EventDedup, EventMsg, FrameHeader, GroundTruthMsg, PixelFormat,
-    Stage, Telemetry, TickMsg,
+    ActuatorTelemetry, ArrivalMsg, ControlMsg, EventDedup, EventMsg, FrameHeader, GroundTruthMsg,
+    PixelFormat, Stage, Telemetry, TickMsg,
 };
 use x2c_shared::time::monotonic_ns;
 
@@ -31,6 +31,7 @@ enum Item {
     },
     Control(ControlMsg, u64),
     Tick(TickMsg, u64),
+    Arrival(ArrivalMsg, u64),
     Truth(GroundTruthMsg, u64),
     Telemetry(Telemetry, u64),
     Actuator(ActuatorTelemetry, u64),
@@ -42,7 +43,8 @@ enum Item {
 #[derive(Default)]
 struct Progress {
     ticks_seen: AtomicU64,
-    /// Frames or vectors recorded: a session with input (for `until_stale_ms`).
+    /// A tick followed a vector: the robot has had input (for `until_stale_ms`, which counts
+    /// from then: an actuator is stale from its start until the first vector comes).
     input_seen: AtomicBool,
     /// The input has been stale for `until_stale_ms` after some input: the recording is done.
     done: AtomicBool,
@@ -75,7 +77,10 @@ impl SessionRecorder {
         let clock = SessionClock::start();
         let mut meta = BTreeMap::from([
             ("pipeline".to_string(), o.pipeline.clone()),
-            ("x2c_version".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+            (
+                "x2c_version".to_string(),
+                env!("CARGO_PKG_VERSION").to_string(),
+            ),
         ]);
         if let Some(h) = &o.host {
             meta.insert("host".into(), h.clone());
@@ -198,6 +203,7 @@ struct Reading {
     camera: FrameReceiver,
     warped: FrameReceiver,
     controls: x2c_shared::bus::Receiver<ControlMsg>,
+    arrivals: x2c_shared::bus::Receiver<ArrivalMsg>,
     truth: x2c_shared::bus::Receiver<GroundTruthMsg>,
     telemetry: Vec<x2c_shared::bus::Receiver<Telemetry>>,
     actuator: x2c_shared::bus::Receiver<ActuatorTelemetry>,
@@ -234,6 +240,7 @@ impl Reading {
             camera: bus.recording_receiver(&names.frames())?,
             warped: bus.recording_receiver(&names.warped())?,
             controls: bus.message_tap_receiver::<ControlMsg>(&names.controls())?,
+            arrivals: bus.message_tap_receiver::<ArrivalMsg>(&names.arrivals())?,
             truth: bus.advisory_receiver::<GroundTruthMsg>(&names.truth())?,
             telemetry,
             actuator: bus.actuator_telemetry_receiver()?,
@@ -272,8 +279,11 @@ impl Reading {
             self.frames(Topic::WarpedFrames, tx);
             while let Ok(Some(c)) = self.controls.try_recv() {
                 self.lose(Topic::Controls, c.stream_id, c.seq);
-                self.progress.input_seen.store(true, Ordering::Relaxed);
                 let _ = tx.send(Item::Control(c, monotonic_ns()));
+            }
+            // Before the ticks too: a tick's arrivals are copied before the tick is published.
+            while let Ok(Some(a)) = self.arrivals.try_recv() {
+                let _ = tx.send(Item::Arrival(a, monotonic_ns()));
             }
             while let Ok(Some(t)) = self.truth.try_recv() {
                 let _ = tx.send(Item::Truth(t, monotonic_ns()));
@@ -308,6 +318,9 @@ impl Reading {
 
     /// True once the input has been stale `until_stale_ms` after some input.
     fn stale_enough(&mut self, t: &TickMsg) -> bool {
+        if t.source().is_some() {
+            self.progress.input_seen.store(true, Ordering::Relaxed);
+        }
         if !t.stale() {
             self.stale_since_ns = None;
             return false;
@@ -345,7 +358,6 @@ impl Reading {
             let pixels = sample.payload()[..len].to_vec();
             drop(sample);
             self.lose(topic, h.stream_id, h.seq);
-            self.progress.input_seen.store(true, Ordering::Relaxed);
             self.progress.queued_bytes.fetch_add(len, Ordering::Relaxed);
             let _ = tx.send(Item::Image {
                 topic,
@@ -377,7 +389,9 @@ fn write(
     for item in items.iter() {
         if failed.is_some() {
             if let Item::Image { pixels, .. } = &item {
-                progress.queued_bytes.fetch_sub(pixels.len(), Ordering::Relaxed);
+                progress
+                    .queued_bytes
+                    .fetch_sub(pixels.len(), Ordering::Relaxed);
             }
             continue; // keep draining, so the reader never waits on a dead writer
         }
@@ -385,7 +399,9 @@ fn write(
             failed = Some(e);
         }
     }
-    let counts = counts.recv_timeout(Duration::from_secs(5)).unwrap_or_default();
+    let counts = counts
+        .recv_timeout(Duration::from_secs(5))
+        .unwrap_or_default();
     if let Some(e) = failed {
         return Err(e.context(format!("writing {}", path.display())));
     }
@@ -402,8 +418,14 @@ fn write(
             end.insert(format!("{k}:{topic}"), n.to_string());
         }
     }
-    end.insert("dropped_total".into(), counts.dropped.values().sum::<u64>().to_string());
-    end.insert("lost_total".into(), counts.lost.values().sum::<u64>().to_string());
+    end.insert(
+        "dropped_total".into(),
+        counts.dropped.values().sum::<u64>().to_string(),
+    );
+    end.insert(
+        "lost_total".into(),
+        counts.lost.values().sum::<u64>().to_string(),
+    );
     end.insert("not_seen".into(), not_seen.join(","));
     end.insert("end_wall_ns".into(), clock.now().to_string());
     file.finish(&end)?;
@@ -443,7 +465,9 @@ fn write_item(
                 t => t,
             };
             encode::raw_image(buf, &header, &pixels, clock.wall_of(stamp), camera);
-            progress.queued_bytes.fetch_sub(pixels.len(), Ordering::Relaxed);
+            progress
+                .queued_bytes
+                .fetch_sub(pixels.len(), Ordering::Relaxed);
             drop(pixels);
             file.write(topic, log_ns, stamp, buf)?;
         }
@@ -451,7 +475,13 @@ fn write_item(
             let stamp = c.stages[Stage::Regress.index()].done_ns;
             file.write(Topic::Controls, log_ns, stamp, &json(encode::control(&c)))?;
         }
-        Item::Tick(t, log_ns) => file.write(Topic::Ticks, log_ns, t.t_ns, &json(encode::tick(&t)))?,
+        Item::Tick(t, log_ns) => {
+            file.write(Topic::Ticks, log_ns, t.t_ns, &json(encode::tick(&t)))?
+        }
+        Item::Arrival(a, log_ns) => {
+            let v = json(encode::arrival(&a));
+            file.write(Topic::Arrivals, log_ns, a.t_ns, &v)?;
+        }
         Item::Truth(t, log_ns) => file.write(Topic::Truth, log_ns, 0, &json(encode::truth(&t)))?,
         Item::Telemetry(t, log_ns) => {
             let stage = Stage::ALL

@@ -9,12 +9,14 @@ use std::time::Duration;
 
 use common::*;
 
-/// `scripts/check_session.py FILE`, parsed.
-fn check(file: &Path) -> serde_json::Value {
+/// `scripts/check_session.py FILE [ARGS]`, parsed.
+fn check_with(file: &Path, args: &[&std::ffi::OsStr]) -> serde_json::Value {
     let out = run_with_timeout(
         {
             let mut c = std::process::Command::new(python());
-            c.arg(repo().join("scripts/check_session.py")).arg(file);
+            c.arg(repo().join("scripts/check_session.py"))
+                .arg(file)
+                .args(args);
             c
         },
         Duration::from_secs(300),
@@ -25,6 +27,10 @@ fn check(file: &Path) -> serde_json::Value {
         String::from_utf8_lossy(&out.stderr)
     );
     last_json_line(&out)
+}
+
+fn check(file: &Path) -> serde_json::Value {
+    check_with(file, &[])
 }
 
 fn ids(v: &serde_json::Value) -> Vec<(u64, u64)> {
@@ -47,14 +53,25 @@ fn a_lossless_demo_session_holds_every_frame_vector_and_tick_and_the_mcap_packag
     let out = run_with_timeout(
         {
             let mut c = x2c();
-            c.args(["demo", "--frames", &frames.to_string(), "--json", "--pipeline", &pipeline])
-                .arg("--mcap")
-                .arg(&file);
+            c.args([
+                "demo",
+                "--frames",
+                &frames.to_string(),
+                "--json",
+                "--pipeline",
+                &pipeline,
+            ])
+            .arg("--mcap")
+            .arg(&file);
             c
         },
         Duration::from_secs(400),
     );
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let report = last_json_line(&out);
     assert_eq!(report["controls_actuated"], frames);
     let rec = &report["video"]["session"];
@@ -62,7 +79,12 @@ fn a_lossless_demo_session_holds_every_frame_vector_and_tick_and_the_mcap_packag
 
     let c = check(&file);
     assert_eq!(c["summary"], true, "{c}");
-    for topic in ["/capture/image", "/warp/image", "/regress/controls", "/capture/truth"] {
+    for topic in [
+        "/capture/image",
+        "/warp/image",
+        "/regress/controls",
+        "/capture/truth",
+    ] {
         let ch = &c["channels"][topic];
         assert_eq!(ch["messages"], frames, "{topic}: {ch}");
         assert_eq!(c["summary_counts"][topic], frames, "{topic}");
@@ -76,7 +98,10 @@ fn a_lossless_demo_session_holds_every_frame_vector_and_tick_and_the_mcap_packag
         assert_eq!(ch["message_encoding"], "json", "{topic}");
         assert_eq!(ch["schema_encoding"], "jsonschema", "{topic}");
     }
-    assert_eq!(c["channels"]["/capture/image"]["schema"], "foxglove.RawImage");
+    assert_eq!(
+        c["channels"]["/capture/image"]["schema"],
+        "foxglove.RawImage"
+    );
     assert_eq!(c["channels"]["/events"]["schema"], "foxglove.Log");
     // The same frames on both image channels and behind the vectors: seq 0..frames of one
     // stream each, nothing left out.
@@ -114,7 +139,11 @@ fn a_lossless_demo_session_holds_every_frame_vector_and_tick_and_the_mcap_packag
         },
         Duration::from_secs(120),
     );
-    assert!(info.status.success(), "{}", String::from_utf8_lossy(&info.stderr));
+    assert!(
+        info.status.success(),
+        "{}",
+        String::from_utf8_lossy(&info.stderr)
+    );
     let i = last_json_line(&info);
     assert_eq!(i["summary"], true);
     assert!(i["cut"].is_null());
@@ -131,12 +160,20 @@ fn a_lossless_demo_session_holds_every_frame_vector_and_tick_and_the_mcap_packag
 }
 
 #[test]
-fn a_recorder_killed_mid_session_leaves_a_file_that_reads_up_to_the_cut_and_a_non_mcap_file_exits_78() {
+fn a_recorder_killed_mid_session_leaves_a_file_that_reads_up_to_the_cut_and_a_non_mcap_file_exits_78(
+) {
     let _machine = machine(Share::Half);
     let pipeline = unique_pipeline("mcap-kill");
     let dir = scratch("mcap-kill");
     // An endless synthetic source: the recorder is killed while the set runs.
-    let cfg = write_config(&dir, &pipeline, &fixture_model("constant-neutral.onnx"), 0, 30.0, "lossless");
+    let cfg = write_config(
+        &dir,
+        &pipeline,
+        &fixture_model("constant-neutral.onnx"),
+        0,
+        30.0,
+        "lossless",
+    );
     let mut up = spawn_up(&cfg);
     let file = dir.join("killed.mcap");
     let mut rec = KillOnDrop(
@@ -170,7 +207,11 @@ fn a_recorder_killed_mid_session_leaves_a_file_that_reads_up_to_the_cut_and_a_no
         },
         Duration::from_secs(120),
     );
-    assert!(info.status.success(), "{}", String::from_utf8_lossy(&info.stderr));
+    assert!(
+        info.status.success(),
+        "{}",
+        String::from_utf8_lossy(&info.stderr)
+    );
     let i = last_json_line(&info);
     assert_eq!(i["summary"], false, "{i}");
     assert!(i["cut"].is_string(), "{i}");
@@ -189,7 +230,30 @@ fn a_recorder_killed_mid_session_leaves_a_file_that_reads_up_to_the_cut_and_a_no
         Duration::from_secs(120),
     );
     let text = String::from_utf8_lossy(&human.stdout);
-    assert!(text.lines().next().unwrap_or("").contains("NO SUMMARY"), "{text}");
+    assert!(
+        text.lines().next().unwrap_or("").contains("NO SUMMARY"),
+        "{text}"
+    );
+
+    // The replay uses what is readable, and says the summary is missing.
+    let replay_out = dir.join("replay.jsonl");
+    let out = run_with_timeout(
+        {
+            let mut c = std::process::Command::new(
+                Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
+            );
+            c.arg("--replay")
+                .arg(&file)
+                .arg("--sink")
+                .arg(format!("jsonl:{}", replay_out.display()));
+            c
+        },
+        Duration::from_secs(300),
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("no summary"), "{stderr}");
+    assert!(link_ticks(&replay_out).len() > 10, "{stderr}");
 
     // A file that is not MCAP: one line, exit 78.
     let not = dir.join("notes.mcap");
@@ -202,9 +266,197 @@ fn a_recorder_killed_mid_session_leaves_a_file_that_reads_up_to_the_cut_and_a_no
         },
         Duration::from_secs(60),
     );
-    assert_eq!(out.status.code(), Some(78), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(
+        out.status.code(),
+        Some(78),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("not an MCAP file"), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `x2c demo --frames N --mcap FILE`, lossless; panics unless it succeeded.
+fn demo_session(pipeline: &str, file: &Path, frames: u64) {
+    let out = run_with_timeout(
+        {
+            let mut c = x2c();
+            c.args([
+                "demo",
+                "--frames",
+                &frames.to_string(),
+                "--pipeline",
+                pipeline,
+            ])
+            .arg("--mcap")
+            .arg(file);
+            c
+        },
+        Duration::from_secs(400),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn a_recorded_session_replays_into_a_set_with_another_model_and_through_the_envelope_alone() {
+    let _machine = machine(Share::Whole);
+    let recorded = unique_pipeline("mcap-rec");
+    let dir = scratch("mcap-replay");
+    let original = dir.join("s.mcap");
+    let frames = 300u64;
+    demo_session(&recorded, &original, frames);
+    let ticks_path = dir.join("recorded-ticks.jsonl");
+    let before = check_with(&original, &["--ticks-out".as_ref(), ticks_path.as_os_str()]);
+
+    // 1. The recorded frames into a set with another model (a constant one): its recorder
+    // subscribes first, then the set starts and plays every frame (lossless).
+    let pipeline = unique_pipeline("mcap-play");
+    let cfg = write_config_with(
+        &dir,
+        &pipeline,
+        &fixture_model("constant-neutral.onnx"),
+        0,
+        30.0,
+        "lossless",
+        "",
+    );
+    let text = std::fs::read_to_string(&cfg)
+        .expect("config")
+        .replace(
+            "source = \"synthetic\"",
+            &format!(
+                "source = \"mcap\"\nmcap = {:?}",
+                original.display().to_string()
+            ),
+        )
+        // The demo's frame size: every stage sizes its memory from the config.
+        .replace("width = 128\nheight = 128", "width = 512\nheight = 512");
+    std::fs::write(&cfg, text).expect("config");
+    let replayed = dir.join("r.mcap");
+    let mut rec = x2c()
+        .args([
+            "record",
+            "--json",
+            "--until-stale-ms",
+            "600",
+            "--pipeline",
+            &pipeline,
+        ])
+        .arg("--mcap")
+        .arg(&replayed)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("x2c record");
+    let mut lines =
+        std::io::BufRead::lines(std::io::BufReader::new(rec.stdout.take().expect("stdout")));
+    let first = lines.next().and_then(Result::ok).unwrap_or_default();
+    assert!(first.contains("\"recording\""), "{first}");
+    let mut up = spawn_up(&cfg);
+    let mut status = None;
+    let ended = wait_until(Duration::from_secs(300), || {
+        status = rec.try_wait().ok().flatten();
+        status.is_some()
+    });
+    if !ended {
+        let _ = rec.kill();
+        panic!("x2c record did not end within 300 s (the replayed set never went stale?)");
+    }
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "x2c record: {status:?}"
+    );
+    down(&pipeline, &mut up);
+    let log = log_lines(&dir.join("actuate.jsonl"));
+    assert_eq!(log.len() as u64, frames, "vectors out of the replayed set");
+    let after = check(&replayed);
+    // The same frames, by id and by pixel, and vectors that name them.
+    let h0 = &before["images"]["/capture/image"]["sha256"];
+    let h1 = &after["images"]["/capture/image"]["sha256"];
+    assert_eq!(h0.as_object().map(|o| o.len()), Some(frames as usize));
+    assert_eq!(h0, h1, "replayed frames differ from the recorded ones");
+    assert_eq!(ids(&before["control_ids"]), ids(&after["control_ids"]));
+    let logged: Vec<(u64, u64)> = log
+        .iter()
+        .map(|v| {
+            (
+                v["stream_id"].as_u64().unwrap_or(0),
+                v["seq"].as_u64().unwrap_or(0),
+            )
+        })
+        .collect();
+    assert_eq!(logged, ids(&before["control_ids"]));
+    assert_ne!(
+        after["channels"]["/regress/controls"],
+        serde_json::Value::Null,
+        "the replayed set's vectors were recorded"
+    );
+
+    // 2. The envelope alone, from the vectors and arrivals of a copy without the tick channel:
+    // the recorded ticks' commands again (same built-in profile, same 50 Hz).
+    let stripped = dir.join("no-ticks.mcap");
+    let out = run_with_timeout(
+        {
+            let mut c = std::process::Command::new(python());
+            c.arg(repo().join("scripts/strip_session.py"))
+                .arg(&original)
+                .arg(&stripped)
+                .args(["--drop", "/actuate/ticks"]);
+            c
+        },
+        Duration::from_secs(300),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(check(&stripped)["channels"]["/actuate/ticks"].is_null());
+    let replay_out = dir.join("replay.jsonl");
+    let out = run_with_timeout(
+        {
+            let mut c = std::process::Command::new(
+                Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
+            );
+            c.arg("--replay")
+                .arg(&stripped)
+                .arg("--sink")
+                .arg(format!("jsonl:{}", replay_out.display()));
+            c
+        },
+        Duration::from_secs(300),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let replay = link_ticks(&replay_out);
+    let names: Vec<&str> = x2c_shared::schema::names().collect();
+    let mut compared = 0;
+    let mut worst = 0.0f64;
+    for line in std::fs::read_to_string(&ticks_path).expect("ticks").lines() {
+        let v: serde_json::Value = serde_json::from_str(line).expect("tick line");
+        let tick = v["tick"].as_u64().expect("tick");
+        let (cmd, _) = replay
+            .get(&tick)
+            .unwrap_or_else(|| panic!("the replay has no tick {tick}"));
+        for (i, n) in names.iter().enumerate() {
+            let live = v["command"][*n].as_f64().expect("value");
+            worst = worst.max((live - cmd[i]).abs());
+        }
+        compared += 1;
+    }
+    assert!(compared as u64 >= frames, "only {compared} ticks recorded");
+    assert!(
+        worst <= 1e-6,
+        "replayed commands differ by up to {worst} over {compared} ticks"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -200,7 +200,7 @@ struct TickStream {
 }
 
 impl TickStream {
-    fn open() -> Result<TickStream, x2c_shared::bus::BusError> {
+    fn open(rate_hz: f64) -> Result<TickStream, x2c_shared::bus::BusError> {
         let bus = x2c_shared::bus::Bus::open(
             &format!("bench-jitter-{}", std::process::id()),
             "x2c-bench-jitter",
@@ -208,7 +208,7 @@ impl TickStream {
             Duration::from_millis(10),
         )?;
         Ok(TickStream {
-            publisher: crate::ticks::TickPublisher::open(&bus)?,
+            publisher: crate::ticks::TickPublisher::open(&bus, rate_hz)?,
             _reader: bus.tick_receiver()?,
             _bus: bus,
         })
@@ -292,7 +292,7 @@ pub fn run(o: &BenchOptions, mut progress: impl FnMut(&Row)) -> Vec<Row> {
             rows.push(r);
             // The same, publishing every tick on the per-tick stream with a reader attached
             // that never reads (the stream overflows safely): what live runs do.
-            match TickStream::open() {
+            match TickStream::open(rate) {
                 Ok(stream) => {
                     let (d, w) = tick_loop(
                         rate,

@@ -15,6 +15,8 @@ pub mod profile;
 pub mod replay;
 pub mod second;
 pub mod service;
+#[cfg(feature = "session")]
+pub mod session_replay;
 pub mod state;
 pub mod status;
 pub mod ticker;

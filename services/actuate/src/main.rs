@@ -14,7 +14,7 @@ use x2c_actuate::link::writer::Sink;
 use x2c_actuate::link::LinkSpec;
 use x2c_actuate::profile::Profile;
 use x2c_actuate::replay::{self, ScriptIo};
-use x2c_actuate::ticker::{self, LoopConfig, VirtualClock};
+use x2c_actuate::ticker::{self, LoopConfig, SkipClock};
 use x2c_actuate::{bench, service};
 use x2c_shared::config::PipelineConfig;
 use x2c_shared::msg::{ControlKind, ControlRequest, Stage};
@@ -32,9 +32,14 @@ struct Cli {
     /// Robot profile (TOML); default: the config's `actuate.profile`, else the built-in one.
     #[arg(long)]
     profile: Option<PathBuf>,
-    /// Replay a JSONL file of control vectors on a virtual clock (as fast as possible).
-    #[arg(long, value_name = "IN.jsonl")]
+    /// Replay a JSONL file of control vectors on a virtual clock (as fast as possible), or a
+    /// session file (`x2c record --mcap`): its recorded vectors on the recorded tick schedule.
+    #[arg(long, value_name = "IN.jsonl|SESSION.mcap")]
     replay: Option<PathBuf>,
+    /// Replay of a session: run this long after its last recorded arrival (the ease to
+    /// neutral once the input stopped).
+    #[arg(long, default_value_t = 2000)]
+    replay_tail_ms: u64,
     /// Replay: where ticks go (repeatable), e.g. `jsonl:OUT.jsonl`, `serial:/dev/pts/3`.
     #[arg(long)]
     sink: Vec<String>,
@@ -186,19 +191,7 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
             Box::new(video),
         ));
     }
-    let parsed = replay::load(input)?;
-    for s in parsed.skipped_lines.iter().take(5) {
-        tracing::info!(detail = %s, "replay: skipped an input line");
-    }
-    if !parsed.unknown_names.is_empty() {
-        tracing::info!(
-            controls = ?parsed.unknown_names,
-            "replay: ignored unknown controls"
-        );
-    }
-    if parsed.lines as usize == parsed.skipped_lines.len() {
-        bail!("replay input {} has no usable line", input.display());
-    }
+    let source = replay_source(cli, input)?;
     let (mut state, start) = match &cli.state {
         Some(p) => {
             let (sf, start, _) = service::open_state(p, &profile, false)?;
@@ -216,10 +209,10 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
         smoothing_ms: cli.smoothing_ms,
     };
     let mut env = Envelope::new((*profile).clone(), cfg, start);
-    let mut io = ScriptIo::new(parsed.events, parsed.last_ns, false);
-    let mut clock = VirtualClock {
-        now_ns: parsed.first_ns,
-    };
+    let first_ns = source.start_ns;
+    let lines = source.lines;
+    let mut io = ScriptIo::new(source.events, source.end_ns, false);
+    let mut clock = SkipClock::new(first_ns, source.skips);
     let report = ticker::run(
         &mut env,
         &mut clock,
@@ -228,7 +221,7 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
         state.as_mut(),
         LoopConfig {
             rate_hz,
-            start_ns: Some(parsed.first_ns),
+            start_ns: Some(first_ns),
             stop_ease_ns: 0,
             idle_margin_ns: 0,
         },
@@ -241,8 +234,8 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
         bail!("replay: {}", failed.join("; "));
     }
     tracing::info!(
-        lines = parsed.lines,
-        skipped_lines = parsed.skipped_lines.len(),
+        input = %source.what,
+        lines,
         ticks = report.ticks,
         rate_hz,
         rejected_for_time_stamp = io.rejected,
@@ -250,6 +243,91 @@ fn run_replay(cli: &Cli, input: &std::path::Path) -> Result<()> {
         "replay: done"
     );
     Ok(())
+}
+
+/// The replay's input, whichever file it came from: events at their arrival times, the loop's
+/// first deadline, the deadline it runs to, the deadlines it skips.
+struct ReplaySource {
+    events: Vec<(u64, x2c_actuate::envelope::Event)>,
+    start_ns: u64,
+    end_ns: u64,
+    skips: std::collections::HashMap<u64, u64>,
+    /// Input records used (JSONL lines; session: vectors, e-stops and resets).
+    lines: u64,
+    what: String,
+}
+
+/// A session file (MCAP's magic bytes) or JSONL lines.
+fn replay_source(cli: &Cli, input: &std::path::Path) -> Result<ReplaySource> {
+    let mut head = [0u8; 8];
+    let is_mcap = std::fs::File::open(input)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
+        .is_ok()
+        && head == *b"\x89MCAP0\r\n";
+    if is_mcap {
+        return session_source(cli, input);
+    }
+    let parsed = replay::load(input)?;
+    for s in parsed.skipped_lines.iter().take(5) {
+        tracing::info!(detail = %s, "replay: skipped an input line");
+    }
+    if !parsed.unknown_names.is_empty() {
+        tracing::info!(
+            controls = ?parsed.unknown_names,
+            "replay: ignored unknown controls"
+        );
+    }
+    if parsed.lines as usize == parsed.skipped_lines.len() {
+        bail!("replay input {} has no usable line", input.display());
+    }
+    Ok(ReplaySource {
+        start_ns: parsed.first_ns,
+        end_ns: parsed.last_ns,
+        lines: parsed.lines - parsed.skipped_lines.len() as u64,
+        events: parsed.events,
+        skips: Default::default(),
+        what: "jsonl".into(),
+    })
+}
+
+#[cfg(feature = "session")]
+fn session_source(cli: &Cli, input: &std::path::Path) -> Result<ReplaySource> {
+    let s = x2c_actuate::session_replay::load(input, cli.replay_tail_ms * 1_000_000)?;
+    if let Some(cut) = &s.cut {
+        tracing::warn!(file = %input.display(), cut = %cut,
+            "the session file has no summary (cut short): replaying what is readable up to the cut");
+    }
+    if !s.saw_start {
+        tracing::warn!(
+            "the recording attached to a running actuator (no first tick in the file): the replay starts from neutral at its first recorded deadline, and may differ from the live commands until the two have converged"
+        );
+    }
+    if s.missing_vectors > 0 || s.other_actuators > 0 {
+        tracing::warn!(missing_vectors = s.missing_vectors, other_actuators = s.other_actuators,
+            "replay: arrivals left out (their vector is not in the file, or another actuator process took them)");
+    }
+    tracing::info!(
+        vectors = s.vectors,
+        pid = s.pid,
+        skips = s.skips.len(),
+        "replay: session"
+    );
+    Ok(ReplaySource {
+        lines: s.events.len() as u64,
+        events: s.events,
+        start_ns: s.start_ns,
+        end_ns: s.end_ns,
+        skips: s.skips,
+        what: format!("session {}", input.display()),
+    })
+}
+
+#[cfg(not(feature = "session"))]
+fn session_source(_cli: &Cli, input: &std::path::Path) -> Result<ReplaySource> {
+    bail!(
+        "{} is a session file (MCAP): this x2c-actuate was built without sessions (`--features session`; `make build` has them)",
+        input.display()
+    )
 }
 
 fn send_estop(config: &std::path::Path, estop: bool) -> Result<()> {

@@ -425,6 +425,23 @@ impl Io for LiveIo<'_> {
         // Every control vector this tick took (one line each in the log), followed or not: the
         // tick stream's running count, so a recorder knows which vectors no tick shows.
         let taken = self.batch.iter().filter(|m| m.is_some()).count() as u64;
+        if let Some(t) = self.ticks.as_mut() {
+            let took: Vec<crate::ticks::Taken> = consumed
+                .iter()
+                .zip(&self.batch)
+                .filter_map(|((e, _), meta)| match (e, meta) {
+                    (Event::Sample(_), Some(m)) => Some(crate::ticks::Taken::Vector {
+                        id: FrameId::new(m.stream_id, m.seq),
+                        capture_ns: m.capture_ns,
+                        recv_ns: m.recv_ns,
+                    }),
+                    (Event::EStop, _) => Some(crate::ticks::Taken::EStop),
+                    (Event::Reset, _) => Some(crate::ticks::Taken::Reset),
+                    _ => None,
+                })
+                .collect();
+            t.arrivals(out, &took);
+        }
         if let Err(e) = self.log_batch(out, consumed) {
             // The log is not the robot: report once, keep the robot's frames flowing.
             if self.error.is_none() {
@@ -592,7 +609,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         &s.link.describe(),
         how == "cold",
     );
-    let rt_ticks = tick_stream(rt);
+    let rt_ticks = tick_stream(rt, s.envelope.rate_hz);
     let mut sinks = vec![Sink::Threaded(writer)];
     let mut clock = MonotonicClock::new(spin);
     let cfg = loop_config(&s);
@@ -708,8 +725,8 @@ struct StartEvent<'a> {
 }
 
 /// The per-tick command stream; the loop runs without it (and says so) when it cannot open.
-fn tick_stream(rt: &StageRuntime) -> Option<crate::ticks::TickPublisher> {
-    match crate::ticks::TickPublisher::open(&rt.bus) {
+fn tick_stream(rt: &StageRuntime, rate_hz: f64) -> Option<crate::ticks::TickPublisher> {
+    match crate::ticks::TickPublisher::open(&rt.bus, rate_hz) {
         Ok(tx) => Some(tx),
         Err(e) => {
             tracing::warn!(error = %e, "per-tick command stream unavailable");

@@ -112,6 +112,38 @@ impl Clock for VirtualClock {
     }
 }
 
+/// A virtual clock that jumps to each deadline, and past the ones the live loop skipped: after
+/// the tick before a skip it reads just past the deadline after it, so the tick loop skips
+/// exactly as many deadlines as it did live (`ticker::run`'s rule: more than a period late).
+#[derive(Debug)]
+pub struct SkipClock {
+    now_ns: u64,
+    /// The deadline before each skip -> the deadline after it.
+    skips: std::collections::HashMap<u64, u64>,
+}
+
+impl SkipClock {
+    pub fn new(start_ns: u64, skips: std::collections::HashMap<u64, u64>) -> SkipClock {
+        SkipClock {
+            now_ns: start_ns,
+            skips,
+        }
+    }
+}
+
+impl Clock for SkipClock {
+    fn now_ns(&mut self) -> u64 {
+        if let Some(&after) = self.skips.get(&self.now_ns) {
+            self.now_ns = after + 1;
+        }
+        self.now_ns
+    }
+    fn wait_until(&mut self, deadline_ns: u64) -> u64 {
+        self.now_ns = self.now_ns.max(deadline_ns);
+        self.now_ns
+    }
+}
+
 /// What the loop should do after a tick.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Flow {
@@ -223,5 +255,30 @@ pub fn run<C: Clock, I: Io>(
             report.missed += skip;
             k += skip;
         }
+    }
+}
+
+#[cfg(test)]
+mod skip_tests {
+    use super::*;
+
+    #[test]
+    fn the_clock_skips_where_the_live_loop_did() {
+        // Period 10: after the tick at 30 the live loop skipped 2 deadlines (40, 50): next 60.
+        let mut c = SkipClock::new(0, std::collections::HashMap::from([(30, 60)]));
+        let period = 10u64;
+        let (mut k, mut deadlines) = (0u64, Vec::new());
+        while deadlines.len() < 6 {
+            let d = k * period;
+            c.wait_until(d);
+            deadlines.push(d);
+            k += 1;
+            // ticker::run's skip rule.
+            let (now, next) = (c.now_ns(), k * period);
+            if now > next + period {
+                k += (now - next) / period;
+            }
+        }
+        assert_eq!(deadlines, vec![0, 10, 20, 30, 60, 70]);
     }
 }

@@ -7,6 +7,8 @@
 
 pub mod camera;
 pub mod folder;
+#[cfg(feature = "session")]
+pub mod mcap;
 pub mod performer;
 pub mod synthetic;
 pub mod twin;
@@ -39,6 +41,12 @@ pub trait FrameSource {
     }
     /// Number of frames a finite source has (None = endless).
     fn len(&self) -> Option<u64>;
+    /// A recorded frame's id and its time from the recording's first frame (ns): the frame is
+    /// sent with that id, at that time (`fps = 0`: as fast as the set takes them). None: the
+    /// stage numbers and paces the frames itself.
+    fn recorded(&self, _index: u64) -> Option<(x2c_shared::frame_id::FrameId, u64)> {
+        None
+    }
 }
 
 /// Builds the configured source.
@@ -64,6 +72,13 @@ pub fn make_source(cfg: &CaptureSection) -> Result<Box<dyn FrameSource>> {
             )
         }
         SourceKind::Camera => camera::open(cfg)?,
+        SourceKind::Mcap => {
+            let path = cfg
+                .mcap
+                .as_ref()
+                .context("capture.mcap is required for source = \"mcap\"")?;
+            mcap_source(path, cfg.width, cfg.height)?
+        }
         SourceKind::Video => {
             let path = cfg
                 .video
@@ -78,6 +93,21 @@ pub fn make_source(cfg: &CaptureSection) -> Result<Box<dyn FrameSource>> {
             )?)
         }
     })
+}
+
+#[cfg(feature = "session")]
+fn mcap_source(path: &std::path::Path, width: u32, height: u32) -> Result<Box<dyn FrameSource>> {
+    Ok(Box::new(mcap::McapSource::open(path, width, height)?))
+}
+
+/// Why `source = "mcap"` cannot run in this build.
+#[derive(Debug, thiserror::Error)]
+#[error("source = \"mcap\" needs the `session` feature of x2c-capture (`make build` has it; `cargo build --release --features x2c-capture/session`)")]
+pub struct NoSessions;
+
+#[cfg(not(feature = "session"))]
+fn mcap_source(_path: &std::path::Path, _width: u32, _height: u32) -> Result<Box<dyn FrameSource>> {
+    Err(NoSessions.into())
 }
 
 /// A stream id that differs each time a capture process starts.
@@ -104,8 +134,8 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
     let names = rt.bus.names().clone();
     let tx = rt.recorded_frame_sender(&names.frames(), len)?;
     let truth_tx = rt.bus.advisory_sender::<GroundTruthMsg>(&names.truth())?;
-    let stream_id = new_stream_id();
-    rt.telemetry.stream_id = stream_id;
+    let own_stream = new_stream_id();
+    rt.telemetry.stream_id = source.recorded(0).map_or(own_stream, |r| r.0.stream);
     rt.set_state(StageState::Ready);
     if !wait_for_consumer(rt, || tx.consumers() > 0) {
         return Ok(());
@@ -132,9 +162,14 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         if limit.is_some_and(|n| seq >= n) {
             break;
         }
-        if period_ns > 0 {
-            sleep_until_ns(start_ns + seq * period_ns);
+        let recorded = source.recorded(seq);
+        match recorded {
+            Some((_, offset_ns)) if period_ns > 0 => sleep_until_ns(start_ns + offset_ns),
+            Some(_) => {}
+            None if period_ns > 0 => sleep_until_ns(start_ns + seq * period_ns),
+            None => {}
         }
+        let (stream_id, frame_seq) = recorded.map_or((own_stream, seq), |r| (r.0.stream, r.0.seq));
         let is_last = limit.is_some_and(|n| seq + 1 == n);
         let mut produced = true;
         let t0 = monotonic_ns();
@@ -148,7 +183,7 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
             };
             *hdr = FrameHeader {
                 stream_id,
-                seq,
+                seq: frame_seq,
                 capture_ns: t0,
                 stages,
                 width: w,
@@ -162,13 +197,13 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
         if let Some(values) = source.truth(seq) {
             truth_tx.send(GroundTruthMsg {
                 stream_id,
-                seq,
+                seq: frame_seq,
                 values,
             })?;
         }
         let t = &mut rt.telemetry;
         t.frames_out += 1;
-        t.last_seq = seq;
+        t.last_seq = frame_seq;
         t.undelivered = tx.undelivered();
         rt.compute.record_ns(monotonic_ns() - t0);
         seq += 1;
@@ -188,11 +223,26 @@ pub fn run(rt: &mut StageRuntime) -> Result<()> {
 /// missing or holds no frames, a camera source in a build without the `camera` feature. A
 /// camera that is absent or busy, or ffmpeg failing, may pass.
 pub fn is_permanent(e: &(dyn std::error::Error + 'static)) -> bool {
-    matches!(
-        e.downcast_ref::<video::VideoError>(),
-        Some(video::VideoError::Missing { .. } | video::VideoError::Empty { .. })
-    ) || matches!(
-        e.downcast_ref::<camera::CameraError>(),
-        Some(camera::CameraError::NotBuilt)
-    )
+    e.is::<NoSessions>()
+        || is_permanent_session(e)
+        || matches!(
+            e.downcast_ref::<video::VideoError>(),
+            Some(video::VideoError::Missing { .. } | video::VideoError::Empty { .. })
+        )
+        || matches!(
+            e.downcast_ref::<camera::CameraError>(),
+            Some(camera::CameraError::NotBuilt)
+        )
+}
+
+#[cfg(feature = "session")]
+fn is_permanent_session(e: &(dyn std::error::Error + 'static)) -> bool {
+    e.is::<mcap::McapSourceError>()
+        || e.downcast_ref::<x2c_session::SessionError>()
+            .is_some_and(x2c_session::SessionError::is_permanent)
+}
+
+#[cfg(not(feature = "session"))]
+fn is_permanent_session(_e: &(dyn std::error::Error + 'static)) -> bool {
+    false
 }

@@ -55,6 +55,11 @@ impl ServiceNames {
     pub fn ticks(&self) -> String {
         self.topic("ticks")
     }
+    /// What each actuator tick took (`msg::ArrivalMsg`); only its recording copy exists
+    /// (`recording(arrivals)`, `bus::MessageTap`).
+    pub fn arrivals(&self) -> String {
+        self.topic("arrivals")
+    }
     /// The recording side channel of frame service `data` (`frames`, `warped`): a copy of each
     /// frame, written only while it has a subscriber.
     pub fn recording(data: &str) -> String {

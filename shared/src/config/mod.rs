@@ -78,6 +78,11 @@ pub enum SourceKind {
     /// runs its whole loop without hardware. Each frame's rendered command goes on the truth
     /// service.
     Twin,
+    /// The captured frames of a recorded session (`x2c record --mcap`, `capture.mcap`), with
+    /// their recorded frame ids and ground truth, at their recorded times (`fps = 0`: as fast
+    /// as the set takes them): a new model runs on exactly a recorded session's input. Needs
+    /// the `session` cargo feature of x2c-capture (`make build` has it).
+    Mcap,
 }
 
 /// How the synthetic performer looks.
@@ -130,6 +135,9 @@ pub struct CaptureSection {
     /// frame on as fast as the pipeline takes them.
     #[serde(default)]
     pub video: Option<PathBuf>,
+    /// Mcap: the session file whose captured frames to play (required with `source = "mcap"`).
+    #[serde(default)]
+    pub mcap: Option<PathBuf>,
     /// Performer: a folder of animation files (`*.json`, name order, see x2c-sim's `anim`);
     /// absent = endless generated animations. With a folder, `loop` repeats it.
     #[serde(default)]
@@ -556,6 +564,7 @@ impl CaptureSection {
             device: None,
             pixel_format: None,
             video: None,
+            mcap: None,
             animations: None,
             look: PerformerLook::default(),
             seed: 0,
@@ -663,6 +672,7 @@ impl PipelineConfig {
         }
         for p in [
             cfg.capture.video.as_mut(),
+            cfg.capture.mcap.as_mut(),
             cfg.capture.animations.as_mut(),
             cfg.warp.bundle.as_mut(),
             cfg.warp.source_image.as_mut(),
@@ -676,6 +686,11 @@ impl PipelineConfig {
         if cfg.capture.source == SourceKind::Video && cfg.capture.video.is_none() {
             return Err(invalid(
                 "key `capture.video` is required when `capture.source = \"video\"`".into(),
+            ));
+        }
+        if cfg.capture.source == SourceKind::Mcap && cfg.capture.mcap.is_none() {
+            return Err(invalid(
+                "key `capture.mcap` is required when `capture.source = \"mcap\"`".into(),
             ));
         }
         if cfg.warp.mode == WarpMode::Liveportrait && cfg.warp.bundle.is_none() {
