@@ -38,11 +38,13 @@ fi
 # Sessions (MCAP): the tests read what `x2c record --mcap` wrote with the field's own reader
 # (`mcap`, which brings zstandard and lz4) and check each message against its channel's JSON
 # Schema (`jsonschema`). Pinned; installed here, never at test time.
+# The live view's test client speaks the Foxglove WebSocket protocol on `websockets`.
 MCAP_PY=1.6.0
 JSONSCHEMA_PY=4.26.0
-if ! "$venv/bin/python" -c "import mcap, jsonschema, importlib.metadata as m; assert m.version('mcap') == '$MCAP_PY'; assert jsonschema.__version__ == '$JSONSCHEMA_PY'" 2>/dev/null; then
-  echo "setup: installing Python packages (mcap==$MCAP_PY, jsonschema==$JSONSCHEMA_PY)"
-  "$venv/bin/pip" install -q --disable-pip-version-check "mcap==$MCAP_PY" "jsonschema==$JSONSCHEMA_PY"
+WEBSOCKETS_PY=15.0.1
+if ! "$venv/bin/python" -c "import mcap, jsonschema, websockets, importlib.metadata as m; assert m.version('mcap') == '$MCAP_PY'; assert jsonschema.__version__ == '$JSONSCHEMA_PY'; assert websockets.__version__ == '$WEBSOCKETS_PY'" 2>/dev/null; then
+  echo "setup: installing Python packages (mcap==$MCAP_PY, jsonschema==$JSONSCHEMA_PY, websockets==$WEBSOCKETS_PY)"
+  "$venv/bin/pip" install -q --disable-pip-version-check "mcap==$MCAP_PY" "jsonschema==$JSONSCHEMA_PY" "websockets==$WEBSOCKETS_PY"
 fi
 
 lib="$state/lib/libonnxruntime.so"

@@ -419,11 +419,16 @@ pub struct MonitorArgs {
     /// With --json: print one object, then exit.
     #[arg(long, requires = "json")]
     pub once: bool,
+    #[command(flatten)]
+    pub live: crate::session::FoxgloveArgs,
 }
 
 /// `x2c monitor`: the terminal UI, or JSON lines for scripts.
 pub fn cli(a: MonitorArgs) -> Result<()> {
     let t = a.target.resolve()?;
+    if let Some(addr) = a.live.foxglove {
+        return crate::session::serve_live(&t, &a.live, addr);
+    }
     if a.json {
         run_json(&t, a.once)
     } else {

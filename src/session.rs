@@ -49,6 +49,7 @@ pub fn is_permanent(e: &(dyn std::error::Error + 'static)) -> bool {
     {
         e.downcast_ref::<x2c_session::SessionError>()
             .is_some_and(x2c_session::SessionError::is_permanent)
+            || e.is::<live::LiveError>()
     }
     #[cfg(not(feature = "session"))]
     {
@@ -190,3 +191,59 @@ impl SessionRecorder {
 
 #[cfg(feature = "session")]
 mod imp;
+#[cfg(feature = "session")]
+pub mod live;
+
+/// `x2c monitor --foxglove`'s flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FoxgloveArgs {
+    /// Serve the pipeline live over the Foxglove WebSocket protocol on this address (Foxglove,
+    /// Lichtblick): the channels and schemas of a session file, read-only. Port 0: any free
+    /// port (printed).
+    #[arg(long, value_name = "ADDR:PORT")]
+    pub foxglove: Option<std::net::SocketAddr>,
+    /// With --foxglove: serve on an address that is not loopback.
+    #[arg(long, requires = "foxglove")]
+    pub allow_remote: bool,
+    /// With --foxglove: also serve the captured and warped frames (loopback only: they show a
+    /// person's face).
+    #[arg(long, requires = "foxglove")]
+    pub frames: bool,
+}
+
+/// `x2c monitor --foxglove ADDR`: serves until Ctrl-C; prints `{"event":"serving","address":..}`
+/// once it listens.
+#[cfg(feature = "session")]
+pub fn serve_live(
+    t: &crate::status::Target,
+    a: &FoxgloveArgs,
+    addr: std::net::SocketAddr,
+) -> Result<()> {
+    let o = live::LiveOptions {
+        addr,
+        allow_remote: a.allow_remote,
+        frames: a.frames,
+    };
+    crate::supervisor::install_signal_handlers();
+    live::serve(
+        &t.pipeline,
+        t.host.as_deref(),
+        &o,
+        crate::supervisor::signalled,
+        |bound| {
+            crate::report::line(
+                serde_json::json!({"event": "serving", "address": bound.to_string(), "protocol": live::SUBPROTOCOL}),
+            )
+        },
+    )
+}
+
+/// Without the `session` feature: no live view.
+#[cfg(not(feature = "session"))]
+pub fn serve_live(
+    _t: &crate::status::Target,
+    _a: &FoxgloveArgs,
+    _addr: std::net::SocketAddr,
+) -> Result<()> {
+    Err(NoSessions.into())
+}

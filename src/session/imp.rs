@@ -21,8 +21,8 @@ use x2c_shared::time::monotonic_ns;
 use super::{SessionReport, QUEUE_BYTES};
 use crate::record::RecordOptions;
 
-/// One message on its way from the reader to the writer.
-enum Item {
+/// One message on its way from the reader to the writer (or the live server).
+pub(super) enum Item {
     Image {
         topic: Topic,
         header: FrameHeader,
@@ -41,7 +41,7 @@ enum Item {
 /// What the reader counts while it runs (read by the recorder's owner and, at the end, the
 /// writer's end record).
 #[derive(Default)]
-struct Progress {
+pub(super) struct Progress {
     ticks_seen: AtomicU64,
     /// A tick followed a vector: the robot has had input (for `until_stale_ms`, which counts
     /// from then: an actuator is stale from its start until the first vector comes).
@@ -99,7 +99,8 @@ impl SessionRecorder {
             std::thread::Builder::new()
                 .name("session-reader".into())
                 .spawn(move || {
-                    let r = Reading::open(&pipeline, host.as_deref(), until_stale_ms, progress);
+                    let r =
+                        Reading::open(&pipeline, host.as_deref(), until_stale_ms, true, progress);
                     let mut r = match r {
                         Ok(r) => r,
                         Err(e) => {
@@ -197,11 +198,13 @@ impl Gaps {
 }
 
 /// The reader's ports and state (on its own thread: iceoryx2 ports stay where they were made).
-struct Reading {
+pub(super) struct Reading {
     _bus: Bus,
     ticks: x2c_shared::bus::Receiver<TickMsg>,
-    camera: FrameReceiver,
-    warped: FrameReceiver,
+    /// The recording side channels of the frames; None when frames are not wanted (the live
+    /// view without `--frames`): then nothing is subscribed there, and no stage copies a frame.
+    camera: Option<FrameReceiver>,
+    warped: Option<FrameReceiver>,
     controls: x2c_shared::bus::Receiver<ControlMsg>,
     arrivals: x2c_shared::bus::Receiver<ArrivalMsg>,
     truth: x2c_shared::bus::Receiver<GroundTruthMsg>,
@@ -217,10 +220,11 @@ struct Reading {
 }
 
 impl Reading {
-    fn open(
+    pub(super) fn open(
         pipeline: &str,
         host: Option<&str>,
         until_stale_ms: Option<u64>,
+        frames: bool,
         progress: Arc<Progress>,
     ) -> Result<Reading> {
         let bus = Bus::open_on(
@@ -237,8 +241,12 @@ impl Reading {
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Reading {
             ticks: bus.tick_receiver()?,
-            camera: bus.recording_receiver(&names.frames())?,
-            warped: bus.recording_receiver(&names.warped())?,
+            camera: frames
+                .then(|| bus.recording_receiver(&names.frames()))
+                .transpose()?,
+            warped: frames
+                .then(|| bus.recording_receiver(&names.warped()))
+                .transpose()?,
             controls: bus.message_tap_receiver::<ControlMsg>(&names.controls())?,
             arrivals: bus.message_tap_receiver::<ArrivalMsg>(&names.arrivals())?,
             truth: bus.advisory_receiver::<GroundTruthMsg>(&names.truth())?,
@@ -271,7 +279,7 @@ impl Reading {
 
     /// Wakes on every tick (the actuator's 50 Hz is the reader's clock; 10 ms at most without
     /// one) and drains every channel, until `stop` or the input has been stale long enough.
-    fn run(&mut self, tx: &Sender<Item>, stop: &AtomicBool, done: &Sender<()>) {
+    pub(super) fn run(&mut self, tx: &Sender<Item>, stop: &AtomicBool, done: &Sender<()>) {
         while !stop.load(Ordering::Relaxed) {
             self.ticks.wait(Duration::from_millis(10));
             // Frames and vectors first: a tick that follows a vector comes after it.
@@ -334,10 +342,10 @@ impl Reading {
     fn frames(&mut self, topic: Topic, tx: &Sender<Item>) {
         loop {
             let rx = match topic {
-                Topic::CaptureFrames => &self.camera,
-                _ => &self.warped,
+                Topic::CaptureFrames => self.camera.as_ref(),
+                _ => self.warped.as_ref(),
             };
-            let Ok(Some(sample)) = rx.try_recv() else {
+            let Some(Ok(Some(sample))) = rx.map(FrameReceiver::try_recv) else {
                 return;
             };
             let h = *sample.user_header();
@@ -447,8 +455,23 @@ fn write_item(
     item: Item,
     progress: &Progress,
 ) -> Result<()> {
+    let (topic, log_ns, publish_ns) = encode_item(clock, buf, item, progress);
+    file.write(topic, log_ns, publish_ns, buf)?;
+    Ok(())
+}
+
+/// An item as its channel's JSON, into `buf`: (topic, log time, publish time), both monotonic.
+pub(super) fn encode_item(
+    clock: &SessionClock,
+    buf: &mut Vec<u8>,
+    item: Item,
+    progress: &Progress,
+) -> (Topic, u64, u64) {
     use x2c_session::encode;
-    let json = |v: serde_json::Value| serde_json::to_vec(&v).unwrap_or_default();
+    fn json(buf: &mut Vec<u8>, v: serde_json::Value) {
+        buf.clear();
+        let _ = serde_json::to_writer(&mut *buf, &v);
+    }
     match item {
         Item::Image {
             topic,
@@ -468,38 +491,44 @@ fn write_item(
             progress
                 .queued_bytes
                 .fetch_sub(pixels.len(), Ordering::Relaxed);
-            drop(pixels);
-            file.write(topic, log_ns, stamp, buf)?;
+            (topic, log_ns, stamp)
         }
         Item::Control(c, log_ns) => {
-            let stamp = c.stages[Stage::Regress.index()].done_ns;
-            file.write(Topic::Controls, log_ns, stamp, &json(encode::control(&c)))?;
+            json(buf, encode::control(&c));
+            (
+                Topic::Controls,
+                log_ns,
+                c.stages[Stage::Regress.index()].done_ns,
+            )
         }
         Item::Tick(t, log_ns) => {
-            file.write(Topic::Ticks, log_ns, t.t_ns, &json(encode::tick(&t)))?
+            json(buf, encode::tick(&t));
+            (Topic::Ticks, log_ns, t.t_ns)
         }
         Item::Arrival(a, log_ns) => {
-            let v = json(encode::arrival(&a));
-            file.write(Topic::Arrivals, log_ns, a.t_ns, &v)?;
+            json(buf, encode::arrival(&a));
+            (Topic::Arrivals, log_ns, a.t_ns)
         }
-        Item::Truth(t, log_ns) => file.write(Topic::Truth, log_ns, 0, &json(encode::truth(&t)))?,
+        Item::Truth(t, log_ns) => {
+            json(buf, encode::truth(&t));
+            (Topic::Truth, log_ns, 0)
+        }
         Item::Telemetry(t, log_ns) => {
             let stage = Stage::ALL
                 .iter()
                 .copied()
                 .find(|s| s.index() as u32 == t.stage)
                 .unwrap_or(Stage::Capture);
-            let v = json(encode::telemetry(&t));
-            file.write(Topic::Telemetry(stage), log_ns, t.published_ns, &v)?;
+            json(buf, encode::telemetry(&t));
+            (Topic::Telemetry(stage), log_ns, t.published_ns)
         }
         Item::Actuator(t, log_ns) => {
-            let v = json(encode::actuator(&t));
-            file.write(Topic::ActuatorTelemetry, log_ns, t.published_ns, &v)?;
+            json(buf, encode::actuator(&t));
+            (Topic::ActuatorTelemetry, log_ns, t.published_ns)
         }
         Item::Event(e, log_ns) => {
-            let v = json(encode::event(&e, clock.wall_of(e.t_ns)));
-            file.write(Topic::Events, log_ns, e.t_ns, &v)?;
+            json(buf, encode::event(&e, clock.wall_of(e.t_ns)));
+            (Topic::Events, log_ns, e.t_ns)
         }
     }
-    Ok(())
 }

@@ -460,3 +460,121 @@ fn a_recorded_session_replays_into_a_set_with_another_model_and_through_the_enve
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_live_view_speaks_foxglove_websocket_read_only_and_frames_stay_on_loopback() {
+    let _machine = machine(Share::Half);
+    let pipeline = unique_pipeline("foxglove");
+    let dir = scratch("foxglove");
+    let cfg = write_config(
+        &dir,
+        &pipeline,
+        &fixture_model("constant-neutral.onnx"),
+        0,
+        30.0,
+        "lossless",
+    );
+    let mut up = spawn_up(&cfg);
+    let mut server = KillOnDrop(
+        x2c()
+            .args([
+                "monitor",
+                "--pipeline",
+                &pipeline,
+                "--foxglove",
+                "127.0.0.1:0",
+            ])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("x2c monitor --foxglove"),
+    );
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(
+        server.0.stdout.take().expect("stdout"),
+    ));
+    let first = lines.next().and_then(Result::ok).unwrap_or_default();
+    let serving: serde_json::Value =
+        serde_json::from_str(&first).unwrap_or_else(|e| panic!("{e}: {first}"));
+    let addr = serving["address"].as_str().expect("address").to_string();
+    let out = run_with_timeout(
+        {
+            let mut c = std::process::Command::new(python());
+            c.arg(repo().join("scripts/foxglove_client.py"))
+                .arg(format!("ws://{addr}"))
+                .args([
+                    "--topic",
+                    "/regress/controls",
+                    "--topic",
+                    "/actuate/ticks",
+                    "--count",
+                    "100",
+                ]);
+            c
+        },
+        Duration::from_secs(300),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let c = last_json_line(&out);
+    assert_eq!(c["subprotocol"], "foxglove.websocket.v1");
+    assert_eq!(
+        c["server_info"]["capabilities"],
+        serde_json::json!([]),
+        "{c}"
+    );
+    assert_eq!(c["channels"]["/regress/controls"], "x2c.ControlVector");
+    assert_eq!(c["channels"]["/actuate/ticks"], "x2c.Tick");
+    assert!(
+        c["channels"]["/capture/image"].is_null(),
+        "frames served without --frames"
+    );
+    for t in ["/regress/controls", "/actuate/ticks"] {
+        assert!(c["received"][t].as_u64().unwrap_or(0) >= 100, "{t}: {c}");
+        assert_eq!(c["invalid"][t], 0, "{t}");
+    }
+    assert_eq!(c["bad_frames"], 0);
+    assert_eq!(c["timestamps_monotonic"], true);
+    let refusals = c["publish_refusals"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    assert_eq!(refusals.len(), 3, "{c}");
+    for r in &refusals {
+        assert_eq!(r["level"], 2, "{r}");
+        assert!(
+            r["message"].as_str().unwrap_or("").contains("read-only"),
+            "{r}"
+        );
+    }
+    // SAFETY: kill(2) on a pid this test started.
+    unsafe { libc::kill(server.id() as i32, libc::SIGTERM) };
+    assert!(wait_until(Duration::from_secs(60), || matches!(
+        server.try_wait(),
+        Ok(Some(_))
+    )));
+    down(&pipeline, &mut up);
+
+    // Refused before anything is opened: frames off loopback (even with --allow-remote), and
+    // any address off loopback without --allow-remote.
+    for args in [
+        vec!["--foxglove", "0.0.0.0:0", "--allow-remote", "--frames"],
+        vec!["--foxglove", "0.0.0.0:0", "--frames"],
+        vec!["--foxglove", "0.0.0.0:0"],
+    ] {
+        let out = run_with_timeout(
+            {
+                let mut c = x2c();
+                c.args(["monitor", "--pipeline", &pipeline]).args(&args);
+                c
+            },
+            Duration::from_secs(60),
+        );
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(78), "{args:?}: {err}");
+        assert!(err.contains("loopback"), "{args:?}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
