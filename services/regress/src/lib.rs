@@ -81,6 +81,8 @@ struct Controls {
     /// The recording copy (`controls/rec`) for `x2c record --mcap`: None when the service could
     /// not be opened (a failure here costs the recording, never the stage).
     rec: Option<MessageTap<ControlMsg>>,
+    /// The vectors sent since the last [`Controls::copy_to_recorder`].
+    to_copy: Vec<ControlMsg>,
 }
 
 /// The monitor's image view, at most one thumbnail per `PREVIEW_PERIOD_NS`.
@@ -117,6 +119,7 @@ impl Regressor {
                 model_id,
                 tx,
                 rec,
+                to_copy: Vec::new(),
             },
             preview: Preview {
                 tx: preview,
@@ -165,6 +168,9 @@ impl Regressor {
                 rx.wait(CONSUMER_FIRST);
                 drain_now = true;
             }
+            // After the consumer had its CPU, as the preview (below): a recorder's copy never
+            // stands between the vector and the actuator.
+            controls.copy_to_recorder();
             preview.send(held.take());
             if finished {
                 rt.set_state(StageState::Finished);
@@ -178,6 +184,15 @@ impl Regressor {
 }
 
 impl Controls {
+    /// The recording copies of the vectors sent since the last call (`controls/rec`).
+    fn copy_to_recorder(&mut self) {
+        if let Some(rec) = &self.rec {
+            for m in self.to_copy.drain(..) {
+                rec.copy(m);
+            }
+        }
+    }
+
     /// Runs the model on one warped frame and sends its control vector, with this stage's
     /// times added to the frame's.
     fn regress(&mut self, rt: &mut StageRuntime, sample: &FrameSample, recv_ns: u64) -> Result<()> {
@@ -205,9 +220,8 @@ impl Controls {
             model_id: self.model_id,
         };
         self.tx.send(msg)?;
-        // After the vector is out: the actuator is being woken while this copies.
-        if let Some(rec) = &self.rec {
-            rec.copy(msg);
+        if self.rec.is_some() {
+            self.to_copy.push(msg);
         }
         rt.telemetry.frames_out += 1;
         rt.telemetry.undelivered = self.tx.undelivered();
