@@ -29,6 +29,41 @@ fn check_with(file: &Path, args: &[&std::ffi::OsStr]) -> serde_json::Value {
     last_json_line(&out)
 }
 
+/// `x2c session info --json FILE`: its report, and the whole output (it must succeed).
+fn session_info(file: &Path) -> (serde_json::Value, std::process::Output) {
+    let out = run_with_timeout(
+        {
+            let mut c = x2c();
+            c.args(["session", "info", "--json"]).arg(file);
+            c
+        },
+        Duration::from_secs(120),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (last_json_line(&out), out)
+}
+
+/// `x2c-actuate --replay FILE --sink jsonl:OUT`.
+fn actuate_replay(file: &Path, out: &Path) -> std::process::Output {
+    run_with_timeout(
+        {
+            let mut c = std::process::Command::new(
+                Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
+            );
+            c.arg("--replay")
+                .arg(file)
+                .arg("--sink")
+                .arg(format!("jsonl:{}", out.display()));
+            c
+        },
+        Duration::from_secs(300),
+    )
+}
+
 fn check(file: &Path) -> serde_json::Value {
     check_with(file, &[])
 }
@@ -131,20 +166,7 @@ fn a_lossless_demo_session_holds_every_frame_vector_and_tick_and_the_mcap_packag
     assert_eq!(c["metadata"]["x2c.session"]["pipeline"], pipeline.as_str());
 
     // x2c's own reader agrees.
-    let info = run_with_timeout(
-        {
-            let mut c = x2c();
-            c.args(["session", "info", "--json"]).arg(&file);
-            c
-        },
-        Duration::from_secs(120),
-    );
-    assert!(
-        info.status.success(),
-        "{}",
-        String::from_utf8_lossy(&info.stderr)
-    );
-    let i = last_json_line(&info);
+    let (i, _) = session_info(&file);
     assert_eq!(i["summary"], true);
     assert!(i["cut"].is_null());
     let by_topic = |t: &str| {
@@ -199,20 +221,7 @@ fn a_recorder_killed_mid_session_leaves_a_file_that_reads_up_to_the_cut_and_a_no
     let _ = rec.wait();
     down(&pipeline, &mut up);
 
-    let info = run_with_timeout(
-        {
-            let mut c = x2c();
-            c.args(["session", "info", "--json"]).arg(&file);
-            c
-        },
-        Duration::from_secs(120),
-    );
-    assert!(
-        info.status.success(),
-        "{}",
-        String::from_utf8_lossy(&info.stderr)
-    );
-    let i = last_json_line(&info);
+    let (i, info) = session_info(&file);
     assert_eq!(i["summary"], false, "{i}");
     assert!(i["cut"].is_string(), "{i}");
     assert!(i["messages"].as_u64().unwrap_or(0) > 10, "{i}");
@@ -237,19 +246,7 @@ fn a_recorder_killed_mid_session_leaves_a_file_that_reads_up_to_the_cut_and_a_no
 
     // The replay uses what is readable, and says the summary is missing.
     let replay_out = dir.join("replay.jsonl");
-    let out = run_with_timeout(
-        {
-            let mut c = std::process::Command::new(
-                Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
-            );
-            c.arg("--replay")
-                .arg(&file)
-                .arg("--sink")
-                .arg(format!("jsonl:{}", replay_out.display()));
-            c
-        },
-        Duration::from_secs(300),
-    );
+    let out = actuate_replay(&file, &replay_out);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("no summary"), "{stderr}");
@@ -419,19 +416,7 @@ fn a_recorded_session_replays_into_a_set_with_another_model_and_through_the_enve
     );
     assert!(check(&stripped)["channels"]["/actuate/ticks"].is_null());
     let replay_out = dir.join("replay.jsonl");
-    let out = run_with_timeout(
-        {
-            let mut c = std::process::Command::new(
-                Path::new(env!("CARGO_BIN_EXE_x2c")).with_file_name("x2c-actuate"),
-            );
-            c.arg("--replay")
-                .arg(&stripped)
-                .arg("--sink")
-                .arg(format!("jsonl:{}", replay_out.display()));
-            c
-        },
-        Duration::from_secs(300),
-    );
+    let out = actuate_replay(&stripped, &replay_out);
     assert!(
         out.status.success(),
         "{}",

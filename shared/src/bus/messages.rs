@@ -201,14 +201,18 @@ impl Bus {
         )
     }
 
-    /// The recording copy of a message service (`<data>/rec`: the control vectors), for
-    /// [`MessageTap::copy`]: advisory, so a recorder that falls behind, stops or dies loses
-    /// the oldest copies and never holds the producer up - which a second consumer of the
-    /// lossless service itself would.
-    pub fn message_tap<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+    /// `data`'s recording copy service (`<data>/rec`), both sides' one definition.
+    #[allow(clippy::type_complexity)]
+    fn tap_service<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
         &self,
         data: &str,
-    ) -> Result<MessageTap<T>, BusError> {
+    ) -> Result<
+        (
+            String,
+            iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>,
+        ),
+        BusError,
+    > {
         let service = ServiceNames::recording(data);
         let svc = self.small_service::<T>(
             &service,
@@ -217,6 +221,18 @@ impl Bus {
             limits::RECORDING_MESSAGES,
             limits::RECORDING_SUBSCRIBERS,
         )?;
+        Ok((service, svc))
+    }
+
+    /// The recording copy of a message service (`<data>/rec`: the control vectors), for
+    /// [`MessageTap::copy`]: advisory, so a recorder that falls behind, stops or dies loses
+    /// the oldest copies and never holds the producer up - which a second consumer of the
+    /// lossless service itself would.
+    pub fn message_tap<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
+        &self,
+        data: &str,
+    ) -> Result<MessageTap<T>, BusError> {
+        let (service, svc) = self.tap_service::<T>(data)?;
         Ok(MessageTap {
             tx: self.make_sender(svc, &service, false)?,
             known_subscribers: std::cell::Cell::new(0),
@@ -228,14 +244,7 @@ impl Bus {
         &self,
         data: &str,
     ) -> Result<Receiver<T>, BusError> {
-        let service = ServiceNames::recording(data);
-        let svc = self.small_service::<T>(
-            &service,
-            true,
-            0,
-            limits::RECORDING_MESSAGES,
-            limits::RECORDING_SUBSCRIBERS,
-        )?;
+        let (service, svc) = self.tap_service::<T>(data)?;
         self.make_receiver(svc, &service, 0)
     }
 
