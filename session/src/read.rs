@@ -101,24 +101,6 @@ impl SessionFile {
         }
         Messages { messages: out, cut }
     }
-
-    /// The metadata records that can be read (by name), up to the first unreadable byte.
-    pub fn metadata(&self) -> BTreeMap<String, BTreeMap<String, String>> {
-        let mut out = BTreeMap::new();
-        let opts = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-        if let Ok(r) = mcap::read::LinearReader::new_with_options(&self.bytes, opts) {
-            for rec in r {
-                match rec {
-                    Ok(mcap::records::Record::Metadata(m)) => {
-                        out.insert(m.name, m.metadata);
-                    }
-                    Ok(_) => {}
-                    Err(_) => break,
-                }
-            }
-        }
-        out
-    }
 }
 
 /// One channel in [`SessionInfo`].
@@ -211,7 +193,7 @@ impl SessionInfo {
     /// Reads every readable message of `file`.
     pub fn of(file: &SessionFile) -> SessionInfo {
         let read = file.messages(None);
-        let schemas = schemas_by_topic(file);
+        let (schemas, metadata) = records(file);
         let mut acc: BTreeMap<String, Acc> = BTreeMap::new();
         for m in &read.messages {
             let a = acc.entry(m.topic.clone()).or_default();
@@ -249,7 +231,7 @@ impl SessionInfo {
             end_ns,
             duration_s: end_ns.saturating_sub(start_ns) as f64 / 1e9,
             channels,
-            metadata: file.metadata(),
+            metadata,
         }
     }
 
@@ -264,10 +246,15 @@ impl SessionInfo {
     }
 }
 
-/// Each channel's schema name, from the channel and schema records the file has.
-fn schemas_by_topic(file: &SessionFile) -> BTreeMap<String, String> {
+/// Metadata records by name.
+type Metadata = BTreeMap<String, BTreeMap<String, String>>;
+
+/// One pass over the file's records, up to the first unreadable byte: each channel's schema name
+/// (from the channel and schema records, in or outside chunks) and the metadata records.
+fn records(file: &SessionFile) -> (BTreeMap<String, String>, Metadata) {
     let mut schemas = BTreeMap::new();
     let mut channels = Vec::new();
+    let mut metadata = Metadata::new();
     let opts = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
     if let Ok(r) = mcap::read::LinearReader::new_with_options(&file.bytes, opts) {
         for rec in r {
@@ -276,6 +263,9 @@ fn schemas_by_topic(file: &SessionFile) -> BTreeMap<String, String> {
                     schemas.insert(header.id, header.name);
                 }
                 Ok(mcap::records::Record::Channel(c)) => channels.push(c),
+                Ok(mcap::records::Record::Metadata(m)) => {
+                    metadata.insert(m.name, m.metadata);
+                }
                 Ok(mcap::records::Record::Chunk { header, data }) => {
                     if let Ok(cr) = mcap::read::ChunkReader::new(header, &data) {
                         for rec in cr.flatten() {
@@ -294,13 +284,14 @@ fn schemas_by_topic(file: &SessionFile) -> BTreeMap<String, String> {
             }
         }
     }
-    channels
+    let by_topic = channels
         .into_iter()
         .map(|c| {
             let s = schemas.get(&c.schema_id).cloned().unwrap_or_default();
             (c.topic, s)
         })
-        .collect()
+        .collect();
+    (by_topic, metadata)
 }
 
 #[cfg(test)]

@@ -30,6 +30,22 @@ use x2c_session::{SessionClock, Topic};
 
 use super::imp::{encode_item, Item, Progress, Reading};
 
+/// The longest the accept loop waits for a connection before it looks at the stop flag again.
+const ACCEPT_WAIT: Duration = Duration::from_millis(100);
+
+/// Waits until `listener` has a connection to accept, or `limit` passed (poll(2): an event with
+/// a deadline, not a sleep).
+fn wait_readable(listener: &TcpListener, limit: Duration) {
+    use std::os::fd::AsRawFd;
+    let mut fd = libc::pollfd {
+        fd: listener.as_raw_fd(),
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    // SAFETY: one pollfd we own, for the duration of the call; the fd is the listener's, open.
+    unsafe { libc::poll(&mut fd, 1, limit.as_millis() as libc::c_int) };
+}
+
 /// The protocol's subprotocol name.
 pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
 /// Messages queued per client before the oldest are dropped for it.
@@ -143,7 +159,7 @@ pub fn serve(
                 }));
             }
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                std::thread::sleep(Duration::from_millis(50));
+                wait_readable(&listener, ACCEPT_WAIT);
             }
             Err(e) => return Err(e).context("accepting a connection"),
         }
@@ -176,7 +192,6 @@ fn read(
         .into_iter()
         .map(|(id, t)| (t, id))
         .collect();
-    let stop = AtomicBool::new(false);
     std::thread::scope(|s| {
         s.spawn(|| {
             let mut buf = Vec::new();
@@ -206,16 +221,9 @@ fn read(
                     });
             }
         });
-        // Ends when the server quits.
-        let watcher = s.spawn(|| {
-            while !quit.load(Ordering::Relaxed) {
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            stop.store(true, Ordering::Relaxed);
-        });
-        reading.run(&tx, &stop, &done_tx);
+        // Until the server quits (the reader looks at the flag on each of its wake-ups).
+        reading.run(&tx, quit, &done_tx);
         drop(tx);
-        let _ = watcher.join();
     });
     Ok(())
 }
