@@ -54,8 +54,9 @@ pub struct DemoArgs {
     #[arg(long, value_name = "FILE.mcap")]
     pub mcap: Option<PathBuf>,
     /// Run the set as two hosts on this machine (vision: capture, warp, regress; robot:
-    /// actuate), each with its own shared memory and bridge, Zenoh over 127.0.0.1.
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=2), conflicts_with_all = ["video", "mcap"])]
+    /// actuate), each with its own shared memory and bridge, Zenoh over 127.0.0.1. With
+    /// `--mcap` the session is recorded on the robot host (what crosses to it: no frames).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=2), conflicts_with = "video")]
     pub hosts: Option<u32>,
 }
 
@@ -236,6 +237,7 @@ impl Recorder {
     /// Starts it and waits (bounded) for its first line: it is subscribed to every channel then.
     fn start(
         pipeline: &str,
+        host: Option<&str>,
         out: Option<&Path>,
         mcap: Option<&Path>,
         fps: f64,
@@ -253,6 +255,7 @@ impl Recorder {
             ])
             .arg("--fps")
             .arg(format!("{}", if fps > 0.0 { fps } else { 30.0 }))
+            .args(host.iter().flat_map(|h| ["--host", h]))
             .args(
                 out.iter()
                     .flat_map(|p| [std::ffi::OsStr::new("--out"), p.as_os_str()]),
@@ -441,20 +444,22 @@ pub fn run(o: &DemoOptions) -> Result<DemoReport> {
     install_signal_handlers();
     let started = Instant::now();
     let config = write_demo_config(o)?;
-    // The recorder subscribes before any stage starts, so it sees the first frame.
+    // Two hosts: this process supervises the robot host (actuate, first: the vision host's
+    // regress waits for its consumer across the bridge), a child `x2c up --host vision` the
+    // other.
+    let host = o.two_hosts.then_some("robot");
+    // The recorder subscribes before any stage starts, so it sees the first frame (on two
+    // hosts: the robot host's, where the first vector arrives).
     let mut recorder = match (&o.video, &o.mcap) {
         (None, None) => None,
         (out, mcap) => Some(Recorder::start(
             &o.pipeline,
+            host,
             out.as_deref(),
             mcap.as_deref(),
             o.fps,
         )?),
     };
-    // Two hosts: this process supervises the robot host (actuate, first: the vision host's
-    // regress waits for its consumer across the bridge), a child `x2c up --host vision` the
-    // other.
-    let host = o.two_hosts.then_some("robot");
     let mut sup = Supervisor::start_on(&config, true, host)?;
     let mut vision = match host {
         Some(_) => Some(VisionHost::start(&config)?),

@@ -9,10 +9,10 @@
 //! * the tick stream, the ground truth (advisory), every stage's telemetry, the actuator's
 //!   telemetry and the event log (latest-only services).
 //!
-//! A reader thread (its own bus, the recorder's priority) drains them as they fill and stamps
-//! each message's `log_time`; frames are copied out of shared memory once there (the one copy
-//! the recorder makes, so the sample goes back at once). A writer thread at nice 10 encodes
-//! (JSON, base64 pixels) and compresses (zstd, one thread). The queue between them is bounded in
+//! A reader thread (its own bus, nice 10) drains them as they fill and stamps each message's
+//! `log_time`; frames are copied out of shared memory once there (the one copy the recorder
+//! makes, so the sample goes back at once). A writer thread at `SCHED_IDLE` (it runs only on a
+//! core no stage wants) encodes (JSON, base64 pixels) and compresses (zstd, one thread). The queue between them is bounded in
 //! bytes ([`QUEUE_BYTES`]): a writer that cannot keep up loses frames there, counted; what the
 //! side channels overwrote before the reader got to them is counted from the gaps in the ids.
 //! Both counts and the channels it never saw go into the file's `x2c.recording` metadata.
@@ -96,7 +96,7 @@ fn info(_file: &Path, _json: bool) -> Result<()> {
 #[cfg(feature = "session")]
 fn info(file: &Path, json: bool) -> Result<()> {
     let f = x2c_session::SessionFile::open(file)?;
-    let info = Info(x2c_session::SessionInfo::of(&f));
+    let info = Info(x2c_session::SessionInfo::of(&f)?);
     if info.0.cut.is_some() {
         tracing::warn!(file = %file.display(), cut = info.0.cut.as_deref().unwrap_or(""),
             "the file has no summary (the recorder did not finish it): read up to where it is cut");

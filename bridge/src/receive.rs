@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use crossbeam_channel::{bounded, Receiver as Chan, Sender as ChanTx, TrySendError};
-use x2c_shared::bus::{Bus, FrameSender, Sender};
+use x2c_shared::bus::{Bus, FrameSender, MessageTap, Sender};
 use x2c_shared::msg::{from_bytes, ControlMsg, FrameHeader, GroundTruthMsg, Stamped};
 use zenoh::bytes::ZBytes;
 use zenoh::qos::Priority;
@@ -23,7 +23,10 @@ use crate::wire::{Credit, Meta};
 #[allow(clippy::large_enum_variant)] // one per stream thread, made once
 enum Sink {
     Frames(FrameSender),
-    Controls(Sender<ControlMsg>),
+    /// The vectors, and their recording copy: on this host the bridge is the vectors'
+    /// publisher, so a recorder here (`x2c record --mcap --host`) gets its copy from it, as it
+    /// gets regress's on regress's host.
+    Controls(Sender<ControlMsg>, MessageTap<ControlMsg>),
     Truth(Sender<GroundTruthMsg>),
 }
 
@@ -41,7 +44,10 @@ impl Sink {
     fn open(bus: &Bus, s: &DataStream) -> Result<Sink> {
         Ok(match s.payload {
             Payload::Frames { max_bytes } => Sink::Frames(bus.frame_sender(&s.service, max_bytes)?),
-            Payload::Controls => Sink::Controls(bus.sender(&s.service)?),
+            Payload::Controls => Sink::Controls(
+                bus.sender(&s.service)?,
+                bus.message_tap::<ControlMsg>(&s.service)?,
+            ),
             Payload::Truth => Sink::Truth(bus.advisory_sender(&s.service)?),
         })
     }
@@ -50,7 +56,7 @@ impl Sink {
     fn connected(&self, d: Duration) -> bool {
         match self {
             Sink::Frames(tx) => tx.wait_for_consumers(1, d).is_ok(),
-            Sink::Controls(tx) => tx.wait_for_consumers(1, d).is_ok(),
+            Sink::Controls(tx, _) => tx.wait_for_consumers(1, d).is_ok(),
             Sink::Truth(tx) => tx.wait_for_consumers(1, d).is_ok(),
         }
     }
@@ -83,13 +89,18 @@ impl Sink {
                 })?
             }
             // Small messages: `to_bytes` borrows a single slice and joins only a fragmented one.
-            Sink::Controls(tx) => {
+            Sink::Controls(tx, rec) => {
                 let b = z.to_bytes();
                 let Some(mut m) = from_bytes::<ControlMsg>(&b) else {
                     return Ok(Taken::Malformed);
                 };
                 m.shift_stamps(delta_ns);
-                tx.send_counted(m)?
+                let n = tx.send_counted(m)?;
+                // After the vector is the consumer's: the copy never stands before it.
+                if n > 0 {
+                    rec.copy(m);
+                }
+                n
             }
             Sink::Truth(tx) => {
                 let Some(m) = from_bytes::<GroundTruthMsg>(&z.to_bytes()) else {
@@ -107,13 +118,21 @@ impl Sink {
     /// here; a lossless consumer is missing or full), nothing sent.
     fn try_deliver(&self, z: &ZBytes, delta_ns: i64) -> Result<Option<Taken>> {
         match self {
-            Sink::Controls(tx) => {
+            Sink::Controls(tx, rec) => {
+                // A new recorder's handshake may wait (bounded): the thread's to do, not
+                // Zenoh's receive thread's.
+                if rec.would_wait() {
+                    return Ok(None);
+                }
                 let b = z.to_bytes();
                 let Some(mut m) = from_bytes::<ControlMsg>(&b) else {
                     return Ok(Some(Taken::Malformed));
                 };
                 m.shift_stamps(delta_ns);
                 let n = tx.try_send_counted(m)?;
+                if n.is_some_and(|n| n > 0) {
+                    rec.copy(m);
+                }
                 Ok(n.map(|n| if n > 0 { Taken::Yes } else { Taken::No }))
             }
             // Advisory: overflows oldest first, never waits.

@@ -90,6 +90,16 @@ pub fn pixels_of(v: &Value) -> Option<(u32, u32, u32, Vec<u8>)> {
     Some((dim("width")?, dim("height")?, dim("step")?, data))
 }
 
+/// The pixels of a [`raw_image`] message decoded straight into `out` (exactly its length: the
+/// rows as the message packs them, `step` bytes each); `None` if the message has no pixels or
+/// they are not `out.len()` bytes.
+pub fn pixels_into(v: &Value, out: &mut [u8]) -> Option<()> {
+    let n = base64::engine::general_purpose::STANDARD
+        .decode_slice(v.get("data")?.as_str()?, out)
+        .ok()?;
+    (n == out.len()).then_some(())
+}
+
 fn nul_str(b: &[u8]) -> String {
     let end = b.iter().position(|&c| c == 0).unwrap_or(b.len());
     String::from_utf8_lossy(&b[..end]).into_owned()

@@ -15,7 +15,7 @@ pub mod writer;
 use std::path::{Path, PathBuf};
 
 pub use channels::Topic;
-pub use read::{SessionFile, SessionInfo};
+pub use read::{Message, SessionFile, SessionInfo, Stream};
 pub use writer::{SessionClock, SessionWriter};
 
 /// Why a session file could not be written or read.

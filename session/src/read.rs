@@ -2,11 +2,15 @@
 //! file was cut short (the recorder killed: no summary, maybe half a chunk), and
 //! [`SessionInfo`] (`x2c session info`): channels, counts, times, gaps, metadata.
 //!
-//! The file is read into memory whole (one copy, from the kernel's page cache): a session of a
-//! few minutes is hundreds of MB, which this machine holds; a memory map would avoid the copy
-//! and is the change to make for hour-long sessions.
+//! Files are streamed, never read whole: a session is ~70 MB a minute of frames (more for
+//! noisy images), and an hour of one must replay on a machine with less memory than that.
+//! Memory is one chunk (about 1 MiB, `writer::CHUNK_BYTES`) and the messages the caller keeps.
+//! Each message's data is copied once out of the decompressed chunk (`mcap::io::MessageReader`
+//! owns what it yields, so a message outlives the buffer).
 
 use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
@@ -18,16 +22,27 @@ use crate::SessionError;
 /// The first bytes of every MCAP file.
 pub const MAGIC: &[u8] = b"\x89MCAP0\r\n";
 
-/// A session file in memory.
+/// The longest record the readers take: far above any this writer makes (a chunk is ~1 MiB; one
+/// frame of 1920x1080 is ~8.3 MB of base64), and it keeps a cut file's garbage length from
+/// reaching the `mcap` reader's arithmetic (it overflows there on a length near `usize::MAX`).
+const RECORD_BYTES_MAX: usize = 256 << 20;
+
+fn reader_options() -> mcap::sans_io::LinearReaderOptions {
+    mcap::sans_io::LinearReaderOptions::default().with_record_length_limit(RECORD_BYTES_MAX)
+}
+
+/// A session file, checked to be MCAP; read by streaming it ([`SessionFile::stream`]).
 pub struct SessionFile {
     path: PathBuf,
-    bytes: Vec<u8>,
+    bytes: u64,
 }
 
 /// One message of a session, as the file has it.
 pub struct Message {
     /// The channel's topic (a name this version does not know is kept as it is).
     pub topic: String,
+    /// The channel's schema name (empty if it has none).
+    pub schema: String,
     /// The recorder's time (ns, the session's clock).
     pub log_time: u64,
     /// The stage's time (ns, the session's clock).
@@ -44,15 +59,69 @@ pub struct Messages {
     pub cut: Option<String>,
 }
 
+/// The messages of a file in file order, read as they are asked for; after the first unreadable
+/// byte it yields that reason once (`Err`) and ends.
+pub struct Stream {
+    reader: Option<mcap::io::MessageReader<BufReader<File>>>,
+    only: Option<Vec<String>>,
+}
+
+impl Iterator for Stream {
+    type Item = Result<Message, String>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        let reader = self.reader.as_mut()?;
+        for m in reader.by_ref() {
+            match m {
+                Ok(m) => {
+                    let topic = &m.channel.topic;
+                    if self
+                        .only
+                        .as_ref()
+                        .is_some_and(|o| !o.iter().any(|t| t == topic))
+                    {
+                        continue;
+                    }
+                    return Some(Ok(Message {
+                        topic: topic.clone(),
+                        schema: m
+                            .channel
+                            .schema
+                            .as_ref()
+                            .map(|s| s.name.clone())
+                            .unwrap_or_default(),
+                        log_time: m.log_time,
+                        publish_time: m.publish_time,
+                        data: m.data.into_owned(),
+                    }));
+                }
+                Err(e) => {
+                    self.reader = None;
+                    return Some(Err(e.to_string()));
+                }
+            }
+        }
+        self.reader = None;
+        None
+    }
+}
+
 impl SessionFile {
-    /// Reads `path`; refuses a file that does not start as MCAP does.
+    /// Opens `path`; refuses a file that does not start as MCAP does.
     pub fn open(path: &Path) -> Result<SessionFile, SessionError> {
-        let bytes = std::fs::read(path).map_err(|e| SessionError::io(path, e))?;
-        if !bytes.starts_with(MAGIC) {
+        let mut f = File::open(path).map_err(|e| SessionError::io(path, e))?;
+        let mut head = [0u8; 8];
+        let starts = match f.read_exact(&mut head) {
+            Ok(()) => head == MAGIC,
+            Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => false,
+            Err(e) => return Err(SessionError::io(path, e)),
+        };
+        if !starts {
             return Err(SessionError::NotMcap {
                 path: path.to_path_buf(),
             });
         }
+        let bytes = f.metadata().map_err(|e| SessionError::io(path, e))?.len();
         Ok(SessionFile {
             path: path.to_path_buf(),
             bytes,
@@ -64,42 +133,83 @@ impl SessionFile {
         &self.path
     }
 
-    /// Whether the file ends as a finished MCAP does: a summary and the closing magic.
+    /// Whether the file ends as a finished MCAP does: a footer that points at a summary, and
+    /// the closing magic (what the writer's `finish` writes last).
     pub fn has_summary(&self) -> bool {
-        matches!(mcap::read::Summary::read(&self.bytes), Ok(Some(_)))
+        // The footer record (opcode 0x02, length 20: summary start, summary offset start, crc)
+        // and the magic: the file's last 37 bytes.
+        const TAIL: usize = 1 + 8 + 20 + 8;
+        let read = || -> std::io::Result<[u8; TAIL]> {
+            let mut f = File::open(&self.path)?;
+            f.seek(SeekFrom::End(-(TAIL as i64)))?;
+            let mut t = [0u8; TAIL];
+            f.read_exact(&mut t)?;
+            Ok(t)
+        };
+        let Ok(t) = read() else {
+            return false;
+        };
+        let u64_at = |i: usize| u64::from_le_bytes(t[i..i + 8].try_into().unwrap_or([0; 8]));
+        t[0] == 0x02 && u64_at(1) == 20 && u64_at(9) != 0 && &t[TAIL - 8..] == MAGIC
     }
 
-    /// Every message up to the first unreadable byte. Topics in `only` (if given) only: a replay
-    /// that needs the vectors does not keep the frames.
-    pub fn messages(&self, only: Option<&[String]>) -> Messages {
-        let mut out = Vec::new();
+    /// Streams the messages of the topics in `only` (every topic if `None`).
+    pub fn stream(&self, only: Option<&[String]>) -> Result<Stream, SessionError> {
+        let f = File::open(&self.path).map_err(|e| SessionError::io(&self.path, e))?;
+        Ok(Stream {
+            reader: Some(mcap::io::MessageReader::new_with_options(
+                BufReader::with_capacity(1 << 16, f),
+                reader_options(),
+            )),
+            only: only.map(<[String]>::to_vec),
+        })
+    }
+
+    /// Every message of the topics in `only` (if given) up to the first unreadable byte, kept in
+    /// memory: for the small channels (a replay of the vectors does not keep the frames).
+    pub fn messages(&self, only: Option<&[String]>) -> Result<Messages, SessionError> {
+        let mut messages = Vec::new();
         let mut cut = None;
-        let opts = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-        match mcap::MessageStream::new_with_options(&self.bytes, opts) {
-            Err(e) => cut = Some(e.to_string()),
-            Ok(stream) => {
-                for m in stream {
-                    match m {
-                        Ok(m) => {
-                            if only.is_some_and(|o| !o.iter().any(|t| *t == m.channel.topic)) {
-                                continue;
-                            }
-                            out.push(Message {
-                                topic: m.channel.topic.clone(),
-                                log_time: m.log_time,
-                                publish_time: m.publish_time,
-                                data: m.data.into_owned(),
-                            });
-                        }
-                        Err(e) => {
-                            cut = Some(e.to_string());
-                            break;
-                        }
-                    }
-                }
+        for m in self.stream(only)? {
+            match m {
+                Ok(m) => messages.push(m),
+                Err(e) => cut = Some(e),
             }
         }
-        Messages { messages: out, cut }
+        Ok(Messages { messages, cut })
+    }
+
+    /// The metadata records by name, up to the first unreadable byte: one pass that skips
+    /// every chunk undecompressed (the metadata records are outside them).
+    pub fn metadata(&self) -> Result<Metadata, SessionError> {
+        let f = File::open(&self.path).map_err(|e| SessionError::io(&self.path, e))?;
+        let mut source = BufReader::with_capacity(1 << 16, f);
+        let mut reader =
+            mcap::sans_io::LinearReader::new_with_options(reader_options().with_emit_chunks(true));
+        let mut out = Metadata::new();
+        while let Some(event) = reader.next_event() {
+            match event {
+                Ok(mcap::sans_io::LinearReadEvent::ReadRequest(n)) => {
+                    let read = loop {
+                        match source.read(reader.insert(n)) {
+                            Ok(r) => break r,
+                            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                            Err(e) => return Err(SessionError::io(&self.path, e)),
+                        }
+                    };
+                    reader.notify_read(read);
+                }
+                Ok(mcap::sans_io::LinearReadEvent::Record { data, opcode }) => {
+                    if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(opcode, data)
+                    {
+                        out.insert(m.name, m.metadata);
+                    }
+                }
+                // A cut file: what came before the cut is what there is.
+                Err(_) => break,
+            }
+        }
+        Ok(out)
     }
 }
 
@@ -190,22 +300,28 @@ impl Acc {
 }
 
 impl SessionInfo {
-    /// Reads every readable message of `file`.
-    pub fn of(file: &SessionFile) -> SessionInfo {
-        let read = file.messages(None);
-        let (schemas, metadata) = records(file);
+    /// Streams every readable message of `file` (none is kept).
+    pub fn of(file: &SessionFile) -> Result<SessionInfo, SessionError> {
         let mut acc: BTreeMap<String, Acc> = BTreeMap::new();
-        for m in &read.messages {
-            let a = acc.entry(m.topic.clone()).or_default();
-            a.add(Topic::from_name(&m.topic), m);
+        let (mut messages, mut cut) = (0u64, None);
+        for m in file.stream(None)? {
+            match m {
+                Ok(m) => {
+                    messages += 1;
+                    let a = acc.entry(m.topic.clone()).or_default();
+                    if a.n == 0 {
+                        a.schema = m.schema.clone();
+                    }
+                    a.add(Topic::from_name(&m.topic), &m);
+                }
+                Err(e) => cut = Some(e),
+            }
         }
+        let metadata = file.metadata()?;
         let channels: Vec<ChannelInfo> = acc
             .into_iter()
             .map(|(topic, a)| ChannelInfo {
-                schema: schemas
-                    .get(&topic)
-                    .cloned()
-                    .unwrap_or_else(|| a.schema.clone()),
+                schema: a.schema.clone(),
                 messages: a.n,
                 first_ns: a.first,
                 last_ns: a.last,
@@ -221,18 +337,18 @@ impl SessionInfo {
             .collect();
         let start_ns = channels.iter().map(|c| c.first_ns).min().unwrap_or(0);
         let end_ns = channels.iter().map(|c| c.last_ns).max().unwrap_or(0);
-        SessionInfo {
+        Ok(SessionInfo {
             path: file.path().to_path_buf(),
-            bytes: file.bytes.len() as u64,
+            bytes: file.bytes,
             summary: file.has_summary(),
-            cut: read.cut,
-            messages: read.messages.len() as u64,
+            cut,
+            messages,
             start_ns,
             end_ns,
             duration_s: end_ns.saturating_sub(start_ns) as f64 / 1e9,
             channels,
             metadata,
-        }
+        })
     }
 
     /// The session's own metadata (pipeline, host, mode), if the file has it.
@@ -247,52 +363,7 @@ impl SessionInfo {
 }
 
 /// Metadata records by name.
-type Metadata = BTreeMap<String, BTreeMap<String, String>>;
-
-/// One pass over the file's records, up to the first unreadable byte: each channel's schema name
-/// (from the channel and schema records, in or outside chunks) and the metadata records.
-fn records(file: &SessionFile) -> (BTreeMap<String, String>, Metadata) {
-    let mut schemas = BTreeMap::new();
-    let mut channels = Vec::new();
-    let mut metadata = Metadata::new();
-    let opts = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    if let Ok(r) = mcap::read::LinearReader::new_with_options(&file.bytes, opts) {
-        for rec in r {
-            match rec {
-                Ok(mcap::records::Record::Schema { header, .. }) => {
-                    schemas.insert(header.id, header.name);
-                }
-                Ok(mcap::records::Record::Channel(c)) => channels.push(c),
-                Ok(mcap::records::Record::Metadata(m)) => {
-                    metadata.insert(m.name, m.metadata);
-                }
-                Ok(mcap::records::Record::Chunk { header, data }) => {
-                    if let Ok(cr) = mcap::read::ChunkReader::new(header, &data) {
-                        for rec in cr.flatten() {
-                            match rec {
-                                mcap::records::Record::Schema { header, .. } => {
-                                    schemas.insert(header.id, header.name);
-                                }
-                                mcap::records::Record::Channel(c) => channels.push(c),
-                                _ => {}
-                            }
-                        }
-                    }
-                }
-                Ok(_) => {}
-                Err(_) => break,
-            }
-        }
-    }
-    let by_topic = channels
-        .into_iter()
-        .map(|c| {
-            let s = schemas.get(&c.schema_id).cloned().unwrap_or_default();
-            (c.topic, s)
-        })
-        .collect();
-    (by_topic, metadata)
-}
+pub type Metadata = BTreeMap<String, BTreeMap<String, String>>;
 
 #[cfg(test)]
 mod tests {
@@ -301,6 +372,13 @@ mod tests {
     use x2c_shared::msg::FrameHeader;
 
     fn write_session(path: &Path, frames: u64) {
+        write_session_until(path, frames, true)
+    }
+
+    /// `finished = false`: the writer is dropped unfinished and never flushed again, as a
+    /// recorder killed mid-chunk leaves its file (the open chunk's header still has the
+    /// writer's placeholder length).
+    fn write_session_until(path: &Path, frames: u64, finished: bool) {
         let clock = SessionClock::start();
         let meta = BTreeMap::from([("pipeline".to_string(), "t".to_string())]);
         let mut w = SessionWriter::create(path, clock, &meta).expect("create");
@@ -328,6 +406,10 @@ mod tests {
             w.write(Topic::CaptureFrames, t0 + seq * 1_000_000, t0, &buf)
                 .expect("write");
         }
+        if !finished {
+            std::mem::forget(w);
+            return;
+        }
         w.finish(&BTreeMap::from([("dropped".to_string(), "0".to_string())]))
             .expect("finish");
     }
@@ -338,7 +420,7 @@ mod tests {
         let path = dir.join("s.mcap");
         write_session(&path, 200);
         let f = SessionFile::open(&path).expect("open");
-        let info = SessionInfo::of(&f);
+        let info = SessionInfo::of(&f).expect("info");
         assert!(info.summary && info.cut.is_none(), "{:?}", info.cut);
         assert_eq!(info.messages, 199);
         let ch = &info.channels[0];
@@ -355,10 +437,38 @@ mod tests {
         let cut = dir.join("cut.mcap");
         std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).expect("write");
         let f = SessionFile::open(&cut).expect("open");
-        let info = SessionInfo::of(&f);
+        let info = SessionInfo::of(&f).expect("info");
         assert!(!info.summary && info.cut.is_some());
         assert!(
             info.messages > 50 && info.messages < 199,
+            "{}",
+            info.messages
+        );
+        assert_eq!(info.session().map(|m| m["pipeline"].as_str()), Some("t"));
+
+        // Cut anywhere (inside a record's header, a chunk, the summary): it reads up to the cut
+        // and never panics, and a longer file never reads fewer messages.
+        let mut last = 0;
+        for i in 1..48 {
+            let at = 8 + (bytes.len() - 8) * i / 48 + i % 7;
+            std::fs::write(&cut, &bytes[..at]).expect("write");
+            let info = SessionInfo::of(&SessionFile::open(&cut).expect("open")).expect("info");
+            assert!(!info.summary && info.cut.is_some(), "cut at {at}");
+            assert!(
+                info.messages >= last,
+                "cut at {at}: {} < {last}",
+                info.messages
+            );
+            last = info.messages;
+        }
+
+        // Killed mid-chunk: the open chunk's length is the writer's placeholder.
+        let killed = dir.join("killed.mcap");
+        write_session_until(&killed, 90, false);
+        let info = SessionInfo::of(&SessionFile::open(&killed).expect("open")).expect("info");
+        assert!(!info.summary && info.cut.is_some());
+        assert!(
+            info.messages > 10 && info.messages < 89,
             "{}",
             info.messages
         );

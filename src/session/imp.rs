@@ -99,6 +99,7 @@ impl SessionRecorder {
             std::thread::Builder::new()
                 .name("session-reader".into())
                 .spawn(move || {
+                    behind_the_set("session reader", false);
                     let r =
                         Reading::open(&pipeline, host.as_deref(), until_stale_ms, true, progress);
                     let mut r = match r {
@@ -377,7 +378,25 @@ impl Reading {
     }
 }
 
-/// The writer thread: at nice 10, every item into the file; at the end the `x2c.recording`
+/// Puts the calling thread behind every process of the set, so that recording never takes a
+/// core a stage wants: `idle` (the writer: JSON, base64, zstd) as `SCHED_IDLE`, which runs only
+/// on a core nothing else wants and which any waking stage preempts at once (what it then
+/// cannot keep up with is dropped and counted, never waited for); otherwise (the reader, which
+/// must empty the side channels before they overflow) nice 10. Where the kernel refuses
+/// `SCHED_IDLE`, nice 10. Linux: `0` names the calling thread, not the process.
+fn behind_the_set(thread: &str, idle: bool) {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: plain system calls on this thread's own scheduling; a failure changes nothing.
+    if idle && unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } == 0 {
+        return;
+    }
+    // SAFETY: as above.
+    if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) } != 0 {
+        tracing::debug!(thread, "could not lower the recording thread's priority");
+    }
+}
+
+/// The writer thread: behind the set (`SCHED_IDLE`), every item into the file; at the end the `x2c.recording`
 /// record (what the reader counted, the channels never seen) and the summary.
 fn write(
     mut file: SessionWriter,
@@ -386,11 +405,7 @@ fn write(
     counts: &Receiver<Counts>,
     progress: &Progress,
 ) -> Result<SessionReport> {
-    // SAFETY: setpriority on this thread only (Linux: PRIO_PROCESS with 0 is the calling
-    // thread); a failure leaves the priority as it was.
-    if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) } != 0 {
-        tracing::debug!("could not lower the session writer's priority");
-    }
+    behind_the_set("session writer", true);
     let clock = file.clock();
     let mut buf = Vec::with_capacity(1 << 20);
     let mut failed: Option<anyhow::Error> = None;

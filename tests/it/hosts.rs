@@ -436,6 +436,11 @@ fn the_two_host_demo_is_lossless_in_order_with_two_bridges() {
         pipeline,
         "--json",
     ]);
+    // With sessions built in, the demo also records on the robot host (what crosses to it).
+    let mcap = cfg!(feature = "session").then(|| scratch("demo-hosts").join("robot.mcap"));
+    if let Some(f) = &mcap {
+        cmd.arg("--mcap").arg(f);
+    }
     let out = run_with_timeout(cmd, Duration::from_secs(240));
     assert!(
         out.status.success(),
@@ -475,6 +480,10 @@ fn the_two_host_demo_is_lossless_in_order_with_two_bridges() {
     for h in ["vision", "robot"] {
         let left = stale_shm(&format!("{pipeline}@{h}"));
         assert!(left.is_empty(), "{h}: {left:?}");
+    }
+    #[cfg(feature = "session")]
+    if let Some(f) = &mcap {
+        crate::session::a_robot_host_session_holds_what_crossed_and_names_what_did_not(f, 150);
     }
 }
 

@@ -563,3 +563,42 @@ fn the_live_view_speaks_foxglove_websocket_read_only_and_frames_stay_on_loopback
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// What `x2c demo --hosts 2 --mcap` recorded on the robot host (called by the two-host demo's
+/// test, which makes the set): every vector that crossed (the bridge's recording copy), the
+/// ground truth and the ticks; the frames, which do not cross, named as not seen, on both the
+/// file's metadata and the recorder's report.
+pub(crate) fn a_robot_host_session_holds_what_crossed_and_names_what_did_not(
+    file: &Path,
+    frames: u64,
+) {
+    let c = check(file);
+    assert_eq!(c["summary"], true, "{c}");
+    for topic in ["/regress/controls", "/capture/truth"] {
+        assert_eq!(c["channels"][topic]["messages"], frames, "{topic}: {c}");
+    }
+    let vectors = ids(&c["control_ids"]);
+    assert_eq!(
+        vectors.iter().map(|p| p.1).collect::<Vec<_>>(),
+        (0..frames).collect::<Vec<_>>()
+    );
+    for topic in ["/capture/image", "/warp/image"] {
+        assert!(c["channels"][topic]["messages"].is_null(), "{topic}: {c}");
+    }
+    let t = &c["ticks"];
+    assert_eq!(t["gaps"], 0, "{t}");
+    assert_eq!(t["in_file_below_it"], t["last_telemetry_ticks"], "{t}");
+    for (topic, ch) in c["channels"].as_object().expect("channels") {
+        assert_eq!(ch["invalid"], 0, "{topic}: {ch}");
+    }
+    let meta = &c["metadata"];
+    assert_eq!(meta["x2c.session"]["host"], "robot", "{meta}");
+    let end = &meta["x2c.recording"];
+    assert_eq!(end["lost_total"], "0", "{end}");
+    let not_seen: Vec<&str> = end["not_seen"].as_str().unwrap_or("").split(',').collect();
+    assert!(
+        not_seen.contains(&"/capture/image") && not_seen.contains(&"/warp/image"),
+        "{end}"
+    );
+    assert!(!not_seen.contains(&"/regress/controls"), "{end}");
+}

@@ -60,7 +60,7 @@ pub struct SessionInput {
 pub fn load(path: &Path, tail_ns: u64) -> Result<SessionInput> {
     let file = SessionFile::open(path)?;
     let only = [Topic::Controls.name(), Topic::Arrivals.name()];
-    let read = file.messages(Some(&only));
+    let read = file.messages(Some(&only))?;
     let mut vectors: HashMap<FrameId, ControlMsg> = HashMap::new();
     let mut arrivals: Vec<ArrivalMsg> = Vec::new();
     for m in &read.messages {

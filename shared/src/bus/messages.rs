@@ -432,6 +432,13 @@ pub struct MessageTap<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> {
 const TAP_CONNECT_WAIT: Duration = Duration::from_millis(250);
 
 impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> MessageTap<T> {
+    /// Whether the next [`MessageTap::copy`] would wait for a new recorder's handshake: a
+    /// caller that must never wait (the bridge's Zenoh callback) leaves that copy to a thread
+    /// that may.
+    pub fn would_wait(&self) -> bool {
+        self.tx.svc.dynamic_config().number_of_subscribers() > self.known_subscribers.get()
+    }
+
     /// Sends `value` to the recorders, if any is subscribed. Best effort: a failure is logged at
     /// debug level and never reaches the caller's own path. The first message after a recorder
     /// subscribed completes the connection handshake with it (bounded by 250 ms), so that the

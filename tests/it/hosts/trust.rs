@@ -347,21 +347,23 @@ fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_either_bridge() {
     down_host(&t.config, "robot", &mut robot);
 }
 
-/// Must show 4: the vision bridge's view of its clock steps 2 s forward mid-run (a suspend,
+/// Must show 4: the vision bridge's view of its clock steps 10 s forward mid-run (a suspend,
 /// a VM pause). The robot's bridge notices, holds stamped data until a new estimate is good,
 /// and translates nothing with the old one: no vector is refused as from the future, none
-/// arrives seconds late, all arrive.
+/// arrives as late as a mistranslation would make it (the step: 10 s; held, ~1 s here on a
+/// loaded 2-core machine, so the bound is half the step, not a latency promise), all arrive.
 #[test]
 fn a_clock_step_mid_run_holds_stamped_data_until_the_estimate_is_new() {
     let _machine = machine(Share::Whole);
     const N: usize = 200;
+    const STEP_NS: i64 = 10_000_000_000;
     let [a, b] = free_ports::<2>();
     let t = two_hosts("trust-step", "lossless", N as u64, 20.0, None, [a, b], "");
     let mut robot = up(&t.config, "robot", &[]);
     let mut vision = up(
         &t.config,
         "vision",
-        &[("X2C_TEST_BRIDGE_CLOCK_STEP", "2000000000@6000".into())],
+        &[("X2C_TEST_BRIDGE_CLOCK_STEP", format!("{STEP_NS}@6000"))],
     );
     let log = t.dir.join("actuate.jsonl");
     assert!(
@@ -383,7 +385,7 @@ fn a_clock_step_mid_run_holds_stamped_data_until_the_estimate_is_new() {
         .max()
         .unwrap();
     assert!(
-        worst < 1_000_000,
+        worst < STEP_NS as u64 / 2_000,
         "a vector {worst} us late: mistranslated by the step"
     );
     let st = status(&t.config, "robot");
@@ -393,10 +395,7 @@ fn a_clock_step_mid_run_holds_stamped_data_until_the_estimate_is_new() {
         "no step seen: {br}"
     );
     let off = br["clock_offset_ns"].as_i64().unwrap();
-    assert!(
-        (off - 2_000_000_000).abs() < 2_000_000,
-        "offset {off}: {br}"
-    );
+    assert!((off - STEP_NS).abs() < 2_000_000, "offset {off}: {br}");
     println!(
         "clock step: {} vectors, 0 refused, worst latency {worst} us; robot bridge clock_steps {}, offset {off} ns, unsynced {}",
         lines.len(),
