@@ -12,6 +12,7 @@ use crate::report::{self, Json, Report};
 pub mod bus;
 pub mod hosts;
 pub mod record;
+pub mod session;
 pub mod swap;
 pub mod wake;
 
@@ -80,6 +81,19 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// What recording a session (`--mcap`) costs the set: demo runs without and with the
+    /// recorder, alternately, in one run (needs the `session` feature).
+    Session {
+        /// Rounds (each: one run without, one with the recorder).
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Frames per demo run (30 fps).
+        #[arg(long, default_value_t = 300)]
+        frames: u64,
+        /// Print the result as one JSON object as the last line.
+        #[arg(long)]
+        json: bool,
+    },
     /// One-way frame latency between two processes: x2c's bus vs a Unix domain socket.
     Bus {
         /// Frames of the flat-out runs.
@@ -129,6 +143,11 @@ pub fn cli(what: BenchCmd) -> Result<()> {
         BenchCmd::Swap { swaps, kills, fps } => {
             report::print(&swap::run(swaps, kills, fps)?, Json::Also)
         }
+        BenchCmd::Session {
+            rounds,
+            frames,
+            json,
+        } => report::print(&session::run(rounds, frames)?, Json::also(json)),
         BenchCmd::Hosts { opts, json } => report::print(&hosts::run(opts)?, Json::also(json)),
         BenchCmd::Bus {
             frames,
@@ -186,6 +205,12 @@ impl Report for Rows<bus::LatencyResult> {
 impl Report for hosts::HostsBench {
     fn human(&self, out: &mut dyn Write) -> io::Result<()> {
         hosts::print_table(self, out)
+    }
+}
+
+impl Report for session::SessionBench {
+    fn human(&self, out: &mut dyn Write) -> io::Result<()> {
+        session::print_table(self, out)
     }
 }
 

@@ -154,6 +154,30 @@ fn bench_record_measures_the_three_producers() {
     assert_eq!(rows[2]["recorded"], 20);
 }
 
+/// `x2c bench session` runs end to end: both variants of each round, the recorded file held
+/// every frame, and the medians are there. No thresholds on the times.
+#[cfg(feature = "session")]
+#[test]
+fn bench_session_runs_the_set_without_and_with_a_recorder() {
+    let _machine = machine(Share::Whole);
+    let out = x2c()
+        .args(["bench", "session", "--rounds", "1", "--frames", "30", "--json"])
+        .output()
+        .unwrap();
+    let v = last_json(&out);
+    let runs = v["runs"].as_array().expect("runs");
+    let recorder: Vec<bool> = runs.iter().map(|r| r["recorder"] == true).collect();
+    assert_eq!(recorder, [false, true], "{v}");
+    for r in runs {
+        assert_eq!(r["controls_actuated"], 30, "{r}");
+        assert_eq!(r["lost"], 0, "{r}");
+    }
+    assert_eq!(runs[0]["frames_recorded"], 0);
+    assert_eq!(runs[1]["frames_recorded"], 30, "{}", runs[1]);
+    assert!(runs[1]["file_bytes"].as_u64().unwrap_or(0) > 0);
+    assert!(v["regress_actuate_p99_ms"][1].as_f64().unwrap_or(0.0) > 0.0, "{v}");
+}
+
 /// `x2c bench hosts` runs end to end (two real bridges on loopback): every row is there and
 /// the fixed-rate run is lossless. No thresholds on the times.
 #[test]
