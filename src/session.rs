@@ -12,13 +12,13 @@
 //! A reader thread (its own bus, nice 10) drains them as they fill and stamps each message's
 //! `log_time`; frames are copied out of shared memory once there (the one copy the recorder
 //! makes, so the sample goes back at once). A writer thread at `SCHED_IDLE` (it runs only on a
-//! core no stage wants) encodes (JSON, base64 pixels) and compresses (zstd, one thread). The queue between them is bounded in
-//! bytes ([`QUEUE_BYTES`]): a writer that cannot keep up loses frames there, counted; what the
-//! side channels overwrote before the reader got to them is counted from the gaps in the ids.
+//! core no stage wants) encodes (JSON, base64 pixels) and compresses (zstd, one thread). The
+//! queue between them is bounded in bytes ([`QUEUE_BYTES`]): a writer that cannot keep up loses
+//! frames there, counted; what the side channels overwrote before the reader got to them is
+//! counted from the gaps in the ids.
 //! Both counts and the channels it never saw go into the file's `x2c.recording` metadata.
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
@@ -116,7 +116,7 @@ impl Serialize for Info {
 
 #[cfg(feature = "session")]
 impl crate::report::Report for Info {
-    fn human(&self, out: &mut dyn Write) -> std::io::Result<()> {
+    fn human(&self, out: &mut dyn std::io::Write) -> std::io::Result<()> {
         let i = &self.0;
         let state = match &i.cut {
             None if i.summary => "finished (summary and indexes)".to_string(),

@@ -47,8 +47,9 @@ pub struct SessionBench {
 }
 
 fn sum(v: &serde_json::Value) -> u64 {
-    v.as_object()
-        .map_or(0, |m| m.values().filter_map(serde_json::Value::as_u64).sum())
+    v.as_object().map_or(0, |m| {
+        m.values().filter_map(serde_json::Value::as_u64).sum()
+    })
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -65,7 +66,11 @@ pub fn run(rounds: usize, frames: u64) -> Result<SessionBench> {
         for recorder in [false, true] {
             let file = dir.join(format!("r{round}.mcap"));
             let opts = DemoOptions {
-                pipeline: format!("benchses{}r{round}{}", std::process::id(), u8::from(recorder)),
+                pipeline: format!(
+                    "benchses{}r{round}{}",
+                    std::process::id(),
+                    u8::from(recorder)
+                ),
                 frames,
                 mcap: recorder.then(|| file.clone()),
                 ..DemoOptions::default()
@@ -123,9 +128,16 @@ pub fn print_table(b: &SessionBench, out: &mut dyn Write) -> io::Result<()> {
             r.capture_actuate_ms.p50,
             r.capture_actuate_ms.p99,
             r.tick_late_ms.p99,
-            if r.recorder { format!("{:.1}", r.recorder_cpu_percent) } else { "-".into() },
             if r.recorder {
-                format!("{} / {} / {}", r.frames_recorded, r.dropped, r.lost_by_recorder)
+                format!("{:.1}", r.recorder_cpu_percent)
+            } else {
+                "-".into()
+            },
+            if r.recorder {
+                format!(
+                    "{} / {} / {}",
+                    r.frames_recorded, r.dropped, r.lost_by_recorder
+                )
             } else {
                 "-".into()
             },

@@ -161,7 +161,9 @@ fn bench_record_measures_the_three_producers() {
 fn bench_session_runs_the_set_without_and_with_a_recorder() {
     let _machine = machine(Share::Whole);
     let out = x2c()
-        .args(["bench", "session", "--rounds", "1", "--frames", "30", "--json"])
+        .args([
+            "bench", "session", "--rounds", "1", "--frames", "30", "--json",
+        ])
         .output()
         .unwrap();
     let v = last_json(&out);
@@ -175,7 +177,10 @@ fn bench_session_runs_the_set_without_and_with_a_recorder() {
     assert_eq!(runs[0]["frames_recorded"], 0);
     assert_eq!(runs[1]["frames_recorded"], 30, "{}", runs[1]);
     assert!(runs[1]["file_bytes"].as_u64().unwrap_or(0) > 0);
-    assert!(v["regress_actuate_p99_ms"][1].as_f64().unwrap_or(0.0) > 0.0, "{v}");
+    assert!(
+        v["regress_actuate_p99_ms"][1].as_f64().unwrap_or(0.0) > 0.0,
+        "{v}"
+    );
 }
 
 /// `x2c bench hosts` runs end to end (two real bridges on loopback): every row is there and
