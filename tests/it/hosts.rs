@@ -893,7 +893,7 @@ fn probe(args: &[&str]) -> serde_json::Value {
 /// read a frame. A host's own identity can (so the refusals are the access control's).
 #[test]
 fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
-    let _machine = machine(Share::Half);
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let dir = scratch("hosts-tls");
     make_certs(&dir, &["vision", "robot", "intruder", "lab-monitor"]);
@@ -1050,7 +1050,7 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
 /// model changes mid-stream.
 #[test]
 fn a_swap_of_regress_typed_on_the_robot_host_is_lossless_across_hosts() {
-    let _machine = machine(Share::Half);
+    let _machine = machine(Share::Whole);
     const N: usize = 200;
     let [a, b] = free_ports::<2>();
     let t = two_hosts("hosts-swap", "lossless", N as u64, 20.0, None, [a, b], "");

@@ -385,11 +385,9 @@ pub fn down(pipeline: &str, up: &mut std::process::Child) {
 /// The machine's share a test that starts processes holds while it runs: the suite is one
 /// binary whose tests run two at a time (one per core), and two whole sets at once on 2
 /// cores made timing-sensitive tests flaky (a two-host set alone is 8 processes).
-/// `Share::Half`: a one-host set, a command that starts stages, a two-host set of small frames
-/// whose test asserts only refusals and counts (two may run together: such a set takes 0.3-0.5
-/// of a core here, `/usr/bin/time` of the test alone);
-/// `Share::Whole`: a two-host set whose test bounds a time or a clock, the video, training
-/// (alone; it is let in before any half-share test that asks after it, so it is never starved).
+/// `Share::Half`: a one-host set, a command that starts stages (two may run together);
+/// `Share::Whole`: a two-host set, the video, training (alone; it is let in before any
+/// half-share test that asks after it, so it is never starved).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Share {
     Half,

@@ -50,7 +50,7 @@ fn signal(pid: u32, sig: i32) {
 /// nowhere either.
 #[test]
 fn a_process_without_the_sets_credentials_is_refused_at_connect_on_loopback() {
-    let _machine = machine(Share::Half);
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let t = two_hosts(
         "trust-loopback",
@@ -143,7 +143,7 @@ fn a_process_without_the_sets_credentials_is_refused_at_connect_on_loopback() {
 /// forgery would land: nothing marked arrives.
 #[test]
 fn over_tls_a_vision_identity_cannot_speak_for_the_robot() {
-    let _machine = machine(Share::Half);
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let t = two_hosts("trust-acl", "lossless", 1_000_000, 20.0, None, [a, b], "");
     make_certs(&t.dir, &["vision", "robot"]);
@@ -568,7 +568,7 @@ fn an_e_stop_never_waits_behind_calibrates_and_a_reset_is_only_taken_at_the_robo
 /// after a reboot) has its new events delivered.
 #[test]
 fn events_arrive_once_through_a_bridge_restart_and_after_a_reboot() {
-    let _machine = machine(Share::Half);
+    let _machine = machine(Share::Whole);
     let [a, b] = free_ports::<2>();
     let t = two_hosts(
         "trust-events",
