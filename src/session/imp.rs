@@ -396,8 +396,8 @@ fn behind_the_set(thread: &str, idle: bool) {
     }
 }
 
-/// The writer thread: behind the set (`SCHED_IDLE`), every item into the file; at the end the `x2c.recording`
-/// record (what the reader counted, the channels never seen) and the summary.
+/// The writer thread: behind the set (`SCHED_IDLE`), every item into the file; at the end the
+/// `x2c.recording` record (what the reader counted, the channels never seen) and the summary.
 fn write(
     mut file: SessionWriter,
     path: &Path,

@@ -58,10 +58,9 @@ struct Head {
     capture_ns: u64,
 }
 
-/// A frame message's [`Head`], if it is one of `size` (`None`: the first frame's size).
-fn head(m: &x2c_session::Message, size: Option<(u32, u32)>) -> Option<Head> {
-    let h: Head = serde_json::from_slice(&m.data).ok()?;
-    size.is_none_or(|s| s == (h.width, h.height)).then_some(h)
+/// A frame message's [`Head`] (the pixels skipped, not copied).
+fn head(m: &x2c_session::Message) -> Option<Head> {
+    serde_json::from_slice(&m.data).ok()
 }
 
 /// The frames of one session file.
@@ -101,7 +100,7 @@ impl McapSource {
                 }
                 continue;
             }
-            let Some(h) = head(&m, None) else {
+            let Some(h) = head(&m) else {
                 continue;
             };
             let this = (h.width, h.height);
@@ -152,13 +151,18 @@ impl McapSource {
     /// The stream's next frame of the session's size (the one `open` counted as index
     /// `self.next`), as JSON.
     fn next_frame(&mut self) -> Option<serde_json::Value> {
+        use serde::Deserialize as _;
         for m in self.stream.by_ref() {
             let m = m.ok()?;
-            if head(&m, Some(self.size)).is_none() {
+            // One parse per frame: the header is read from the parsed message, not parsed again.
+            let Ok(v) = serde_json::from_slice::<serde_json::Value>(&m.data) else {
+                continue;
+            };
+            if Head::deserialize(&v).map_or(true, |h| (h.width, h.height) != self.size) {
                 continue;
             }
             self.next += 1;
-            return serde_json::from_slice(&m.data).ok();
+            return Some(v);
         }
         None
     }
