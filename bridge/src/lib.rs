@@ -59,6 +59,13 @@ const CLOCK_PERIOD_FAST: Duration = Duration::from_millis(20);
 /// idle bridge's Zenoh wake-ups (issue 31).
 const CLOCK_PERIOD_IDLE: Duration = Duration::from_secs(1);
 
+/// The longest the bridge's telemetry goes unpublished: while none of its counts moved (no
+/// data crossed, no peer came or went, nothing was lost, refused or resent) it is looked at
+/// every telemetry period but published once a second, as the reports that carry it repeat an
+/// unchanged one (`reports::REPEAT_UNCHANGED`). Each publication woke both bridges' report
+/// threads and Zenoh's workers: 4 a second of an idle set's traffic (issue 31).
+const TELEMETRY_PERIOD_IDLE: Duration = Duration::from_secs(1);
+
 #[derive(Debug, clap::Parser)]
 #[command(
     name = "x2c-bridge",
@@ -313,6 +320,7 @@ fn supervise(
     let mut next_tel = Instant::now();
     let mut last_bytes = 0u64;
     let mut last_tel_at = Instant::now();
+    let mut published_counts = None;
     let mut refused_seen = 0u32;
     let mut failed: Option<anyhow::Error> = None;
     let data_crossed =
@@ -360,13 +368,19 @@ fn supervise(
         if now >= next_tel {
             next_tel = now + TELEMETRY_PERIOD;
             fill(&mut tel, ctx, refused);
-            let bytes = tel.bytes_sent + tel.bytes_received;
-            let dt = last_tel_at.elapsed().as_secs_f64().max(1e-3);
-            tel.bytes_per_s = (bytes - last_bytes) as f64 / dt;
-            last_bytes = bytes;
-            last_tel_at = Instant::now();
-            tel.published_ns = x2c_shared::time::monotonic_ns();
-            let _ = tel_tx.send(tel);
+            if telemetry_due(last_tel_at.elapsed(), published_counts, counts(&tel)) {
+                published_counts = Some(counts(&tel));
+                let bytes = tel.bytes_sent + tel.bytes_received;
+                let dt = last_tel_at.elapsed().as_secs_f64().max(1e-3);
+                tel.bytes_per_s = (bytes - last_bytes) as f64 / dt;
+                last_bytes = bytes;
+                last_tel_at = Instant::now();
+                tel.published_ns = x2c_shared::time::monotonic_ns();
+                let _ = tel_tx.send(tel);
+            } else {
+                // A reader that came since (`x2c status` waits 600 ms) gets the last one now.
+                tel_tx.offer_history();
+            }
         }
         // Until the next clock query or telemetry (signals only set a flag, seen then: within
         // the telemetry period); a receiver that needs a fresh clock sample cuts it short.
@@ -435,6 +449,39 @@ fn ask_clocks(ctx: &Arc<Ctx>) -> bool {
     all
 }
 
+/// Whether the telemetry just filled is published (see [`TELEMETRY_PERIOD_IDLE`]): its counts
+/// moved since the last one published, or that one is about a second old (looked at every
+/// `TELEMETRY_PERIOD`, so "about": within half a period).
+fn telemetry_due(since_published: Duration, published: Option<Counts>, now: Counts) -> bool {
+    published != Some(now) || since_published + TELEMETRY_PERIOD / 2 >= TELEMETRY_PERIOD_IDLE
+}
+
+type Counts = [u64; 15];
+
+/// What makes the bridge's telemetry worth publishing before [`TELEMETRY_PERIOD_IDLE`]: its
+/// counts. Not the bytes: the reports count theirs too, so each bridge's telemetry crossing
+/// would move the other's (a ping-pong at the telemetry period); data crossing moves `sent` or
+/// `received`. Nor the clock's estimate, which ages by itself.
+fn counts(t: &BridgeTelemetry) -> Counts {
+    [
+        t.state as u64,
+        t.peers as u64,
+        t.sent,
+        t.received,
+        t.lost,
+        t.dropped,
+        t.foreign,
+        t.unsynced,
+        t.undelivered,
+        t.duplicates,
+        t.resent,
+        t.refused_epochs,
+        t.overwritten,
+        t.refused_peers as u64,
+        t.clock_steps as u64,
+    ]
+}
+
 fn fill(tel: &mut BridgeTelemetry, ctx: &Ctx, refused: u32) {
     let load = |c: &std::sync::atomic::AtomicU64| c.load(Ordering::Relaxed);
     let stats = &ctx.stats;
@@ -485,5 +532,38 @@ fn fill(tel: &mut BridgeTelemetry, ctx: &Ctx, refused: u32) {
     };
     if ctx.awaiting_consumers.load(Ordering::Relaxed) > 0 {
         tel.state = StageState::Starting as u32;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn idle_telemetry_goes_once_a_second_and_at_once_when_a_count_moves() {
+        let mut tel = BridgeTelemetry::new("robot");
+        let quiet = counts(&tel);
+        let ms = Duration::from_millis;
+        // Nothing moved: not at the next looks, then once about a second went by.
+        assert!(!telemetry_due(ms(250), Some(quiet), quiet));
+        assert!(!telemetry_due(ms(750), Some(quiet), quiet));
+        assert!(telemetry_due(ms(1000), Some(quiet), quiet));
+        // The bytes and the clock move by themselves (the reports count theirs): no reason.
+        tel.bytes_received += 4096;
+        tel.clock_uncertainty_ns = 1_000;
+        assert!(!telemetry_due(ms(250), Some(quiet), counts(&tel)));
+        // Data crossed, a peer went, a connection was refused: at once.
+        for moved in [
+            |t: &mut BridgeTelemetry| t.received += 1,
+            |t: &mut BridgeTelemetry| t.peers += 1,
+            |t: &mut BridgeTelemetry| t.refused_peers += 1,
+            |t: &mut BridgeTelemetry| t.lost += 1,
+        ] {
+            let mut t = tel;
+            moved(&mut t);
+            assert!(telemetry_due(ms(250), Some(quiet), counts(&t)));
+        }
+        // The first is always published.
+        assert!(telemetry_due(ms(0), None, quiet));
     }
 }

@@ -12,7 +12,9 @@
 //! - control vectors paced at the pipeline's 30 Hz across the bridges (the one-at-a-time rows
 //!   send the next as soon as the last arrives, which a pipeline never does);
 //! - both bridges idle, then at 30 fps: CPU and wake-ups (voluntary and involuntary context
-//!   switches of all their threads, `/proc/<pid>/task/*/status`), each bridge.
+//!   switches of all their threads, `/proc/<pid>/task/*/status`), each bridge. CPU is the
+//!   threads' run time in nanoseconds (`/proc/<pid>/task/*/schedstat`), not `/proc/<pid>/stat`'s
+//!   10 ms ticks, which over a 10 s idle window made 0.1 % of a core one tick.
 //!
 //! The bench process is the producer on host `a` and the consumer on host `b` (one monotonic
 //! clock, so one-way latency is a plain difference). The two bridges are real `x2c-bridge`
@@ -211,20 +213,19 @@ impl Bridge {
         Ok(Bridge(child))
     }
 
-    /// (context switches of all threads so far, threads now).
-    fn switches(&self) -> (u64, usize) {
-        let dir = format!("/proc/{}/task", self.0.id());
-        let Ok(tasks) = std::fs::read_dir(dir) else {
-            return (0, 0);
+    /// Its threads' counters so far, summed over the threads alive now (a thread that ended
+    /// takes its counts with it: the idle window's threads stay, see `threads`).
+    fn counters(&self) -> Counters {
+        let mut c = Counters::default();
+        let Ok(tasks) = std::fs::read_dir(format!("/proc/{}/task", self.0.id())) else {
+            return c;
         };
-        let mut sum = 0;
-        let mut n = 0;
         for t in tasks.flatten() {
             let Ok(status) = std::fs::read_to_string(t.path().join("status")) else {
                 continue;
             };
-            n += 1;
-            sum += status
+            c.threads += 1;
+            c.switches += status
                 .lines()
                 .filter(|l| {
                     l.starts_with("voluntary_ctxt_switches")
@@ -232,24 +233,24 @@ impl Bridge {
                 })
                 .filter_map(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
                 .sum::<u64>();
+            // schedstat: time on a CPU (ns), time waiting for one, time slices.
+            c.cpu_ns += std::fs::read_to_string(t.path().join("schedstat"))
+                .ok()
+                .and_then(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+                .unwrap_or(0);
         }
-        (sum, n)
+        c
     }
+}
 
-    /// User + system CPU time so far, in clock ticks (`/proc/<pid>/stat` fields 14, 15).
-    fn cpu_ticks(&self) -> u64 {
-        let Ok(stat) = std::fs::read_to_string(format!("/proc/{}/stat", self.0.id())) else {
-            return 0;
-        };
-        let rest = stat.rsplit(')').next().unwrap_or("");
-        let f: Vec<u64> = rest
-            .split_whitespace()
-            .skip(11)
-            .take(2)
-            .filter_map(|x| x.parse().ok())
-            .collect();
-        f.iter().sum()
-    }
+/// A bridge's threads' counters at one moment ([`Bridge::counters`]).
+#[derive(Default)]
+struct Counters {
+    /// Context switches, voluntary and not: each is a wake-up or a preemption.
+    switches: u64,
+    /// Time on a CPU, user and system.
+    cpu_ns: u64,
+    threads: usize,
 }
 
 impl Drop for Bridge {
@@ -425,24 +426,14 @@ impl Drop for ControlConsumer {
 /// A bridge's counters at one moment.
 struct Snapshot {
     at: Instant,
-    cpu_ticks: u64,
-    switches: u64,
-    threads: usize,
+    counters: Counters,
 }
 
 fn snapshot(b: &Bridge) -> Snapshot {
-    let (switches, threads) = b.switches();
     Snapshot {
         at: Instant::now(),
-        cpu_ticks: b.cpu_ticks(),
-        switches,
-        threads,
+        counters: b.counters(),
     }
-}
-
-fn clock_ticks_per_s() -> f64 {
-    // SAFETY: sysconf has no preconditions.
-    unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64
 }
 
 fn load(host: &str, phase: &str, a: &Snapshot, b: &Snapshot) -> BridgeLoad {
@@ -451,11 +442,9 @@ fn load(host: &str, phase: &str, a: &Snapshot, b: &Snapshot) -> BridgeLoad {
         host: host.into(),
         phase: phase.into(),
         seconds: s,
-        cpu_percent: 100.0 * b.cpu_ticks.saturating_sub(a.cpu_ticks) as f64
-            / clock_ticks_per_s()
-            / s,
-        wakeups_per_s: b.switches.saturating_sub(a.switches) as f64 / s,
-        threads: b.threads,
+        cpu_percent: 100.0 * b.counters.cpu_ns.saturating_sub(a.counters.cpu_ns) as f64 / 1e9 / s,
+        wakeups_per_s: b.counters.switches.saturating_sub(a.counters.switches) as f64 / s,
+        threads: b.counters.threads,
     }
 }
 
