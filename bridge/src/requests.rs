@@ -25,7 +25,6 @@ use x2c_shared::msg::{
     RelayControlAnswer, RelayRequest, RelaySwap, RelaySwapAnswer, Stage, SwapRequest, SwapResponse,
     RELAY_DONE,
 };
-use zenoh::qos::Priority;
 use zenoh::query::{ConsolidationMode, Query, QueryTarget, Reply};
 use zenoh::Wait;
 
@@ -104,19 +103,6 @@ fn finish_answered<Req, Ans>(
     }
 }
 
-/// The Zenoh priority of a relayed request, and so of its answer (Zenoh replies at the
-/// query's priority): e-stops at the control vectors' (RealTime, express) and calibrate or
-/// ping next (InteractiveHigh), so Zenoh's queues send them ahead of reports and frames
-/// (DataLow); swaps at the reports' (Data). Zenoh's default for a query is Data: an e-stop
-/// queued behind a frame's fragments.
-fn priority_of(kind: RelayKind) -> Priority {
-    match kind {
-        RelayKind::EStop => Priority::RealTime,
-        RelayKind::Control => Priority::InteractiveHigh,
-        RelayKind::Swap => Priority::Data,
-    }
-}
-
 /// Serves one relay service until the bridge stops (see the module docs).
 fn relay<Req, Ans>(
     ctx: &Ctx,
@@ -174,8 +160,6 @@ where
                 .payload(payload)
                 .consolidation(ConsolidationMode::None)
                 .target(QueryTarget::All)
-                .priority(priority_of(kind))
-                .express(matches!(kind, RelayKind::EStop))
                 .timeout(timeout)
                 .wait();
             match sent {
