@@ -368,8 +368,9 @@ fn supervise(
         if now >= next_tel {
             next_tel = now + TELEMETRY_PERIOD;
             fill(&mut tel, ctx, refused);
-            if telemetry_due(last_tel_at.elapsed(), published_counts, counts(&tel)) {
-                published_counts = Some(counts(&tel));
+            let moved = counts(&tel);
+            if telemetry_due(last_tel_at.elapsed(), published_counts, moved) {
+                published_counts = Some(moved);
                 let bytes = tel.bytes_sent + tel.bytes_received;
                 let dt = last_tel_at.elapsed().as_secs_f64().max(1e-3);
                 tel.bytes_per_s = (bytes - last_bytes) as f64 / dt;
