@@ -68,6 +68,19 @@ fn check(file: &Path) -> serde_json::Value {
     check_with(file, &[])
 }
 
+/// Ids skipped within each stream of `played` (in order): what a recorder of them counts lost
+/// although none was published.
+fn gaps(played: &[(u64, u64)]) -> u64 {
+    let mut last = std::collections::HashMap::new();
+    played
+        .iter()
+        .map(|&(stream, seq)| match last.insert(stream, seq) {
+            Some(prev) if seq > prev + 1 => seq - prev - 1,
+            _ => 0,
+        })
+        .sum()
+}
+
 fn ids(v: &serde_json::Value) -> Vec<(u64, u64)> {
     v.as_array()
         .map(|a| {
@@ -275,8 +288,9 @@ fn a_recorder_killed_mid_session_leaves_a_file_that_reads_up_to_the_cut_and_a_no
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `x2c demo --frames N --mcap FILE`, lossless; panics unless it succeeded.
-fn demo_session(pipeline: &str, file: &Path, frames: u64) {
+/// `x2c demo --frames N --mcap FILE`, lossless: its recorder's session report (`x2c record
+/// --json`'s `session`); panics unless it succeeded.
+fn demo_session(pipeline: &str, file: &Path, frames: u64) -> serde_json::Value {
     let out = run_with_timeout(
         {
             let mut c = x2c();
@@ -284,6 +298,7 @@ fn demo_session(pipeline: &str, file: &Path, frames: u64) {
                 "demo",
                 "--frames",
                 &frames.to_string(),
+                "--json",
                 "--pipeline",
                 pipeline,
             ])
@@ -298,6 +313,16 @@ fn demo_session(pipeline: &str, file: &Path, frames: u64) {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    last_json_line(&out)["video"]["session"].clone()
+}
+
+/// Frames of `topic` a recorder did not write though they were published: overwritten on the
+/// side channel before its reader took them (`lost`), or more than its writer's queue held
+/// (`dropped`). The recorder never holds the set up, so a loaded machine can lose a few; what
+/// it loses it must count.
+fn not_recorded(session: &serde_json::Value, topic: &str) -> u64 {
+    let n = |k: &str| session[k][topic].as_u64().unwrap_or(0);
+    n("lost") + n("dropped")
 }
 
 #[test]
@@ -306,8 +331,8 @@ fn a_recorded_session_replays_into_a_set_with_another_model_and_through_the_enve
     let recorded = unique_pipeline("mcap-rec");
     let dir = scratch("mcap-replay");
     let original = dir.join("s.mcap");
-    let frames = 300u64;
-    demo_session(&recorded, &original, frames);
+    let published = 300u64;
+    let session0 = demo_session(&recorded, &original, published);
     let ticks_path = dir.join("recorded-ticks.jsonl");
     let before = check_with(&original, &["--ticks-out".as_ref(), ticks_path.as_os_str()]);
 
@@ -369,16 +394,43 @@ fn a_recorded_session_replays_into_a_set_with_another_model_and_through_the_enve
         status.is_some_and(|s| s.success()),
         "x2c record: {status:?}"
     );
+    let session1 = lines
+        .map_while(Result::ok)
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(&l).ok())
+        .last()
+        .map(|r| r["session"].clone())
+        .unwrap_or_default();
     down(&pipeline, &mut up);
+    let after = check(&replayed);
+    // The original holds every frame the demo published but those its recorder counted as
+    // not recorded; the replay plays exactly those it holds.
+    let h0 = before["images"]["/capture/image"]["sha256"]
+        .as_object()
+        .cloned()
+        .unwrap_or_default();
+    let h1 = after["images"]["/capture/image"]["sha256"]
+        .as_object()
+        .cloned()
+        .unwrap_or_default();
+    let missed0 = not_recorded(&session0, "/capture/image");
+    assert_eq!(
+        h0.len() as u64 + missed0,
+        published,
+        "the original: {} frames + {missed0} counted not recorded; {session0}",
+        h0.len()
+    );
+    assert!(
+        h0.len() as u64 * 10 >= published * 9,
+        "the original holds {} of {published} frames",
+        h0.len()
+    );
+    let frames = h0.len() as u64;
+    let played: Vec<(u64, u64)> = ids(&before["control_ids"])
+        .into_iter()
+        .filter(|(s, q)| h0.contains_key(&format!("{s}:{q}")))
+        .collect();
     let log = log_lines(&dir.join("actuate.jsonl"));
     assert_eq!(log.len() as u64, frames, "vectors out of the replayed set");
-    let after = check(&replayed);
-    // The same frames, by id and by pixel, and vectors that name them.
-    let h0 = &before["images"]["/capture/image"]["sha256"];
-    let h1 = &after["images"]["/capture/image"]["sha256"];
-    assert_eq!(h0.as_object().map(|o| o.len()), Some(frames as usize));
-    assert_eq!(h0, h1, "replayed frames differ from the recorded ones");
-    assert_eq!(ids(&before["control_ids"]), ids(&after["control_ids"]));
     let logged: Vec<(u64, u64)> = log
         .iter()
         .map(|v| {
@@ -388,7 +440,45 @@ fn a_recorded_session_replays_into_a_set_with_another_model_and_through_the_enve
             )
         })
         .collect();
-    assert_eq!(logged, ids(&before["control_ids"]));
+    assert_eq!(
+        logged, played,
+        "the replayed set's vectors name the frames played, in order"
+    );
+    // The same frames, by id and by pixel, in the replay's recording: each one it holds is the
+    // original's, and it counted each one it does not. (Its count of those lost is of gaps in
+    // the ids, so it counts as well the gaps of the original: the replay skips those ids.)
+    let skipped = gaps(&played);
+    let missed1 = not_recorded(&session1, "/capture/image");
+    let differ: Vec<&String> = h1
+        .iter()
+        .filter(|(k, v)| h0.get(*k) != Some(*v))
+        .map(|(k, _)| k)
+        .collect();
+    assert!(
+        differ.is_empty(),
+        "replayed frames differ from (or are not among) the recorded ones: {differ:?}"
+    );
+    assert_eq!(
+        h1.len() as u64 + missed1,
+        frames + skipped,
+        "the replay's recording: {} frames + {missed1} counted not recorded, of {frames} played \
+         ({skipped} ids skipped); {session1}",
+        h1.len()
+    );
+    let recorded1 = ids(&after["control_ids"]);
+    let missed_vectors = not_recorded(&session1, "/regress/controls");
+    assert_eq!(
+        recorded1.len() as u64 + missed_vectors,
+        frames + skipped,
+        "the replay's recording: {} vectors + {missed_vectors} lost, of {frames} played \
+         ({skipped} ids skipped); {session1}",
+        recorded1.len()
+    );
+    let mut rest = logged.iter();
+    assert!(
+        recorded1.iter().all(|id| rest.any(|l| l == id)),
+        "the replay's recorded vectors are the replayed set's, in order"
+    );
     assert_ne!(
         after["channels"]["/regress/controls"],
         serde_json::Value::Null,
