@@ -27,7 +27,7 @@ pub mod topology;
 pub mod wire;
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use x2c_shared::time::TELEMETRY_PERIOD;
@@ -173,7 +173,7 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
         view,
         clocks: Arc::new(Clocks::default()),
         stats: Arc::new(Stats::default()),
-        stop: Arc::new(AtomicBool::new(false)),
+        stop: streams::Stop::default(),
         epoch,
         awaiting_consumers: std::sync::atomic::AtomicUsize::new(
             plan.data_out
@@ -286,7 +286,7 @@ fn start_threads(
                 } else {
                     &inc.controls
                 };
-                requests::serve_control(&bus, q, &|| c.stopped());
+                requests::serve_control(&bus, q, &c);
                 Ok(())
             }),
         )?;
@@ -296,7 +296,7 @@ fn start_threads(
         "incoming swaps".into(),
         Box::new(move || {
             let bus = c.bus("incoming-swap")?;
-            requests::serve_swaps(&bus, &inc.swaps, &|| c.stopped());
+            requests::serve_swaps(&bus, &inc.swaps, &c);
             Ok(())
         }),
     )?;
@@ -402,7 +402,7 @@ fn supervise(
             Err(_) => {}
         }
     }
-    ctx.stop.store(true, Ordering::Relaxed);
+    ctx.stop.set();
     tel.state = StageState::Stopping as u32;
     let _ = tel_tx.send(tel);
     for t in threads {

@@ -16,7 +16,7 @@ use zenoh::Wait;
 use crate::clock::{Clocks, Fit};
 use crate::credit::{self, Header, Verdict};
 use crate::plan::{DataStream, Delivery, Payload};
-use crate::streams::{add, topic, zerr, Ctx, Stats, HEARTBEAT, STOP_CHECK};
+use crate::streams::{add, topic, zerr, Ctx, Stats, HEARTBEAT, STOP_FALLBACK};
 use crate::wire::{Credit, Meta};
 
 /// Publishes what arrived to the local consumer.
@@ -302,6 +302,12 @@ struct Shared {
     core: Mutex<Owned>,
     /// Arrivals handed to the thread and not yet done with: while above 0 the callback queues.
     pending: AtomicUsize,
+    /// Rung by the callback when its delivery failed (`Core::failed`): the thread, asleep
+    /// until an arrival, a token or the stop, ends the stream with that error at once.
+    failed_bell: (
+        crossbeam_channel::Sender<()>,
+        crossbeam_channel::Receiver<()>,
+    ),
 }
 
 impl Shared {
@@ -352,6 +358,7 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             failed: None,
         })),
         pending: AtomicUsize::new(0),
+        failed_bell: crossbeam_channel::bounded(1),
     });
     let (put, rx) = inbox(&s, ctx.stats.clone());
     // Frames are copied on the stream's thread: 786 KB copied on Zenoh's receive thread would
@@ -389,6 +396,9 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             if !core.0.fast(&c, &st, &a) {
                 // Queued while the core is held: the thread takes it next, in order.
                 queue(a);
+            }
+            if core.0.failed.is_some() {
+                let _ = sh.failed_bell.0.try_send(());
             }
         })
         .wait()
@@ -695,6 +705,7 @@ fn receive_credited(ctx: &Ctx, s: &DataStream, shared: &Shared, rx: Chan<Arrival
                     break;
                 }
             },
+            recv(ctx.stop.stopping) -> _ => {},
             default(beat) => {},
         }
         let mut core = shared.lock();
@@ -742,7 +753,10 @@ fn receive_uncredited(ctx: &Ctx, s: &DataStream, shared: &Shared, rx: Chan<Arriv
                 shared.done_one();
                 r?;
             },
-            default(STOP_CHECK) => {},
+            // The callback's delivery failed: the loop's top ends the stream with it.
+            recv(shared.failed_bell.1) -> _ => {},
+            recv(ctx.stop.stopping) -> _ => {},
+            default(STOP_FALLBACK) => {},
         }
     }
     Ok(())

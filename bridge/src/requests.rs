@@ -117,6 +117,7 @@ where
 {
     let bus = ctx.bus(&format!("relay-{}", kind.as_str()))?;
     let server: RelayServer<Req, Ans> = bus.relay_server(kind)?;
+    ctx.stop.on_stop(Box::new(server.waker()));
     let mut in_flight: Vec<InFlight<Req, Ans>> = Vec::new();
     let mut take_failures = x2c_shared::ratelimit::Every::new(Duration::from_secs(5));
     while !ctx.stopped() {
@@ -177,7 +178,7 @@ where
         server.wait(if !in_flight.is_empty() {
             Duration::from_millis(2)
         } else {
-            crate::streams::STOP_CHECK
+            crate::streams::STOP_FALLBACK
         });
     }
     Ok(())
@@ -343,15 +344,24 @@ pub fn incoming(ctx: &Ctx) -> Result<Incoming> {
     })
 }
 
+/// The next queued request, asleep until one comes or the bridge stops (then None).
+fn next_queued<T>(queries: &Chan<T>, ctx: &Ctx) -> Option<T> {
+    while !ctx.stopped() {
+        crossbeam_channel::select! {
+            recv(queries) -> q => return q.ok(),
+            recv(ctx.stop.stopping) -> _ => {},
+            default(crate::streams::STOP_FALLBACK) => {},
+        }
+    }
+    None
+}
+
 /// Answers queued control requests by asking the local stage (one queue: e-stops, or the
-/// rest), until `stop`.
-pub fn serve_control(bus: &Bus, queries: &Chan<(Stage, Query)>, stop: &dyn Fn() -> bool) {
+/// rest), until the bridge stops.
+pub fn serve_control(bus: &Bus, queries: &Chan<(Stage, Query)>, ctx: &Ctx) {
     // One client per stage, made on first use and kept: an e-stop pays no port set-up.
     let mut clients: Vec<(Stage, x2c_shared::bus::ControlClient)> = Vec::new();
-    while !stop() {
-        let Ok((stage, q)) = queries.recv_timeout(crate::streams::STOP_CHECK) else {
-            continue;
-        };
+    while let Some((stage, q)) = next_queued(queries, ctx) {
         let req = q
             .payload()
             .and_then(|p| from_bytes::<ControlRequest>(&p.to_bytes()));
@@ -388,13 +398,10 @@ pub fn serve_control(bus: &Bus, queries: &Chan<(Stage, Query)>, stop: &dyn Fn() 
     }
 }
 
-/// Answers queued swap requests with this host's supervisor's response, until `stop`. A
-/// swap takes seconds: no Zenoh callback may wait that long, hence this thread.
-pub fn serve_swaps(bus: &Bus, queries: &Chan<Query>, stop: &dyn Fn() -> bool) {
-    while !stop() {
-        let Ok(q) = queries.recv_timeout(crate::streams::STOP_CHECK) else {
-            continue;
-        };
+/// Answers queued swap requests with this host's supervisor's response, until the bridge
+/// stops. A swap takes seconds: no Zenoh callback may wait that long, hence this thread.
+pub fn serve_swaps(bus: &Bus, queries: &Chan<Query>, ctx: &Ctx) {
+    while let Some(q) = next_queued(queries, ctx) {
         let req = q
             .payload()
             .and_then(|p| from_bytes::<SwapRequest>(&p.to_bytes()));

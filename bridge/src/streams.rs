@@ -17,7 +17,7 @@
 //! as TCP does (into its batches and the socket, out of the socket into its buffers).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{Context, Result};
@@ -32,11 +32,19 @@ pub const HEARTBEAT: Duration = Duration::from_millis(100);
 /// How often a loop that waits on work it cannot be woken for (a credit window's resend
 /// timer) looks again.
 pub const IDLE: Duration = Duration::from_millis(20);
-/// How long a thread with nothing to do sleeps: it wakes at once for work (its iceoryx2
-/// listener, channel or doorbell), so this only bounds how late it sees the stop flag (a
-/// bridge stops within it). Each such wake-up is one of the bridge's idle wake-ups (`x2c
-/// bench hosts`, "idle"): they were 20-100 ms before, ~650 a second per bridge in all.
+/// How long a thread asleep on its iceoryx2 listener with nothing to do sleeps (a sending
+/// stream, a report feed): it wakes at once for work, so this only bounds how late it sees the
+/// stop flag (a bridge stops within it), and its receiver answers connection handshakes on
+/// each wake. Each such wake-up is one of the bridge's idle wake-ups (`x2c bench hosts`,
+/// "idle"): they were 20-100 ms before, ~650 a second per bridge in all. Threads asleep on a
+/// channel or a doorbell are woken by the stop instead ([`STOP_FALLBACK`]).
 pub const STOP_CHECK: Duration = Duration::from_millis(500);
+/// How often a thread that the stop wakes ([`Ctx::stopping`], [`Ctx::on_stop`]) looks at the
+/// stop flag all the same, should its waker not reach it (a relay's doorbell socket full): the
+/// threads that sleep on a channel or a doorbell, which `STOP_CHECK` woke twice a second each
+/// while idle (six to nine per bridge, ~0.1 ms of CPU a second each on this project's 2-core
+/// machine).
+pub const STOP_FALLBACK: Duration = Duration::from_secs(5);
 
 /// Counters of one bridge, shared by its threads (they go into `BridgeTelemetry`).
 #[derive(Default)]
@@ -70,7 +78,7 @@ pub struct Ctx {
     pub view: ClockView,
     pub clocks: Arc<Clocks>,
     pub stats: Arc<Stats>,
-    pub stop: Arc<AtomicBool>,
+    pub stop: Stop,
     /// This run's epoch (see [`Meta::epoch`]); also its liveliness token's.
     pub epoch: u64,
     /// Credited streams this bridge sends whose remote consumer is not there yet: until it is
@@ -92,8 +100,65 @@ impl Ctx {
         .with_context(|| format!("opening the bus for {what}"))
     }
     pub fn stopped(&self) -> bool {
-        self.stop.load(Ordering::Relaxed)
+        self.stop.is_set()
     }
+}
+
+/// The bridge's stop: the flag every thread looks at, and what wakes the threads asleep.
+pub struct Stop {
+    flag: AtomicBool,
+    /// Disconnected at the stop (its only sender dropped): a thread asleep on channels
+    /// selects on it as well, so it wakes for the stop at once.
+    pub stopping: crossbeam_channel::Receiver<()>,
+    tx: Mutex<Option<crossbeam_channel::Sender<()>>>,
+    /// What wakes the threads that sleep on something else (a relay's doorbell).
+    wakers: Mutex<Vec<Box<dyn Fn() + Send>>>,
+}
+
+impl Default for Stop {
+    fn default() -> Stop {
+        let (tx, stopping) = crossbeam_channel::bounded(0);
+        Stop {
+            flag: AtomicBool::new(false),
+            stopping,
+            tx: Mutex::new(Some(tx)),
+            wakers: Mutex::new(Vec::new()),
+        }
+    }
+}
+
+impl Stop {
+    pub fn is_set(&self) -> bool {
+        self.flag.load(Ordering::Relaxed)
+    }
+
+    /// Stops every thread: sets the flag, then wakes those asleep on `stopping` or with a
+    /// waker (each run once). A thread that registers its waker after this has run finds the
+    /// flag set (both under the wakers' lock), so none sleeps through the stop.
+    pub fn set(&self) {
+        let mut wakers = lock(&self.wakers);
+        if self.flag.swap(true, Ordering::Relaxed) {
+            return;
+        }
+        drop(lock(&self.tx).take());
+        wakers.drain(..).for_each(|w| w());
+    }
+
+    /// Registers what wakes the calling thread's sleep at the stop; runs it at once if the
+    /// stop came first.
+    pub fn on_stop(&self, waker: Box<dyn Fn() + Send>) {
+        let mut wakers = lock(&self.wakers);
+        if self.is_set() {
+            drop(wakers);
+            waker();
+        } else {
+            wakers.push(waker);
+        }
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 pub fn zerr(e: zenoh::Error) -> anyhow::Error {
@@ -102,4 +167,44 @@ pub fn zerr(e: zenoh::Error) -> anyhow::Error {
 
 pub fn topic(service: &str) -> &str {
     service.rsplit('/').next().unwrap_or(service)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicUsize;
+
+    #[test]
+    fn the_stop_wakes_every_sleeper_once_and_a_late_one_at_once() {
+        let stop = Stop::default();
+        let rung = Arc::new(AtomicUsize::new(0));
+        for _ in 0..3 {
+            let r = rung.clone();
+            stop.on_stop(Box::new(move || {
+                r.fetch_add(1, Ordering::Relaxed);
+            }));
+        }
+        // Before the stop: nothing rung, the channel open and empty.
+        assert_eq!(rung.load(Ordering::Relaxed), 0);
+        assert!(!stop.is_set());
+        assert_eq!(
+            stop.stopping.try_recv(),
+            Err(crossbeam_channel::TryRecvError::Empty)
+        );
+        stop.set();
+        stop.set();
+        assert!(stop.is_set());
+        assert_eq!(rung.load(Ordering::Relaxed), 3, "each waker once");
+        // A sleeper selecting on it wakes at once: the channel is disconnected for good.
+        assert_eq!(
+            stop.stopping.try_recv(),
+            Err(crossbeam_channel::TryRecvError::Disconnected)
+        );
+        // One that registers after the stop is woken as it registers.
+        let r = rung.clone();
+        stop.on_stop(Box::new(move || {
+            r.fetch_add(1, Ordering::Relaxed);
+        }));
+        assert_eq!(rung.load(Ordering::Relaxed), 4);
+    }
 }

@@ -258,6 +258,13 @@ where
     pub fn wait(&self, timeout: Duration) {
         self.bell.wait(timeout);
     }
+
+    /// Rings this server's doorbell from any thread (the bridge's stop wakes the relay with
+    /// it). A ring that cannot go because the socket is full finds rings already pending there,
+    /// which wake the relay as well.
+    pub fn waker(&self) -> impl Fn() + Send + 'static {
+        self.bell.ringer()
+    }
 }
 
 /// A relay thread's doorbell: a nonblocking Unix datagram socket, bound at a path only this
@@ -292,6 +299,30 @@ impl Bell {
         })
     }
 
+    /// Rings this bell (from any thread), as a command does.
+    fn ringer(&self) -> impl Fn() + Send + 'static {
+        let path = self.path.clone();
+        move || {
+            if let Ok(ring) = std::os::unix::net::UnixDatagram::unbound() {
+                let _ = ring.set_nonblocking(true);
+                let _ = ring.send_to(&[0], &path);
+            }
+        }
+    }
+
+    /// Whether a ring is waiting (never sleeps).
+    #[cfg(test)]
+    fn rung(&self) -> bool {
+        use std::os::fd::AsRawFd;
+        let mut pfd = libc::pollfd {
+            fd: self.sock.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: as in `wait`, with no timeout.
+        unsafe { libc::poll(&mut pfd, 1, 0) > 0 }
+    }
+
     /// Sleeps until rung or `timeout` passes, then takes every ring.
     fn wait(&self, timeout: Duration) {
         use std::os::fd::AsRawFd;
@@ -316,5 +347,27 @@ impl Drop for Bell {
         if std::fs::symlink_metadata(&self.path).is_ok_and(|m| m.ino() == self.ino) {
             let _ = std::fs::remove_file(&self.path);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_waker_from_another_thread_rings_the_relays_doorbell() {
+        let dir = std::env::temp_dir().join(format!("x2c-bell-test-{}", std::process::id()));
+        let bell = Bell::bind(&dir.join("relay-estop.sock")).expect("bell");
+        assert!(!bell.rung());
+        let ring = bell.ringer();
+        std::thread::spawn(ring).join().expect("ringer");
+        assert!(
+            bell.rung(),
+            "the ring is waiting: the relay's poll returns at once"
+        );
+        bell.wait(Duration::ZERO);
+        assert!(!bell.rung(), "wait takes every ring");
+        drop(bell);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
