@@ -39,7 +39,7 @@ pub const IDLE: Duration = Duration::from_millis(20);
 /// "idle"): they were 20-100 ms before, ~650 a second per bridge in all. Threads asleep on a
 /// channel or a doorbell are woken by the stop instead ([`STOP_FALLBACK`]).
 pub const STOP_CHECK: Duration = Duration::from_millis(500);
-/// How often a thread that the stop wakes ([`Ctx::stopping`], [`Ctx::on_stop`]) looks at the
+/// How often a thread that the stop wakes ([`Stop::stopping`], [`Stop::on_stop`]) looks at the
 /// stop flag all the same, should its waker not reach it (a relay's doorbell socket full): the
 /// threads that sleep on a channel or a doorbell, which `STOP_CHECK` woke twice a second each
 /// while idle (six to nine per bridge, ~0.1 ms of CPU a second each on this project's 2-core
