@@ -4,4 +4,3 @@
 
 mod bus_handshake;
 mod control_host;
-mod doorbell;
