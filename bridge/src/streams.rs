@@ -33,9 +33,9 @@ pub const HEARTBEAT: Duration = Duration::from_millis(100);
 /// timer) looks again.
 pub const IDLE: Duration = Duration::from_millis(20);
 /// How long a thread asleep on its iceoryx2 listener with nothing to do sleeps (a sending
-/// stream, a report feed): it wakes at once for work, so this only bounds how late it sees the
-/// stop flag (a bridge stops within it), and its receiver answers connection handshakes on
-/// each wake. Each such wake-up is one of the bridge's idle wake-ups (`x2c bench hosts`,
+/// stream, a report feed): it wakes at once for work, and a producer's connection handshake
+/// wakes it too (the producer's hello on the data event), so this only bounds how late it sees
+/// the stop flag (a bridge stops within it). Each such wake-up is one of the bridge's idle wake-ups (`x2c bench hosts`,
 /// "idle"): they were 20-100 ms before, ~650 a second per bridge in all. Threads asleep on a
 /// channel or a doorbell are woken by the stop instead ([`STOP_FALLBACK`]).
 pub const STOP_CHECK: Duration = Duration::from_millis(500);
