@@ -72,6 +72,17 @@ pub fn grant_now(last: &Grant, now: &Grant, delivered_in_order: bool) -> bool {
         || now.acked.saturating_sub(last.acked) >= (WINDOW / 2) as u64
 }
 
+/// Whether grant `g` asks the sender for everything unacknowledged again, after `previous`
+/// (the last it had): the first grant, a new receiver, a rewind, a receiver's consumer that
+/// became ready. A sender must see such a grant at once; any other can wait until it next
+/// looks (its next message, its resend time).
+pub fn asks(previous: Option<&Grant>, g: &Grant) -> bool {
+    match previous {
+        None => true,
+        Some(p) => p.receiver != g.receiver || p.rewinds != g.rewinds || (g.ready && !p.ready),
+    }
+}
+
 /// A sender whose liveliness token is gone and that has not been heard for this long is
 /// taken for dead, even if the token's removal never arrived.
 pub const SENDER_SILENT_NS: u64 = 3_000_000_000;
@@ -152,10 +163,7 @@ impl<T> Sender<T> {
                 self.unacked.pop_front();
             }
         }
-        let asks = match self.peer {
-            None => true,
-            Some(p) => p.receiver != g.receiver || p.rewinds != g.rewinds || (g.ready && !p.ready),
-        };
+        let asks = asks(self.peer.as_ref(), &g);
         let overdue = self
             .unacked
             .front()
@@ -164,6 +172,14 @@ impl<T> Sender<T> {
             self.resend_from = Some(self.oldest());
         }
         self.peer = Some(g);
+    }
+
+    /// When the oldest unacknowledged message is due to be sent again if no grant takes it
+    /// ([`RTO_NS`] after it was last sent); none while nothing is in flight.
+    pub fn resend_due_ns(&self) -> Option<u64> {
+        self.unacked
+            .front()
+            .map(|(_, sent, _)| sent.saturating_add(RTO_NS))
     }
 
     /// Whether a new message may be taken from the local producer now.

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use crossbeam_channel::{bounded, RecvTimeoutError};
-use x2c_shared::bus::{Bus, Receiver, Sender};
+use x2c_shared::bus::{Bus, Doorbell, Receiver, Sender};
 use x2c_shared::msg::{
     as_bytes, from_bytes, ActuatorTelemetry, BridgeTelemetry, EventDedup, EventMsg, PreviewMsg,
     Stamped, Telemetry, TickMsg,
@@ -36,6 +36,9 @@ const REPEAT_UNCHANGED: Duration = Duration::from_secs(1);
 /// thread for nothing (it looked every 100 ms: 10 of an idle bridge's wake-ups a second, now
 /// 5); a report crosses at most this late.
 const REPORT_LOOK: Duration = Duration::from_nanos(x2c_shared::msg::PREVIEW_PERIOD_NS);
+/// How often the reports received from other hosts are offered again to late readers on this
+/// host (the monitor): one that starts late sees their history within this.
+const OFFER_PERIOD: Duration = Duration::from_millis(500);
 /// Events a host that joins late still gets (the event log's history on iceoryx2).
 const EVENT_HISTORY: usize = 16;
 
@@ -141,6 +144,11 @@ pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
 pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
     let bus = ctx.bus(&format!("out-{}", topic(&s.service)))?;
     let publisher = report_publisher(&ctx, &s, CongestionControl::Block)?;
+    // Asleep on its listener until something is written, a repeat is due, or the stop rings.
+    let bell = Doorbell::new()?;
+    ctx.stop.on_stop(Box::new(bell.ringer()));
+    let fallback =
+        || x2c_shared::time::monotonic_ns() + crate::streams::STOP_FALLBACK.as_nanos() as u64;
     /// Sends everything `rx` holds; `keep` sees each message's bytes first.
     fn drain<T: Msg>(
         ctx: &Ctx,
@@ -160,7 +168,7 @@ pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
             let rx = bus.tick_receiver()?;
             while !ctx.stopped() {
                 drain::<TickMsg>(&ctx, &publisher, &rx, |_| {});
-                rx.wait(crate::streams::STOP_CHECK);
+                rx.sleep_until(Some(&bell), Some(fallback()));
             }
         }
         Report::Events => {
@@ -183,11 +191,11 @@ pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
                         .for_each(|b| put_report(&ctx, &publisher, b.clone()));
                     repeated = Instant::now();
                 }
-                rx.wait(
-                    REPEAT_UNCHANGED
-                        .saturating_sub(repeated.elapsed())
-                        .min(crate::streams::STOP_CHECK),
-                );
+                let repeat_ns = REPEAT_UNCHANGED
+                    .saturating_sub(repeated.elapsed())
+                    .as_nanos() as u64;
+                let until = (x2c_shared::time::monotonic_ns() + repeat_ns).min(fallback());
+                rx.sleep_until(Some(&bell), Some(until));
             }
         }
         other => anyhow::bail!("{other:?} is a latest-only report, not a feed"),
@@ -235,16 +243,16 @@ pub fn receive_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> 
     drop(tx);
     while !ctx.stopped() {
         // Twice a second: a monitor that starts late sees the history within half a second.
-        if offered.elapsed() >= crate::streams::STOP_CHECK {
+        if offered.elapsed() >= OFFER_PERIOD {
             offers.iter().for_each(|o| o());
             offered = Instant::now();
         }
-        let (i, sent_ns, b) =
-            match rx.recv_timeout(crate::streams::STOP_CHECK.saturating_sub(offered.elapsed())) {
-                Ok(m) => m,
-                Err(RecvTimeoutError::Timeout) => continue,
-                Err(RecvTimeoutError::Disconnected) => break,
-            };
+        let (i, sent_ns, b) = match rx.recv_timeout(OFFER_PERIOD.saturating_sub(offered.elapsed()))
+        {
+            Ok(m) => m,
+            Err(RecvTimeoutError::Timeout) => continue,
+            Err(RecvTimeoutError::Disconnected) => break,
+        };
         let (from, p) = &mut publish[i];
         deliver(&ctx, from, p, sent_ns, &b);
     }

@@ -6,9 +6,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Result;
-use crossbeam_channel::bounded;
 use x2c_shared::admit::Admission;
-use x2c_shared::bus::{Bus, FrameReceiver, Receiver};
+use x2c_shared::bus::{Bus, Doorbell, FrameReceiver, Receiver};
 use x2c_shared::msg::{as_bytes, ControlMsg, FrameHeader, GroundTruthMsg, Stamped};
 use zenoh::bytes::ZBytes;
 use zenoh::qos::{CongestionControl, Priority};
@@ -16,7 +15,7 @@ use zenoh::Wait;
 
 use crate::credit::{self, Header};
 use crate::plan::{DataStream, Delivery, Payload};
-use crate::streams::{add, topic, zerr, Ctx, Stats, HEARTBEAT, IDLE, STOP_CHECK};
+use crate::streams::{add, topic, zerr, Ctx, Stats, HEARTBEAT, STOP_FALLBACK};
 use crate::wire::{Credit, Meta};
 
 fn priority_of(p: Payload) -> Priority {
@@ -48,12 +47,16 @@ impl Source {
         })
     }
 
-    fn wait(&self, d: Duration) {
+    /// Sleeps until the producer's next message, `bell`, or `until_ns` (capped at
+    /// [`STOP_FALLBACK`]).
+    fn sleep(&self, bell: &Doorbell, until_ns: Option<u64>) {
+        let fallback = x2c_shared::time::monotonic_ns() + STOP_FALLBACK.as_nanos() as u64;
+        let until = Some(until_ns.map_or(fallback, |t| t.min(fallback)));
         match self {
-            Source::Frames(rx) => rx.wait(d),
-            Source::Controls(rx, _) => rx.wait(d),
-            Source::Truth(rx) => rx.wait(d),
-        }
+            Source::Frames(rx) => rx.sleep_until(Some(bell), until),
+            Source::Controls(rx, _) => rx.sleep_until(Some(bell), until),
+            Source::Truth(rx) => rx.sleep_until(Some(bell), until),
+        };
     }
 
     /// The next message's bytes, stamps moved into the bridge's view. With `newest`,
@@ -101,10 +104,32 @@ impl Source {
     }
 }
 
-/// The newest grant of a stream's receiver, as its credit subscriber leaves it.
+fn lock(g: &Mutex<Grants>) -> std::sync::MutexGuard<'_, Grants> {
+    // A panic while holding it ends the bridge anyway; the grant inside is still whole.
+    g.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// What a stream's credit subscriber leaves for its thread, under one lock so that a grant
+/// and the thread's going to sleep cannot miss each other.
 #[derive(Default)]
 struct Grants {
-    newest: Mutex<Option<credit::Grant>>,
+    /// The newest grant not yet taken.
+    newest: Option<credit::Grant>,
+    /// The last grant the callback saw (for [`credit::asks`]).
+    seen: Option<credit::Grant>,
+    /// The thread sleeps until a grant comes (its window is full, a resend waits for the
+    /// receiver, or its oldest message is overdue): the next grant rings it.
+    wanted: bool,
+}
+
+/// Whether a grant just stored must wake the stream's thread: one it waits for, or one that
+/// asks for a resend. Any other waits until the thread next looks (its next message, its
+/// resend time): at 30 Hz a grant every second vector, none of which need wake it.
+fn rings(g: &mut Grants, grant: credit::Grant) -> bool {
+    let ring = g.wanted || credit::asks(g.seen.as_ref(), &grant);
+    g.seen = Some(grant);
+    g.newest = Some(grant);
+    ring
 }
 
 /// Sends one local service to the host that consumes it (see `credit` for the protocol).
@@ -117,6 +142,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     let bus = ctx.bus(&format!("out-{}", topic(&s.service)))?;
     let credited = s.delivery == Delivery::Credited;
     let mut out = Outlet::open(&ctx, &s)?;
+    ctx.stop.on_stop(Box::new(out.bell.ringer()));
     let mut state = credit::Sender::<ZBytes>::new(ctx.epoch);
     if credited && !out.wait_for_consumer(&ctx, &s, &mut state) {
         return Ok(()); // stopped first
@@ -132,7 +158,10 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
                 add(&ctx.stats.resent, 1);
             }
             if !state.can_take() {
-                let _ = out.bell.recv_timeout(IDLE);
+                // Nothing may be taken until a grant comes, and it rings.
+                if out.want_grant(true) {
+                    source.sleep(&out.bell, None);
+                }
                 continue;
             }
         }
@@ -142,13 +171,14 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             &ctx.stats,
         )?
         else {
-            // Messages in flight wait on the resend timer (`credit::RTO_NS`); otherwise the
-            // local producer's next message wakes this thread.
-            source.wait(if credited && state.in_flight() > 0 {
-                IDLE
-            } else {
-                STOP_CHECK
-            });
+            // The local producer's next message wakes this thread, and so does the stop. With
+            // messages in flight, also the oldest one's resend time (`credit::RTO_NS`): a
+            // grant then acknowledges it, or, once it is overdue, the next grant resends it.
+            let due = credited.then(|| state.resend_due_ns()).flatten();
+            let overdue = due.is_some_and(|t| t <= x2c_shared::time::monotonic_ns());
+            if out.want_grant(overdue) {
+                source.sleep(&out.bell, due.filter(|_| !overdue));
+            }
             continue;
         };
         let bytes = ZBytes::from(bytes);
@@ -168,13 +198,14 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
 }
 
 /// A stream's Zenoh side on the sending host: its publisher, the subscriber of the
-/// receiver's credits (the newest grant kept, a bell rung on each) and the put-failure
-/// rate limit.
+/// receiver's credits (the newest grant kept; the thread's bell rung when it matters,
+/// [`rings`]) and the put-failure rate limit.
 struct Outlet {
     publisher: zenoh::pubsub::Publisher<'static>,
     _credits: zenoh::pubsub::Subscriber<()>,
-    grants: Arc<Grants>,
-    bell: crossbeam_channel::Receiver<()>,
+    grants: Arc<Mutex<Grants>>,
+    /// What wakes the stream's thread besides its producer: a grant it needs, the stop.
+    bell: Doorbell,
     put_failures: x2c_shared::ratelimit::Every,
 }
 
@@ -193,18 +224,18 @@ impl Outlet {
             .express(s.payload == Payload::Controls)
             .wait()
             .map_err(zerr)?;
-        let grants = Arc::new(Grants::default());
-        let (bell_tx, bell) = bounded::<()>(1);
-        let g = grants.clone();
+        let grants = Arc::new(Mutex::new(Grants::default()));
+        let bell = Doorbell::new()?;
+        let (g, ring) = (grants.clone(), bell.ringer());
         let credits = ctx
             .session
             .declare_subscriber(ctx.plan.credit_key(s))
             .callback(move |sample| {
                 if let Some(Credit(c)) = Credit::decode(&sample.payload().to_bytes()) {
-                    if let Ok(mut slot) = g.newest.lock() {
-                        *slot = Some(c);
+                    let wake = rings(&mut lock(&g), c);
+                    if wake {
+                        ring();
                     }
-                    let _ = bell_tx.try_send(());
                 }
             })
             .wait()
@@ -223,9 +254,17 @@ impl Outlet {
 
     /// Hands the newest grant (if one came) to the credit state.
     fn take_grant(&self, state: &mut credit::Sender<ZBytes>) {
-        if let Some(g) = self.grants.newest.lock().ok().and_then(|mut g| g.take()) {
+        if let Some(g) = lock(&self.grants).newest.take() {
             state.on_grant(g, x2c_shared::time::monotonic_ns());
         }
+    }
+
+    /// Before the thread sleeps: whether the next grant must ring it (`wanted`). False if a
+    /// grant came since the thread last looked: it takes that one first, without sleeping.
+    fn want_grant(&self, wanted: bool) -> bool {
+        let mut g = lock(&self.grants);
+        g.wanted = wanted;
+        g.newest.is_none()
     }
 
     /// Credited: waits until the receiving bridge's consumer exists (its first grant). False
@@ -241,7 +280,9 @@ impl Outlet {
             if ctx.stopped() {
                 return false;
             }
-            let _ = self.bell.recv_timeout(HEARTBEAT);
+            if self.want_grant(true) {
+                let _ = self.bell.wait(HEARTBEAT);
+            }
             self.take_grant(state);
         }
         tracing::info!(stream = %s.service, to = %s.to, "consumer host ready");
@@ -276,5 +317,66 @@ impl Outlet {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grant(acked: u64, rewinds: u64, ready: bool) -> credit::Grant {
+        credit::Grant {
+            receiver: 9,
+            sender: 1,
+            acked,
+            rewinds,
+            ready,
+        }
+    }
+
+    #[test]
+    fn only_a_grant_the_thread_waits_for_or_one_that_asks_for_a_resend_rings_it() {
+        let mut g = Grants::default();
+        assert!(rings(&mut g, grant(0, 0, false)), "the first grant");
+        assert!(
+            rings(&mut g, grant(0, 0, true)),
+            "the consumer became ready"
+        );
+        assert!(
+            !rings(&mut g, grant(2, 0, true)),
+            "an acknowledgement alone waits"
+        );
+        assert!(!rings(&mut g, grant(4, 0, true)));
+        assert_eq!(g.newest, Some(grant(4, 0, true)), "the newest is kept");
+        assert!(rings(&mut g, grant(4, 1, true)), "a rewind");
+        g.wanted = true;
+        assert!(
+            rings(&mut g, grant(6, 1, true)),
+            "the thread waits for a grant"
+        );
+    }
+
+    #[test]
+    fn a_messages_resend_time_is_its_send_plus_the_timeout_and_none_once_acknowledged() {
+        let mut s = credit::Sender::<u8>::new(1);
+        assert_eq!(s.resend_due_ns(), None);
+        s.on_grant(
+            credit::Grant {
+                sender: 1,
+                ..grant(0, 0, true)
+            },
+            0,
+        );
+        s.push(1, 1_000);
+        s.push(2, 5_000);
+        assert_eq!(
+            s.resend_due_ns(),
+            Some(1_000 + credit::RTO_NS),
+            "the oldest's"
+        );
+        s.on_grant(grant(1, 0, true), 6_000);
+        assert_eq!(s.resend_due_ns(), Some(5_000 + credit::RTO_NS));
+        s.on_grant(grant(2, 0, true), 7_000);
+        assert_eq!(s.resend_due_ns(), None);
     }
 }

@@ -35,6 +35,11 @@ pub const ZENOH_RUNTIME_ENV: &str = "ZENOH_RUNTIME";
 /// deadlock. A lab can set `ZENOH_RUNTIME` itself; the bridge then leaves it alone.
 pub const ZENOH_RUNTIME: &str =
     "(rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))";
+/// Batches (64 KB each) in the transmit queue of the frames' priority (`DataLow`): a 512x512
+/// frame is 12 batches, so the whole frame fits (16 is Zenoh's most) and its `put` returns
+/// without waiting for the link. Zenoh's default, 2, made the sending stream's thread block
+/// and wake about ten times per frame (and Zenoh's worker as often).
+const FRAME_QUEUE_BATCHES: usize = 16;
 /// Room for Zenoh's own framing and our attachment beside the largest payload.
 const MESSAGE_OVERHEAD: usize = 4096;
 
@@ -155,6 +160,11 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
     set(&mut z, "scouting/multicast/enabled", false.into())?;
     set(&mut z, "scouting/gossip/enabled", false.into())?;
     set(&mut z, "transport/link/tx/lease", LEASE_MS.into())?;
+    set(
+        &mut z,
+        "transport/link/tx/queue/size/data_low",
+        FRAME_QUEUE_BATCHES.into(),
+    )?;
     set(
         &mut z,
         "transport/link/rx/max_message_size",

@@ -29,21 +29,14 @@ use crate::plan::Plan;
 
 /// How often a receiving bridge repeats its grant while nothing arrives.
 pub const HEARTBEAT: Duration = Duration::from_millis(100);
-/// How often a loop that waits on work it cannot be woken for (a credit window's resend
-/// timer) looks again.
-pub const IDLE: Duration = Duration::from_millis(20);
-/// How long a thread asleep on its iceoryx2 listener with nothing to do sleeps (a sending
-/// stream, a report feed): it wakes at once for work, and a producer's connection handshake
-/// wakes it too (the producer's hello on the data event), so this only bounds how late it sees
-/// the stop flag (a bridge stops within it). Each such wake-up is one of the bridge's idle wake-ups (`x2c bench hosts`,
-/// "idle"): they were 20-100 ms before, ~650 a second per bridge in all. Threads asleep on a
-/// channel or a doorbell are woken by the stop instead ([`STOP_FALLBACK`]).
-pub const STOP_CHECK: Duration = Duration::from_millis(500);
 /// How often a thread that the stop wakes ([`Stop::stopping`], [`Stop::on_stop`]) looks at the
-/// stop flag all the same, should its waker not reach it (a relay's doorbell socket full): the
-/// threads that sleep on a channel or a doorbell, which `STOP_CHECK` woke twice a second each
-/// while idle (six to nine per bridge, ~0.1 ms of CPU a second each on this project's 2-core
-/// machine).
+/// stop flag all the same, should its waker not reach it (a relay's doorbell socket full).
+/// Every sleeping thread of the bridge is woken by the stop: those asleep on a channel select
+/// on `stopping`; those asleep on a relay's doorbell or on their iceoryx2 listener (the
+/// sending streams, the report feeds, beside an `x2c_shared::bus::Doorbell`) register a waker.
+/// Before, they looked at the flag twice a second each while idle (`STOP_CHECK`, 500 ms: ~15
+/// of an idle bridge's wake-ups a second, ~0.1 ms of CPU a second each on this project's
+/// 2-core machine).
 pub const STOP_FALLBACK: Duration = Duration::from_secs(5);
 
 /// Counters of one bridge, shared by its threads (they go into `BridgeTelemetry`).

@@ -347,6 +347,13 @@ impl FrameReceiver {
         let _ = self.listener.timed_wait(|_| {}, timeout);
     }
 
+    /// [`Receiver::sleep_until`] for frames: until a producer signals, `bell` rings, or
+    /// `until_ns` (none: no deadline).
+    pub fn sleep_until(&self, bell: Option<&Doorbell>, until_ns: Option<u64>) -> Woken {
+        self.port.answer();
+        doorbell::sleep_on(&self.listener, bell, until_ns)
+    }
+
     /// Answers pending connection handshakes, then takes the oldest queued frame, if any (never
     /// waits). The frame stays borrowed from shared memory while its [`FrameSample`] lives.
     pub fn try_recv(&self) -> Result<Option<FrameSample>, BusError> {

@@ -496,29 +496,17 @@ impl<T: ZeroCopySend + std::fmt::Debug + Copy + 'static> Receiver<T> {
     /// the thread's timer slack, and still woken by the event at once.
     pub fn wait_until_ns(&self, until_ns: u64) {
         self.port.answer();
-        let now = crate::time::monotonic_ns();
-        if now >= until_ns {
+        if crate::time::monotonic_ns() >= until_ns {
             return;
         }
-        let left = until_ns - now;
-        let ts = libc::timespec {
-            tv_sec: (left / 1_000_000_000) as libc::time_t,
-            tv_nsec: (left % 1_000_000_000) as libc::c_long,
-        };
-        // SAFETY: the descriptor belongs to `self.listener`, which outlives this call; it is
-        // only polled here, never closed or read.
-        let fd = unsafe { self.listener.file_descriptor().native_handle() };
-        let mut pfd = libc::pollfd {
-            fd,
-            events: libc::POLLIN,
-            revents: 0,
-        };
-        // SAFETY: one valid pollfd, a valid timespec, no signal mask.
-        let r = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
-        if r > 0 {
-            // Consume the wake-ups (they coalesce; the caller drains the data anyway).
-            let _ = self.listener.try_wait(|_| {});
-        }
+        doorbell::sleep_on(&self.listener, None, Some(until_ns));
+    }
+    /// Answers pending connection handshakes, then sleeps until a producer signals, `bell`
+    /// rings, or `until_ns` (none: no deadline), as [`Receiver::wait_until_ns`] does: for a
+    /// thread that other threads must be able to wake ([`Doorbell`]).
+    pub fn sleep_until(&self, bell: Option<&Doorbell>, until_ns: Option<u64>) -> Woken {
+        self.port.answer();
+        doorbell::sleep_on(&self.listener, bell, until_ns)
     }
 
     /// Answers pending connection handshakes, then takes the oldest queued message, if any

@@ -14,7 +14,8 @@
 //! connection handshake that makes lossless delivery lossless from the first message),
 //! `frames` (frame services, written and read in place), `messages` (fixed-size messages),
 //! `rpc` (request/response: stage control and the supervisor's swap channel), `relay` (requests
-//! a command hands to its host's bridge for another host).
+//! a command hands to its host's bridge for another host), `doorbell` (what another thread
+//! rings to wake a receiver's sleep).
 
 use std::cell::{Cell, RefCell};
 use std::rc::{Rc, Weak};
@@ -124,6 +125,7 @@ fn err<'a, E: std::fmt::Debug>(
     }
 }
 
+mod doorbell;
 mod frames;
 mod handshake;
 mod messages;
@@ -133,6 +135,7 @@ mod rpc;
 pub mod sweep;
 
 pub use crate::config::domain;
+pub use doorbell::{Doorbell, Woken};
 pub use frames::{FrameReceiver, FrameSample, FrameSender, RecordingTap};
 use handshake::OwnReceivers;
 pub use messages::{MessageTap, Origin, Receiver, Sender};

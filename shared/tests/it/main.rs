@@ -4,3 +4,4 @@
 
 mod bus_handshake;
 mod control_host;
+mod doorbell;
