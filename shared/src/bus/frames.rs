@@ -59,6 +59,8 @@ impl Bus {
     pub fn recording_receiver(&self, data: &str) -> Result<FrameReceiver, BusError> {
         let svc = self.recording_service(data)?;
         let service = ServiceNames::recording(data);
+        // The listener before the subscriber, as `Bus::receiver` does (why: there).
+        let listener = self.listener(&service)?;
         let subscriber = svc
             .subscriber_builder()
             .create()
@@ -71,7 +73,7 @@ impl Bus {
         self.own_receivers.register(&port);
         Ok(FrameReceiver {
             port,
-            listener: self.listener(&service)?,
+            listener,
             service,
         })
     }
@@ -133,6 +135,8 @@ impl Bus {
     /// Consumer of frame service `service`, read in place from shared memory.
     pub fn frame_receiver(&self, service: &str) -> Result<FrameReceiver, BusError> {
         let svc = self.frame_service(service)?;
+        // The listener before the subscriber, as `Bus::receiver` does (why: there).
+        let listener = self.listener(service)?;
         let subscriber = svc
             .subscriber_builder()
             .create()
@@ -145,7 +149,7 @@ impl Bus {
         self.own_receivers.register(&port);
         Ok(FrameReceiver {
             port,
-            listener: self.listener(service)?,
+            listener,
             service: service.to_string(),
         })
     }

@@ -31,14 +31,15 @@ impl Bus {
     }
 
     /// The service of fixed-size messages that follow the delivery mode (control vectors):
-    /// lossless keeps a history of [`limits::CONTROL_QUEUE`] (see there).
+    /// lossless keeps a history of [`limits::CONTROL_QUEUE`] in a queue one longer
+    /// ([`limits::CONTROL_BUFFER`], see there for why).
     fn mode_service<T: ZeroCopySend + std::fmt::Debug + Copy + 'static>(
         &self,
         service: &str,
     ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>, BusError>
     {
         let (overflow, history, buffer) = match self.mode {
-            DeliveryMode::Lossless => (false, limits::CONTROL_QUEUE, limits::CONTROL_QUEUE),
+            DeliveryMode::Lossless => (false, limits::CONTROL_QUEUE, limits::CONTROL_BUFFER),
             DeliveryMode::Realtime => (true, 0, limits::SMALL_BUFFER),
         };
         self.small_service::<T>(
@@ -304,6 +305,9 @@ impl Bus {
         service: &str,
         history: usize,
     ) -> Result<Receiver<T>, BusError> {
+        // The listener first: a producer's wake-up for the subscriber (its hello, or the send
+        // that hands it the history) can then not come before there is a listener to wake.
+        let listener = self.listener(service)?;
         // Explicitly: without a request iceoryx2 hands a new subscriber the whole history.
         let b = svc.subscriber_builder().history_request(history);
         let subscriber = b.create().map_err(err("subscriber", service))?;
@@ -329,7 +333,7 @@ impl Bus {
         });
         Ok(Receiver {
             port,
-            listener: self.listener(service)?,
+            listener,
             service: service.to_string(),
             pid_of,
             pids: Default::default(),

@@ -55,10 +55,18 @@ pub mod limits {
     pub const FRAME_BUFFER: usize = 2;
     /// Realtime consumers hold the newest frame while they look for a newer one.
     pub const FRAME_BORROWED: usize = 2;
-    /// Lossless control vectors: each consumer's queue, and the history a publisher keeps, so
-    /// that a bridge that restarts (it held what was in flight to another host) is handed
-    /// the recent vectors again on connecting; the consumer drops what it already has.
+    /// Lossless control vectors: the history a publisher keeps, so that a bridge that restarts
+    /// (it held what was in flight to another host) is handed the recent vectors again on
+    /// connecting; the consumer drops what it already has.
     pub const CONTROL_QUEUE: usize = 32;
+    /// Lossless control vectors: each consumer's queue, one more than the history. iceoryx2
+    /// hands a new subscriber the history silently (no event), on the publisher's next send.
+    /// With a queue no longer than the history, that send then found the queue full and
+    /// waited for room, before its wake-up: a consumer asleep on its listener slept through
+    /// it until the producer's bounded wait ran out (seen as a restarted bridge resuming
+    /// after 5 s, the `block_timeout_ms` of the test). One more slot lets that send through,
+    /// and its wake-up brings the consumer to the whole history.
+    pub const CONTROL_BUFFER: usize = CONTROL_QUEUE + 1;
     /// Publishers per fixed-size-message service: a live producer plus its replacement in a swap.
     pub const SMALL_PUBLISHERS: usize = 2;
     /// Consumers per control-vector or advisory (ground-truth) service.

@@ -183,7 +183,7 @@ fn a_send_that_may_not_wait_says_so_and_loses_nothing() {
     }
     assert_eq!(
         sent,
-        x2c_shared::bus::limits::CONTROL_QUEUE as u64,
+        x2c_shared::bus::limits::CONTROL_BUFFER as u64,
         "stopped at a full queue"
     );
     assert_eq!(
