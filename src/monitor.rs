@@ -448,8 +448,7 @@ pub fn run_json(target: &crate::status::Target, once: bool) -> Result<()> {
         let until = Instant::now() + Duration::from_secs(1);
         while Instant::now() < until {
             feeds.update(&mut st);
-            if once && st.stages.len() == Stage::ALL.len() && st.bridges.len() == target.hosts.len()
-            {
+            if once && st.complete(target.hosts.len()) {
                 break;
             }
             std::thread::sleep(Duration::from_millis(20));
@@ -460,6 +459,23 @@ pub fn run_json(target: &crate::status::Target, once: bool) -> Result<()> {
         if once || crate::supervisor::signalled() {
             return Ok(());
         }
+    }
+}
+
+impl MonitorState {
+    /// Whether a one-shot snapshot (`--once`) has everything it can show yet: every stage,
+    /// every host's bridge, and the regress input's thumbnail while regress works on frames.
+    /// Why the thumbnail: regress sends one every few frames and a late reader gets it only
+    /// with the next, so a snapshot taken the moment the stages are in showed one about half
+    /// the time (the rest of the one-second bound waits for it, not a fixed sleep).
+    pub fn complete(&self, hosts: usize) -> bool {
+        let regress_working = self
+            .stages
+            .get(&Stage::Regress)
+            .is_some_and(|t| t.state == x2c_shared::msg::StageState::Running as u32);
+        self.stages.len() == Stage::ALL.len()
+            && self.bridges.len() == hosts
+            && (self.preview.is_some() || !regress_working)
     }
 }
 
@@ -1055,6 +1071,28 @@ mod tests {
     use ratatui::backend::TestBackend;
     use ratatui::Terminal;
     use x2c_shared::msg::StageState;
+
+    #[test]
+    fn a_snapshot_waits_for_the_thumbnail_only_while_regress_works() {
+        let mut st = MonitorState::default();
+        for s in Stage::ALL {
+            let mut t = Telemetry::new(s, 0);
+            t.state = StageState::Running as u32;
+            st.stages.insert(s, t);
+        }
+        assert!(!st.complete(0), "regress works: its thumbnail is coming");
+        st.preview = Some(Box::new(PreviewMsg::from_rgb(
+            &x2c_shared::msg::FrameHeader::default(),
+            &[0u8; 3 * 4 * 4],
+        )));
+        assert!(st.complete(0));
+        assert!(!st.complete(2), "a host's bridge is missing");
+        st.preview = None;
+        if let Some(t) = st.stages.get_mut(&Stage::Regress) {
+            t.state = StageState::Finished as u32;
+        }
+        assert!(st.complete(0), "no frames: no thumbnail to wait for");
+    }
 
     #[test]
     fn bar_marks_limits_neutral_and_value() {
