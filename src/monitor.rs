@@ -472,7 +472,7 @@ impl MonitorState {
         let regress_working = self
             .stages
             .get(&Stage::Regress)
-            .is_some_and(|t| t.state == x2c_shared::msg::StageState::Running as u32);
+            .is_some_and(|t| t.state() == x2c_shared::msg::StageState::Running);
         self.stages.len() == Stage::ALL.len()
             && self.bridges.len() == hosts
             && (self.preview.is_some() || !regress_working)

@@ -204,3 +204,66 @@ fn a_send_that_may_not_wait_says_so_and_loses_nothing() {
     );
     assert_eq!(receive_all(&rx, 1), vec![sent + 1]);
 }
+
+/// A consumer that joins a lossless producer whose history is full (a bridge restarted while
+/// regress sends) wakes for it. iceoryx2 hands a new subscriber the history silently, on the
+/// producer's next send; with a queue only as long as the history, that send found the queue
+/// full and waited for room before its wake-up, and a consumer asleep on its listener slept
+/// through it until the producer's bounded wait ran out (`limits::CONTROL_BUFFER`). Each round
+/// a new consumer takes five messages; a sleep of `MISSED_NS` while the producer sends every
+/// 3 ms is that missed wake-up. (Before the fix: 23 of 60 rounds, from round 25, once the
+/// history was full.)
+#[test]
+fn a_new_consumer_of_a_producer_whose_history_is_full_wakes_for_it() {
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    use std::sync::Arc;
+    const ROUNDS: usize = 50;
+    /// Far past the producer's 3 ms pace, short of its 5 s bounded wait.
+    const MISSED_NS: u64 = 3_000_000_000;
+    let p = pipeline("relive");
+    let service = format!("x2c/{p}/data");
+    let stop = Arc::new(AtomicBool::new(false));
+    let sent = Arc::new(AtomicU64::new(0));
+    let (st, sn, s2, p2) = (stop.clone(), sent.clone(), service.clone(), p.clone());
+    let producer = thread::spawn(move || {
+        let bus = open(&p2, "relive-producer");
+        let tx = bus.sender::<u64>(&s2).expect("sender");
+        let mut v = 0;
+        while !st.load(Ordering::Relaxed) {
+            v += 1;
+            let _ = tx.send(v);
+            sn.store(v, Ordering::Relaxed);
+            // Paces the producer like a stage at a few hundred hertz; nothing waits on it.
+            thread::sleep(Duration::from_millis(3));
+        }
+    });
+    let mut missed = None;
+    'rounds: for round in 0..ROUNDS {
+        let bus = open(&p, &format!("relive-consumer-{round}"));
+        let rx = bus.replaying_receiver::<u64>(&service).expect("receiver");
+        let mut got = 0;
+        loop {
+            while rx.try_recv().expect("receive").is_some() {
+                got += 1;
+            }
+            if got >= 5 {
+                break;
+            }
+            let t = x2c_shared::time::monotonic_ns();
+            rx.sleep_until(None, Some(t + MISSED_NS));
+            if x2c_shared::time::monotonic_ns() - t >= MISSED_NS {
+                missed = Some((round, got, sent.load(Ordering::Relaxed)));
+                break 'rounds;
+            }
+        }
+    }
+    stop.store(true, Ordering::Relaxed);
+    producer.join().expect("producer thread");
+    let total = sent.load(Ordering::Relaxed);
+    assert_eq!(
+        missed, None,
+        "(round, messages taken, producer's messages so far) of a consumer that slept through \
+         its producer"
+    );
+    println!("history replay: {ROUNDS} consumers joined a producer of {total} messages, none slept through it");
+}
