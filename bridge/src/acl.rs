@@ -189,15 +189,15 @@ mod tests {
             std::env::temp_dir().join(format!("x2c-acl-{warp_on}-{}-{n}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("dir");
-        let text = crate::plan::tests::TWO
-            .replace(
-                "[warp]\nhost = \"vision\"",
-                &format!("[warp]\nhost = \"{warp_on}\""),
-            )
-            .replace(
-                "zenoh = \"tcp/127.0.0.1:17448\"",
-                "zenoh = \"tcp/127.0.0.1:17448\"\nmonitors = [\"lab-monitor\"]",
-            );
+        let base = if warp_on == "vision" {
+            crate::plan::tests::TWO.to_string()
+        } else {
+            crate::plan::tests::split()
+        };
+        let text = base.replace(
+            "zenoh = \"tcp/127.0.0.1:17448\"",
+            "zenoh = \"tcp/127.0.0.1:17448\"\nmonitors = [\"lab-monitor\"]",
+        );
         let mut c = PipelineConfig::parse(&text, &dir.join("h2.toml")).expect("config");
         c.source_path = Some(dir.join("h2.toml"));
         c

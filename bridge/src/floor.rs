@@ -1,7 +1,7 @@
 //! `x2c-bridge --floor`: Zenoh alone, the floor `x2c bench hosts` puts beside the bridges. Two
 //! sessions in two processes, as the bridges are (this one for host `a`, a child
 //! `x2c-bridge --floor-peer` for host `b`), each with the configuration its host's bridge would
-//! open (endpoints, the set's logins, the generated access control, the bridge's Zenoh worker
+//! open (its two sessions, vectors on the control one and frames on the frames one; endpoints, the set's logins, the generated access control, the bridge's Zenoh worker
 //! pools), no bridge threads and no iceoryx2: a control vector and a 512x512 frame put from
 //! `a`'s session with the bridge's own priority, congestion control, express flag and a 24-byte
 //! attachment, timed from just before the put (its stamp rides in the attachment) to the
@@ -31,11 +31,17 @@ const LIMIT: Duration = Duration::from_secs(30);
 /// on the probes sent until the peer's subscriber is known.
 const ATTACHMENT: usize = 24;
 
-fn open(cfg: &PipelineConfig, h: &str) -> Result<zenoh::Session> {
-    let zc = crate::session::zenoh_config(cfg, h)?;
-    zenoh::open(zc)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("opening the Zenoh session of {h}: {e}"))
+/// Host `h`'s two sessions, as its bridge opens them: (control, frames).
+fn open(cfg: &PipelineConfig, h: &str) -> Result<(zenoh::Session, zenoh::Session)> {
+    let opened = |zc: zenoh::Config| {
+        zenoh::open(zc)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("opening the Zenoh session of {h}: {e}"))
+    };
+    let control = opened(crate::session::zenoh_config(cfg, h)?)?;
+    let frames = crate::session::frames_config(cfg, h)?
+        .with_context(|| format!("Zenoh alone: no frames cross to or from host {h}"))?;
+    Ok((control, opened(frames)?))
 }
 
 fn keys(cfg: &PipelineConfig) -> (String, String) {
@@ -124,7 +130,7 @@ pub fn run(
         let _ = peer.kill();
         bail!("the floor's peer did not start: {:?}", line.trim());
     }
-    let a = open(cfg, "a")?;
+    let (a, a_frames) = open(cfg, "a")?;
     let (controls, frames_key) = keys(cfg);
     let period_ns = (1e9 / fps.max(1.0)) as u64;
     let control_bytes = std::mem::size_of::<x2c_shared::msg::ControlMsg>();
@@ -138,7 +144,7 @@ pub fn run(
     )
     .and_then(|()| {
         put_paced(
-            &a,
+            &a_frames,
             &frames_key,
             (frame_bytes, Priority::DataLow, false),
             frames,
@@ -149,6 +155,7 @@ pub fn run(
     let read = out.read_line(&mut line);
     let status = peer.wait();
     let _ = a.close().wait();
+    let _ = a_frames.close().wait();
     sent?;
     read.context("the peer's samples")?;
     if !status.map(|s| s.success()).unwrap_or(false) {
@@ -161,9 +168,11 @@ pub fn run(
 /// `x2c-bridge --floor-peer N`: host `b`'s side of [`run`]: says `ready` once its session is
 /// open, times `n` control vectors and `frames` frames from their stamps, prints the samples.
 pub fn peer(cfg: &PipelineConfig, n: usize, frames: usize) -> Result<()> {
-    let b = open(cfg, "b")?;
+    let (b, b_frames) = open(cfg, "b")?;
     let (controls, frames_key) = keys(cfg);
-    let listen = |key: String| -> Result<(
+    let listen = |b: &zenoh::Session,
+                  key: String|
+     -> Result<(
         zenoh::pubsub::Subscriber<()>,
         crossbeam_channel::Receiver<u64>,
     )> {
@@ -187,8 +196,8 @@ pub fn peer(cfg: &PipelineConfig, n: usize, frames: usize) -> Result<()> {
             .map_err(zerr)?;
         Ok((sub, rx))
     };
-    let (_c, control_rx) = listen(controls)?;
-    let (_f, frame_rx) = listen(frames_key)?;
+    let (_c, control_rx) = listen(&b, controls)?;
+    let (_f, frame_rx) = listen(&b_frames, frames_key)?;
     writeln!(std::io::stdout().lock(), "ready")?;
     let collect =
         |rx: &crossbeam_channel::Receiver<u64>, n: usize, what: &str| -> Result<Vec<u64>> {
@@ -208,5 +217,6 @@ pub fn peer(cfg: &PipelineConfig, n: usize, frames: usize) -> Result<()> {
         serde_json::json!({"control_ns": control, "frame_ns": frame})
     )?;
     let _ = b.close().wait();
+    let _ = b_frames.close().wait();
     Ok(())
 }

@@ -154,6 +154,14 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
     let session = zenoh::open(zc)
         .wait()
         .map_err(|e| anyhow::anyhow!("opening the Zenoh session on {}: {e}", args.host))?;
+    let frames_session = match session::frames_config(&cfg, &args.host)
+        .map_err(|e| ConfigFault::new(format!("{e:#}")))?
+    {
+        Some(zc) => Some(zenoh::open(zc).wait().map_err(|e| {
+            anyhow::anyhow!("opening the frames' Zenoh session on {}: {e}", args.host)
+        })?),
+        None => None,
+    };
     let view = ClockView {
         inject_ns: args.clock_offset_ns,
         step: (args.clock_step_ns != 0).then(|| {
@@ -167,6 +175,7 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
     let ctx = Arc::new(Ctx {
         plan: plan.clone(),
         session: session.clone(),
+        frames_session: frames_session.clone(),
         mode: cfg.pipeline.mode,
         block_timeout: Duration::from_millis(cfg.pipeline.block_timeout_ms),
         supervisor_pid: args.supervisor_pid,
@@ -184,11 +193,17 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
     });
     // This run of the bridge, alive while its session to each peer is: receivers follow one
     // sending run at a time and ask for a resend when a peer's token comes back.
-    let _token = session
-        .liveliness()
-        .declare_token(plan.names().alive(&plan.host, epoch))
-        .wait()
-        .map_err(zerr)?;
+    // One on each lane: a frames stream's receiver follows the token of the session its
+    // frames come on.
+    let _tokens = std::iter::once(&session)
+        .chain(frames_session.as_ref())
+        .map(|z| {
+            z.liveliness()
+                .declare_token(plan.names().alive(&plan.host, epoch))
+                .wait()
+                .map_err(zerr)
+        })
+        .collect::<Result<Vec<_>>>()?;
     // This host's clock, for the other bridges' offset estimates. Answered in the callback
     // without waiting: one small reply.
     let _clock = session
@@ -206,6 +221,9 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
     let threads = start_threads(&ctx, &incoming)?;
     let outcome = supervise(&ctx, &refusals, threads);
     let _ = session.close().wait();
+    if let Some(f) = frames_session {
+        let _ = f.close().wait();
+    }
     outcome
 }
 

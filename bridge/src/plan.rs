@@ -32,6 +32,17 @@ pub enum Delivery {
     Fifo,
 }
 
+/// Which of its bridge's two Zenoh sessions a data stream crosses on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lane {
+    /// The host's `zenoh` endpoint: control vectors, ground truth, and everything that is not
+    /// a data stream (credits of these, reports, clocks, requests, e-stops).
+    Control,
+    /// The host's `frames` endpoint: frames and their credits, on connections of their own,
+    /// so that a vector never waits in a socket behind a frame's bytes.
+    Frames,
+}
+
 /// One data service that crosses hosts.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DataStream {
@@ -41,6 +52,16 @@ pub struct DataStream {
     pub to: String,
     pub payload: Payload,
     pub delivery: Delivery,
+}
+
+impl DataStream {
+    /// The session it crosses on: frames on the frames lane, the rest on the control one.
+    pub fn lane(&self) -> Lane {
+        match self.payload {
+            Payload::Frames { .. } => Lane::Frames,
+            Payload::Controls | Payload::Truth => Lane::Control,
+        }
+    }
 }
 
 /// What the monitoring side of a set reads, from the host that writes it to every other host.
@@ -84,6 +105,9 @@ pub struct Plan {
     pub pipeline: String,
     pub host: String,
     pub peers: Vec<String>,
+    /// The hosts it exchanges frames with (over its frames lane, [`Lane::Frames`]); empty
+    /// where no frames cross to or from it, and then it has no frames session.
+    pub frame_peers: Vec<String>,
     /// Where each stage runs.
     pub stage_hosts: Vec<(Stage, String)>,
     pub data_out: Vec<DataStream>,
@@ -213,6 +237,7 @@ impl Plan {
             pipeline: cfg.pipeline.name.clone(),
             host: host.to_string(),
             peers,
+            frame_peers: cfg.frame_peers_of(host),
             stage_hosts: Stage::ALL.iter().map(|&s| (s, place(s))).collect(),
             data_out,
             data_in,
@@ -260,6 +285,20 @@ pub(crate) mod tests {
     use std::path::Path;
 
     pub(crate) const TWO: &str = include_str!("../../shared/data/configs/two-hosts-h2.toml");
+
+    /// [`TWO`] with warp on the robot: frames cross both ways, so each host has a `frames`
+    /// endpoint (vision 17457, robot 17458).
+    pub(crate) fn split() -> String {
+        TWO.replace("[warp]\nhost = \"vision\"", "[warp]\nhost = \"robot\"")
+            .replace(
+                "zenoh = \"tcp/127.0.0.1:17447\"",
+                "zenoh = \"tcp/127.0.0.1:17447\"\nframes = \"tcp/127.0.0.1:17457\"",
+            )
+            .replace(
+                "zenoh = \"tcp/127.0.0.1:17448\"",
+                "zenoh = \"tcp/127.0.0.1:17448\"\nframes = \"tcp/127.0.0.1:17458\"",
+            )
+    }
 
     #[test]
     fn the_vision_host_sends_controls_and_truth_and_receives_the_actuators_reports() {
@@ -311,8 +350,7 @@ pub(crate) mod tests {
 
     #[test]
     fn frames_cross_when_warp_sits_on_another_host() {
-        let text = TWO.replace("[warp]\nhost = \"vision\"", "[warp]\nhost = \"robot\"");
-        let cfg = PipelineConfig::parse(&text, Path::new("/t/h2.toml")).expect("config");
+        let cfg = PipelineConfig::parse(&split(), Path::new("/t/h2.toml")).expect("config");
         let v = Plan::new(&cfg, "vision");
         let out: Vec<&str> = v.data_out.iter().map(|s| s.service.as_str()).collect();
         assert_eq!(
@@ -323,5 +361,17 @@ pub(crate) mod tests {
         assert!(
             matches!(v.data_out[0].payload, Payload::Frames { max_bytes } if max_bytes == 512 * 512 * 3)
         );
+        // Frames on their own lane, the rest on the control one; each host knows its frame peer.
+        let lanes: Vec<Lane> = v.data_out.iter().map(DataStream::lane).collect();
+        assert_eq!(lanes, vec![Lane::Frames, Lane::Control, Lane::Control]);
+        assert_eq!(v.data_in[0].lane(), Lane::Frames);
+        assert_eq!(v.frame_peers, vec!["robot".to_string()]);
+        assert_eq!(
+            Plan::new(&cfg, "robot").frame_peers,
+            vec!["vision".to_string()]
+        );
+        // The shipped set: no frames cross, no frame peers.
+        let two = PipelineConfig::parse(TWO, Path::new("/t/h2.toml")).expect("config");
+        assert!(Plan::new(&two, "vision").frame_peers.is_empty());
     }
 }

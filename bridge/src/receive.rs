@@ -219,16 +219,19 @@ fn inbox(
     (put, rx)
 }
 
-/// The liveliness tokens of the sending host's bridges: (epoch, up).
+/// The liveliness tokens of the sending host's bridges on `s`'s lane: (epoch, up). The lane's
+/// own: a cut of the frames' connection alone makes that session anew, and a frames stream
+/// must see it.
 fn watch_tokens(
     ctx: &Ctx,
-    from: &str,
+    s: &DataStream,
 ) -> Result<(zenoh::pubsub::Subscriber<()>, Chan<TokenEvent>)> {
     let names = x2c_shared::bus::ServiceNames::new(&ctx.plan.pipeline);
     let (tx, rx) = bounded(64);
+    let from = s.from.as_str();
     let from_host = from.to_string();
     let sub = ctx
-        .session
+        .session_of(s)
         .liveliness()
         .declare_subscriber(names.alive_any(from))
         .history(true)
@@ -327,7 +330,7 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     let sink = Sink::open(&bus, &s)?;
     let judge = if s.delivery == Delivery::Credited {
         let credit_pub = ctx
-            .session
+            .session_of(&s)
             .declare_publisher(ctx.plan.credit_key(&s))
             .priority(Priority::RealTime)
             .express(true)
@@ -366,7 +369,7 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     let fast = !matches!(s.payload, Payload::Frames { .. });
     let (c, st, sh) = (ctx.clone(), s.clone(), shared.clone());
     let _sub = ctx
-        .session
+        .session_of(&s)
         .declare_subscriber(s.service.clone())
         .callback(move |sample| {
             let Some(meta) = sample
@@ -646,7 +649,7 @@ impl Core {
 }
 
 fn receive_credited(ctx: &Ctx, s: &DataStream, shared: &Shared, rx: Chan<Arrival>) -> Result<()> {
-    let (_tokens, token_rx) = watch_tokens(ctx, &s.from)?;
+    let (_tokens, token_rx) = watch_tokens(ctx, s)?;
     loop {
         let mut core = shared.lock();
         let core = &mut core.0;
@@ -727,7 +730,7 @@ fn receive_credited(ctx: &Ctx, s: &DataStream, shared: &Shared, rx: Chan<Arrival
 /// Realtime and advisory streams: no credit; gaps are counted lost, and a second sending
 /// bridge's messages are refused while the first is alive (`credit::EpochGate`).
 fn receive_uncredited(ctx: &Ctx, s: &DataStream, shared: &Shared, rx: Chan<Arrival>) -> Result<()> {
-    let (_tokens, token_rx) = watch_tokens(ctx, &s.from)?;
+    let (_tokens, token_rx) = watch_tokens(ctx, s)?;
     while !shared.lock().0.sink.connected(HEARTBEAT) {
         if ctx.stopped() {
             return Ok(());

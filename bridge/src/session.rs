@@ -7,6 +7,14 @@
 //! lab's certificates; `tcp/` endpoints (loopback only) with a user name and password per
 //! identity that x2c makes for the set (`credentials`: why not TLS there, and who dials whom).
 //! Zenoh retries a lost connection with back-off by itself.
+//!
+//! Two sessions per bridge where frames cross, one per [`Lane`]: the control session on the
+//! host's `zenoh` endpoint carries everything but frames; the frames session on its `frames`
+//! endpoint carries frames and their credits. Zenoh's priorities order what waits in its own
+//! queues, not the bytes a socket already holds, so on one connection a vector queued behind
+//! a 786 KB frame waited for the rest of the frame to leave; on two it goes out at once. (Zenoh's
+//! own answer, two links of one session by priority range, was tried first, on branch
+//! `multilink-wip`: a two-host run lost an advisory message as the second link joined.)
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -15,7 +23,7 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, Result};
 use x2c_shared::config::PipelineConfig;
 
-use crate::plan::{Payload, Plan};
+use crate::plan::{Lane, Payload, Plan};
 use crate::topology;
 
 /// Zenoh link lease: a silent peer (cable pulled, host dead) is declared gone after this, and
@@ -89,22 +97,25 @@ pub fn identity_of(cfg: &PipelineConfig, name: &str) -> Result<Identity> {
     }))
 }
 
-/// The largest message any stream of the set carries, plus room for Zenoh's framing: what a
-/// bridge accepts from a link (Zenoh's default is 1 GiB).
-pub fn max_message_size(cfg: &PipelineConfig) -> usize {
-    let largest_payload = cfg
-        .host_names()
-        .iter()
-        .flat_map(|h| Plan::new(cfg, h).data_out)
-        .map(|s| match s.payload {
-            Payload::Frames { max_bytes } => {
-                max_bytes + std::mem::size_of::<x2c_shared::msg::FrameHeader>()
-            }
-            _ => 0,
-        })
-        .max()
-        .unwrap_or(0)
-        .max(std::mem::size_of::<x2c_shared::msg::PreviewMsg>());
+/// The largest message a lane of the set carries, plus room for Zenoh's framing: what a
+/// bridge accepts from a link (Zenoh's default is 1 GiB). Frames go on the frames lane only,
+/// so the control lane's bound is the preview's.
+pub fn max_message_size(cfg: &PipelineConfig, lane: Lane) -> usize {
+    let largest_payload = match lane {
+        Lane::Control => std::mem::size_of::<x2c_shared::msg::PreviewMsg>(),
+        Lane::Frames => cfg
+            .host_names()
+            .iter()
+            .flat_map(|h| Plan::new(cfg, h).data_out)
+            .map(|s| match s.payload {
+                Payload::Frames { max_bytes } => {
+                    max_bytes + std::mem::size_of::<x2c_shared::msg::FrameHeader>()
+                }
+                _ => 0,
+            })
+            .max()
+            .unwrap_or(0),
+    };
     largest_payload + MESSAGE_OVERHEAD
 }
 
@@ -137,7 +148,7 @@ pub fn set_identity(z: &mut zenoh::Config, id: &Identity) -> Result<()> {
     }
 }
 
-/// The Zenoh configuration of `host`'s session (see the module docs).
+/// The Zenoh configuration of `host`'s control session (see the module docs).
 pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
     let me = cfg
         .endpoint_of(host)
@@ -149,6 +160,44 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
         .filter_map(|h| cfg.reach_of(h))
         .map(|e| e.to_string())
         .collect();
+    lane_config(cfg, host, Lane::Control, &me, &connect)
+}
+
+/// The Zenoh configuration of `host`'s frames session: its `frames` endpoint, dialling the
+/// `frames` endpoints of the hosts it exchanges frames with (the same who-dials-whom rule);
+/// `None` where no frames cross to or from `host`.
+pub fn frames_config(cfg: &PipelineConfig, host: &str) -> Result<Option<zenoh::Config>> {
+    if cfg.frame_peers_of(host).is_empty() {
+        return Ok(None);
+    }
+    let me = cfg.frames_endpoint_of(host).with_context(|| {
+        format!("host {host}: frames cross here, and it has no `frames` endpoint")
+    })?;
+    let connect: Vec<String> = cfg
+        .frame_peers_of(host)
+        .iter()
+        .filter(|h| topology::dials(host, h))
+        .filter_map(|h| cfg.frames_reach_of(h))
+        .map(|e| e.to_string())
+        .collect();
+    lane_config(cfg, host, Lane::Frames, &me, &connect).map(Some)
+}
+
+/// One lane's session: both lanes authenticate the same identity the same way and apply the
+/// same access control (a key's rights do not depend on the lane it arrives on); each has its
+/// own message bound, and the frames lane a transmit queue that holds a whole frame.
+///
+/// On a loopback set both sessions of a host present the same Zenoh id (the one its peers
+/// derive from its password, which the access control names a dialled peer by): that is
+/// safe because the two lanes never meet (each connects only to the other hosts' endpoints
+/// of its own lane, scouting is off), so no Zenoh network holds the id twice.
+fn lane_config(
+    cfg: &PipelineConfig,
+    host: &str,
+    lane: Lane,
+    me: &x2c_shared::hosts::Endpoint,
+    connect: &[String],
+) -> Result<zenoh::Config> {
     let mut z = zenoh::Config::default();
     set(&mut z, "mode", "peer".into())?;
     set(
@@ -160,15 +209,17 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
     set(&mut z, "scouting/multicast/enabled", false.into())?;
     set(&mut z, "scouting/gossip/enabled", false.into())?;
     set(&mut z, "transport/link/tx/lease", LEASE_MS.into())?;
-    set(
-        &mut z,
-        "transport/link/tx/queue/size/data_low",
-        FRAME_QUEUE_BATCHES.into(),
-    )?;
+    if lane == Lane::Frames {
+        set(
+            &mut z,
+            "transport/link/tx/queue/size/data_low",
+            FRAME_QUEUE_BATCHES.into(),
+        )?;
+    }
     set(
         &mut z,
         "transport/link/rx/max_message_size",
-        max_message_size(cfg).into(),
+        max_message_size(cfg, lane).into(),
     )?;
     set_identity(&mut z, &identity_of(cfg, host)?)?;
     set(
@@ -284,7 +335,7 @@ mod tests {
             .expect("max")
             .parse()
             .expect("number");
-        // Control vectors cross here, no frames: the preview is the largest report.
+        // The control lane: the preview is its largest message.
         assert_eq!(
             max,
             std::mem::size_of::<x2c_shared::msg::PreviewMsg>() + 4096
@@ -293,6 +344,68 @@ mod tests {
             .get_json("access_control/default_permission")
             .expect("acl");
         assert!(acl.contains("deny"));
+    }
+
+    #[test]
+    fn frames_get_a_session_of_their_own_on_the_frames_endpoints() {
+        let dir = std::env::temp_dir().join(format!("x2c-session-f-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let mut cfg = PipelineConfig::parse(&crate::plan::tests::split(), &dir.join("h2.toml"))
+            .expect("config");
+        cfg.source_path = Some(dir.join("h2.toml"));
+        let robot = frames_config(&cfg, "robot")
+            .expect("config")
+            .expect("frames cross");
+        let vision = frames_config(&cfg, "vision")
+            .expect("config")
+            .expect("frames cross");
+        assert_eq!(
+            robot.get_json("listen/endpoints").expect("listen"),
+            r#"["tcp/127.0.0.1:17458"]"#
+        );
+        // The same who-dials-whom as the control lane, to the other host's frames endpoint.
+        assert_eq!(
+            robot.get_json("connect/endpoints").expect("connect"),
+            r#"["tcp/127.0.0.1:17457"]"#
+        );
+        assert_eq!(vision.get_json("connect/endpoints").expect("connect"), "[]");
+        let control = zenoh_config(&cfg, "robot").expect("config");
+        assert_eq!(
+            control.get_json("connect/endpoints").expect("connect"),
+            r#"["tcp/127.0.0.1:17447"]"#
+        );
+        // Same identity, same access control on both lanes.
+        for key in ["id", "transport/auth/usrpwd/user", "access_control/rules"] {
+            assert_eq!(
+                robot.get_json(key).expect(key),
+                control.get_json(key).expect(key)
+            );
+        }
+        // A frame fits the frames lane only; the control lane takes the preview at most.
+        let max = |z: &zenoh::Config| -> usize {
+            z.get_json("transport/link/rx/max_message_size")
+                .expect("max")
+                .parse()
+                .expect("number")
+        };
+        let frame = 512 * 512 * 3 + std::mem::size_of::<x2c_shared::msg::FrameHeader>();
+        assert_eq!(max(&robot), frame + MESSAGE_OVERHEAD);
+        assert_eq!(
+            max(&control),
+            std::mem::size_of::<x2c_shared::msg::PreviewMsg>() + MESSAGE_OVERHEAD
+        );
+        assert_eq!(
+            robot
+                .get_json("transport/link/tx/queue/size/data_low")
+                .expect("queue"),
+            FRAME_QUEUE_BATCHES.to_string()
+        );
+        // No frames cross the shipped set: no frames session.
+        let two =
+            PipelineConfig::parse(crate::plan::tests::TWO, &dir.join("h2.toml")).expect("config");
+        assert!(frames_config(&two, "robot").expect("config").is_none());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

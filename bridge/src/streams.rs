@@ -64,7 +64,10 @@ pub fn add(c: &AtomicU64, n: u64) {
 /// What every thread of one bridge shares.
 pub struct Ctx {
     pub plan: Plan,
+    /// The control lane's session: everything but frames ([`crate::plan::Lane`]).
     pub session: zenoh::Session,
+    /// The frames lane's session, where frames cross to or from this host.
+    pub frames_session: Option<zenoh::Session>,
     pub mode: DeliveryMode,
     pub block_timeout: Duration,
     pub supervisor_pid: Option<u32>,
@@ -82,6 +85,14 @@ pub struct Ctx {
 }
 
 impl Ctx {
+    /// The session a data stream crosses on (its [`crate::plan::Lane`]).
+    pub fn session_of(&self, s: &crate::plan::DataStream) -> &zenoh::Session {
+        match (s.lane(), &self.frames_session) {
+            (crate::plan::Lane::Frames, Some(f)) => f,
+            // A plan puts frames on a host only with its frames session (`Plan::frame_peers`).
+            _ => &self.session,
+        }
+    }
     pub fn bus(&self, what: &str) -> Result<Bus> {
         Bus::open_on(
             &self.plan.pipeline,

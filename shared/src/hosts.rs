@@ -27,6 +27,16 @@ pub struct HostEntry {
     /// forward, NAT, or a test's relay). Same rules as `zenoh`.
     #[serde(default)]
     pub reach: Option<String>,
+    /// The second endpoint this host's bridge listens on, for frames only (capture -> warp,
+    /// warp -> regress), when frames cross to or from this host: a frame goes over a
+    /// connection of its own, so a control vector never waits in a socket behind one (Zenoh's
+    /// priorities order its own queues, not the bytes a socket already holds). Needed exactly
+    /// when frames cross; same rules as `zenoh`.
+    #[serde(default)]
+    pub frames: Option<String>,
+    /// Where the other hosts connect for `frames`, when that is not `frames` (as `reach`).
+    #[serde(default)]
+    pub frames_reach: Option<String>,
     /// Refused (kept so that an old config gets a reason, not "unknown field"): a router
     /// relays every host's traffic under its own single identity, so the access control could
     /// no longer tell which host may publish or answer what. Hosts connect directly; `reach`
@@ -51,11 +61,13 @@ pub struct HostEntry {
 
 impl HostEntry {
     /// A host whose bridge listens on `zenoh` (checked when the config is read), every other
-    /// key at its default: no `reach`, no TLS files, no monitors.
+    /// key at its default: no `reach`, no `frames`, no TLS files, no monitors.
     pub fn at(zenoh: &str) -> HostEntry {
         HostEntry {
             zenoh: zenoh.to_string(),
             reach: None,
+            frames: None,
+            frames_reach: None,
             router: None,
             tls_ca: None,
             tls_cert: None,

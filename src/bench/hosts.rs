@@ -179,14 +179,16 @@ fn row(message: &str, path: &str, bytes: usize, mut ns: Vec<u64>) -> LatencyRow 
 fn write_config(pipeline: &str, name: &str) -> Result<PathBuf> {
     let dir = x2c_shared::config::runtime_dir(pipeline);
     std::fs::create_dir_all(&dir)?;
-    let ports = crate::demo::free_loopback_ports::<2>()?;
+    // Each host's control endpoint, and its frames endpoint (frames cross both ways here).
+    let ports = crate::demo::free_loopback_ports::<4>()?;
     let mut capture = CaptureSection::new(SourceKind::Synthetic, 30.0);
     (capture.width, capture.height) = (W as u32, H as u32);
     capture.host = Some("a".into());
     let mut cfg = PipelineConfig::new(pipeline, DeliveryMode::Lossless, capture)?;
-    for (host, port) in [("a", ports[0]), ("b", ports[1])] {
-        cfg.hosts
-            .insert(host.into(), HostEntry::at(&format!("tcp/127.0.0.1:{port}")));
+    for (host, port, frames) in [("a", ports[0], ports[2]), ("b", ports[1], ports[3])] {
+        let mut entry = HostEntry::at(&format!("tcp/127.0.0.1:{port}"));
+        entry.frames = Some(format!("tcp/127.0.0.1:{frames}"));
+        cfg.hosts.insert(host.into(), entry);
     }
     cfg.warp.host = Some("b".into());
     cfg.regress.host = Some("a".into());

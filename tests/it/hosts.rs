@@ -894,14 +894,14 @@ fn probe(args: &[&str]) -> serde_json::Value {
 #[test]
 fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
     let _machine = machine(Share::Whole);
-    let [a, b] = free_ports::<2>();
+    let [a, b, fa, fb] = free_ports::<4>();
     let dir = scratch("hosts-tls");
     make_certs(&dir, &["vision", "robot", "intruder", "lab-monitor"]);
     let pipeline = unique_pipeline("hosts-tls");
     let tls =
         |h: &str| format!("tls_ca = \"ca.pem\"\ntls_cert = \"{h}.pem\"\ntls_key = \"{h}.key\"\n");
     let text = format!(
-        "[pipeline]\nname = \"{pipeline}\"\nmode = \"realtime\"\n\n[hosts.vision]\nzenoh = \"tls/127.0.0.1:{a}\"\n{}\n[hosts.robot]\nzenoh = \"tls/127.0.0.1:{b}\"\nmonitors = [\"lab-monitor\"]\n{}\n\
+        "[pipeline]\nname = \"{pipeline}\"\nmode = \"realtime\"\n\n[hosts.vision]\nzenoh = \"tls/127.0.0.1:{a}\"\nframes = \"tls/127.0.0.1:{fa}\"\n{}\n[hosts.robot]\nzenoh = \"tls/127.0.0.1:{b}\"\nframes = \"tls/127.0.0.1:{fb}\"\nmonitors = [\"lab-monitor\"]\n{}\n\
          [capture]\nhost = \"vision\"\nsource = \"synthetic\"\nfps = 20\nwidth = 64\nheight = 64\n\n[warp]\nhost = \"robot\"\nmode = \"passthrough\"\n\n\
          [regress]\nhost = \"vision\"\nmodel = {:?}\n\n[actuate]\nhost = \"robot\"\nsink = \"jsonl\"\nlog = {:?}\n",
         tls("vision"),
@@ -927,21 +927,27 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
         )
     };
     let (vision_ep, robot_ep) = (format!("tls/127.0.0.1:{a}"), format!("tls/127.0.0.1:{b}"));
+    // Frames cross on the hosts' frames endpoints (a session of their own): the refusals hold
+    // there as well.
+    let (vision_frames_ep, robot_frames_ep) =
+        (format!("tls/127.0.0.1:{fa}"), format!("tls/127.0.0.1:{fb}"));
     let frames = format!("x2c/{pipeline}/frames");
     let controls = format!("x2c/{pipeline}/controls");
 
-    // No certificate: no session.
-    let r = probe(&[
-        "--connect",
-        &robot_ep,
-        "--ca",
-        &ca,
-        "--put",
-        &controls,
-        "--for-ms",
-        "500",
-    ]);
-    assert_eq!(r["connected"], false, "{r}");
+    // No certificate: no session, on either endpoint.
+    for ep in [&robot_ep, &robot_frames_ep] {
+        let r = probe(&[
+            "--connect",
+            ep,
+            "--ca",
+            &ca,
+            "--put",
+            &controls,
+            "--for-ms",
+            "500",
+        ]);
+        assert_eq!(r["connected"], false, "{ep}: {r}");
+    }
 
     // A certificate of the lab's CA, not a host of the set: connected, but nothing gets through.
     let (ic, ik) = cert("intruder");
@@ -963,22 +969,24 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
     ]);
     assert_eq!(r["connected"], true, "{r}");
     assert_eq!(r["put"], 40, "{r}");
-    let r = probe(&[
-        "--connect",
-        &vision_ep,
-        "--ca",
-        &ca,
-        "--cert",
-        &ic,
-        "--key",
-        &ik,
-        "--sub",
-        &frames,
-        "--for-ms",
-        "2000",
-    ]);
-    assert_eq!(r["connected"], true, "{r}");
-    assert_eq!(r["received"], 0, "the intruder read frames: {r}");
+    for ep in [&vision_ep, &vision_frames_ep] {
+        let r = probe(&[
+            "--connect",
+            ep,
+            "--ca",
+            &ca,
+            "--cert",
+            &ic,
+            "--key",
+            &ik,
+            "--sub",
+            &frames,
+            "--for-ms",
+            "2000",
+        ]);
+        assert_eq!(r["connected"], true, "{ep}: {r}");
+        assert_eq!(r["received"], 0, "the intruder read frames on {ep}: {r}");
+    }
     let hostile = log_lines(&log)
         .iter()
         .filter(|l| l["stream_id"] == 0xBAD)
@@ -990,7 +998,7 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
     let (vc, vk) = cert("robot");
     let r = probe(&[
         "--connect",
-        &vision_ep,
+        &vision_frames_ep,
         "--ca",
         &ca,
         "--cert",
@@ -1021,9 +1029,11 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
         r["received"].as_u64().unwrap_or(0) > 0,
         "the monitor read no telemetry: {r}"
     );
-    let r = as_monitor(&vision_ep, &["--sub", &frames, "--for-ms", "2000"]);
-    assert_eq!(r["connected"], true, "{r}");
-    assert_eq!(r["received"], 0, "the monitor read frames: {r}");
+    for ep in [&vision_ep, &vision_frames_ep] {
+        let r = as_monitor(ep, &["--sub", &frames, "--for-ms", "2000"]);
+        assert_eq!(r["connected"], true, "{ep}: {r}");
+        assert_eq!(r["received"], 0, "the monitor read frames on {ep}: {r}");
+    }
     let r = as_monitor(
         &robot_ep,
         &["--put", &controls, "--count", "40", "--for-ms", "2000"],

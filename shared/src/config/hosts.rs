@@ -108,6 +108,50 @@ impl PipelineConfig {
         let h = self.hosts.get(host)?;
         parse_endpoint(h.reach.as_deref().unwrap_or(&h.zenoh)).ok()
     }
+
+    /// The checked endpoint `host` listens on for frames (`frames`), if it has one.
+    pub fn frames_endpoint_of(&self, host: &str) -> Option<Endpoint> {
+        parse_endpoint(self.hosts.get(host)?.frames.as_deref()?).ok()
+    }
+
+    /// The checked endpoint other hosts connect to for `host`'s frames (`frames_reach`, else
+    /// `frames`).
+    pub fn frames_reach_of(&self, host: &str) -> Option<Endpoint> {
+        let h = self.hosts.get(host)?;
+        parse_endpoint(h.frames_reach.as_deref().or(h.frames.as_deref())?).ok()
+    }
+
+    /// The hosts that frames cross between (capture -> warp, warp -> regress on different
+    /// hosts), each pair once, sorted.
+    pub fn frame_pairs(&self) -> Vec<(String, String)> {
+        let mut pairs: Vec<(String, String)> =
+            [(Stage::Capture, Stage::Warp), (Stage::Warp, Stage::Regress)]
+                .into_iter()
+                .filter_map(|(from, to)| {
+                    let (a, b) = (self.host_of(from)?, self.host_of(to)?);
+                    (a != b).then(|| (a.min(b).to_string(), a.max(b).to_string()))
+                })
+                .collect();
+        pairs.sort();
+        pairs.dedup();
+        pairs
+    }
+
+    /// The hosts `host` exchanges frames with, sorted.
+    pub fn frame_peers_of(&self, host: &str) -> Vec<String> {
+        self.frame_pairs()
+            .into_iter()
+            .filter_map(|(a, b)| {
+                if a == host {
+                    Some(b)
+                } else if b == host {
+                    Some(a)
+                } else {
+                    None
+                }
+            })
+            .collect()
+    }
 }
 
 /// The `[hosts]` rules, run by [`PipelineConfig::parse`]; errors name the line and the key.
@@ -153,7 +197,25 @@ pub(crate) fn validate(cfg: &PipelineConfig, text: &str) -> Result<(), String> {
                 ));
             }
         }
-        for (key, v) in [("reach", &entry.reach)] {
+        let frames = match &entry.frames {
+            Some(f) => Some(
+                parse_endpoint(f).map_err(|e| format!("{}: {e}", at(text, &sec, "frames")))?,
+            ),
+            None if cfg.frame_peers_of(name).is_empty() => None,
+            None => {
+                return Err(format!(
+                    "{}: frames cross between this host and {}, so it needs `frames` = \"{}/<address>:<port>\", a second port for frames alone (a control vector must never wait in a socket behind a frame)",
+                    at(text, &sec, "frames"),
+                    cfg.frame_peers_of(name).join(", "),
+                    if ep.tls { "tls" } else { "tcp" }
+                ))
+            }
+        };
+        for (key, v) in [
+            ("reach", &entry.reach),
+            ("frames", &entry.frames),
+            ("frames_reach", &entry.frames_reach),
+        ] {
             if let Some(r) = v {
                 let other =
                     parse_endpoint(r).map_err(|e| format!("{}: {e}", at(text, &sec, key)))?;
@@ -180,12 +242,19 @@ pub(crate) fn validate(cfg: &PipelineConfig, text: &str) -> Result<(), String> {
                 }
             }
         }
-        if let Some(other) = seen.insert((ep.host.clone(), ep.port), name) {
+        if entry.frames_reach.is_some() && entry.frames.is_none() {
             return Err(format!(
-                "{}: endpoint {} is also host `{other}`'s",
-                at(text, &sec, "zenoh"),
-                entry.zenoh
+                "{}: `frames_reach` without `frames`",
+                at(text, &sec, "frames_reach")
             ));
+        }
+        for (key, ep) in std::iter::once(("zenoh", ep)).chain(frames.map(|f| ("frames", f))) {
+            if let Some((other, other_key)) = seen.insert((ep.host.clone(), ep.port), (name, key)) {
+                return Err(format!(
+                    "{}: endpoint {ep} is also host `{other}`'s `{other_key}`",
+                    at(text, &sec, key),
+                ));
+            }
         }
     }
     for st in Stage::ALL {
@@ -320,6 +389,55 @@ host = "vision"
             e.contains("line 8, key `capture.host`") && e.contains("no [hosts]"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn hosts_that_frames_cross_between_need_a_frames_endpoint_of_their_own() {
+        // Warp moves to the robot: capture -> warp and warp -> regress cross.
+        let split = TWO.replace("[warp]\nhost = \"vision\"", "[warp]\nhost = \"robot\"");
+        let e = parse(&split).expect_err("frames cross without a frames endpoint");
+        assert!(
+            e.contains("line 9, key `hosts.robot.frames`")
+                && e.contains("frames cross between this host and vision"),
+            "{e}"
+        );
+        let with = |vision: &str, robot: &str| {
+            split
+                .replace(
+                    "zenoh = \"tcp/127.0.0.1:17447\"",
+                    &format!("zenoh = \"tcp/127.0.0.1:17447\"\nframes = \"{vision}\""),
+                )
+                .replace(
+                    "zenoh = \"tcp/127.0.0.1:17448\"",
+                    &format!("zenoh = \"tcp/127.0.0.1:17448\"\nframes = \"{robot}\""),
+                )
+        };
+        let cfg = parse(&with("tcp/127.0.0.1:17457", "tcp/127.0.0.1:17458")).expect("valid");
+        assert_eq!(
+            cfg.frame_pairs(),
+            vec![("robot".to_string(), "vision".to_string())]
+        );
+        assert_eq!(cfg.frame_peers_of("vision"), vec!["robot".to_string()]);
+        assert_eq!(cfg.frames_endpoint_of("robot").expect("frames").port, 17458);
+        assert_eq!(cfg.frames_reach_of("vision").expect("frames").port, 17457);
+        assert_eq!(cfg.endpoint_of("robot").expect("zenoh").port, 17448);
+
+        // A frames port that is another endpoint of the set, its own host's or another's.
+        let e = parse(&with("tcp/127.0.0.1:17448", "tcp/127.0.0.1:17458")).unwrap_err();
+        assert!(e.contains("key `hosts.") && e.contains("also host"), "{e}");
+        let e = parse(&with("tcp/127.0.0.1:17447", "tcp/127.0.0.1:17458")).unwrap_err();
+        assert!(e.contains("also host `vision`'s `zenoh`"), "{e}");
+        // Its transport is the set's, and the loopback rule holds for it too.
+        let e = parse(&with("tls/127.0.0.1:17457", "tcp/127.0.0.1:17458")).unwrap_err();
+        assert!(e.contains("same transport"), "{e}");
+        let e = parse(&with("tcp/10.0.0.2:17457", "tcp/127.0.0.1:17458")).unwrap_err();
+        assert!(
+            e.contains("key `hosts.vision.frames`") && e.contains("loopback only"),
+            "{e}"
+        );
+
+        // Where no frames cross, none is needed (the shipped two-host set), and one is allowed.
+        assert!(parse(TWO).expect("valid").frame_pairs().is_empty());
     }
 
     #[test]
