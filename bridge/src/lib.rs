@@ -504,7 +504,15 @@ fn counts(t: &BridgeTelemetry) -> Counts {
 fn fill(tel: &mut BridgeTelemetry, ctx: &Ctx, refused: u32) {
     let load = |c: &std::sync::atomic::AtomicU64| c.load(Ordering::Relaxed);
     let stats = &ctx.stats;
-    tel.peers = ctx.session.info().peers_zid().wait().count() as u32;
+    let up = |z: &zenoh::Session| z.info().peers_zid().wait().count();
+    // A host counts once every lane it shares with this one is up: a frame peer whose frames
+    // session is down is not counted (the zids of a TLS set's two lanes differ, so this counts
+    // the missing frames sessions rather than matching peers).
+    let frames_missing = ctx
+        .frames_session
+        .as_ref()
+        .map_or(0, |f| ctx.plan.frame_peers.len().saturating_sub(up(f)));
+    tel.peers = up(&ctx.session).saturating_sub(frames_missing) as u32;
     tel.sent = load(&stats.sent);
     tel.received = load(&stats.received);
     tel.bytes_sent = load(&stats.bytes_sent);

@@ -1181,7 +1181,8 @@ pub struct BridgeTelemetry {
     pub state: u32,
     /// When this was published (monotonic ns of `host`; shifted where it is carried to).
     pub published_ns: u64,
-    /// Zenoh sessions to other hosts that are up now.
+    /// Other hosts connected now, each counted once all of its sessions with this host are up
+    /// (the control lane's, and the frames lane's where frames cross between them).
     pub peers: u32,
     /// Streams this bridge carries (each direction counts once).
     pub streams: u32,

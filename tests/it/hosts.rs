@@ -919,6 +919,11 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
         "the set did not run over TLS\n{}",
         hosts_said(&cfg)
     );
+    // Each bridge counts the other host once, with both of its sessions (control, frames) up.
+    for h in ["robot", "vision"] {
+        let s = status(&cfg, h);
+        assert_eq!(s["bridges"][h]["peers"], 1, "{h}: {}", s["bridges"][h]);
+    }
     let ca = dir.join("ca.pem").display().to_string();
     let cert = |n: &str| {
         (

@@ -436,8 +436,23 @@ host = "vision"
             "{e}"
         );
 
+        let e = parse(&TWO.replace(
+            "zenoh = \"tcp/127.0.0.1:17448\"",
+            "zenoh = \"tcp/127.0.0.1:17448\"\nframes_reach = \"tcp/127.0.0.1:17459\"",
+        ))
+        .unwrap_err();
+        assert!(
+            e.contains("key `hosts.robot.frames_reach`") && e.contains("without `frames`"),
+            "{e}"
+        );
+
         // Where no frames cross, none is needed (the shipped two-host set), and one is allowed.
         assert!(parse(TWO).expect("valid").frame_pairs().is_empty());
+        let spare = TWO.replace(
+            "zenoh = \"tcp/127.0.0.1:17448\"",
+            "zenoh = \"tcp/127.0.0.1:17448\"\nframes = \"tcp/127.0.0.1:17458\"",
+        );
+        assert!(parse(&spare).expect("valid").frame_pairs().is_empty());
     }
 
     #[test]
