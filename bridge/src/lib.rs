@@ -16,6 +16,7 @@ pub mod clock;
 pub mod credentials;
 pub mod credit;
 pub mod floor;
+pub mod hops;
 pub mod plan;
 pub mod receive;
 pub mod reports;
@@ -176,6 +177,7 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
         plan: plan.clone(),
         session: session.clone(),
         frames_session: frames_session.clone(),
+        hops: hops::HopLog::from_env(&args.host),
         mode: cfg.pipeline.mode,
         block_timeout: Duration::from_millis(cfg.pipeline.block_timeout_ms),
         supervisor_pid: args.supervisor_pid,
@@ -220,6 +222,9 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
     let incoming = Arc::new(requests::incoming(&ctx)?);
     let threads = start_threads(&ctx, &incoming)?;
     let outcome = supervise(&ctx, &refusals, threads);
+    if let Some(h) = &ctx.hops {
+        h.write();
+    }
     let _ = session.close().wait();
     if let Some(f) = frames_session {
         let _ = f.close().wait();

@@ -142,6 +142,28 @@ impl Sink {
     }
 }
 
+/// The hop stamps of a control vector delivered from Zenoh's callback (`crate::hops`):
+/// (when the callback began, when its publish began).
+fn hop_delivered(
+    log: &crate::hops::HopLog,
+    s: &DataStream,
+    seq: u64,
+    z: &ZBytes,
+    (arrived_ns, publish_ns): (u64, u64),
+) {
+    if s.payload != Payload::Controls {
+        return;
+    }
+    if let Some(m) = from_bytes::<ControlMsg>(&z.to_bytes()) {
+        log.record(crate::hops::Row::Delivered {
+            seq,
+            msg_seq: m.seq,
+            arrived_ns,
+            publish_ns,
+        });
+    }
+}
+
 /// Copies `out.len()` bytes of `z`, from byte `skip` on, into `out`, slice by slice; `out` must
 /// not be longer than what `z` holds from `skip`.
 fn copy_from(z: &ZBytes, mut skip: usize, out: &mut [u8]) {
@@ -285,6 +307,8 @@ struct Core {
     /// from then on (before, arrivals wait in the inbox as they always did).
     connected: bool,
     last_arrival: Instant,
+    /// When Zenoh's callback began with the arrival it hands [`Core::fast`] (hop stamps).
+    arrived_ns: u64,
     /// A bus error met in the callback: the thread ends the stream with it.
     failed: Option<anyhow::Error>,
 }
@@ -358,6 +382,7 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             judge,
             connected: false,
             last_arrival: Instant::now(),
+            arrived_ns: 0,
             failed: None,
         })),
         pending: AtomicUsize::new(0),
@@ -372,6 +397,7 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
         .session_of(&s)
         .declare_subscriber(s.service.clone())
         .callback(move |sample| {
+            let arrived_ns = if c.hops.is_some() { now() } else { 0 };
             let Some(meta) = sample
                 .attachment()
                 .and_then(|a| Meta::decode(&a.to_bytes()))
@@ -396,6 +422,7 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             if sh.pending.load(AtomicOrdering::Acquire) > 0 || !core.0.connected {
                 return queue(a);
             }
+            core.0.arrived_ns = arrived_ns;
             if !core.0.fast(&c, &st, &a) {
                 // Queued while the core is held: the thread takes it next, in order.
                 queue(a);
@@ -506,8 +533,12 @@ impl Core {
                     let Some(d) = clock_fits_now(ctx, &s.from, meta.sent_ns) else {
                         return false;
                     };
+                    let publish_ns = if ctx.hops.is_some() { now() } else { 0 };
                     match self.sink.try_deliver(bytes, d) {
                         Ok(Some(t @ (Taken::Yes | Taken::Malformed))) => {
+                            if let (Some(log), Taken::Yes) = (&ctx.hops, &t) {
+                                hop_delivered(log, s, h.seq, bytes, (self.arrived_ns, publish_ns));
+                            }
                             Self::took(state, ctx, s, h.seq, t)
                         }
                         // The thread sends it, waiting as it may, and says what happened.

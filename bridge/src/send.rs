@@ -149,6 +149,8 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     }
     let mut source = Source::open(&ctx, &bus, &s)?;
     let mut seq = 0u64;
+    // When the thread last woke from a sleep (for the hop stamps, `crate::hops`).
+    let mut woke_ns = 0u64;
     while !ctx.stopped() {
         if credited {
             out.take_grant(&mut state);
@@ -161,6 +163,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
                 // Nothing may be taken until a grant comes, and it rings.
                 if out.want_grant(true) {
                     source.sleep(&out.bell, None);
+                    woke_ns = x2c_shared::time::monotonic_ns();
                 }
                 continue;
             }
@@ -178,6 +181,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             let overdue = due.is_some_and(|t| t <= x2c_shared::time::monotonic_ns());
             if out.want_grant(overdue) {
                 source.sleep(&out.bell, due.filter(|_| !overdue));
+                woke_ns = x2c_shared::time::monotonic_ns();
             }
             continue;
         };
@@ -192,7 +196,18 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
                 oldest: seq,
             }
         };
+        let hops = ctx.hops.as_ref().filter(|_| s.payload == Payload::Controls);
+        let put_ns = hops.map_or(0, |_| x2c_shared::time::monotonic_ns());
+        let sent_seq = h.seq;
         out.put(&ctx, &s, bytes, h);
+        if let Some(log) = hops {
+            log.record(crate::hops::Row::Sent {
+                seq: sent_seq,
+                woke_ns: std::mem::take(&mut woke_ns),
+                put_ns,
+                put_done_ns: x2c_shared::time::monotonic_ns(),
+            });
+        }
     }
     Ok(())
 }

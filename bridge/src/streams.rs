@@ -68,6 +68,8 @@ pub struct Ctx {
     pub session: zenoh::Session,
     /// The frames lane's session, where frames cross to or from this host.
     pub frames_session: Option<zenoh::Session>,
+    /// Benchmarks: each control vector's stamps in this bridge (`hops`); `None` unless asked.
+    pub hops: Option<crate::hops::HopLog>,
     pub mode: DeliveryMode,
     pub block_timeout: Duration,
     pub supervisor_pid: Option<u32>,

@@ -11,6 +11,7 @@ pub mod contract;
 pub mod default_model;
 pub mod exit;
 pub mod frame_id;
+pub mod hops;
 pub mod hosts;
 pub mod log;
 pub mod msg;

@@ -6,11 +6,13 @@
 //! - 512x512 frames at a fixed rate (30 fps) across the bridges, lossless: frames lost, and the
 //!   CPU both bridge processes used meanwhile; a control vector sent 2 ms after each frame, while
 //!   that frame is in transit (what a vector pays for sharing the way with frames);
-//! - the floors, in the same run: Zenoh alone (two sessions of this process with the bridges'
+//! - the floors, in the same run: Zenoh alone (two processes with the bridges'
 //!   own configurations - endpoints, logins, access control - and no bridge, the same keys,
 //!   priorities and congestion control), and the wake-up floor (`x2c bench wake`'s two rows);
 //! - control vectors paced at the pipeline's 30 Hz across the bridges (the one-at-a-time rows
-//!   send the next as soon as the last arrives, which a pipeline never does);
+//!   send the next as soon as the last arrives, which a pipeline never does), and the same
+//!   vectors hop by hop from the stamps both bridges keep when `X2C_BRIDGE_HOPS` names a folder
+//!   (`x2c_shared::hops`; a bridge that keeps none leaves the hop rows out);
 //! - both bridges idle, then at 30 fps: CPU and wake-ups (voluntary and involuntary context
 //!   switches of all their threads, `/proc/<pid>/task/*/status`), each bridge. CPU is the
 //!   threads' run time in nanoseconds (`/proc/<pid>/task/*/schedstat`), not `/proc/<pid>/stat`'s
@@ -21,6 +23,7 @@
 //! processes started from a config this bench writes (capture and regress on `a`, warp and
 //! actuate on `b`: frames and control vectors cross from `a` to `b`).
 
+use std::collections::HashMap;
 use std::io::{self, Write};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -82,6 +85,9 @@ pub struct HostsBench {
     pub vectors_with_frames: LatencyRow,
     /// Vectors paced at `fps` across the bridges.
     pub paced: LatencyRow,
+    /// The paced vectors hop by hop, from the bridges' stamps (`x2c_shared::hops`): empty for
+    /// a bridge that keeps none.
+    pub paced_hops: Vec<LatencyRow>,
     /// Zenoh alone: a vector and a frame paced at `fps`, session to session.
     pub zenoh_alone: Vec<LatencyRow>,
     pub wake_floor: Vec<crate::bench::wake::WakeResult>,
@@ -203,10 +209,17 @@ fn write_config(pipeline: &str, name: &str) -> Result<PathBuf> {
 struct Bridge(std::process::Child);
 
 impl Bridge {
-    fn start(bin: &std::path::Path, config: &std::path::Path, host: &str) -> Result<Bridge> {
+    /// `hops`: where it writes its hop stamps at its stop.
+    fn start(
+        bin: &std::path::Path,
+        config: &std::path::Path,
+        host: &str,
+        hops: &std::path::Path,
+    ) -> Result<Bridge> {
         let child = std::process::Command::new(bin)
             .args(["--host", host, "--config"])
             .arg(config)
+            .env(x2c_shared::hops::ENV, hops)
             .stdin(std::process::Stdio::null())
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
@@ -409,8 +422,13 @@ impl ControlConsumer {
     }
 
     fn next(&self) -> Result<u64> {
+        self.next_seq().map(|(_, t)| t)
+    }
+
+    /// The next vector's `seq` and when it was taken.
+    fn next_seq(&self) -> Result<(u64, u64)> {
         match self.arrivals.recv_timeout(RECV_LIMIT) {
-            Ok((_, t)) => Ok(t),
+            Ok(a) => Ok(a),
             Err(_) => bail!("a control vector did not arrive within {RECV_LIMIT:?}"),
         }
     }
@@ -518,8 +536,10 @@ pub struct HostsOptions {
     /// Seconds both bridges are watched idle (CPU, wake-ups).
     #[arg(long, default_value_t = 10.0)]
     pub idle_s: f64,
-    /// The x2c-bridge binary under test (default: the one beside x2c), e.g. an older build's,
-    /// measured against the same floors; Zenoh alone always runs the one beside x2c.
+    /// The x2c-bridge binary under test (default: the one beside x2c), e.g. another build's,
+    /// measured against the same floors; Zenoh alone always runs the one beside x2c. It must
+    /// read this bench's config: a bridge older than the frames lane (03af842) does not know
+    /// `frames` (run that build's own `x2c bench hosts` instead).
     #[arg(long)]
     pub bridge: Option<PathBuf>,
 }
@@ -549,24 +569,123 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
             o.messages,
             o.frames,
         )?);
-        let paced = c.paced(o.messages, o.fps)?;
+        let (paced, ends) = c.paced(o.messages, o.fps)?;
         let (rate, at_rate, vectors_with_frames) = c.fixed_rate(&o)?;
         bridge_loads.extend(at_rate);
-        Ok(HostsBench {
-            latency,
-            rate,
-            vectors_with_frames,
-            paced,
-            zenoh_alone,
-            wake_floor,
-            bridges: bridge_loads,
-        })
+        Ok((
+            HostsBench {
+                latency,
+                rate,
+                vectors_with_frames,
+                paced,
+                paced_hops: Vec::new(),
+                zenoh_alone,
+                wake_floor,
+                bridges: bridge_loads,
+            },
+            ends,
+        ))
+    });
+    // The bridges have stopped (`Crossing` dropped): their hop stamps are written.
+    let result = result.map(|(mut b, ends)| {
+        b.paced_hops = paced_hops(&hops_dir(&pipeline), &ends);
+        b
     });
     for h in ["a", "b", "solo"] {
         crate::cleanup::remove_leftovers(&x2c_shared::bus::domain(&pipeline, Some(h)));
     }
     let _ = std::fs::remove_dir_all(x2c_shared::config::runtime_dir(&pipeline));
     result
+}
+
+/// The first paced vector's `seq` (the one-at-a-time rows use lower ones).
+const PACED_SEQ: u64 = 10_000;
+
+/// One paced vector at the bench's ends: its `seq`, when it was sent on host a and taken on b.
+#[derive(Debug, Clone, Copy)]
+struct Ends {
+    seq: u64,
+    sent_ns: u64,
+    taken_ns: u64,
+}
+
+/// Where the bridges write their hop stamps.
+fn hops_dir(pipeline: &str) -> PathBuf {
+    x2c_shared::config::runtime_dir(pipeline).join("hops")
+}
+
+/// The paced vectors' crossing, hop by hop: the bench's ends joined with the stamps of the
+/// sending bridge (host a) and the receiving one (host b) by the vector's `seq` and the
+/// bridges' own sequence number. Only vectors with every stamp count (one whose sending thread
+/// did not sleep first has no wake-up to split off); none at all for a bridge that keeps no
+/// stamps.
+fn paced_hops(dir: &std::path::Path, ends: &[Ends]) -> Vec<LatencyRow> {
+    use x2c_shared::hops::Row;
+    let rows = |h: &str| -> Vec<Row> {
+        std::fs::read_to_string(dir.join(format!("{h}.hops")))
+            .map(|t| t.lines().filter_map(Row::parse).collect())
+            .unwrap_or_default()
+    };
+    // Host a sends the vectors, host b delivers them: (woke, put, put done) by the bridges'
+    // sequence number; (that number, arrived, publish) by the vector's own.
+    let mut sent: HashMap<u64, (u64, u64, u64)> = HashMap::new();
+    let mut delivered: HashMap<u64, (u64, u64, u64)> = HashMap::new();
+    for r in rows("a").into_iter().chain(rows("b")) {
+        match r {
+            Row::Sent {
+                seq,
+                woke_ns,
+                put_ns,
+                put_done_ns,
+            } if woke_ns != 0 => {
+                sent.insert(seq, (woke_ns, put_ns, put_done_ns));
+            }
+            Row::Delivered {
+                seq,
+                msg_seq,
+                arrived_ns,
+                publish_ns,
+            } => {
+                delivered.insert(msg_seq, (seq, arrived_ns, publish_ns));
+            }
+            Row::Sent { .. } => {}
+        }
+    }
+    const HOPS: [&str; 6] = [
+        "paced hop 1: sent -> the sending bridge's thread awake (iceoryx2 wake-up)",
+        "paced hop 2: awake -> its put begins (take, admission, credit)",
+        "paced hop 3: put begins -> returns (Zenoh, on the sending thread)",
+        "paced hop 4: put begins -> the receiving bridge's callback (Zenoh across)",
+        "paced hop 5: callback -> its publish begins (judge, clock)",
+        "paced hop 6: publish begins -> taken by the consumer (iceoryx2 publish, wake-up)",
+    ];
+    let mut ns: [Vec<u64>; 6] = Default::default();
+    for e in ends {
+        let Some(&(seq, arrived, publish)) = delivered.get(&e.seq) else {
+            continue;
+        };
+        let Some(&(woke, put, put_done)) = sent.get(&seq) else {
+            continue;
+        };
+        let hops = [
+            woke.saturating_sub(e.sent_ns),
+            put.saturating_sub(woke),
+            put_done.saturating_sub(put),
+            arrived.saturating_sub(put),
+            publish.saturating_sub(arrived),
+            e.taken_ns.saturating_sub(publish),
+        ];
+        for (v, h) in ns.iter_mut().zip(hops) {
+            v.push(h);
+        }
+    }
+    if ns[0].is_empty() {
+        return Vec::new();
+    }
+    HOPS.iter()
+        .zip(ns)
+        .map(|(name, v)| row("control vector", name, std::mem::size_of::<ControlMsg>(), v))
+        .collect()
 }
 
 /// The baseline: the same messages within one host's shared memory (domain `solo`).
@@ -625,9 +744,11 @@ impl Crossing {
             BUS_TIMEOUT,
         )?;
         let frame_rx = bus_b.frame_receiver(&names.frames())?;
+        let hops = hops_dir(pipeline);
+        std::fs::create_dir_all(&hops)?;
         let bridges = [
-            Bridge::start(bridge_bin, &config, HOSTS[0])?,
-            Bridge::start(bridge_bin, &config, HOSTS[1])?,
+            Bridge::start(bridge_bin, &config, HOSTS[0], &hops)?,
+            Bridge::start(bridge_bin, &config, HOSTS[1], &hops)?,
         ];
         let bus_a = Bus::open_on(
             pipeline,
@@ -671,23 +792,35 @@ impl Crossing {
     }
 
     /// Vectors at the pipeline's rate, each timed to its arrival on host b.
-    fn paced(&self, messages: usize, fps: f64) -> Result<LatencyRow> {
+    /// Also each vector's (`seq`, sent, taken), for [`paced_hops`].
+    fn paced(&self, messages: usize, fps: f64) -> Result<(LatencyRow, Vec<Ends>)> {
         let period = Duration::from_secs_f64(1.0 / fps.max(1.0));
-        let mut ns = Vec::new();
+        let mut ends = Vec::new();
         let mut next = Instant::now();
         for i in 0..messages {
             next += period;
             std::thread::sleep(next.saturating_duration_since(Instant::now()));
+            let seq = PACED_SEQ + i as u64;
             let t0 = monotonic_ns();
-            self.ctl_tx.send(control(10_000 + i as u64))?;
-            ns.push(self.consumer.next()?.saturating_sub(t0));
+            self.ctl_tx.send(control(seq))?;
+            let (got, t1) = self.consumer.next_seq()?;
+            ends.push(Ends {
+                seq: got,
+                sent_ns: t0,
+                taken_ns: t1,
+            });
         }
-        Ok(row(
+        let ns = ends
+            .iter()
+            .map(|e| e.taken_ns.saturating_sub(e.sent_ns))
+            .collect();
+        let r = row(
             "control vector",
             &format!("across the bridges, paced at {fps} Hz"),
             std::mem::size_of::<ControlMsg>(),
             ns,
-        ))
+        );
+        Ok((r, ends))
     }
 
     /// A fixed rate, lossless: the producer sends on its schedule, the consumer drains; a
@@ -823,7 +956,9 @@ pub fn print_table(b: &HostsBench, out: &mut dyn Write) -> io::Result<()> {
     let rows = b
         .latency
         .iter()
-        .chain([&b.paced, &b.vectors_with_frames])
+        .chain([&b.paced])
+        .chain(&b.paced_hops)
+        .chain([&b.vectors_with_frames])
         .chain(&b.zenoh_alone);
     for r in rows {
         writeln!(
