@@ -167,14 +167,14 @@ pub fn zenoh_config(cfg: &PipelineConfig, host: &str) -> Result<zenoh::Config> {
 /// `frames` endpoints of the hosts it exchanges frames with (the same who-dials-whom rule);
 /// `None` where no frames cross to or from `host`.
 pub fn frames_config(cfg: &PipelineConfig, host: &str) -> Result<Option<zenoh::Config>> {
-    if cfg.frame_peers_of(host).is_empty() {
+    let peers = cfg.frame_peers_of(host);
+    if peers.is_empty() {
         return Ok(None);
     }
     let me = cfg.frames_endpoint_of(host).with_context(|| {
         format!("host {host}: frames cross here, and it has no `frames` endpoint")
     })?;
-    let connect: Vec<String> = cfg
-        .frame_peers_of(host)
+    let connect: Vec<String> = peers
         .iter()
         .filter(|h| topology::dials(host, h))
         .filter_map(|h| cfg.frames_reach_of(h))

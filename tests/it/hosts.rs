@@ -954,41 +954,24 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
         assert_eq!(r["connected"], false, "{ep}: {r}");
     }
 
+    // A probe presenting `name`'s certificate of the lab's CA at `ep`, doing `what`.
+    let as_identity = |name: &str, ep: &str, what: &[&str]| {
+        let (c, k) = cert(name);
+        let mut a = vec!["--connect", ep, "--ca", &ca, "--cert", &c, "--key", &k];
+        a.extend_from_slice(what);
+        probe(&a)
+    };
+
     // A certificate of the lab's CA, not a host of the set: connected, but nothing gets through.
-    let (ic, ik) = cert("intruder");
-    let r = probe(&[
-        "--connect",
+    let r = as_identity(
+        "intruder",
         &robot_ep,
-        "--ca",
-        &ca,
-        "--cert",
-        &ic,
-        "--key",
-        &ik,
-        "--put",
-        &controls,
-        "--count",
-        "40",
-        "--for-ms",
-        "2000",
-    ]);
+        &["--put", &controls, "--count", "40", "--for-ms", "2000"],
+    );
     assert_eq!(r["connected"], true, "{r}");
     assert_eq!(r["put"], 40, "{r}");
     for ep in [&vision_ep, &vision_frames_ep] {
-        let r = probe(&[
-            "--connect",
-            ep,
-            "--ca",
-            &ca,
-            "--cert",
-            &ic,
-            "--key",
-            &ik,
-            "--sub",
-            &frames,
-            "--for-ms",
-            "2000",
-        ]);
+        let r = as_identity("intruder", ep, &["--sub", &frames, "--for-ms", "2000"]);
         assert_eq!(r["connected"], true, "{ep}: {r}");
         assert_eq!(r["received"], 0, "the intruder read frames on {ep}: {r}");
     }
@@ -1000,31 +983,16 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
 
     // The same probe with the identity of the host that consumes frames (warp runs on the
     // robot) does read them: the refusal above is the access control's, not the probe's.
-    let (vc, vk) = cert("robot");
-    let r = probe(&[
-        "--connect",
+    let r = as_identity(
+        "robot",
         &vision_frames_ep,
-        "--ca",
-        &ca,
-        "--cert",
-        &vc,
-        "--key",
-        &vk,
-        "--sub",
-        &frames,
-        "--for-ms",
-        "2000",
-    ]);
+        &["--sub", &frames, "--for-ms", "2000"],
+    );
     assert!(r["received"].as_u64().unwrap_or(0) > 0, "{r}");
 
     // The read-only monitoring identity reads telemetry, and nothing else: no frames, and its
     // control vectors move nothing.
-    let (mc, mk) = cert("lab-monitor");
-    let as_monitor = |ep: &str, what: &[&str]| {
-        let mut a = vec!["--connect", ep, "--ca", &ca, "--cert", &mc, "--key", &mk];
-        a.extend_from_slice(what);
-        probe(&a)
-    };
+    let as_monitor = |ep: &str, what: &[&str]| as_identity("lab-monitor", ep, what);
     let actuator_telemetry = format!("x2c/{pipeline}/telemetry/actuate");
     let r = as_monitor(
         &robot_ep,

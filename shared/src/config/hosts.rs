@@ -197,16 +197,17 @@ pub(crate) fn validate(cfg: &PipelineConfig, text: &str) -> Result<(), String> {
                 ));
             }
         }
+        let frame_peers = cfg.frame_peers_of(name);
         let frames = match &entry.frames {
             Some(f) => Some(
                 parse_endpoint(f).map_err(|e| format!("{}: {e}", at(text, &sec, "frames")))?,
             ),
-            None if cfg.frame_peers_of(name).is_empty() => None,
+            None if frame_peers.is_empty() => None,
             None => {
                 return Err(format!(
                     "{}: frames cross between this host and {}, so it needs `frames` = \"{}/<address>:<port>\", a second port for frames alone (a control vector must never wait in a socket behind a frame)",
                     at(text, &sec, "frames"),
-                    cfg.frame_peers_of(name).join(", "),
+                    frame_peers.join(", "),
                     if ep.tls { "tls" } else { "tcp" }
                 ))
             }
