@@ -4,8 +4,9 @@
 //! - one-way latency of a control vector and of a 512x512 RGB frame sent one at a time, across
 //!   the bridges and, as the baseline, within one host's shared memory;
 //! - 512x512 frames at a fixed rate (30 fps) across the bridges, lossless: frames lost, and the
-//!   CPU both bridge processes used meanwhile; a control vector sent 2 ms after each frame, while
-//!   that frame is in transit (what a vector pays for sharing the way with frames);
+//!   CPU both bridge processes used meanwhile; a control vector sent just after each frame, so
+//!   that it crosses while that frame does (what a vector pays for sharing the way, the hosts'
+//!   cores and the bridges with frames);
 //! - the floors, in the same run: Zenoh alone (two processes with the bridges'
 //!   own configurations - endpoints, logins, access control - and no bridge, the same keys,
 //!   priorities and congestion control), and the wake-up floor (`x2c bench wake`'s two rows);
@@ -824,7 +825,7 @@ impl Crossing {
     }
 
     /// A fixed rate, lossless: the producer sends on its schedule, the consumer drains; a
-    /// vector 2 ms after each frame, while that frame crosses.
+    /// vector just after each frame, while that frame crosses.
     fn fixed_rate(&self, o: &HostsOptions) -> Result<(RateRow, Vec<BridgeLoad>, LatencyRow)> {
         let before = self.snapshots();
         let mut run = RateRun::new(o.frames as u64, o.rate_frames);
@@ -863,7 +864,7 @@ impl Crossing {
         };
         let vectors = row(
             "control vector",
-            &format!("across the bridges, 2 ms after each frame at {} fps", o.fps),
+            &format!("across the bridges, just after each frame at {} fps", o.fps),
             std::mem::size_of::<ControlMsg>(),
             run.vector_ns,
         );
@@ -926,7 +927,11 @@ impl RateRun {
         self.sent_ns.insert(self.first + self.sent, monotonic_ns());
         frame(&c.frame_tx, self.first + self.sent)?;
         self.sent += 1;
-        self.vector_due = Some(Instant::now() + Duration::from_millis(2));
+        // Due at once: the loop sends it before it next sleeps, tens of microseconds after the
+        // frame, while the frame is still on its way (one crossing takes ~0.6-1 ms here, the
+        // one-at-a-time row; until 2026-12-24 the vector went 2 ms after, when a release
+        // build's frame had mostly arrived).
+        self.vector_due = Some(Instant::now());
         Ok(())
     }
 
