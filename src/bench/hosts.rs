@@ -6,7 +6,7 @@
 //! - 512x512 frames at a fixed rate (30 fps) across the bridges, lossless: frames lost, and the
 //!   CPU both bridge processes used meanwhile; a control vector sent just after each frame, so
 //!   that it crosses while that frame does (what a vector pays for sharing the way, the hosts'
-//!   cores and the bridges with frames);
+//!   cores and the bridges with frames), hop by hop as the paced vectors are;
 //! - the floors, in the same run: Zenoh alone (two processes with the bridges'
 //!   own configurations - endpoints, logins, access control - and no bridge, the same keys,
 //!   priorities and congestion control), and the wake-up floor (`x2c bench wake`'s two rows);
@@ -89,6 +89,9 @@ pub struct HostsBench {
     /// The paced vectors hop by hop, from the bridges' stamps (`x2c_shared::hops`): empty for
     /// a bridge that keeps none.
     pub paced_hops: Vec<LatencyRow>,
+    /// The vectors sent just after each frame, hop by hop (empty as `paced_hops` is): where a
+    /// vector that crosses beside a frame waits.
+    pub with_frames_hops: Vec<LatencyRow>,
     /// Zenoh alone: a vector and a frame paced at `fps`, session to session.
     pub zenoh_alone: Vec<LatencyRow>,
     pub wake_floor: Vec<crate::bench::wake::WakeResult>,
@@ -570,8 +573,8 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
             o.messages,
             o.frames,
         )?);
-        let (paced, ends) = c.paced(o.messages, o.fps)?;
-        let (rate, at_rate, vectors_with_frames) = c.fixed_rate(&o)?;
+        let (paced, paced_ends) = c.paced(o.messages, o.fps)?;
+        let (rate, at_rate, vectors_with_frames, rate_ends) = c.fixed_rate(&o)?;
         bridge_loads.extend(at_rate);
         Ok((
             HostsBench {
@@ -580,16 +583,19 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
                 vectors_with_frames,
                 paced,
                 paced_hops: Vec::new(),
+                with_frames_hops: Vec::new(),
                 zenoh_alone,
                 wake_floor,
                 bridges: bridge_loads,
             },
-            ends,
+            (paced_ends, rate_ends),
         ))
     });
     // The bridges have stopped (`Crossing` dropped): their hop stamps are written.
-    let result = result.map(|(mut b, ends)| {
-        b.paced_hops = paced_hops(&hops_dir(&pipeline), &ends);
+    let result = result.map(|(mut b, (paced, rate))| {
+        let dir = hops_dir(&pipeline);
+        b.paced_hops = vector_hops(&dir, &paced, "paced");
+        b.with_frames_hops = vector_hops(&dir, &rate, "just after a frame,");
         b
     });
     for h in ["a", "b", "solo"] {
@@ -602,7 +608,7 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
 /// The first paced vector's `seq` (the one-at-a-time rows use lower ones).
 const PACED_SEQ: u64 = 10_000;
 
-/// One paced vector at the bench's ends: its `seq`, when it was sent on host a and taken on b.
+/// One vector at the bench's ends: its `seq`, when it was sent on host a and taken on b.
 #[derive(Debug, Clone, Copy)]
 struct Ends {
     seq: u64,
@@ -615,12 +621,12 @@ fn hops_dir(pipeline: &str) -> PathBuf {
     x2c_shared::config::runtime_dir(pipeline).join("hops")
 }
 
-/// The paced vectors' crossing, hop by hop: the bench's ends joined with the stamps of the
-/// sending bridge (host a) and the receiving one (host b) by the vector's `seq` and the
-/// bridges' own sequence number. Only vectors with every stamp count (one whose sending thread
-/// did not sleep first has no wake-up to split off); none at all for a bridge that keeps no
-/// stamps.
-fn paced_hops(dir: &std::path::Path, ends: &[Ends]) -> Vec<LatencyRow> {
+/// Vectors' crossing, hop by hop (`ends`: the paced ones or those just after each frame, named
+/// by `what`): the bench's ends joined with the stamps of the sending bridge (host a) and the
+/// receiving one (host b) by the vector's `seq` and the bridges' own sequence number. Only
+/// vectors with every stamp count (one whose sending thread did not sleep first has no wake-up
+/// to split off); none at all for a bridge that keeps no stamps.
+fn vector_hops(dir: &std::path::Path, ends: &[Ends], what: &str) -> Vec<LatencyRow> {
     use x2c_shared::hops::Row;
     let rows = |h: &str| -> Vec<Row> {
         std::fs::read_to_string(dir.join(format!("{h}.hops")))
@@ -653,12 +659,12 @@ fn paced_hops(dir: &std::path::Path, ends: &[Ends]) -> Vec<LatencyRow> {
         }
     }
     const HOPS: [&str; 6] = [
-        "paced hop 1: sent -> the sending bridge's thread awake (iceoryx2 wake-up)",
-        "paced hop 2: awake -> its put begins (take, admission, credit)",
-        "paced hop 3: put begins -> returns (Zenoh, on the sending thread)",
-        "paced hop 4: put begins -> the receiving bridge's callback (Zenoh across)",
-        "paced hop 5: callback -> its publish begins (judge, clock)",
-        "paced hop 6: publish begins -> taken by the consumer (iceoryx2 publish, wake-up)",
+        "hop 1: sent -> the sending bridge's thread awake (iceoryx2 wake-up)",
+        "hop 2: awake -> its put begins (take, admission, credit)",
+        "hop 3: put begins -> returns (Zenoh, on the sending thread)",
+        "hop 4: put begins -> the receiving bridge's callback (Zenoh across)",
+        "hop 5: callback -> its publish begins (judge, clock)",
+        "hop 6: publish begins -> taken by the consumer (iceoryx2 publish, wake-up)",
     ];
     let mut ns: [Vec<u64>; 6] = Default::default();
     for e in ends {
@@ -685,7 +691,15 @@ fn paced_hops(dir: &std::path::Path, ends: &[Ends]) -> Vec<LatencyRow> {
     }
     HOPS.iter()
         .zip(ns)
-        .map(|(name, v)| row("control vector", name, std::mem::size_of::<ControlMsg>(), v))
+        .map(|(name, v)| {
+            let path = format!("{what} {name}");
+            row(
+                "control vector",
+                &path,
+                std::mem::size_of::<ControlMsg>(),
+                v,
+            )
+        })
         .collect()
 }
 
@@ -793,7 +807,7 @@ impl Crossing {
     }
 
     /// Vectors at the pipeline's rate, each timed to its arrival on host b.
-    /// Also each vector's (`seq`, sent, taken), for [`paced_hops`].
+    /// Also each vector's (`seq`, sent, taken), for [`vector_hops`].
     fn paced(&self, messages: usize, fps: f64) -> Result<(LatencyRow, Vec<Ends>)> {
         let period = Duration::from_secs_f64(1.0 / fps.max(1.0));
         let mut ends = Vec::new();
@@ -825,8 +839,12 @@ impl Crossing {
     }
 
     /// A fixed rate, lossless: the producer sends on its schedule, the consumer drains; a
-    /// vector just after each frame, while that frame crosses.
-    fn fixed_rate(&self, o: &HostsOptions) -> Result<(RateRow, Vec<BridgeLoad>, LatencyRow)> {
+    /// vector just after each frame, while that frame crosses (also each vector's ends, for
+    /// [`vector_hops`]).
+    fn fixed_rate(
+        &self,
+        o: &HostsOptions,
+    ) -> Result<(RateRow, Vec<BridgeLoad>, LatencyRow, Vec<Ends>)> {
         let before = self.snapshots();
         let mut run = RateRun::new(o.frames as u64, o.rate_frames);
         let period = Duration::from_secs_f64(1.0 / o.fps.max(1.0));
@@ -862,13 +880,18 @@ impl Crossing {
             p99_us: percentile_sorted(&sorted, 99.0) as f64 / 1e3,
             bridges_cpu_percent: at_rate.iter().map(|l| l.cpu_percent).sum(),
         };
+        let ns = run
+            .vector_ends
+            .iter()
+            .map(|e| e.taken_ns.saturating_sub(e.sent_ns))
+            .collect();
         let vectors = row(
             "control vector",
             &format!("across the bridges, just after each frame at {} fps", o.fps),
             std::mem::size_of::<ControlMsg>(),
-            run.vector_ns,
+            ns,
         );
-        Ok((rate, at_rate, vectors))
+        Ok((rate, at_rate, vectors, run.vector_ends))
     }
 }
 
@@ -884,7 +907,7 @@ struct RateRun {
     sent_ns: std::collections::HashMap<u64, u64>,
     vector_due: Option<Instant>,
     vectors_sent: std::collections::HashMap<u64, u64>,
-    vector_ns: Vec<u64>,
+    vector_ends: Vec<Ends>,
 }
 
 impl RateRun {
@@ -900,7 +923,7 @@ impl RateRun {
             sent_ns: Default::default(),
             vector_due: None,
             vectors_sent: Default::default(),
-            vector_ns: Vec::new(),
+            vector_ends: Vec::new(),
         }
     }
 
@@ -947,8 +970,12 @@ impl RateRun {
             self.received += 1;
         }
         while let Ok((seq, t)) = c.consumer.arrivals.try_recv() {
-            if let Some(t0) = self.vectors_sent.remove(&seq) {
-                self.vector_ns.push(t.saturating_sub(t0));
+            if let Some(sent_ns) = self.vectors_sent.remove(&seq) {
+                self.vector_ends.push(Ends {
+                    seq,
+                    sent_ns,
+                    taken_ns: t,
+                });
             }
         }
         Ok(())
@@ -964,6 +991,7 @@ pub fn print_table(b: &HostsBench, out: &mut dyn Write) -> io::Result<()> {
         .chain([&b.paced])
         .chain(&b.paced_hops)
         .chain([&b.vectors_with_frames])
+        .chain(&b.with_frames_hops)
         .chain(&b.zenoh_alone);
     for r in rows {
         writeln!(

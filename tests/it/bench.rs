@@ -238,16 +238,18 @@ fn bench_hosts_runs_and_its_fixed_rate_run_is_lossless() {
     for row in zenoh.iter().chain([&r["paced"], &r["vectors_with_frames"]]) {
         assert!(row["p50_us"].as_f64().unwrap() > 0.0, "{row}");
     }
-    // The paced vectors hop by hop, from the bridges' stamps: six hops, each vector that has
-    // every stamp counted in each.
-    let hops = r["paced_hops"].as_array().expect("paced_hops");
-    assert_eq!(hops.len(), 6, "{r}");
-    for h in hops {
-        let n = h["count"].as_u64().unwrap();
-        assert!((1..=10).contains(&n), "{h}");
-        assert_eq!(h["count"], hops[0]["count"], "{h}");
+    // The paced vectors and those sent just after each frame, hop by hop, from the bridges'
+    // stamps: six hops each, every vector that has every stamp counted in each.
+    for (key, sent) in [("paced_hops", 10), ("with_frames_hops", 30)] {
+        let hops = r[key].as_array().expect(key);
+        assert_eq!(hops.len(), 6, "{key}: {r}");
+        for h in hops {
+            let n = h["count"].as_u64().unwrap();
+            assert!((1..=sent).contains(&n), "{h}");
+            assert_eq!(h["count"], hops[0]["count"], "{h}");
+        }
+        assert!(hops[0]["p50_us"].as_f64().unwrap() > 0.0, "{}", hops[0]);
     }
-    assert!(hops[0]["p50_us"].as_f64().unwrap() > 0.0, "{}", hops[0]);
     // Each bridge idle and at the rate, with its threads counted.
     let loads = r["bridges"].as_array().expect("bridges");
     assert_eq!(loads.len(), 4, "{r}");
