@@ -593,9 +593,9 @@ pub fn run(o: HostsOptions) -> Result<HostsBench> {
     });
     // The bridges have stopped (`Crossing` dropped): their hop stamps are written.
     let result = result.map(|(mut b, (paced, rate))| {
-        let dir = hops_dir(&pipeline);
-        b.paced_hops = vector_hops(&dir, &paced, "paced");
-        b.with_frames_hops = vector_hops(&dir, &rate, "just after a frame,");
+        let stamps = Stamps::read(&hops_dir(&pipeline));
+        b.paced_hops = stamps.hops(&paced, "paced");
+        b.with_frames_hops = stamps.hops(&rate, "just after a frame,");
         b
     });
     for h in ["a", "b", "solo"] {
@@ -621,86 +621,98 @@ fn hops_dir(pipeline: &str) -> PathBuf {
     x2c_shared::config::runtime_dir(pipeline).join("hops")
 }
 
-/// Vectors' crossing, hop by hop (`ends`: the paced ones or those just after each frame, named
-/// by `what`): the bench's ends joined with the stamps of the sending bridge (host a) and the
-/// receiving one (host b) by the vector's `seq` and the bridges' own sequence number. Only
-/// vectors with every stamp count (one whose sending thread did not sleep first has no wake-up
-/// to split off); none at all for a bridge that keeps no stamps.
-fn vector_hops(dir: &std::path::Path, ends: &[Ends], what: &str) -> Vec<LatencyRow> {
-    use x2c_shared::hops::Row;
-    let rows = |h: &str| -> Vec<Row> {
-        std::fs::read_to_string(dir.join(format!("{h}.hops")))
-            .map(|t| t.lines().filter_map(Row::parse).collect())
-            .unwrap_or_default()
-    };
-    // Host a sends the vectors, host b delivers them: (woke, put, put done) by the bridges'
-    // sequence number; (that number, arrived, publish) by the vector's own.
-    let mut sent: HashMap<u64, (u64, u64, u64)> = HashMap::new();
-    let mut delivered: HashMap<u64, (u64, u64, u64)> = HashMap::new();
-    for r in rows("a").into_iter().chain(rows("b")) {
-        match r {
-            Row::Sent {
-                seq,
-                woke_ns,
-                put_ns,
-                put_done_ns,
-            } if woke_ns != 0 => {
-                sent.insert(seq, (woke_ns, put_ns, put_done_ns));
+/// Both bridges' hop stamps, read once: host a sends the vectors, host b delivers them.
+struct Stamps {
+    /// (woke, put, put done) by the bridges' sequence number; only vectors whose sending
+    /// thread slept first (one that did not has no wake-up to split off).
+    sent: HashMap<u64, (u64, u64, u64)>,
+    /// (the bridges' sequence number, arrived, publish) by the vector's own `seq`.
+    delivered: HashMap<u64, (u64, u64, u64)>,
+}
+
+impl Stamps {
+    /// Empty for a bridge that keeps no stamps.
+    fn read(dir: &std::path::Path) -> Stamps {
+        use x2c_shared::hops::Row;
+        let rows = |h: &str| -> Vec<Row> {
+            std::fs::read_to_string(dir.join(format!("{h}.hops")))
+                .map(|t| t.lines().filter_map(Row::parse).collect())
+                .unwrap_or_default()
+        };
+        let mut stamps = Stamps {
+            sent: HashMap::new(),
+            delivered: HashMap::new(),
+        };
+        for r in rows("a").into_iter().chain(rows("b")) {
+            match r {
+                Row::Sent {
+                    seq,
+                    woke_ns,
+                    put_ns,
+                    put_done_ns,
+                } if woke_ns != 0 => {
+                    stamps.sent.insert(seq, (woke_ns, put_ns, put_done_ns));
+                }
+                Row::Delivered {
+                    seq,
+                    msg_seq,
+                    arrived_ns,
+                    publish_ns,
+                } => {
+                    stamps
+                        .delivered
+                        .insert(msg_seq, (seq, arrived_ns, publish_ns));
+                }
+                Row::Sent { .. } => {}
             }
-            Row::Delivered {
-                seq,
-                msg_seq,
-                arrived_ns,
-                publish_ns,
-            } => {
-                delivered.insert(msg_seq, (seq, arrived_ns, publish_ns));
-            }
-            Row::Sent { .. } => {}
         }
+        stamps
     }
-    const HOPS: [&str; 6] = [
-        "hop 1: sent -> the sending bridge's thread awake (iceoryx2 wake-up)",
-        "hop 2: awake -> its put begins (take, admission, credit)",
-        "hop 3: put begins -> returns (Zenoh, on the sending thread)",
-        "hop 4: put begins -> the receiving bridge's callback (Zenoh across)",
-        "hop 5: callback -> its publish begins (judge, clock)",
-        "hop 6: publish begins -> taken by the consumer (iceoryx2 publish, wake-up)",
-    ];
-    let mut ns: [Vec<u64>; 6] = Default::default();
-    for e in ends {
-        let Some(&(seq, arrived, publish)) = delivered.get(&e.seq) else {
-            continue;
-        };
-        let Some(&(woke, put, put_done)) = sent.get(&seq) else {
-            continue;
-        };
-        let hops = [
-            woke.saturating_sub(e.sent_ns),
-            put.saturating_sub(woke),
-            put_done.saturating_sub(put),
-            arrived.saturating_sub(put),
-            publish.saturating_sub(arrived),
-            e.taken_ns.saturating_sub(publish),
+
+    /// Vectors' crossing, hop by hop (`ends`: the paced ones or those just after each frame,
+    /// named by `what`): the bench's ends joined with the stamps by the vector's `seq` and the
+    /// bridges' own sequence number. Only vectors with every stamp count; no rows at all
+    /// without stamps.
+    fn hops(&self, ends: &[Ends], what: &str) -> Vec<LatencyRow> {
+        const HOPS: [&str; 6] = [
+            "hop 1: sent -> the sending bridge's thread awake (iceoryx2 wake-up)",
+            "hop 2: awake -> its put begins (take, admission, credit)",
+            "hop 3: put begins -> returns (Zenoh, on the sending thread)",
+            "hop 4: put begins -> the receiving bridge's callback (Zenoh across)",
+            "hop 5: callback -> its publish begins (judge, clock)",
+            "hop 6: publish begins -> taken by the consumer (iceoryx2 publish, wake-up)",
         ];
-        for (v, h) in ns.iter_mut().zip(hops) {
-            v.push(h);
+        let mut ns: [Vec<u64>; 6] = Default::default();
+        for e in ends {
+            let Some(&(seq, arrived, publish)) = self.delivered.get(&e.seq) else {
+                continue;
+            };
+            let Some(&(woke, put, put_done)) = self.sent.get(&seq) else {
+                continue;
+            };
+            let hops = [
+                woke.saturating_sub(e.sent_ns),
+                put.saturating_sub(woke),
+                put_done.saturating_sub(put),
+                arrived.saturating_sub(put),
+                publish.saturating_sub(arrived),
+                e.taken_ns.saturating_sub(publish),
+            ];
+            for (v, h) in ns.iter_mut().zip(hops) {
+                v.push(h);
+            }
         }
+        if ns[0].is_empty() {
+            return Vec::new();
+        }
+        HOPS.iter()
+            .zip(ns)
+            .map(|(name, v)| {
+                let path = format!("{what} {name}");
+                row("control vector", &path, size_of::<ControlMsg>(), v)
+            })
+            .collect()
     }
-    if ns[0].is_empty() {
-        return Vec::new();
-    }
-    HOPS.iter()
-        .zip(ns)
-        .map(|(name, v)| {
-            let path = format!("{what} {name}");
-            row(
-                "control vector",
-                &path,
-                std::mem::size_of::<ControlMsg>(),
-                v,
-            )
-        })
-        .collect()
 }
 
 /// The baseline: the same messages within one host's shared memory (domain `solo`).
@@ -807,7 +819,7 @@ impl Crossing {
     }
 
     /// Vectors at the pipeline's rate, each timed to its arrival on host b.
-    /// Also each vector's (`seq`, sent, taken), for [`vector_hops`].
+    /// Also each vector's (`seq`, sent, taken), for [`Stamps::hops`].
     fn paced(&self, messages: usize, fps: f64) -> Result<(LatencyRow, Vec<Ends>)> {
         let period = Duration::from_secs_f64(1.0 / fps.max(1.0));
         let mut ends = Vec::new();
@@ -840,7 +852,7 @@ impl Crossing {
 
     /// A fixed rate, lossless: the producer sends on its schedule, the consumer drains; a
     /// vector just after each frame, while that frame crosses (also each vector's ends, for
-    /// [`vector_hops`]).
+    /// [`Stamps::hops`]).
     fn fixed_rate(
         &self,
         o: &HostsOptions,
