@@ -869,10 +869,6 @@ impl Crossing {
                 run.send_frame(self)?;
                 next += period;
             }
-            if run.vector_due.is_some_and(|d| Instant::now() >= d) {
-                run.vector_due = None;
-                run.send_vector(self)?;
-            }
             run.drain(self)?;
             if Instant::now() > end_limit {
                 break;
@@ -917,7 +913,6 @@ struct RateRun {
     expect: u64,
     frame_ns: Vec<u64>,
     sent_ns: std::collections::HashMap<u64, u64>,
-    vector_due: Option<Instant>,
     vectors_sent: std::collections::HashMap<u64, u64>,
     vector_ends: Vec<Ends>,
 }
@@ -933,7 +928,6 @@ impl RateRun {
             expect: first,
             frame_ns: Vec::new(),
             sent_ns: Default::default(),
-            vector_due: None,
             vectors_sent: Default::default(),
             vector_ends: Vec::new(),
         }
@@ -942,7 +936,6 @@ impl RateRun {
     fn done(&self) -> bool {
         self.sent == self.frames
             && self.received + self.gaps >= self.frames
-            && self.vector_due.is_none()
             && self.vectors_sent.is_empty()
     }
 
@@ -954,20 +947,15 @@ impl RateRun {
         Ok(())
     }
 
+    /// A frame, then its vector at once: tens of microseconds after the frame, while the
+    /// frame is still on its way (one crossing takes ~0.6-1 ms here, the one-at-a-time row;
+    /// until 2026-12-24 the vector went 2 ms after, when a release build's frame had mostly
+    /// arrived).
     fn send_frame(&mut self, c: &Crossing) -> Result<()> {
-        // A loop that fell behind sends the last frame's vector before the next frame.
-        if self.vector_due.take().is_some() {
-            self.send_vector(c)?;
-        }
         self.sent_ns.insert(self.first + self.sent, monotonic_ns());
         frame(&c.frame_tx, self.first + self.sent)?;
         self.sent += 1;
-        // Due at once: the loop sends it before it next sleeps, tens of microseconds after the
-        // frame, while the frame is still on its way (one crossing takes ~0.6-1 ms here, the
-        // one-at-a-time row; until 2026-12-24 the vector went 2 ms after, when a release
-        // build's frame had mostly arrived).
-        self.vector_due = Some(Instant::now());
-        Ok(())
+        self.send_vector(c)
     }
 
     /// Takes every frame and vector that arrived on host b.
