@@ -24,6 +24,11 @@ fn collect_config(dir: &Path, pipeline: &str) -> PathBuf {
 /// 4 s, surprise 3 s, reach 2 s.
 const SAMPLES: u64 = 81 + 61 + 41;
 
+/// The twin has no lag here (`twin_lag_ms` 0: it draws the tick stream as it comes) and the
+/// actuator ticks at 50 Hz, so the tests settle for 40 ms (two unchanged ticks) and add 10 ms,
+/// not the defaults' 100 and 50 made for a real robot's mechanics and camera: a sample costs
+/// less. A frame taken too early is still caught: `collect` keeps it only if the tick at its
+/// exposure is the settled command (otherwise it counts it as moving).
 fn collect_cmd(cfg: &Path, anims: &Path, out: &Path) -> std::process::Command {
     let mut c = x2c();
     c.arg("collect")
@@ -33,6 +38,7 @@ fn collect_cmd(cfg: &Path, anims: &Path, out: &Path) -> std::process::Command {
         .arg(anims)
         .arg("--out")
         .arg(out)
+        .args(["--settle-ms", "40", "--extra-delay-ms", "10"])
         .arg("--json");
     c
 }
@@ -178,7 +184,6 @@ fn collect_on_the_twin_stores_the_links_command_and_an_image_of_it() {
     assert!(clamped >= 3, "{clamped} pairs show the envelope's clamp");
     let landmarks = std::fs::read_to_string(ds.join("landmarks.jsonl")).unwrap();
     assert_eq!(landmarks.lines().count(), meta.len());
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -264,7 +269,6 @@ fn a_sigkilled_collection_resumes_without_a_missing_or_duplicate_pair() {
         .map(|m| m["file_name"].as_str().unwrap().to_string())
         .collect();
     assert_eq!(names, want, "landmarks match the metadata line by line");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// `x2c collect` on the twin camera, then `train/` on what it collected: the whole "train a
@@ -318,5 +322,4 @@ fn a_model_trained_on_a_collection_from_the_twin_loads_in_regress_and_beats_mean
         "collected {pairs} pairs; held-out n {}: model MAE {mae} vs MEAN {mean}",
         r["n"]
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -84,7 +84,6 @@ fn fixed_holds_one_unrotated_box_and_track_follows_the_slide_unrotated() {
         assert_eq!(l["crop"]["size"], 400.0);
         assert_eq!(center(l), (200.0, 200.0));
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]

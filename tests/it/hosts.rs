@@ -95,7 +95,7 @@ fn pump(mut from: TcpStream, mut to: TcpStream, cut: &AtomicBool, passed: &Atomi
 }
 
 struct TwoHosts {
-    dir: PathBuf,
+    dir: Scratch,
     pipeline: String,
     config: PathBuf,
 }
@@ -437,7 +437,8 @@ fn the_two_host_demo_is_lossless_in_order_with_two_bridges() {
         "--json",
     ]);
     // With sessions built in, the demo also records on the robot host (what crosses to it).
-    let mcap = cfg!(feature = "session").then(|| scratch("demo-hosts").join("robot.mcap"));
+    let rec_dir = cfg!(feature = "session").then(|| scratch("demo-hosts"));
+    let mcap = rec_dir.as_ref().map(|d| d.join("robot.mcap"));
     if let Some(f) = &mcap {
         cmd.arg("--mcap").arg(f);
     }
@@ -962,55 +963,55 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
         probe(&a)
     };
 
+    // The probes below are independent (each its own identity's session and window), so they
+    // run at once: one 2 s window instead of eight in a row.
+    let as_monitor = |ep: &str, what: &[&str]| as_identity("lab-monitor", ep, what);
+    let actuator_telemetry = format!("x2c/{pipeline}/telemetry/actuate");
+    let sub_frames: &[&str] = &["--sub", &frames, "--for-ms", "2000"];
+    let put_controls: &[&str] = &["--put", &controls, "--count", "40", "--for-ms", "2000"];
+    let telemetry_sub: &[&str] = &["--sub", &actuator_telemetry, "--for-ms", "2000"];
+    let runs: [serde_json::Value; 8] = std::thread::scope(|s| {
+        let runs = [
+            s.spawn(|| as_identity("intruder", &robot_ep, put_controls)),
+            s.spawn(|| as_identity("intruder", &vision_ep, sub_frames)),
+            s.spawn(|| as_identity("intruder", &vision_frames_ep, sub_frames)),
+            s.spawn(|| as_identity("robot", &vision_frames_ep, sub_frames)),
+            s.spawn(|| as_monitor(&robot_ep, telemetry_sub)),
+            s.spawn(|| as_monitor(&vision_ep, sub_frames)),
+            s.spawn(|| as_monitor(&vision_frames_ep, sub_frames)),
+            s.spawn(|| as_monitor(&robot_ep, put_controls)),
+        ];
+        runs.map(|r| r.join().expect("probe thread"))
+    });
+    let [i_put, i_vision, i_vision_frames, robot_frames, m_telemetry, m_vision, m_frames, m_put] =
+        runs;
+
     // A certificate of the lab's CA, not a host of the set: connected, but nothing gets through.
-    let r = as_identity(
-        "intruder",
-        &robot_ep,
-        &["--put", &controls, "--count", "40", "--for-ms", "2000"],
-    );
+    let r = i_put;
     assert_eq!(r["connected"], true, "{r}");
     assert_eq!(r["put"], 40, "{r}");
-    for ep in [&vision_ep, &vision_frames_ep] {
-        let r = as_identity("intruder", ep, &["--sub", &frames, "--for-ms", "2000"]);
+    for (ep, r) in [(&vision_ep, i_vision), (&vision_frames_ep, i_vision_frames)] {
         assert_eq!(r["connected"], true, "{ep}: {r}");
         assert_eq!(r["received"], 0, "the intruder read frames on {ep}: {r}");
     }
-    let hostile = log_lines(&log)
-        .iter()
-        .filter(|l| l["stream_id"] == 0xBAD)
-        .count();
-    assert_eq!(hostile, 0, "hostile vectors reached the actuator");
 
     // The same probe with the identity of the host that consumes frames (warp runs on the
     // robot) does read them: the refusal above is the access control's, not the probe's.
-    let r = as_identity(
-        "robot",
-        &vision_frames_ep,
-        &["--sub", &frames, "--for-ms", "2000"],
-    );
+    let r = robot_frames;
     assert!(r["received"].as_u64().unwrap_or(0) > 0, "{r}");
 
     // The read-only monitoring identity reads telemetry, and nothing else: no frames, and its
     // control vectors move nothing.
-    let as_monitor = |ep: &str, what: &[&str]| as_identity("lab-monitor", ep, what);
-    let actuator_telemetry = format!("x2c/{pipeline}/telemetry/actuate");
-    let r = as_monitor(
-        &robot_ep,
-        &["--sub", &actuator_telemetry, "--for-ms", "2000"],
-    );
+    let r = m_telemetry;
     assert!(
         r["received"].as_u64().unwrap_or(0) > 0,
         "the monitor read no telemetry: {r}"
     );
-    for ep in [&vision_ep, &vision_frames_ep] {
-        let r = as_monitor(ep, &["--sub", &frames, "--for-ms", "2000"]);
+    for (ep, r) in [(&vision_ep, m_vision), (&vision_frames_ep, m_frames)] {
         assert_eq!(r["connected"], true, "{ep}: {r}");
         assert_eq!(r["received"], 0, "the monitor read frames on {ep}: {r}");
     }
-    let r = as_monitor(
-        &robot_ep,
-        &["--put", &controls, "--count", "40", "--for-ms", "2000"],
-    );
+    let r = m_put;
     assert_eq!(r["put"], 40, "{r}");
     let lines_now = log_lines(&log).len();
     assert!(
@@ -1022,7 +1023,10 @@ fn over_tls_only_the_sets_hosts_can_drive_the_robot_or_read_frames() {
         .iter()
         .filter(|l| l["stream_id"] == 0xBAD)
         .count();
-    assert_eq!(hostile, 0, "the monitor's vectors reached the actuator");
+    assert_eq!(
+        hostile, 0,
+        "the intruder's or the monitor's vectors reached the actuator"
+    );
 
     down_host(&cfg, "vision", &mut vision);
     down_host(&cfg, "robot", &mut robot);

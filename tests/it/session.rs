@@ -191,7 +191,6 @@ fn a_lossless_demo_session_holds_every_frame_vector_and_tick_and_the_mcap_packag
     assert_eq!(by_topic("/warp/image")["messages"], frames);
     assert_eq!(by_topic("/warp/image")["missing_ids"], 0);
     assert_eq!(by_topic("/actuate/ticks")["missing_ids"], 0);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -285,7 +284,6 @@ fn a_recorder_killed_mid_session_leaves_a_file_that_reads_up_to_the_cut_and_a_no
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("not an MCAP file"), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// `x2c demo --frames N --mcap FILE`, lossless: its recorder's session report (`x2c record
@@ -533,7 +531,6 @@ fn a_recorded_session_replays_into_a_set_with_another_model_and_through_the_enve
         worst <= 1e-6,
         "replayed commands differ by up to {worst} over {compared} ticks"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -651,7 +648,6 @@ fn the_live_view_speaks_foxglove_websocket_read_only_and_frames_stay_on_loopback
         assert_eq!(out.status.code(), Some(78), "{args:?}: {err}");
         assert!(err.contains("loopback"), "{args:?}: {err}");
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// What `x2c demo --hosts 2 --mcap` recorded on the robot host (called by the two-host demo's

@@ -75,7 +75,7 @@ struct Trained {
 fn trained() -> &'static Trained {
     static T: OnceLock<Trained> = OnceLock::new();
     T.get_or_init(|| {
-        let dir = scratch("train-e2e");
+        let dir = scratch("train-e2e").until_exit();
         let (train, held_out) = (dir.join("train"), dir.join("held-out"));
         for (d, n, seed) in [(&train, "1500", "11"), (&held_out, "900", "12")] {
             x2c_ok(&[
@@ -670,5 +670,4 @@ print(len(idx), bool(torch.equal(x, y)), float((x - y).abs().max()))
         "a render of 200 frames keeps more than 50: {text}"
     );
     assert_eq!(fields[1], "True", "raw and PNG tensors differ: {text}");
-    let _ = std::fs::remove_dir_all(&dir);
 }

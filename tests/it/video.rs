@@ -129,7 +129,6 @@ fn demo_video_has_three_panels_and_its_twin_matches_the_links_command_at_each_ti
         stale_checked >= 5,
         "the clip ends with stale input: {stale_checked} frames"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn log_seqs(path: &Path) -> Vec<u64> {
@@ -217,7 +216,6 @@ fn a_stopped_recorder_never_holds_up_a_lossless_set() {
     let seqs = log_seqs(&log);
     let n = seqs.len() as u64;
     assert_eq!(seqs, (0..n).collect::<Vec<_>>(), "every seq once, in order");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The start-up race, made deterministic: the recorder's first write waits (here 3 s, by
@@ -278,5 +276,4 @@ fn a_recorder_held_up_at_start_accounts_for_every_vector() {
         actuated,
         "every vector framed or counted left out: {rec}"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -210,5 +210,4 @@ fn models_bench_times_every_step_with_either_framing() {
         assert_eq!(steps[0], detection, "{r}");
         assert!(r["total_median_ms"].as_f64().unwrap() > 0.0, "{r}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -166,7 +166,6 @@ fn landmark_framing_and_lip_normalisation_match_the_python_reference() {
     let rust = track(&bundle, &source, &clip, None);
     let py = reference(&bundle, &source, &clip, None);
     compare_geometry(&rust, &py);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -199,5 +198,4 @@ fn the_warp_engine_matches_the_python_reference_frame_by_frame() {
             "frame {n}: image differs by up to {worst_px}, {mean} on average"
         );
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -197,12 +197,16 @@ struct TickStream {
     publisher: crate::ticks::TickPublisher,
     _reader: x2c_shared::bus::Receiver<x2c_shared::msg::TickMsg>,
     _bus: x2c_shared::bus::Bus,
+    // Last: it sweeps the bench's own domain once the bus above has dropped (the bench also
+    // runs inside a test binary, which never reaches `exit::main`'s sweep).
+    _sweep: x2c_shared::bus::sweep::SweepOnDrop,
 }
 
 impl TickStream {
     fn open(rate_hz: f64) -> Result<TickStream, x2c_shared::bus::BusError> {
+        let domain = format!("bench-jitter-{}", std::process::id());
         let bus = x2c_shared::bus::Bus::open(
-            &format!("bench-jitter-{}", std::process::id()),
+            &domain,
             "x2c-bench-jitter",
             x2c_shared::config::DeliveryMode::Realtime,
             Duration::from_millis(10),
@@ -211,6 +215,7 @@ impl TickStream {
             publisher: crate::ticks::TickPublisher::open(&bus, rate_hz)?,
             _reader: bus.tick_receiver()?,
             _bus: bus,
+            _sweep: x2c_shared::bus::sweep::SweepOnDrop(domain),
         })
     }
 }

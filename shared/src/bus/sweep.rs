@@ -70,6 +70,19 @@ pub fn remove_unused(domain: &str) -> Swept {
     out
 }
 
+/// [`remove_unused`] of one domain when dropped: for code that opens a domain of its own
+/// outside [`crate::exit::main`] (a test binary, an in-process bench), whose process would
+/// otherwise leave the domain's segment behind. It must drop after the domain's buses
+/// (declared first in a function, as the last field of a struct): while a node lives, nothing
+/// is removed.
+pub struct SweepOnDrop(pub String);
+
+impl Drop for SweepOnDrop {
+    fn drop(&mut self) {
+        remove_unused(&self.0);
+    }
+}
+
 /// [`remove_unused`] for every domain this process made a node in. Called once the process's
 /// work is done and its buses are dropped ([`crate::exit::main`]).
 pub fn sweep_opened() {

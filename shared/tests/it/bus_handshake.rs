@@ -10,6 +10,7 @@ use std::sync::mpsc;
 use std::thread;
 use std::time::Duration;
 
+use x2c_shared::bus::sweep::SweepOnDrop;
 use x2c_shared::bus::Bus;
 use x2c_shared::config::DeliveryMode;
 
@@ -40,6 +41,7 @@ fn receive_all(rx: &x2c_shared::bus::Receiver<u64>, n: u64) -> Vec<u64> {
 
 fn one_way(producer_first: bool, name: &str) {
     let p = pipeline(name);
+    let _sweep = SweepOnDrop(p.clone());
     let (ready_tx, ready_rx) = mpsc::channel::<()>();
     let p2 = p.clone();
     let consumer = thread::spawn(move || {
@@ -112,6 +114,7 @@ fn consumer_first_then_producer() {
 #[test]
 fn a_two_way_pair_that_waits_first_on_both_sides_connects() {
     let p = pipeline("tw");
+    let _sweep = SweepOnDrop(p.clone());
     let party = |me: &'static str, out: &'static str, inp: &'static str, p: String| {
         thread::spawn(move || {
             let bus = open(&p, me);
@@ -145,6 +148,7 @@ fn a_two_way_pair_that_waits_first_on_both_sides_connects() {
 #[test]
 fn a_send_that_may_not_wait_says_so_and_loses_nothing() {
     let p = pipeline("nowait");
+    let _sweep = SweepOnDrop(p.clone());
     let service = format!("x2c/{p}/data");
     // A short bound: if the send waited, it would give up and count the message undelivered.
     let tx_bus = Bus::open(
@@ -221,6 +225,7 @@ fn a_new_consumer_of_a_producer_whose_history_is_full_wakes_for_it() {
     /// Far past the producer's 3 ms pace, short of its 5 s bounded wait.
     const MISSED_NS: u64 = 3_000_000_000;
     let p = pipeline("relive");
+    let _sweep = SweepOnDrop(p.clone());
     let service = format!("x2c/{p}/data");
     let stop = Arc::new(AtomicBool::new(false));
     let sent = Arc::new(AtomicU64::new(0));

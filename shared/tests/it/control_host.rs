@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::thread;
 use std::time::{Duration, Instant};
 
+use x2c_shared::bus::sweep::SweepOnDrop;
 use x2c_shared::bus::Bus;
 use x2c_shared::config::DeliveryMode;
 use x2c_shared::msg::{ControlKind, ControlRequest, ControlResponse, Stage};
@@ -14,6 +15,7 @@ use x2c_shared::msg::{ControlKind, ControlRequest, ControlResponse, Stage};
 #[test]
 fn a_stage_refuses_a_request_for_another_host_and_takes_its_own() {
     let p = format!("ch{}", std::process::id());
+    let _sweep = SweepOnDrop(x2c_shared::config::domain(&p, Some("robot")));
     let open = |node: &str| {
         Bus::open_on(
             &p,

@@ -6,6 +6,7 @@ use std::sync::mpsc;
 use std::thread;
 use std::time::Duration;
 
+use x2c_shared::bus::sweep::SweepOnDrop;
 use x2c_shared::bus::{Bus, Doorbell, Woken};
 use x2c_shared::config::DeliveryMode;
 use x2c_shared::time::monotonic_ns;
@@ -20,6 +21,7 @@ fn open(p: &str, node: &str) -> Bus {
 #[test]
 fn a_ring_from_another_thread_wakes_a_sleeping_receiver_and_its_producer_still_does() {
     let p = format!("bell{}", std::process::id());
+    let _sweep = SweepOnDrop(p.clone());
     let service = format!("x2c/{p}/data");
     let bell = Doorbell::new().expect("eventfd");
     let (ready_tx, ready_rx) = mpsc::channel::<()>();

@@ -75,12 +75,65 @@ fn claim(what: &str, name: &str) {
     taken.push(key);
 }
 
-pub fn scratch(name: &str) -> PathBuf {
+/// A test's own folder under the temp dir, made empty; removed when the guard drops unless the
+/// thread is panicking, so a passing run leaves nothing in /tmp and a failing test leaves its
+/// files (configs, logs, recordings) for whoever reads the failure.
+pub fn scratch(name: &str) -> Scratch {
     claim("scratch", name);
     let d = std::env::temp_dir().join(format!("x2c-it-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
-    d
+    Scratch(d)
+}
+
+/// See [`scratch`]. Declare it before the processes that write into it: locals drop in
+/// reverse order, so they are stopped before their folder goes.
+pub struct Scratch(PathBuf);
+
+impl Scratch {
+    /// For a folder that outlives any one test (shared through a `static`, which never drops):
+    /// removed when the test binary exits, whatever the outcome (what it holds is remade by
+    /// the next run).
+    pub fn until_exit(self) -> PathBuf {
+        extern "C" fn remove_all() {
+            let dirs = AT_EXIT.lock().map(|d| d.clone()).unwrap_or_default();
+            for d in dirs {
+                let _ = std::fs::remove_dir_all(d);
+            }
+        }
+        let d = self.0.clone();
+        std::mem::forget(self);
+        let mut dirs = AT_EXIT.lock().unwrap_or_else(|e| e.into_inner());
+        if dirs.is_empty() {
+            // SAFETY: registers a plain function, run once by exit(3) after every test.
+            unsafe { libc::atexit(remove_all) };
+        }
+        dirs.push(d.clone());
+        d
+    }
+}
+
+static AT_EXIT: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
 }
 
 /// Writes a pipeline config and returns its path.
@@ -394,7 +447,11 @@ pub enum Share {
     Whole,
 }
 
-pub struct MachineGuard(u32);
+pub struct MachineGuard {
+    slots: u32,
+    asked: Instant,
+    given: Instant,
+}
 
 #[derive(Default)]
 struct Slots {
@@ -416,6 +473,7 @@ pub fn machine(share: Share) -> MachineGuard {
         Share::Half => 1,
         Share::Whole => SLOTS_TOTAL,
     };
+    let asked = Instant::now();
     let mut s = SLOTS.lock().unwrap_or_else(|e| e.into_inner());
     if share == Share::Whole {
         s.whole_waiting += 1;
@@ -427,13 +485,39 @@ pub fn machine(share: Share) -> MachineGuard {
         s.whole_waiting -= 1;
     }
     s.used += want;
-    MachineGuard(want)
+    MachineGuard {
+        slots: want,
+        asked,
+        given: Instant::now(),
+    }
 }
 
 impl Drop for MachineGuard {
     fn drop(&mut self) {
         let mut s = SLOTS.lock().unwrap_or_else(|e| e.into_inner());
-        s.used -= self.0;
+        s.used -= self.slots;
         FREED.notify_all();
+        drop(s);
+        // Where the suite's wall time goes (libtest's own times include the wait for the
+        // machine): `X2C_IT_SHARES=FILE` appends one JSON line per share held.
+        if let Some(path) = std::env::var_os("X2C_IT_SHARES") {
+            let line = serde_json::json!({
+                "test": std::thread::current().name().unwrap_or("?"),
+                "slots": self.slots,
+                "waited_s": (self.given - self.asked).as_secs_f64(),
+                "held_s": self.given.elapsed().as_secs_f64(),
+                "released_unix_s": std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0.0, |d| d.as_secs_f64()),
+            });
+            use std::io::Write;
+            if let Ok(mut f) = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+            {
+                let _ = writeln!(f, "{line}");
+            }
+        }
     }
 }

@@ -182,14 +182,40 @@ fn over_tls_a_vision_identity_cannot_speak_for_the_robot() {
     let p = &t.pipeline;
     let mut report = Vec::new();
     let mut forged = Vec::new();
-    for key in [
+    // Every listener (4 s windows) first, then every forger (2 s) at once: the probes are
+    // independent, so they share one window instead of taking three in a row.
+    let keys = [
         format!("x2c/{p}/ticks"),
         format!("x2c/{p}/@robot/credit/controls"),
-    ] {
-        let listen = as_vision(&["--sub", &key, "--for-ms", "4000"]);
-        let listener = probe_in_background(&listen.iter().map(String::as_str).collect::<Vec<_>>());
-        let forge = as_vision(&["--put", &key, "--count", "40", "--for-ms", "2000"]);
-        let forger = probe(&forge.iter().map(String::as_str).collect::<Vec<_>>());
+    ];
+    let listeners: Vec<Child> = keys
+        .iter()
+        .map(|key| {
+            let listen = as_vision(&["--sub", key, "--for-ms", "4000"]);
+            probe_in_background(&listen.iter().map(String::as_str).collect::<Vec<_>>())
+        })
+        .collect();
+    // A queryable on the robot's actuator control channel, declared by a vision identity.
+    let key = format!("x2c/{p}/@robot/control/actuate");
+    let squat = as_vision(&["--queryable", &key, "--for-ms", "4000"]);
+    let squatter = probe_in_background(&squat.iter().map(String::as_str).collect::<Vec<_>>());
+    let forge = |key: &str| {
+        let forge = as_vision(&["--put", key, "--count", "40", "--for-ms", "2000"]);
+        probe(&forge.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let ask = as_vision(&["--get", &key, "--count", "5", "--for-ms", "2000"]);
+    let (forgers, asked) = std::thread::scope(|s| {
+        let forgers: Vec<_> = keys.iter().map(|k| s.spawn(|| forge(k))).collect();
+        let asked = s.spawn(|| probe(&ask.iter().map(String::as_str).collect::<Vec<_>>()));
+        (
+            forgers
+                .into_iter()
+                .map(|f| f.join().expect("forger"))
+                .collect::<Vec<_>>(),
+            asked.join().expect("ask"),
+        )
+    });
+    for ((key, listener), forger) in keys.iter().zip(listeners).zip(forgers) {
         let heard = finish(listener);
         assert_eq!(forger["connected"], true, "{forger}");
         assert_eq!(forger["put"], 40, "{forger}");
@@ -202,12 +228,6 @@ fn over_tls_a_vision_identity_cannot_speak_for_the_robot() {
             heard["received"], heard["marked"]
         ));
     }
-    // A queryable on the robot's actuator control channel, declared by a vision identity.
-    let key = format!("x2c/{p}/@robot/control/actuate");
-    let squat = as_vision(&["--queryable", &key, "--for-ms", "4000"]);
-    let squatter = probe_in_background(&squat.iter().map(String::as_str).collect::<Vec<_>>());
-    let ask = as_vision(&["--get", &key, "--count", "5", "--for-ms", "2000"]);
-    let asked = probe(&ask.iter().map(String::as_str).collect::<Vec<_>>());
     let squatted = finish(squatter);
     if asked["marked_replies"] != 0 || squatted["queries"] != 0 {
         forged.push(format!(

@@ -305,6 +305,13 @@ impl Live {
     }
 }
 
+/// The test process opens the actuator's domain too (`Live::bus`) and may end last in it.
+impl Drop for Live {
+    fn drop(&mut self) {
+        x2c_shared::bus::sweep::remove_unused(&self.pipeline);
+    }
+}
+
 fn wait_until(limit: Duration, mut f: impl FnMut() -> bool) -> bool {
     let start = Instant::now();
     while start.elapsed() < limit {
