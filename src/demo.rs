@@ -33,7 +33,7 @@ pub struct DemoArgs {
     /// Capture rate; 0 = as fast as the pipeline takes frames.
     #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
-    /// Pipeline name (its services are x2c/<name>/...).
+    /// Pipeline name (its services are `x2c/<name>/...`).
     #[arg(long, default_value = "demo")]
     pub pipeline: String,
     /// Delivery mode: lossless (back-pressure) or realtime (newest frame wins).

@@ -18,7 +18,7 @@ use x2c_shared::time::CONTROL_REQUEST_TIMEOUT;
 /// `x2c estop`'s flags.
 #[derive(Debug, clap::Args)]
 pub struct EstopArgs {
-    /// The pipeline config (with [hosts] on a multi-host set).
+    /// The pipeline config (with `[hosts]` on a multi-host set).
     #[arg(long)]
     pub config: std::path::PathBuf,
     /// On a multi-host set: the host this machine is.

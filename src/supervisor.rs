@@ -7,7 +7,7 @@
 //! supervisor: stages publish telemetry (4 Hz) and clients send swap requests without notifying
 //! an event, so both are read on each tick ([`TICK`]). Nothing sleeps to synchronise: a
 //! restart's back-off, a ready deadline, a stop's grace period and every swap phase are
-//! deadlines checked on the loop's wake-ups. Restarts and swaps are state ([`Restart`],
+//! deadlines checked on the loop's wake-ups. Restarts and swaps are state (`Restart`,
 //! [`crate::swap::Desk`]) that the loop advances, so a crash of one stage is handled while
 //! another is being swapped.
 
@@ -1021,7 +1021,7 @@ pub struct UpArgs {
     /// Pipeline config file (TOML).
     #[arg(long)]
     pub config: PathBuf,
-    /// On a multi-host config ([hosts]): the host this machine is; starts that host's
+    /// On a multi-host config (`[hosts]`): the host this machine is; starts that host's
     /// stages and its bridge.
     #[arg(long)]
     pub host: Option<String>,

@@ -18,7 +18,7 @@
 //! not ready in time it is stopped and the old process keeps running; the error says why.
 //! Capture is swapped break-before-make (a camera cannot be opened twice).
 //!
-//! Actuate ([`handover`]): the replacement starts in standby - subscribed to the control
+//! Actuate (the handover): the replacement starts in standby - subscribed to the control
 //! vectors, the robot link and the state file left alone (the old actuator holds both locks).
 //! The old actuator is told `Handover`: at its next tick boundary it stops ticking (no stop
 //! sequence: the robot stays where it is), its last command already in the state file,
@@ -873,7 +873,7 @@ pub struct SwapArgs {
     /// The running pipeline (default: the new config's, else `demo`).
     #[arg(long)]
     pub pipeline: Option<String>,
-    /// A multi-host set: its config (with [hosts]). A stage on another host than
+    /// A multi-host set: its config (with `[hosts]`). A stage on another host than
     /// `--host` is swapped by that host's supervisor, through its bridge.
     #[arg(long, requires = "host")]
     pub set: Option<PathBuf>,

@@ -74,7 +74,7 @@ const TELEMETRY_PERIOD_IDLE: Duration = Duration::from_secs(1);
     about = "Carries the services that cross hosts over Zenoh"
 )]
 pub struct Args {
-    /// The pipeline config (with a [hosts] table).
+    /// The pipeline config (with a `[hosts]` table).
     #[arg(long)]
     pub config: PathBuf,
     /// The host this bridge runs on.

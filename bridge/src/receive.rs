@@ -348,7 +348,7 @@ impl Shared {
 }
 
 /// Receives one service from the host that produces it and publishes it to the local
-/// consumer (see `credit` for the protocol of lossless streams, [`Core`] for who delivers).
+/// consumer (see `credit` for the protocol of lossless streams, `Core` for who delivers).
 pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     let bus = ctx.bus(&format!("in-{}", topic(&s.service)))?;
     let sink = Sink::open(&bus, &s)?;

@@ -77,7 +77,8 @@ pub struct Ctx {
     pub clocks: Arc<Clocks>,
     pub stats: Arc<Stats>,
     pub stop: Stop,
-    /// This run's epoch (see [`Meta::epoch`]); also its liveliness token's.
+    /// This run's epoch (see [`Meta::epoch`](crate::wire::Meta::epoch)); also its liveliness
+    /// token's.
     pub epoch: u64,
     /// Credited streams this bridge sends whose remote consumer is not there yet: until it is
     /// 0 the bridge reports `starting`, so its supervisor starts no local stage before the

@@ -88,7 +88,7 @@ pub enum DatasetCmd {
     Show {
         dir: PathBuf,
         idx: usize,
-        /// Default DIR/show_<IDX>.png.
+        /// Default `DIR/show_<IDX>.png`.
         #[arg(long)]
         out: Option<PathBuf>,
         #[arg(long, value_enum, default_value = "radians")]

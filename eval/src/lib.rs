@@ -84,7 +84,7 @@ pub struct EvalArgs {
     /// Unit of the angle controls in metadata.jsonl (the real release may use degrees).
     #[arg(long, value_enum, default_value = "radians")]
     pub angles: AngleUnit,
-    /// Per-control error chart (default DATA/eval_<split>.png).
+    /// Per-control error chart (default `DATA/eval_<split>.png`).
     #[arg(long)]
     pub png: Option<PathBuf>,
     /// Evaluate at most the first N records of the split.

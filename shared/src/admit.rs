@@ -8,7 +8,7 @@
 //! nor their sequence numbers reach the envelope or the counters.
 //!
 //! The publisher's process comes from iceoryx2's registry of the service's publishers
-//! ([`x2c_shared::bus::Origin`]); its parent and binary from `/proc`. A verdict is taken once per
+//! ([`crate::bus::Origin`]); its parent and binary from `/proc`. A verdict is taken once per
 //! publisher port. Run by hand (no supervisor), the actuator follows any publisher, as it always
 //! did: that is how a test or a lab tool drives it directly.
 //!

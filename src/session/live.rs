@@ -5,7 +5,7 @@
 //! Why our own server on `tungstenite` (sync, one thread per client) and not Foxglove's SDK:
 //! the SDK needs Rust 1.88 and brings tokio, its own schemas (protobuf) and an MCAP writer of
 //! its own; the protocol's read-only subset is four JSON ops and one binary frame, and the
-//! channels are exactly the recorder's ([`super::imp::Reading`], [`super::imp::encode_item`]).
+//! channels are exactly the recorder's (`super::imp::Reading`, `super::imp::encode_item`).
 //!
 //! Read-only, like the TUI: `serverInfo` advertises no capability (no client publishing, no
 //! services, no parameters); a client's `advertise`, binary message, service call or parameter

@@ -74,7 +74,7 @@ impl Doorbell {
     }
 }
 
-/// What woke a [`sleep_on`].
+/// What woke a `sleep_on`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Woken {
     /// The listener (a producer sent, or said hello), or nothing but the deadline.

@@ -287,7 +287,7 @@ impl RecordingTap {
     /// logged at debug level and never reaches the frame path.
     ///
     /// The first frame after a recorder subscribed first completes the connection handshake
-    /// with it ([`ProducerLink::handshake`], bounded by [`RECORDER_CONNECT_WAIT`]): until the
+    /// with it (`ProducerLink::handshake`, bounded by `RECORDER_CONNECT_WAIT`): until the
     /// recorder has connected, what the tap sends can be dropped silently, and on a loaded
     /// machine the first frames of a recording went missing that way, uncounted.
     pub fn copy(&self, header: &FrameHeader, pixels: &[u8]) {
