@@ -617,6 +617,15 @@ struct Ends {
 }
 
 /// Where the bridges write their hop stamps.
+/// The vectors' crossing end to end, sent on host a to taken on b.
+fn vectors_row(path: &str, ends: &[Ends]) -> LatencyRow {
+    let ns = ends
+        .iter()
+        .map(|e| e.taken_ns.saturating_sub(e.sent_ns))
+        .collect();
+    row("control vector", path, size_of::<ControlMsg>(), ns)
+}
+
 fn hops_dir(pipeline: &str) -> PathBuf {
     x2c_shared::config::runtime_dir(pipeline).join("hops")
 }
@@ -837,16 +846,7 @@ impl Crossing {
                 taken_ns: t1,
             });
         }
-        let ns = ends
-            .iter()
-            .map(|e| e.taken_ns.saturating_sub(e.sent_ns))
-            .collect();
-        let r = row(
-            "control vector",
-            &format!("across the bridges, paced at {fps} Hz"),
-            std::mem::size_of::<ControlMsg>(),
-            ns,
-        );
+        let r = vectors_row(&format!("across the bridges, paced at {fps} Hz"), &ends);
         Ok((r, ends))
     }
 
@@ -888,16 +888,9 @@ impl Crossing {
             p99_us: percentile_sorted(&sorted, 99.0) as f64 / 1e3,
             bridges_cpu_percent: at_rate.iter().map(|l| l.cpu_percent).sum(),
         };
-        let ns = run
-            .vector_ends
-            .iter()
-            .map(|e| e.taken_ns.saturating_sub(e.sent_ns))
-            .collect();
-        let vectors = row(
-            "control vector",
+        let vectors = vectors_row(
             &format!("across the bridges, just after each frame at {} fps", o.fps),
-            std::mem::size_of::<ControlMsg>(),
-            ns,
+            &run.vector_ends,
         );
         Ok((rate, at_rate, vectors, run.vector_ends))
     }

@@ -200,8 +200,8 @@ fn over_tls_a_vision_identity_cannot_speak_for_the_robot() {
     let squat = as_vision(&["--queryable", &key, "--for-ms", "4000"]);
     let squatter = probe_in_background(&squat.iter().map(String::as_str).collect::<Vec<_>>());
     let forge = |key: &str| {
-        let forge = as_vision(&["--put", key, "--count", "40", "--for-ms", "2000"]);
-        probe(&forge.iter().map(String::as_str).collect::<Vec<_>>())
+        let args = as_vision(&["--put", key, "--count", "40", "--for-ms", "2000"]);
+        probe(&args.iter().map(String::as_str).collect::<Vec<_>>())
     };
     let ask = as_vision(&["--get", &key, "--count", "5", "--for-ms", "2000"]);
     let (forgers, asked) = std::thread::scope(|s| {

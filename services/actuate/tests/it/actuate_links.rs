@@ -261,6 +261,8 @@ struct Live {
     dir: PathBuf,
     pipeline: String,
     config: PathBuf,
+    /// The test process opens the actuator's domain too (`Live::bus`) and may end last in it.
+    _sweep: x2c_shared::bus::sweep::SweepOnDrop,
 }
 
 impl Live {
@@ -277,6 +279,7 @@ impl Live {
         .unwrap();
         Live {
             dir,
+            _sweep: x2c_shared::bus::sweep::SweepOnDrop(pipeline.clone()),
             pipeline,
             config,
         }
@@ -302,13 +305,6 @@ impl Live {
             Duration::from_secs(1),
         )
         .unwrap()
-    }
-}
-
-/// The test process opens the actuator's domain too (`Live::bus`) and may end last in it.
-impl Drop for Live {
-    fn drop(&mut self) {
-        x2c_shared::bus::sweep::remove_unused(&self.pipeline);
     }
 }
 
