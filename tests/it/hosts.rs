@@ -32,9 +32,11 @@ struct Relay {
 }
 
 impl Relay {
-    fn start(target: u16) -> Relay {
-        let l = TcpListener::bind("127.0.0.1:0").unwrap();
-        let port = l.local_addr().unwrap().port();
+    /// Listens on `port`, one of the test's `free_ports` taken together with `target`: a
+    /// port of its own from `bind(0)` could be the one the kernel had just given back for a
+    /// host's endpoint, and that host's bridge then failed to listen (address in use).
+    fn start(port: u16, target: u16) -> Relay {
+        let l = TcpListener::bind(("127.0.0.1", port)).unwrap();
         let cut = Arc::new(AtomicBool::new(false));
         let conns = Arc::new(Mutex::new(Vec::new()));
         let passed = Arc::new(AtomicU64::new(0));
@@ -699,8 +701,8 @@ fn pids_and_generations(t: &TwoHosts) -> Vec<(String, u64, u64)> {
 fn a_partition_eases_the_robot_to_neutral_and_the_set_resumes_when_the_network_returns() {
     let _machine = machine(Share::Whole);
     const STALE_MS: f64 = 300.0;
-    let [a, b] = free_ports::<2>();
-    let (ra, rb) = (Relay::start(a), Relay::start(b));
+    let [a, b, relay_a, relay_b] = free_ports::<4>();
+    let (ra, rb) = (Relay::start(relay_a, a), Relay::start(relay_b, b));
     let t = two_hosts(
         "hosts-cut",
         "realtime",

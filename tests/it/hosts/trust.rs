@@ -257,8 +257,8 @@ fn over_tls_a_vision_identity_cannot_speak_for_the_robot() {
 fn lossless_loses_nothing_through_a_short_cut_or_a_restart_of_either_bridge() {
     let _machine = machine(Share::Whole);
     const N: usize = 600;
-    let [a, b] = free_ports::<2>();
-    let (ra, rb) = (Relay::start(a), Relay::start(b));
+    let [a, b, relay_a, relay_b] = free_ports::<4>();
+    let (ra, rb) = (Relay::start(relay_a, a), Relay::start(relay_b, b));
     let t = two_hosts(
         "trust-lossless",
         "lossless",
