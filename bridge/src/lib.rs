@@ -8,7 +8,8 @@
 //! generated from the plan), `plan` (what crosses, from the config), `wire` (attachment and
 //! credit layouts), `credit` (the lossless protocol, a pure state machine), `clock` (peer
 //! clock offsets and steps), `streams` (what the data threads share), `send` and `receive`
-//! (the data threads' two sides), `reports` (telemetry, preview,
+//! (the data threads' two sides), `lane` (the frames lane's process and what it tells the
+//! bridge), `reports` (telemetry, preview,
 //! ticks, events), `requests` (e-stops, control requests and swaps across hosts, both ways).
 
 pub mod acl;
@@ -17,6 +18,7 @@ pub mod credentials;
 pub mod credit;
 pub mod floor;
 pub mod hops;
+pub mod lane;
 pub mod plan;
 pub mod receive;
 pub mod reports;
@@ -33,7 +35,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use x2c_shared::time::TELEMETRY_PERIOD;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use x2c_shared::bus::RelayKind;
 use x2c_shared::config::PipelineConfig;
 use x2c_shared::exit::ConfigFault;
@@ -43,7 +45,7 @@ use zenoh::query::ConsolidationMode;
 use zenoh::Wait;
 
 use crate::clock::{ClockView, Clocks, SYNC_UNCERTAINTY_NS};
-use crate::plan::Plan;
+use crate::plan::{Lane, Plan};
 use crate::session::Refusals;
 use crate::streams::{zerr, Ctx, Stats};
 
@@ -112,6 +114,13 @@ pub struct Args {
     /// Benchmarks: host `b`'s side of `--floor` (a process of its own), N control vectors.
     #[arg(long, value_name = "N", hide = true)]
     pub floor_peer: Option<usize>,
+    /// The frames lane's process of a bridge (`lane`): started by the bridge itself.
+    #[arg(long, hide = true)]
+    pub frames_lane: bool,
+    /// Testing: the step of `--clock-step-ns` at this CLOCK_MONOTONIC instant, not after a
+    /// delay (a frames process steps with its bridge).
+    #[arg(long, hide = true)]
+    pub clock_step_at_ns: Option<u64>,
 }
 
 /// Runs the bridge until SIGTERM/SIGINT.
@@ -149,40 +158,61 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
         return floor::peer(&cfg, n, args.floor_frames);
     }
     cfg.check_host(Some(&args.host))?;
-    let plan = Plan::new(&cfg, &args.host);
-    let zc =
-        session::zenoh_config(&cfg, &args.host).map_err(|e| ConfigFault::new(format!("{e:#}")))?;
-    let session = zenoh::open(zc)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("opening the Zenoh session on {}: {e}", args.host))?;
-    let frames_session = match session::frames_config(&cfg, &args.host)
-        .map_err(|e| ConfigFault::new(format!("{e:#}")))?
-    {
-        Some(zc) => Some(zenoh::open(zc).wait().map_err(|e| {
-            anyhow::anyhow!("opening the frames' Zenoh session on {}: {e}", args.host)
-        })?),
-        None => None,
+    let lane = if args.frames_lane {
+        Lane::Frames
+    } else {
+        Lane::Control
     };
+    let whole = Plan::new(&cfg, &args.host);
+    let streams = (whole.data_out.len() + whole.data_in.len()) as u32;
+    let plan = whole.for_lane(lane);
+    let zc = match lane {
+        Lane::Control => session::zenoh_config(&cfg, &args.host),
+        Lane::Frames => session::frames_config(&cfg, &args.host).and_then(|z| {
+            z.with_context(|| format!("no frames cross to or from host {}", args.host))
+        }),
+    }
+    .map_err(|e| ConfigFault::new(format!("{e:#}")))?;
     let view = ClockView {
         inject_ns: args.clock_offset_ns,
         step: (args.clock_step_ns != 0).then(|| {
-            (
-                x2c_shared::time::monotonic_ns() + args.clock_step_after_ms * 1_000_000,
-                args.clock_step_ns,
-            )
+            let at_ns = args.clock_step_at_ns.unwrap_or_else(|| {
+                x2c_shared::time::monotonic_ns() + args.clock_step_after_ms * 1_000_000
+            });
+            (at_ns, args.clock_step_ns)
         }),
     };
+    let clocks = Arc::new(Clocks::default());
+    // Before Zenoh starts its workers, which inherit the frames lane's priority.
+    let to_bridge = match lane {
+        Lane::Frames => Some(lane::ToBridge::start(
+            cfg.frames_nice_of(&args.host),
+            clocks.clone(),
+        )?),
+        Lane::Control => None,
+    };
+    let session = zenoh::open(zc).wait().map_err(|e| {
+        let what = match lane {
+            Lane::Control => "the Zenoh session",
+            Lane::Frames => "the frames' Zenoh session",
+        };
+        anyhow::anyhow!("opening {what} on {}: {e}", args.host)
+    })?;
     let epoch = x2c_shared::time::monotonic_ns() ^ ((std::process::id() as u64) << 40) | 1;
     let ctx = Arc::new(Ctx {
         plan: plan.clone(),
         session: session.clone(),
-        frames_session: frames_session.clone(),
-        hops: hops::HopLog::from_env(&args.host),
+        // Vectors only: the bridge's, never its frames process's (which would overwrite the
+        // bridge's file at its stop).
+        hops: match lane {
+            Lane::Control => hops::HopLog::from_env(&args.host),
+            Lane::Frames => None,
+        },
         mode: cfg.pipeline.mode,
         block_timeout: Duration::from_millis(cfg.pipeline.block_timeout_ms),
         supervisor_pid: args.supervisor_pid,
         view,
-        clocks: Arc::new(Clocks::default()),
+        clocks,
         stats: Arc::new(Stats::default()),
         stop: streams::Stop::default(),
         epoch,
@@ -193,21 +223,18 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
                 .count(),
         ),
     });
-    // This run of the bridge, alive while its session to each peer is: receivers follow one
-    // sending run at a time and ask for a resend when a peer's token comes back.
-    // One on each lane: a frames stream's receiver follows the token of the session its
-    // frames come on.
-    let _tokens = std::iter::once(&session)
-        .chain(frames_session.as_ref())
-        .map(|z| {
-            z.liveliness()
-                .declare_token(plan.names().alive(&plan.host, epoch))
-                .wait()
-                .map_err(zerr)
-        })
-        .collect::<Result<Vec<_>>>()?;
-    // This host's clock, for the other bridges' offset estimates. Answered in the callback
-    // without waiting: one small reply.
+    // This run of the process, alive while its session to each peer is: receivers follow one
+    // sending run at a time and ask for a resend when a peer's token comes back. Each lane's
+    // process declares its own: a frames stream's receiver follows the token of the session
+    // its frames come on.
+    let _token = session
+        .liveliness()
+        .declare_token(plan.names().alive(&plan.host, epoch))
+        .wait()
+        .map_err(zerr)?;
+    // This host's clock, for the other bridges' offset estimates (each lane's process keeps
+    // its own, over its own session). Answered in the callback without waiting: one small
+    // reply.
     let _clock = session
         .declare_queryable(plan.clock_key(&plan.host))
         .callback(move |q| {
@@ -219,16 +246,31 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
         })
         .wait()
         .map_err(zerr)?;
-    let incoming = Arc::new(requests::incoming(&ctx)?);
-    let threads = start_threads(&ctx, &incoming)?;
-    let outcome = supervise(&ctx, &refusals, threads);
+    let (threads, out) = match to_bridge {
+        Some(to) => (start_data_threads(&ctx)?, Out::Bridge(to)),
+        None => {
+            let incoming = Arc::new(requests::incoming(&ctx)?);
+            // Started before this process's own threads, which it does not wait for.
+            let frames = (!ctx.plan.frame_peers.is_empty())
+                .then(|| lane::FramesLane::start(lane::Start { args: &args, view }))
+                .transpose()?;
+            let threads = start_threads(&ctx, &incoming)?;
+            let bus = ctx.bus("telemetry")?;
+            let tel_tx = bus.bridge_telemetry_sender(&plan.host)?;
+            let publishing = Publishing {
+                frames,
+                tel_tx,
+                streams,
+                _bus: bus,
+            };
+            (threads, Out::Telemetry(Box::new(publishing)))
+        }
+    };
+    let outcome = supervise(&ctx, &refusals, threads, out);
     if let Some(h) = &ctx.hops {
         h.write();
     }
     let _ = session.close().wait();
-    if let Some(f) = frames_session {
-        let _ = f.close().wait();
-    }
     outcome
 }
 
@@ -239,35 +281,12 @@ fn start_threads(
     ctx: &Arc<Ctx>,
     incoming: &Arc<requests::Incoming>,
 ) -> Result<(Vec<std::thread::JoinHandle<()>>, Done)> {
-    let (done_tx, done) = crossbeam_channel::unbounded::<(String, Result<()>)>();
-    let mut threads = Vec::new();
+    let (mut threads, done_tx, done) = data_threads(ctx)?;
     let mut spawn = |name: String, f: Box<dyn FnOnce() -> Result<()> + Send>| -> Result<()> {
-        let done_tx = done_tx.clone();
-        threads.push(
-            std::thread::Builder::new()
-                .name(name.clone())
-                .spawn(move || {
-                    let r = f();
-                    let _ = done_tx.send((name, r));
-                })?,
-        );
+        threads.push(spawn_reporting(&done_tx, name, f)?);
         Ok(())
     };
     let plan = &ctx.plan;
-    for s in plan.data_out.clone() {
-        let c = ctx.clone();
-        spawn(
-            format!("out {}", s.service),
-            Box::new(move || send::send_stream(c, s)),
-        )?;
-    }
-    for s in plan.data_in.clone() {
-        let c = ctx.clone();
-        spawn(
-            format!("in {}", s.service),
-            Box::new(move || receive::receive_stream(c, s)),
-        )?;
-    }
     let (c, r) = (ctx.clone(), plan.reports_out.clone());
     spawn(
         "out reports".into(),
@@ -326,18 +345,80 @@ fn start_threads(
     Ok((threads, done))
 }
 
-/// The bridge's own loop: clock queries, telemetry, refused connections, until a signal or a
-/// thread's failure; then stops every thread.
+/// A thread that reports its end on `done`.
+fn spawn_reporting(
+    done: &crossbeam_channel::Sender<(String, Result<()>)>,
+    name: String,
+    f: Box<dyn FnOnce() -> Result<()> + Send>,
+) -> Result<std::thread::JoinHandle<()>> {
+    let done = done.clone();
+    Ok(std::thread::Builder::new()
+        .name(name.clone())
+        .spawn(move || {
+            let r = f();
+            let _ = done.send((name, r));
+        })?)
+}
+
+type Threads = (
+    Vec<std::thread::JoinHandle<()>>,
+    crossbeam_channel::Sender<(String, Result<()>)>,
+    Done,
+);
+
+/// One thread per data stream of the plan and direction.
+fn data_threads(ctx: &Arc<Ctx>) -> Result<Threads> {
+    let (done_tx, done) = crossbeam_channel::unbounded::<(String, Result<()>)>();
+    let mut threads = Vec::new();
+    for s in ctx.plan.data_out.clone() {
+        let (c, name) = (ctx.clone(), format!("out {}", s.service));
+        let f = Box::new(move || send::send_stream(c, s));
+        threads.push(spawn_reporting(&done_tx, name, f)?);
+    }
+    for s in ctx.plan.data_in.clone() {
+        let (c, name) = (ctx.clone(), format!("in {}", s.service));
+        let f = Box::new(move || receive::receive_stream(c, s));
+        threads.push(spawn_reporting(&done_tx, name, f)?);
+    }
+    Ok((threads, done_tx, done))
+}
+
+/// The frames process's threads: its data streams only.
+fn start_data_threads(ctx: &Arc<Ctx>) -> Result<(Vec<std::thread::JoinHandle<()>>, Done)> {
+    let (threads, _, done) = data_threads(ctx)?;
+    Ok((threads, done))
+}
+
+/// Where a process's counts go: the bridge publishes its telemetry (its frames process's
+/// counts added); a frames process reports to its bridge.
+enum Out {
+    Telemetry(Box<Publishing>),
+    Bridge(lane::ToBridge),
+}
+
+/// The bridge's telemetry port and its frames process, if frames cross.
+struct Publishing {
+    frames: Option<lane::FramesLane>,
+    tel_tx: x2c_shared::bus::Sender<BridgeTelemetry>,
+    /// Every data stream the bridge carries, both lanes'.
+    streams: u32,
+    _bus: x2c_shared::bus::Bus,
+}
+
+/// The process's own loop: clock queries, telemetry (or its report to the bridge), refused
+/// connections, until a signal, a thread's failure or the frames process's end; then stops
+/// every thread.
 fn supervise(
     ctx: &Arc<Ctx>,
     refusals: &Refusals,
     (threads, done): (Vec<std::thread::JoinHandle<()>>, Done),
+    mut out: Out,
 ) -> Result<()> {
     let plan = &ctx.plan;
-    let bus = ctx.bus("telemetry")?;
-    let tel_tx = bus.bridge_telemetry_sender(&plan.host)?;
     let mut tel = BridgeTelemetry::new(&plan.host);
-    tel.streams = (plan.data_out.len() + plan.data_in.len()) as u32;
+    if let Out::Telemetry(p) = &out {
+        tel.streams = p.streams;
+    }
     let mut next_clock = Instant::now();
     let mut asked_at = Instant::now();
     let mut next_tel = Instant::now();
@@ -390,28 +471,52 @@ fn supervise(
         }
         if now >= next_tel {
             next_tel = now + TELEMETRY_PERIOD;
-            fill(&mut tel, ctx, refused);
-            let moved = counts(&tel);
-            if telemetry_due(last_tel_at.elapsed(), published_counts, moved) {
-                published_counts = Some(moved);
-                let bytes = tel.bytes_sent + tel.bytes_received;
-                let dt = last_tel_at.elapsed().as_secs_f64().max(1e-3);
-                tel.bytes_per_s = (bytes - last_bytes) as f64 / dt;
-                last_bytes = bytes;
-                last_tel_at = Instant::now();
-                tel.published_ns = x2c_shared::time::monotonic_ns();
-                let _ = tel_tx.send(tel);
-            } else {
-                // A reader that came since (`x2c status` waits 600 ms) gets the last one now.
-                tel_tx.offer_history();
+            match &mut out {
+                Out::Bridge(to) => {
+                    if let Err(e) = to.report(lane_report(ctx, refused)) {
+                        // Its bridge is gone (the pipe closed): so is the reason to run.
+                        tracing::info!(error = %e, "the bridge does not read: the frames lane stops");
+                        break;
+                    }
+                    // An idle frames lane looks once a second (the bridge's own telemetry
+                    // goes out once a second then too); its stop wakes it (`lane::ToBridge`).
+                    if to.quiet() {
+                        next_tel = now + TELEMETRY_PERIOD_IDLE;
+                    }
+                }
+                Out::Telemetry(p) => {
+                    let Publishing { frames, tel_tx, .. } = &mut **p;
+                    if let Some(end) = frames.as_mut().and_then(|f| f.ended()) {
+                        failed = Some(anyhow::anyhow!("the frames lane's process ended: {end}"));
+                        break;
+                    }
+                    let lane = frames.as_ref().map(|f| f.report());
+                    fill(&mut tel, ctx, refused, lane);
+                    let moved = counts(&tel);
+                    if telemetry_due(last_tel_at.elapsed(), published_counts, moved) {
+                        published_counts = Some(moved);
+                        let bytes = tel.bytes_sent + tel.bytes_received;
+                        let dt = last_tel_at.elapsed().as_secs_f64().max(1e-3);
+                        tel.bytes_per_s = (bytes - last_bytes) as f64 / dt;
+                        last_bytes = bytes;
+                        last_tel_at = Instant::now();
+                        tel.published_ns = x2c_shared::time::monotonic_ns();
+                        let _ = tel_tx.send(tel);
+                    } else {
+                        // A reader that came since (`x2c status` waits 600 ms) gets the last
+                        // one now.
+                        tel_tx.offer_history();
+                    }
+                }
             }
         }
         // Until the next clock query or telemetry (signals only set a flag, seen then: within
-        // the telemetry period); a receiver that needs a fresh clock sample cuts it short.
+        // the telemetry period, or a second for an idle frames lane, which its bridge's stop
+        // wakes at once); a receiver that needs a fresh clock sample cuts it short.
         let left = next_clock
             .min(next_tel)
             .saturating_duration_since(Instant::now())
-            .min(TELEMETRY_PERIOD);
+            .min(TELEMETRY_PERIOD_IDLE);
         if ctx.clocks.sleep_unless_wanted(left) {
             // A receiver doubts the estimate: ask now, but not more often than the fast period.
             next_clock = next_clock.min(asked_at + CLOCK_PERIOD_FAST);
@@ -426,8 +531,13 @@ fn supervise(
         }
     }
     ctx.stop.set();
-    tel.state = StageState::Stopping as u32;
-    let _ = tel_tx.send(tel);
+    if let Out::Telemetry(p) = &mut out {
+        tel.state = StageState::Stopping as u32;
+        let _ = p.tel_tx.send(tel);
+        if let Some(f) = &mut p.frames {
+            f.stop();
+        }
+    }
     for t in threads {
         let _ = t.join();
     }
@@ -506,18 +616,37 @@ fn counts(t: &BridgeTelemetry) -> Counts {
     ]
 }
 
-fn fill(tel: &mut BridgeTelemetry, ctx: &Ctx, refused: u32) {
+/// What a frames process reports to its bridge ([`lane::LaneReport`]).
+fn lane_report(ctx: &Ctx, refused: u32) -> lane::LaneReport {
+    lane::LaneReport {
+        peers: ctx.session.info().peers_zid().wait().count() as u32,
+        awaiting: ctx.awaiting_consumers.load(Ordering::Relaxed) as u32,
+        refused,
+        stats: ctx.stats.snapshot(),
+    }
+}
+
+/// The bridge's telemetry: its own counts and, where frames cross, its frames process's
+/// (`lane`: `None` without one, `Some(None)` until its first report).
+fn fill(
+    tel: &mut BridgeTelemetry,
+    ctx: &Ctx,
+    refused: u32,
+    lane: Option<Option<lane::LaneReport>>,
+) {
     let load = |c: &std::sync::atomic::AtomicU64| c.load(Ordering::Relaxed);
-    let stats = &ctx.stats;
-    let up = |z: &zenoh::Session| z.info().peers_zid().wait().count();
+    let frames = lane.flatten().unwrap_or_default();
+    let stats = &ctx.stats.summed_with(&frames.stats);
     // A host counts once every lane it shares with this one is up: a frame peer whose frames
     // session is down is not counted (the zids of a TLS set's two lanes differ, so this counts
     // the missing frames sessions rather than matching peers).
     let frames_missing = ctx
-        .frames_session
-        .as_ref()
-        .map_or(0, |f| ctx.plan.frame_peers.len().saturating_sub(up(f)));
-    tel.peers = up(&ctx.session).saturating_sub(frames_missing) as u32;
+        .plan
+        .frame_peers
+        .len()
+        .saturating_sub(frames.peers as usize);
+    tel.peers =
+        (ctx.session.info().peers_zid().wait().count()).saturating_sub(frames_missing) as u32;
     tel.sent = load(&stats.sent);
     tel.received = load(&stats.received);
     tel.bytes_sent = load(&stats.bytes_sent);
@@ -531,7 +660,7 @@ fn fill(tel: &mut BridgeTelemetry, ctx: &Ctx, refused: u32) {
     tel.resent = load(&stats.resent);
     tel.refused_epochs = load(&stats.refused_epochs);
     tel.overwritten = load(&stats.overwritten);
-    tel.refused_peers = refused;
+    tel.refused_peers = refused + frames.refused;
     tel.clock_steps = ctx.clocks.steps.load(Ordering::Relaxed);
     // With several peers the worst one is reported.
     let mut worst: Option<clock::Estimate> = None;
@@ -562,7 +691,12 @@ fn fill(tel: &mut BridgeTelemetry, ctx: &Ctx, refused: u32) {
             StageState::Ready as u32
         }
     };
-    if ctx.awaiting_consumers.load(Ordering::Relaxed) > 0 {
+    let lane_starting = match lane {
+        Some(Some(r)) => r.awaiting > 0,
+        Some(None) => true,
+        None => false,
+    };
+    if ctx.awaiting_consumers.load(Ordering::Relaxed) > 0 || lane_starting {
         tel.state = StageState::Starting as u32;
     }
 }

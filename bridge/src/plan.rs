@@ -246,6 +246,20 @@ impl Plan {
         }
     }
 
+    /// The part one lane's process carries ([`crate::lane`]): the bridge keeps the control
+    /// lane's data streams and every report; its frames process the frame streams, with the
+    /// frame peers for its only peers.
+    pub fn for_lane(mut self, lane: Lane) -> Plan {
+        self.data_out.retain(|s| s.lane() == lane);
+        self.data_in.retain(|s| s.lane() == lane);
+        if lane == Lane::Frames {
+            self.peers = self.frame_peers.clone();
+            self.reports_out.clear();
+            self.reports_in.clear();
+        }
+        self
+    }
+
     /// The pipeline's names (every key of the plan comes from them).
     pub fn names(&self) -> ServiceNames {
         ServiceNames::new(&self.pipeline)

@@ -253,7 +253,7 @@ fn watch_tokens(
     let from = s.from.as_str();
     let from_host = from.to_string();
     let sub = ctx
-        .session_of(s)
+        .session
         .liveliness()
         .declare_subscriber(names.alive_any(from))
         .history(true)
@@ -354,7 +354,7 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     let sink = Sink::open(&bus, &s)?;
     let judge = if s.delivery == Delivery::Credited {
         let credit_pub = ctx
-            .session_of(&s)
+            .session
             .declare_publisher(ctx.plan.credit_key(&s))
             .priority(Priority::RealTime)
             .express(true)
@@ -394,7 +394,7 @@ pub fn receive_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
     let fast = !matches!(s.payload, Payload::Frames { .. });
     let (c, st, sh) = (ctx.clone(), s.clone(), shared.clone());
     let _sub = ctx
-        .session_of(&s)
+        .session
         .declare_subscriber(s.service.clone())
         .callback(move |sample| {
             let arrived_ns = if c.hops.is_some() { now() } else { 0 };

@@ -228,7 +228,7 @@ impl Outlet {
     fn open(ctx: &Ctx, s: &DataStream) -> Result<Outlet> {
         let credited = s.delivery == Delivery::Credited;
         let publisher = ctx
-            .session_of(s)
+            .session
             .declare_publisher(s.service.clone())
             .priority(priority_of(s.payload))
             .congestion_control(if credited {
@@ -243,7 +243,7 @@ impl Outlet {
         let bell = Doorbell::new()?;
         let (g, ring) = (grants.clone(), bell.ringer());
         let credits = ctx
-            .session_of(s)
+            .session
             .declare_subscriber(ctx.plan.credit_key(s))
             .callback(move |sample| {
                 if let Some(Credit(c)) = Credit::decode(&sample.payload().to_bytes()) {

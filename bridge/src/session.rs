@@ -8,8 +8,9 @@
 //! identity that x2c makes for the set (`credentials`: why not TLS there, and who dials whom).
 //! Zenoh retries a lost connection with back-off by itself.
 //!
-//! Two sessions per bridge where frames cross, one per [`Lane`]: the control session on the
-//! host's `zenoh` endpoint carries everything but frames; the frames session on its `frames`
+//! Two sessions per bridge where frames cross, one per [`Lane`], each in a process of its own
+//! (`crate::lane`: Zenoh's workers are a process's): the control session on the host's
+//! `zenoh` endpoint carries everything but frames; the frames session on its `frames`
 //! endpoint carries frames and their credits. Zenoh's priorities order what waits in its own
 //! queues, not the bytes a socket already holds, so on one connection a vector queued behind
 //! a 786 KB frame waited for the rest of the frame to leave; on two it goes out at once. (Zenoh's

@@ -57,6 +57,42 @@ pub struct Stats {
     pub overwritten: AtomicU64,
 }
 
+/// How many counters [`Stats`] has: what [`Stats::snapshot`] reads and a frames process
+/// reports to its bridge ([`crate::lane`]).
+pub const STATS: usize = 13;
+
+impl Stats {
+    fn all(&self) -> [&AtomicU64; STATS] {
+        [
+            &self.sent,
+            &self.received,
+            &self.bytes_sent,
+            &self.bytes_received,
+            &self.lost,
+            &self.dropped,
+            &self.foreign,
+            &self.unsynced,
+            &self.undelivered,
+            &self.duplicates,
+            &self.resent,
+            &self.refused_epochs,
+            &self.overwritten,
+        ]
+    }
+    /// Every counter, in declaration order.
+    pub fn snapshot(&self) -> [u64; STATS] {
+        self.all().map(|c| c.load(Ordering::Relaxed))
+    }
+    /// This bridge's counters and its frames process's `lane` (the same order), summed.
+    pub fn summed_with(&self, lane: &[u64; STATS]) -> Stats {
+        let sum = Stats::default();
+        for ((s, mine), theirs) in sum.all().iter().zip(self.snapshot()).zip(lane) {
+            s.store(mine + theirs, Ordering::Relaxed);
+        }
+        sum
+    }
+}
+
 pub fn add(c: &AtomicU64, n: u64) {
     c.fetch_add(n, Ordering::Relaxed);
 }
@@ -64,10 +100,9 @@ pub fn add(c: &AtomicU64, n: u64) {
 /// What every thread of one bridge shares.
 pub struct Ctx {
     pub plan: Plan,
-    /// The control lane's session: everything but frames ([`crate::plan::Lane`]).
+    /// This process's one Zenoh session: the control lane's in the bridge (everything but
+    /// frames), the frames lane's in its frames process ([`crate::lane`]).
     pub session: zenoh::Session,
-    /// The frames lane's session, where frames cross to or from this host.
-    pub frames_session: Option<zenoh::Session>,
     /// Benchmarks: each control vector's stamps in this bridge (`hops`); `None` unless asked.
     pub hops: Option<crate::hops::HopLog>,
     pub mode: DeliveryMode,
@@ -88,14 +123,6 @@ pub struct Ctx {
 }
 
 impl Ctx {
-    /// The session a data stream crosses on (its [`crate::plan::Lane`]).
-    pub fn session_of(&self, s: &crate::plan::DataStream) -> &zenoh::Session {
-        match (s.lane(), &self.frames_session) {
-            (crate::plan::Lane::Frames, Some(f)) => f,
-            // A plan puts frames on a host only with its frames session (`Plan::frame_peers`).
-            _ => &self.session,
-        }
-    }
     pub fn bus(&self, what: &str) -> Result<Bus> {
         Bus::open_on(
             &self.plan.pipeline,

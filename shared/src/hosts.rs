@@ -37,6 +37,10 @@ pub struct HostEntry {
     /// Where the other hosts connect for `frames`, when that is not `frames` (as `reach`).
     #[serde(default)]
     pub frames_reach: Option<String>,
+    /// The nice value of this host's frames lane (the bridge's process that carries frames),
+    /// 0 to 19; [`FRAMES_NICE_DEFAULT`] when unset.
+    #[serde(default)]
+    pub frames_nice: Option<i32>,
     /// Refused (kept so that an old config gets a reason, not "unknown field"): a router
     /// relays every host's traffic under its own single identity, so the access control could
     /// no longer tell which host may publish or answer what. Hosts connect directly; `reach`
@@ -59,6 +63,18 @@ pub struct HostEntry {
     pub monitors: Vec<String>,
 }
 
+/// The frames lane's nice value where a host's `frames_nice` is unset: 19, the lowest
+/// priority. On a core that both want, a control vector's threads then take it from a frame's
+/// at once, and a frame's work gets the core whenever nothing else wants it. `x2c bench hosts`
+/// on this project's 2-core machine (BENCHMARKS, issue 31): vectors sent just after a frame
+/// crossed with a p99 of 1.31 x the paced p99 with both lanes in one process (median of 13
+/// runs), 0.88 x with the frames lane's process at nice 19 (median of 6), and 1.10-1.83 x at
+/// nice 0, 5, 10 and 15.
+/// The cost: on a host whose every core is busy with other work of nice 0, the frames lane
+/// gets ~1.5 % of a core, too little for 30 fps of 512x512 frames (~3 % here); such a host
+/// sets `frames_nice` lower, 0 making frames equal to everything else.
+pub const FRAMES_NICE_DEFAULT: i32 = 19;
+
 impl HostEntry {
     /// A host whose bridge listens on `zenoh` (checked when the config is read), every other
     /// key at its default: no `reach`, no `frames`, no TLS files, no monitors.
@@ -68,6 +84,7 @@ impl HostEntry {
             reach: None,
             frames: None,
             frames_reach: None,
+            frames_nice: None,
             router: None,
             tls_ca: None,
             tls_cert: None,

@@ -15,7 +15,8 @@
 //!   vectors hop by hop from the stamps both bridges keep when `X2C_BRIDGE_HOPS` names a folder
 //!   (`x2c_shared::hops`; a bridge that keeps none leaves the hop rows out);
 //! - both bridges idle, then at 30 fps: CPU and wake-ups (voluntary and involuntary context
-//!   switches of all their threads, `/proc/<pid>/task/*/status`), each bridge. CPU is the
+//!   switches of all their threads, `/proc/<pid>/task/*/status`), each bridge with its frames
+//!   lane's process (`x2c_bridge::lane`, found in `/proc/<pid>/task/*/children`). CPU is the
 //!   threads' run time in nanoseconds (`/proc/<pid>/task/*/schedstat`), not `/proc/<pid>/stat`'s
 //!   10 ms ticks, which over a 10 s idle window made 0.1 % of a core one tick.
 //!
@@ -232,14 +233,37 @@ impl Bridge {
         Ok(Bridge(child))
     }
 
-    /// Its threads' counters so far, summed over the threads alive now (a thread that ended
-    /// takes its counts with it: the idle window's threads stay, see `threads`).
-    fn counters(&self) -> Counters {
-        let mut c = Counters::default();
-        let Ok(tasks) = std::fs::read_dir(format!("/proc/{}/task", self.0.id())) else {
-            return c;
+    /// The bridge's process and the ones it started (its frames lane's, `x2c_bridge::lane`):
+    /// a bridge's cost is both's.
+    fn pids(&self) -> Vec<u32> {
+        let root = self.0.id();
+        let mut pids = vec![root];
+        let Ok(tasks) = std::fs::read_dir(format!("/proc/{root}/task")) else {
+            return pids;
         };
         for t in tasks.flatten() {
+            let children = std::fs::read_to_string(t.path().join("children")).unwrap_or_default();
+            pids.extend(
+                children
+                    .split_whitespace()
+                    .filter_map(|p| p.parse::<u32>().ok()),
+            );
+        }
+        pids
+    }
+
+    /// Its threads' counters so far, summed over the threads alive now of its processes (a
+    /// thread that ended takes its counts with it: the idle window's threads stay, see
+    /// `threads`).
+    fn counters(&self) -> Counters {
+        let mut c = Counters::default();
+        let tasks = self.pids().into_iter().flat_map(|pid| {
+            std::fs::read_dir(format!("/proc/{pid}/task"))
+                .into_iter()
+                .flatten()
+                .flatten()
+        });
+        for t in tasks {
             let Ok(status) = std::fs::read_to_string(t.path().join("status")) else {
                 continue;
             };

@@ -1135,3 +1135,154 @@ fn a_swap_of_regress_typed_on_the_robot_host_is_lossless_across_hosts() {
     );
     down_host(&t.config, "vision", &mut vision);
 }
+
+/// [`two_hosts`] with warp on the robot: frames cross both ways (captured ones to the robot,
+/// warped ones back to regress), on each host's `frames` endpoint.
+fn frames_cross(t: &TwoHosts, [a, b, fa, fb]: [u16; 4]) {
+    let text = std::fs::read_to_string(&t.config)
+        .unwrap()
+        .replace("[warp]\nhost = \"vision\"", "[warp]\nhost = \"robot\"")
+        .replace(
+            &format!("zenoh = \"tcp/127.0.0.1:{a}\"\n"),
+            &format!("zenoh = \"tcp/127.0.0.1:{a}\"\nframes = \"tcp/127.0.0.1:{fa}\"\n"),
+        )
+        .replace(
+            &format!("zenoh = \"tcp/127.0.0.1:{b}\"\n"),
+            &format!("zenoh = \"tcp/127.0.0.1:{b}\"\nframes = \"tcp/127.0.0.1:{fb}\"\n"),
+        );
+    std::fs::write(&t.config, text).unwrap();
+}
+
+/// The live processes `pid` started whose command line has `--frames-lane`: its bridge's
+/// frames process (`x2c_bridge::lane`). A zombie (killed, not yet reaped) is not live.
+fn frames_processes_of(pid: u32) -> Vec<u32> {
+    let children = std::fs::read_dir(format!("/proc/{pid}/task"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .flat_map(|t| {
+            let text = std::fs::read_to_string(t.path().join("children")).unwrap_or_default();
+            text.split_whitespace()
+                .filter_map(|p| p.parse::<u32>().ok())
+                .collect::<Vec<_>>()
+        });
+    children
+        .filter(|c| {
+            let cmd = std::fs::read(format!("/proc/{c}/cmdline")).unwrap_or_default();
+            cmd.split(|&b| b == 0).any(|a| a == b"--frames-lane")
+        })
+        .filter(|&c| alive(c))
+        .collect()
+}
+
+/// `pid` exists and is not a zombie.
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| {
+            let state = s.rsplit(") ").next()?.chars().next()?;
+            Some(state != 'Z')
+        })
+        .unwrap_or(false)
+}
+
+/// Where frames cross, each bridge carries them in a process of its own (`x2c_bridge::lane`)
+/// that lives and dies with it: the frames process SIGKILLed fails its bridge, which its
+/// supervisor restarts with a new one; the bridge SIGKILLed takes its frames process with it
+/// (nothing left holding the frames endpoint), and the restarted pair carries frames again.
+/// Each time the set goes on: vectors made from frames that crossed both ways reach the
+/// actuator.
+#[test]
+fn the_frames_lanes_process_lives_and_dies_with_its_bridge() {
+    let _machine = machine(Share::Whole);
+    let ports = free_ports::<4>();
+    let t = two_hosts(
+        "hosts-lane",
+        "realtime",
+        1_000_000,
+        20.0,
+        None,
+        [ports[0], ports[1]],
+        "",
+    );
+    frames_cross(&t, ports);
+    let mut robot = up(&t.config, "robot", &[]);
+    let mut vision = up(&t.config, "vision", &[]);
+    let log = t.dir.join("actuate.jsonl");
+    let more_vectors = |than: usize, what: &str| {
+        assert!(
+            wait_until(Duration::from_secs(90), || log_lines(&log).len()
+                >= than + 20),
+            "{what}: no more vectors reached the actuator\n{}",
+            hosts_said(&t.config)
+        );
+    };
+    more_vectors(0, "at the start");
+    let bridge = |host: &str| {
+        status(&t.config, host)["bridges"][host]["pid"]
+            .as_u64()
+            .unwrap_or(0) as u32
+    };
+    let kill = |pid: u32| {
+        // SAFETY: kill(2) on a pid of this test's own set.
+        unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+    };
+    // A new bridge (not `old`) with its one frames process.
+    let restarted = |host: &str, old: u32| {
+        let mut pair = (0, 0);
+        let ok = wait_until(Duration::from_secs(60), || {
+            let b = bridge(host);
+            let f = frames_processes_of(b);
+            pair = (b, f.first().copied().unwrap_or(0));
+            b != 0 && b != old && f.len() == 1
+        });
+        assert!(
+            ok,
+            "{host}: no new bridge with its frames process: {pair:?}\n{}",
+            hosts_said(&t.config)
+        );
+        pair
+    };
+
+    // A host's bridge and its one frames process.
+    let pair_of = |host: &str| {
+        let b = bridge(host);
+        let lanes = frames_processes_of(b);
+        assert_eq!(
+            lanes.len(),
+            1,
+            "{host}: the bridge {b} has no frames process"
+        );
+        (b, lanes[0])
+    };
+
+    // 1. The robot's frames process dies: its bridge goes too, and comes back with a new one.
+    let (robot_bridge, robot_lane) = pair_of("robot");
+    let n = log_lines(&log).len();
+    kill(robot_lane);
+    let (robot_bridge2, robot_lane2) = restarted("robot", robot_bridge);
+    more_vectors(n, "after the robot's frames process was killed");
+
+    // 2. The vision bridge dies: its frames process goes with it, and both come back.
+    let (vision_bridge, vision_lane) = pair_of("vision");
+    let n = log_lines(&log).len();
+    kill(vision_bridge);
+    assert!(
+        wait_until(Duration::from_secs(30), || !alive(vision_lane)),
+        "the vision bridge's frames process {vision_lane} outlived it"
+    );
+    let (vision_bridge2, vision_lane2) = restarted("vision", vision_bridge);
+    more_vectors(n, "after the vision bridge was killed");
+    println!(
+        "frames lane: robot bridge {robot_bridge} (frames {}) -> {robot_bridge2} ({robot_lane2}) after its frames process's SIGKILL; vision bridge {vision_bridge} (frames {}, gone with it) -> {vision_bridge2} ({vision_lane2}); {} vectors at the actuator",
+        robot_lane,
+        vision_lane,
+        log_lines(&log).len()
+    );
+    down_host(&t.config, "vision", &mut vision);
+    down_host(&t.config, "robot", &mut robot);
+    assert!(
+        !alive(vision_lane2) && !alive(robot_lane2),
+        "a frames process outlived `x2c down`"
+    );
+}

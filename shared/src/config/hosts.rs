@@ -114,6 +114,15 @@ impl PipelineConfig {
         parse_endpoint(self.hosts.get(host)?.frames.as_deref()?).ok()
     }
 
+    /// The nice value of `host`'s frames lane (`frames_nice`, checked when the config is read,
+    /// else [`crate::hosts::FRAMES_NICE_DEFAULT`]).
+    pub fn frames_nice_of(&self, host: &str) -> i32 {
+        self.hosts
+            .get(host)
+            .and_then(|h| h.frames_nice)
+            .unwrap_or(crate::hosts::FRAMES_NICE_DEFAULT)
+    }
+
     /// The checked endpoint other hosts connect to for `host`'s frames (`frames_reach`, else
     /// `frames`).
     pub fn frames_reach_of(&self, host: &str) -> Option<Endpoint> {
@@ -241,6 +250,14 @@ pub(crate) fn validate(cfg: &PipelineConfig, text: &str) -> Result<(), String> {
                         at(text, &sec, key)
                     ));
                 }
+            }
+        }
+        if let Some(n) = entry.frames_nice {
+            if !(0..=19).contains(&n) {
+                return Err(format!(
+                    "{}: {n} is not a nice value from 0 (frames compete with everything on equal terms) to 19 (they yield to everything; the default): a bridge may only lower its frames lane's priority",
+                    at(text, &sec, "frames_nice")
+                ));
             }
         }
         if entry.frames_reach.is_some() && entry.frames.is_none() {
@@ -446,6 +463,24 @@ host = "vision"
             e.contains("key `hosts.robot.frames_reach`") && e.contains("without `frames`"),
             "{e}"
         );
+
+        // The frames lane's nice value: 19 unless set, 0 to 19 (never a raise).
+        assert_eq!(parse(TWO).expect("valid").frames_nice_of("robot"), 19);
+        let niced = |n: &str| {
+            parse(&TWO.replace(
+                "zenoh = \"tcp/127.0.0.1:17448\"",
+                &format!("zenoh = \"tcp/127.0.0.1:17448\"\nframes_nice = {n}"),
+            ))
+        };
+        assert_eq!(niced("0").expect("valid").frames_nice_of("robot"), 0);
+        assert_eq!(niced("7").expect("valid").frames_nice_of("robot"), 7);
+        for bad in ["-1", "20"] {
+            let e = niced(bad).unwrap_err();
+            assert!(
+                e.contains("key `hosts.robot.frames_nice`") && e.contains("only lower"),
+                "{e}"
+            );
+        }
 
         // Where no frames cross, none is needed (the shipped two-host set), and one is allowed.
         assert!(parse(TWO).expect("valid").frame_pairs().is_empty());

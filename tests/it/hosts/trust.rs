@@ -437,18 +437,7 @@ fn an_e_stop_never_waits_behind_calibrates_and_a_reset_is_only_taken_at_the_robo
     let [a, b, fa, fb] = free_ports::<4>();
     let t = two_hosts("trust-estop", "realtime", 1_000_000, 20.0, None, [a, b], "");
     // Warp on the robot: frames cross, on each host's frames endpoint.
-    let text = std::fs::read_to_string(&t.config)
-        .unwrap()
-        .replace("[warp]\nhost = \"vision\"", "[warp]\nhost = \"robot\"")
-        .replace(
-            &format!("zenoh = \"tcp/127.0.0.1:{a}\"\n"),
-            &format!("zenoh = \"tcp/127.0.0.1:{a}\"\nframes = \"tcp/127.0.0.1:{fa}\"\n"),
-        )
-        .replace(
-            &format!("zenoh = \"tcp/127.0.0.1:{b}\"\n"),
-            &format!("zenoh = \"tcp/127.0.0.1:{b}\"\nframes = \"tcp/127.0.0.1:{fb}\"\n"),
-        );
-    std::fs::write(&t.config, text).unwrap();
+    frames_cross(&t, [a, b, fa, fb]);
     let mut robot = up(&t.config, "robot", &[]);
     let mut vision = up(&t.config, "vision", &[]);
     let log = t.dir.join("actuate.jsonl");
