@@ -15,8 +15,9 @@
 //!
 //! The two talk over the child's standard streams, nothing else: its stdout carries a
 //! [`LaneReport`] line whenever a count moves (looked at every telemetry period, every second
-//! while nothing moved), its stdin stays open for as long as the bridge lives. Its end (EOF: the bridge stopped, or was killed) stops the frames
-//! process; the frames process's end fails the bridge, whose supervisor restarts both.
+//! while nothing moved), its stdin stays open for as long as the bridge lives. Its end (EOF:
+//! the bridge stopped, or was killed) stops the frames process; the frames process's end fails
+//! the bridge, whose supervisor restarts both.
 
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};
