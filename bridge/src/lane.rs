@@ -22,7 +22,9 @@
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use crossbeam_channel::RecvTimeoutError;
 
 use anyhow::{Context, Result};
 
@@ -78,6 +80,8 @@ impl LaneReport {
 pub struct FramesLane {
     child: Child,
     report: Arc<Mutex<Option<LaneReport>>>,
+    /// Disconnected once the frames process's stdout closed (it ended).
+    gone: crossbeam_channel::Receiver<()>,
     reader: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -133,9 +137,13 @@ impl FramesLane {
         let out = child.stdout.take().context("the frames process's output")?;
         let report = Arc::new(Mutex::new(None));
         let r = report.clone();
+        // Dropped when the reader ends, at the frames process's end (its stdout closes):
+        // what `stop` waits on.
+        let (gone_tx, gone) = crossbeam_channel::bounded::<()>(0);
         let reader = std::thread::Builder::new()
             .name("frames lane".into())
             .spawn(move || {
+                let _gone = gone_tx;
                 for line in BufReader::new(out).lines() {
                     let Ok(line) = line else { break };
                     match LaneReport::parse(&line) {
@@ -148,6 +156,7 @@ impl FramesLane {
         Ok(FramesLane {
             child,
             report,
+            gone,
             reader: Some(reader),
         })
     }
@@ -175,14 +184,9 @@ impl FramesLane {
             unsafe {
                 libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
             }
-            let deadline = Instant::now() + STOP_LIMIT;
-            while self.child.try_wait().ok().flatten().is_none() {
-                if Instant::now() > deadline {
-                    tracing::warn!("the frames process did not stop: killed");
-                    let _ = self.child.kill();
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(10));
+            if self.gone.recv_timeout(STOP_LIMIT) == Err(RecvTimeoutError::Timeout) {
+                tracing::warn!("the frames process did not stop: killed");
+                let _ = self.child.kill();
             }
         }
         let _ = self.child.wait();
