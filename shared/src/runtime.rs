@@ -87,6 +87,25 @@ pub fn rss_of_pid(pid: u32) -> u64 {
     rss_of(&format!("/proc/{pid}/statm"))
 }
 
+/// The processes `pid` started that are still its children, from each of its threads'
+/// `/proc/<pid>/task/<tid>/children` (the kernel lists a child under the thread that forked
+/// it, so one thread's list is not the process's). Empty if `pid` is gone. Why: a bridge's
+/// cost and liveness include its frames lane's process (`x2c_bridge::lane`).
+pub fn children_of_pid(pid: u32) -> Vec<u32> {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return Vec::new();
+    };
+    tasks
+        .flatten()
+        .flat_map(|t| {
+            let text = std::fs::read_to_string(t.path().join("children")).unwrap_or_default();
+            text.split_whitespace()
+                .filter_map(|p| p.parse::<u32>().ok())
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
 fn rss_of(path: &str) -> u64 {
     let Ok(s) = std::fs::read_to_string(path) else {
         return 0;
@@ -430,6 +449,30 @@ impl StageRuntime {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn children_of_pid_lists_a_child_from_another_thread_and_nothing_of_a_gone_pid() {
+        // Spawned from a thread of its own that stays alive while we look: the kernel lists
+        // the child under that thread only (a thread that ends hands its children on).
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
+        let spawner = std::thread::spawn(move || {
+            let _ = tx.send(std::process::Command::new("sleep").arg("30").spawn());
+            let _ = done_rx.recv();
+        });
+        let mut child = rx
+            .recv()
+            .expect("the spawning thread")
+            .expect("sleep starts");
+        let me = std::process::id();
+        assert!(children_of_pid(me).contains(&child.id()));
+        let _ = child.kill();
+        let _ = child.wait();
+        drop(done_tx);
+        let _ = spawner.join();
+        assert!(!children_of_pid(me).contains(&child.id()));
+        assert!(children_of_pid(child.id()).is_empty());
+    }
 
     #[test]
     fn seq_tracker_counts_gaps_and_duplicates() {

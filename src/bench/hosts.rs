@@ -238,17 +238,7 @@ impl Bridge {
     fn pids(&self) -> Vec<u32> {
         let root = self.0.id();
         let mut pids = vec![root];
-        let Ok(tasks) = std::fs::read_dir(format!("/proc/{root}/task")) else {
-            return pids;
-        };
-        for t in tasks.flatten() {
-            let children = std::fs::read_to_string(t.path().join("children")).unwrap_or_default();
-            pids.extend(
-                children
-                    .split_whitespace()
-                    .filter_map(|p| p.parse::<u32>().ok()),
-            );
-        }
+        pids.extend(x2c_shared::runtime::children_of_pid(root));
         pids
     }
 

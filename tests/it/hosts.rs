@@ -1156,17 +1156,8 @@ fn frames_cross(t: &TwoHosts, [a, b, fa, fb]: [u16; 4]) {
 /// The live processes `pid` started whose command line has `--frames-lane`: its bridge's
 /// frames process (`x2c_bridge::lane`). A zombie (killed, not yet reaped) is not live.
 fn frames_processes_of(pid: u32) -> Vec<u32> {
-    let children = std::fs::read_dir(format!("/proc/{pid}/task"))
+    x2c_shared::runtime::children_of_pid(pid)
         .into_iter()
-        .flatten()
-        .flatten()
-        .flat_map(|t| {
-            let text = std::fs::read_to_string(t.path().join("children")).unwrap_or_default();
-            text.split_whitespace()
-                .filter_map(|p| p.parse::<u32>().ok())
-                .collect::<Vec<_>>()
-        });
-    children
         .filter(|c| {
             let cmd = std::fs::read(format!("/proc/{c}/cmdline")).unwrap_or_default();
             cmd.split(|&b| b == 0).any(|a| a == b"--frames-lane")
