@@ -9,9 +9,9 @@
 //! and reads a 786 KB frame's 12 batches is the one a control vector's put and arrival wait
 //! for: on this project's 2-core machine, vectors sent just after a frame crossed with a p99 of
 //! ~910 us against ~730 us paced (issue 31). Apart, the kernel schedules the two lanes' workers
-//! as the threads they are, and the frames process runs at the host's `frames_nice`
-//! (`x2c_shared::hosts::FRAMES_NICE_DEFAULT`: the lowest priority, and why), so a vector's
-//! threads take a core from a frame's at once.
+//! as the threads they are, and the frames process runs at the host's `frames_priority`
+//! (`x2c_shared::hosts::FRAMES_PRIORITY_DEFAULT`: `SCHED_IDLE`, below every nice value, and
+//! why), so a vector's threads take a core from a frame's at once.
 //!
 //! The two talk over the child's standard streams, nothing else: its stdout carries a
 //! [`LaneReport`] line whenever a count moves (looked at every telemetry period, every second
@@ -27,6 +27,8 @@ use std::time::Duration;
 use crossbeam_channel::RecvTimeoutError;
 
 use anyhow::{Context, Result};
+
+use x2c_shared::hosts::FramesPriority;
 
 use crate::clock::ClockView;
 use crate::streams::STATS;
@@ -214,19 +216,11 @@ pub struct ToBridge {
 }
 
 impl ToBridge {
-    /// Lowers this process's priority to `nice` (Linux: the calling thread's, which the
+    /// Lowers this process's priority to `priority` (Linux: the calling thread's, which the
     /// threads it starts later inherit: call before Zenoh starts its workers) and watches
     /// stdin: its end asks this process to stop and wakes its loop (`clocks`' sleep).
-    pub fn start(nice: i32, clocks: Arc<crate::clock::Clocks>) -> Result<ToBridge> {
-        // SAFETY: setpriority on the calling thread; no memory is involved.
-        if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) } != 0 {
-            // Lowering one's own priority is always allowed: this is not expected.
-            tracing::warn!(
-                nice,
-                error = %std::io::Error::last_os_error(),
-                "could not lower the frames lane's priority"
-            );
-        }
+    pub fn start(priority: FramesPriority, clocks: Arc<crate::clock::Clocks>) -> Result<ToBridge> {
+        lower_to(priority);
         std::thread::Builder::new()
             .name("bridge alive".into())
             .spawn(move || {
@@ -259,6 +253,36 @@ impl ToBridge {
     /// Nothing moved at the last report: the loop may look again later.
     pub fn quiet(&self) -> bool {
         self.quiet
+    }
+}
+
+/// Puts the calling thread (and what it starts later) at `priority`. Lowering one's own
+/// priority is always allowed, so a refusal is not expected; where the kernel refuses
+/// `SCHED_IDLE` (a kernel without it), nice 19, the lowest nice value, stands in.
+fn lower_to(priority: FramesPriority) {
+    let nice = match priority {
+        FramesPriority::Idle => {
+            let param = libc::sched_param { sched_priority: 0 };
+            // SAFETY: a plain system call on this thread's own scheduling; no memory is
+            // shared with it beyond `param`, which outlives the call.
+            if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } == 0 {
+                return;
+            }
+            tracing::warn!(
+                error = %std::io::Error::last_os_error(),
+                "the frames lane cannot run under SCHED_IDLE: at nice 19 instead"
+            );
+            19
+        }
+        FramesPriority::Nice(n) => n,
+    };
+    // SAFETY: setpriority on the calling thread; no memory is involved.
+    if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) } != 0 {
+        tracing::warn!(
+            nice,
+            error = %std::io::Error::last_os_error(),
+            "could not lower the frames lane's priority"
+        );
     }
 }
 

@@ -186,7 +186,7 @@ pub fn run(args: Args, refusals: Refusals) -> Result<()> {
     // Before Zenoh starts its workers, which inherit the frames lane's priority.
     let to_bridge = match lane {
         Lane::Frames => Some(lane::ToBridge::start(
-            cfg.frames_nice_of(&args.host),
+            cfg.frames_priority_of(&args.host),
             clocks.clone(),
         )?),
         Lane::Control => None,

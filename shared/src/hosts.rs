@@ -37,10 +37,11 @@ pub struct HostEntry {
     /// Where the other hosts connect for `frames`, when that is not `frames` (as `reach`).
     #[serde(default)]
     pub frames_reach: Option<String>,
-    /// The nice value of this host's frames lane (the bridge's process that carries frames),
-    /// 0 to 19; [`FRAMES_NICE_DEFAULT`] when unset.
-    #[serde(default)]
-    pub frames_nice: Option<i32>,
+    /// The CPU priority of this host's frames lane (the bridge's process that carries
+    /// frames), as written: `"idle"` or a nice value 0 to 19, checked when the config is read
+    /// ([`RawFramesPriority::check`]); [`FRAMES_PRIORITY_DEFAULT`] when unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frames_priority: Option<RawFramesPriority>,
     /// Refused (kept so that an old config gets a reason, not "unknown field"): a router
     /// relays every host's traffic under its own single identity, so the access control could
     /// no longer tell which host may publish or answer what. Hosts connect directly; `reach`
@@ -63,17 +64,68 @@ pub struct HostEntry {
     pub monitors: Vec<String>,
 }
 
-/// The frames lane's nice value where a host's `frames_nice` is unset: 19, the lowest
-/// priority. On a core that both want, a control vector's threads then take it from a frame's
-/// at once, and a frame's work gets the core whenever nothing else wants it. `x2c bench hosts`
-/// on this project's 2-core machine (BENCHMARKS, issue 31): vectors sent just after a frame
-/// crossed with a p99 of 1.31 x the paced p99 with both lanes in one process (median of 13
-/// runs), 0.88 x with the frames lane's process at nice 19 (median of 6), and 1.10-1.83 x at
-/// nice 0, 5, 10 and 15.
-/// The cost: on a host whose every core is busy with other work of nice 0, the frames lane
-/// gets ~1.5 % of a core, too little for 30 fps of 512x512 frames (~3 % here); such a host
-/// sets `frames_nice` lower, 0 making frames equal to everything else.
-pub const FRAMES_NICE_DEFAULT: i32 = 19;
+/// How the frames lane's process yields the CPU to everything else on its host
+/// (`[hosts.<name>] frames_priority`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FramesPriority {
+    /// Linux's `SCHED_IDLE`: below every nice value. A waking thread of any other policy takes
+    /// the core from it at once (the kernel's wake-up preemption does not make a normal
+    /// thread wait out an idle one's slice, as it can a nice 19 one's), and it runs on a core
+    /// nothing else wants. Any process may lower itself to it, as to any nice value.
+    Idle,
+    /// A nice value, 0 (frames compete with everything on equal terms) to 19.
+    Nice(i32),
+}
+
+/// The frames lane's priority where a host's `frames_priority` is unset: `SCHED_IDLE`. On a
+/// core that both want, a control vector's threads then take it from a frame's at once, and a
+/// frame's work gets the core whenever nothing else wants it. `x2c bench hosts` on this
+/// project's 2-core machine (BENCHMARKS, issue 31), vectors sent just after a frame: their p99
+/// was 1.31 x the paced p99 with both lanes in one process (median of 13 runs), 1.10-1.83 x
+/// with the frames lane's process at nice 0, 5, 10 and 15, 0.88 x (median of 6) and then
+/// 1.11 x (median of 8) at nice 19, and 0.85 x under `SCHED_IDLE` (8 runs interleaved with
+/// those 8: the put of the vector beside a frame p99 213 us against 463, in every run lower).
+/// The cost: on a host whose every core is busy with other work, the frames lane gets almost
+/// nothing (about 0.3 % of a core beside one busy thread of nice 0, where 30 fps of 512x512
+/// frames need ~3 % here); such a host sets a nice value, 0 making frames equal to
+/// everything else.
+pub const FRAMES_PRIORITY_DEFAULT: FramesPriority = FramesPriority::Idle;
+
+/// `frames_priority` as the config file has it: a word or a number, checked by
+/// [`RawFramesPriority::check`] when the config is read (`config::hosts`), so that its error
+/// names the file, line and key like every other.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(untagged)]
+pub enum RawFramesPriority {
+    /// Only `"idle"` is one.
+    Word(String),
+    /// Only 0 to 19 is one.
+    Nice(i64),
+}
+
+impl RawFramesPriority {
+    /// The priority this names, or why it names none.
+    pub fn check(&self) -> Result<FramesPriority, String> {
+        const WHAT: &str = "a frames priority is \"idle\" (SCHED_IDLE, the default: frames yield the CPU to everything) or a nice value from 0 (frames compete with everything on equal terms) to 19: a bridge may only lower its frames lane's priority";
+        match self {
+            RawFramesPriority::Word(w) if w == "idle" => Ok(FramesPriority::Idle),
+            RawFramesPriority::Nice(n) if (0..=19).contains(n) => {
+                Ok(FramesPriority::Nice(*n as i32))
+            }
+            RawFramesPriority::Word(w) => Err(format!("\"{w}\" is not one: {WHAT}")),
+            RawFramesPriority::Nice(n) => Err(format!("{n} is not one: {WHAT}")),
+        }
+    }
+}
+
+impl From<FramesPriority> for RawFramesPriority {
+    fn from(p: FramesPriority) -> RawFramesPriority {
+        match p {
+            FramesPriority::Idle => RawFramesPriority::Word("idle".into()),
+            FramesPriority::Nice(n) => RawFramesPriority::Nice(n.into()),
+        }
+    }
+}
 
 impl HostEntry {
     /// A host whose bridge listens on `zenoh` (checked when the config is read), every other
@@ -84,7 +136,7 @@ impl HostEntry {
             reach: None,
             frames: None,
             frames_reach: None,
-            frames_nice: None,
+            frames_priority: None,
             router: None,
             tls_ca: None,
             tls_cert: None,

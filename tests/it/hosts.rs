@@ -1166,6 +1166,22 @@ fn frames_processes_of(pid: u32) -> Vec<u32> {
         .collect()
 }
 
+/// Each thread's scheduling policy and nice value (`/proc/<pid>/task/<tid>/stat`, fields
+/// 41 and 19).
+fn scheduling_of(pid: u32) -> Vec<(u32, i32)> {
+    std::fs::read_dir(format!("/proc/{pid}/task"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|t| {
+            let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
+            // Fields after the command's closing parenthesis start at field 3.
+            let f: Vec<&str> = stat.rsplit_once(") ")?.1.split_whitespace().collect();
+            Some((f.get(41 - 3)?.parse().ok()?, f.get(19 - 3)?.parse().ok()?))
+        })
+        .collect()
+}
+
 /// `pid` exists and is not a zombie.
 fn alive(pid: u32) -> bool {
     std::fs::read_to_string(format!("/proc/{pid}/stat"))
@@ -1197,6 +1213,14 @@ fn the_frames_lanes_process_lives_and_dies_with_its_bridge() {
         "",
     );
     frames_cross(&t, ports);
+    // The robot's frames lane at the default priority (SCHED_IDLE), the vision's at a nice
+    // value.
+    let text = std::fs::read_to_string(&t.config).unwrap();
+    std::fs::write(
+        &t.config,
+        text.replace("[hosts.vision]\n", "[hosts.vision]\nframes_priority = 19\n"),
+    )
+    .unwrap();
     let mut robot = up(&t.config, "robot", &[]);
     let mut vision = up(&t.config, "vision", &[]);
     let log = t.dir.join("actuate.jsonl");
@@ -1247,15 +1271,35 @@ fn the_frames_lanes_process_lives_and_dies_with_its_bridge() {
         (b, lanes[0])
     };
 
-    // 1. The robot's frames process dies: its bridge goes too, and comes back with a new one.
+    // 0. Each frames process, every thread of it (Zenoh's workers start after it lowered
+    // itself), at its host's priority; its bridge's at the normal one.
     let (robot_bridge, robot_lane) = pair_of("robot");
+    let (vision_bridge, vision_lane) = pair_of("vision");
+    let sched = [robot_lane, robot_bridge, vision_lane, vision_bridge].map(scheduling_of);
+    assert!(
+        sched.iter().all(|s| s.len() > 1),
+        "threads of each process: {sched:?}"
+    );
+    let all = |s: &[(u32, i32)], want: (u32, i32)| s.iter().all(|&t| t == want);
+    assert!(
+        all(&sched[0], (libc::SCHED_IDLE as u32, 0))
+            && all(&sched[1], (libc::SCHED_OTHER as u32, 0))
+            && all(&sched[2], (libc::SCHED_OTHER as u32, 19))
+            && all(&sched[3], (libc::SCHED_OTHER as u32, 0)),
+        "(policy, nice) of each thread: robot frames {:?}, bridge {:?}; vision frames {:?}, bridge {:?}",
+        sched[0],
+        sched[1],
+        sched[2],
+        sched[3]
+    );
+
+    // 1. The robot's frames process dies: its bridge goes too, and comes back with a new one.
     let n = log_lines(&log).len();
     kill(robot_lane);
     let (robot_bridge2, robot_lane2) = restarted("robot", robot_bridge);
     more_vectors(n, "after the robot's frames process was killed");
 
     // 2. The vision bridge dies: its frames process goes with it, and both come back.
-    let (vision_bridge, vision_lane) = pair_of("vision");
     let n = log_lines(&log).len();
     kill(vision_bridge);
     assert!(

@@ -114,13 +114,14 @@ impl PipelineConfig {
         parse_endpoint(self.hosts.get(host)?.frames.as_deref()?).ok()
     }
 
-    /// The nice value of `host`'s frames lane (`frames_nice`, checked when the config is read,
-    /// else [`crate::hosts::FRAMES_NICE_DEFAULT`]).
-    pub fn frames_nice_of(&self, host: &str) -> i32 {
+    /// The priority of `host`'s frames lane (`frames_priority`, checked when the config is
+    /// read, else [`crate::hosts::FRAMES_PRIORITY_DEFAULT`]).
+    pub fn frames_priority_of(&self, host: &str) -> crate::hosts::FramesPriority {
         self.hosts
             .get(host)
-            .and_then(|h| h.frames_nice)
-            .unwrap_or(crate::hosts::FRAMES_NICE_DEFAULT)
+            .and_then(|h| h.frames_priority.as_ref())
+            .and_then(|p| p.check().ok())
+            .unwrap_or(crate::hosts::FRAMES_PRIORITY_DEFAULT)
     }
 
     /// The checked endpoint other hosts connect to for `host`'s frames (`frames_reach`, else
@@ -252,12 +253,9 @@ pub(crate) fn validate(cfg: &PipelineConfig, text: &str) -> Result<(), String> {
                 }
             }
         }
-        if let Some(n) = entry.frames_nice {
-            if !(0..=19).contains(&n) {
-                return Err(format!(
-                    "{}: {n} is not a nice value from 0 (frames compete with everything on equal terms) to 19 (they yield to everything; the default): a bridge may only lower its frames lane's priority",
-                    at(text, &sec, "frames_nice")
-                ));
+        if let Some(p) = &entry.frames_priority {
+            if let Err(why) = p.check() {
+                return Err(format!("{}: {why}", at(text, &sec, "frames_priority")));
             }
         }
         if entry.frames_reach.is_some() && entry.frames.is_none() {
@@ -464,23 +462,38 @@ host = "vision"
             "{e}"
         );
 
-        // The frames lane's nice value: 19 unless set, 0 to 19 (never a raise).
-        assert_eq!(parse(TWO).expect("valid").frames_nice_of("robot"), 19);
-        let niced = |n: &str| {
+        // The frames lane's priority: SCHED_IDLE unless set; "idle" or a nice value 0 to 19
+        // (never a raise).
+        use crate::hosts::FramesPriority;
+        assert_eq!(
+            parse(TWO).expect("valid").frames_priority_of("robot"),
+            FramesPriority::Idle
+        );
+        let set = |v: &str| {
             parse(&TWO.replace(
                 "zenoh = \"tcp/127.0.0.1:17448\"",
-                &format!("zenoh = \"tcp/127.0.0.1:17448\"\nframes_nice = {n}"),
+                &format!("zenoh = \"tcp/127.0.0.1:17448\"\nframes_priority = {v}"),
             ))
         };
-        assert_eq!(niced("0").expect("valid").frames_nice_of("robot"), 0);
-        assert_eq!(niced("7").expect("valid").frames_nice_of("robot"), 7);
-        for bad in ["-1", "20"] {
-            let e = niced(bad).unwrap_err();
+        for (v, p) in [
+            ("\"idle\"", FramesPriority::Idle),
+            ("0", FramesPriority::Nice(0)),
+            ("19", FramesPriority::Nice(19)),
+        ] {
+            assert_eq!(set(v).expect("valid").frames_priority_of("robot"), p, "{v}");
+        }
+        for bad in ["-1", "20", "\"realtime\"", "\"Idle\""] {
+            let e = set(bad).unwrap_err();
             assert!(
-                e.contains("key `hosts.robot.frames_nice`") && e.contains("only lower"),
-                "{e}"
+                e.contains("key `hosts.robot.frames_priority`")
+                    && e.contains("is not one")
+                    && e.contains("only lower"),
+                "{bad}: {e}"
             );
         }
+        // A value of another type is refused by the parser, naming the key.
+        let e = set("1.5").unwrap_err();
+        assert!(e.contains("frames_priority"), "{e}");
 
         // Where no frames cross, none is needed (the shipped two-host set), and one is allowed.
         assert!(parse(TWO).expect("valid").frame_pairs().is_empty());
