@@ -86,9 +86,9 @@ pub enum FramesPriority {
 /// 1.11 x (median of 8) at nice 19, and 0.85 x under `SCHED_IDLE` (8 runs interleaved with
 /// those 8: the put of the vector beside a frame p99 213 us against 463, in every run lower).
 /// The cost: on a host whose every core is busy with other work, the frames lane gets almost
-/// nothing (about 0.3 % of a core beside one busy thread of nice 0, where 30 fps of 512x512
-/// frames need ~3 % here); such a host sets a nice value, 0 making frames equal to
-/// everything else.
+/// nothing (by the kernel's weights, 3 against 1024, about 0.3 % of a core beside one busy
+/// thread of nice 0, where 30 fps of 512x512 frames need ~3 % here); such a host sets a nice
+/// value, 0 making frames equal to everything else.
 pub const FRAMES_PRIORITY_DEFAULT: FramesPriority = FramesPriority::Idle;
 
 /// `frames_priority` as the config file has it: a word or a number, checked by
