@@ -94,13 +94,39 @@ pub const FRAMES_PRIORITY_DEFAULT: FramesPriority = FramesPriority::Idle;
 /// `frames_priority` as the config file has it: a word or a number, checked by
 /// [`RawFramesPriority::check`] when the config is read (`config::hosts`), so that its error
 /// names the file, line and key like every other.
-#[derive(Debug, Clone, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 #[serde(untagged)]
 pub enum RawFramesPriority {
     /// Only `"idle"` is one.
     Word(String),
     /// Only 0 to 19 is one.
     Nice(i64),
+}
+
+/// By hand rather than serde's untagged enum, whose error for a value of another type (a
+/// float, a table) names the Rust enum instead of what the key takes.
+impl<'de> Deserialize<'de> for RawFramesPriority {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl serde::de::Visitor<'_> for Visitor {
+            type Value = RawFramesPriority;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("\"idle\" or a nice value from 0 to 19")
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Self::Value, E> {
+                Ok(RawFramesPriority::Word(v.to_string()))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Self::Value, E> {
+                Ok(RawFramesPriority::Nice(v))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Self::Value, E> {
+                Ok(RawFramesPriority::Nice(
+                    i64::try_from(v).unwrap_or(i64::MAX),
+                ))
+            }
+        }
+        d.deserialize_any(Visitor)
+    }
 }
 
 impl RawFramesPriority {

@@ -491,9 +491,14 @@ host = "vision"
                 "{bad}: {e}"
             );
         }
-        // A value of another type is refused by the parser, naming the key.
-        let e = set("1.5").unwrap_err();
-        assert!(e.contains("frames_priority"), "{e}");
+        // A value of another type is refused by the parser, naming the key and what it takes.
+        for bad in ["1.5", "[19]"] {
+            let e = set(bad).unwrap_err();
+            assert!(
+                e.contains("frames_priority") && e.contains("\"idle\" or a nice value"),
+                "{bad}: {e}"
+            );
+        }
 
         // Where no frames cross, none is needed (the shipped two-host set), and one is allowed.
         assert!(parse(TWO).expect("valid").frame_pairs().is_empty());
