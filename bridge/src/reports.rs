@@ -36,6 +36,14 @@ const REPEAT_UNCHANGED: Duration = Duration::from_secs(1);
 /// thread for nothing (it looked every 100 ms: 10 of an idle bridge's wake-ups a second, now
 /// 5); a report crosses at most this late.
 const REPORT_LOOK: Duration = Duration::from_nanos(x2c_shared::msg::PREVIEW_PERIOD_NS);
+/// How often the latest-only reports are looked at after a look that found none fresh: a
+/// set whose stages run makes telemetry four times a second, so this is an idle set (no stage,
+/// or the bridge's own telemetry, once a second while nothing moves), where looking every
+/// `REPORT_LOOK` was 4 of an idle bridge's ~45 wake-ups a second, at ~0.1 ms of CPU each on
+/// this project's 2-core machine (BENCHMARKS, issue 31). The cost: the first report after a
+/// quiet spell crosses up to this late; the unchanged ones still go again every
+/// `REPEAT_UNCHANGED` (give or take a look).
+const QUIET_LOOK: Duration = REPEAT_UNCHANGED;
 /// How often the reports received from other hosts are offered again to late readers on this
 /// host (the monitor): one that starts late sees their history within this.
 const OFFER_PERIOD: Duration = Duration::from_millis(500);
@@ -75,8 +83,9 @@ fn put_report(ctx: &Ctx, p: &zenoh::pubsub::Publisher<'static>, b: Vec<u8>) {
 }
 
 /// Sends this host's latest-only reports (its stages' telemetry, the actuator's, its
-/// bridge's, the preview) to the other hosts five times a second (`REPORT_LOOK`), each only when it changed
-/// (or a second went by): newest only, never waited for.
+/// bridge's, the preview) to the other hosts five times a second (`REPORT_LOOK`; once a second
+/// while none is fresh, `QUIET_LOOK`), each only when it changed (or a second went by): newest
+/// only, never waited for.
 pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
     let bus = ctx.bus("out-reports")?;
     type Read = Box<dyn Fn() -> Option<Vec<u8>>>;
@@ -115,10 +124,14 @@ pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
             last_sent: None,
         });
     }
-    let tick = crossbeam_channel::tick(REPORT_LOOK);
+    let mut look = REPORT_LOOK;
     while !ctx.stopped() {
-        // The tick alone (it never ends): a stop is seen within one `REPORT_LOOK`.
-        let _ = tick.recv();
+        // Until the next look, or the stop (its channel disconnects).
+        crossbeam_channel::select! {
+            recv(ctx.stop.stopping) -> _ => {},
+            default(look) => {},
+        }
+        let mut any_fresh = false;
         for o in &mut outs {
             let due = o.last_sent.is_none_or(|t| t.elapsed() >= REPEAT_UNCHANGED);
             // `None`: nothing new since the last read (the producer is quiet or gone); the
@@ -130,10 +143,12 @@ pub fn send_reports(ctx: Arc<Ctx>, streams: Vec<ReportStream>) -> Result<()> {
             }
             if let Some(b) = fresh {
                 o.last = b;
+                any_fresh = true;
             }
             put_report(&ctx, &o.publisher, o.last.clone());
             o.last_sent = Some(Instant::now());
         }
+        look = if any_fresh { REPORT_LOOK } else { QUIET_LOOK };
     }
     Ok(())
 }
