@@ -44,6 +44,7 @@ impl ConfigFault {
 pub fn is_permanent(e: &(dyn Error + 'static)) -> bool {
     e.is::<crate::config::ConfigError>()
         || e.is::<crate::hosts::HostError>()
+        || e.is::<crate::hosts::FramesPriorityError>()
         || e.is::<crate::config::PipelineNameError>()
         || matches!(
             e.downcast_ref::<crate::runtime::RuntimeError>(),

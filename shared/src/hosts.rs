@@ -129,26 +129,32 @@ impl<'de> Deserialize<'de> for RawFramesPriority {
     }
 }
 
+/// Why a `frames_priority` names no priority. Permanent: a restart cannot fix it, so every
+/// command exits 78 on it ([`crate::exit::is_permanent`]; the config check wraps its text in
+/// a `ConfigError` with the file, line and key).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum FramesPriorityError {
+    /// A word other than `"idle"`.
+    #[error("\"{0}\" is not one: {FRAMES_PRIORITY_IS}")]
+    NotAPolicy(String),
+    /// A number outside 0-19 (a raise, or beyond the lowest nice value).
+    #[error("{0} is not one: {FRAMES_PRIORITY_IS}")]
+    NotANice(i64),
+}
+
+/// What `frames_priority` takes, for its errors.
+const FRAMES_PRIORITY_IS: &str = "a frames priority is \"idle\" (SCHED_IDLE, the default: frames yield the CPU to everything) or a nice value from 0 (frames compete with everything on equal terms) to 19: a bridge may only lower its frames lane's priority";
+
 impl RawFramesPriority {
     /// The priority this names, or why it names none.
-    pub fn check(&self) -> Result<FramesPriority, String> {
-        const WHAT: &str = "a frames priority is \"idle\" (SCHED_IDLE, the default: frames yield the CPU to everything) or a nice value from 0 (frames compete with everything on equal terms) to 19: a bridge may only lower its frames lane's priority";
+    pub fn check(&self) -> Result<FramesPriority, FramesPriorityError> {
         match self {
             RawFramesPriority::Word(w) if w == "idle" => Ok(FramesPriority::Idle),
             RawFramesPriority::Nice(n) if (0..=19).contains(n) => {
                 Ok(FramesPriority::Nice(*n as i32))
             }
-            RawFramesPriority::Word(w) => Err(format!("\"{w}\" is not one: {WHAT}")),
-            RawFramesPriority::Nice(n) => Err(format!("{n} is not one: {WHAT}")),
-        }
-    }
-}
-
-impl From<FramesPriority> for RawFramesPriority {
-    fn from(p: FramesPriority) -> RawFramesPriority {
-        match p {
-            FramesPriority::Idle => RawFramesPriority::Word("idle".into()),
-            FramesPriority::Nice(n) => RawFramesPriority::Nice(n.into()),
+            RawFramesPriority::Word(w) => Err(FramesPriorityError::NotAPolicy(w.clone())),
+            RawFramesPriority::Nice(n) => Err(FramesPriorityError::NotANice(*n)),
         }
     }
 }

@@ -1174,22 +1174,29 @@ fn scheduling_of(pid: u32) -> Vec<(u32, i32)> {
         .flatten()
         .flatten()
         .filter_map(|t| {
-            let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
-            // Fields after the command's closing parenthesis start at field 3.
-            let f: Vec<&str> = stat.rsplit_once(") ")?.1.split_whitespace().collect();
+            let f = stat_fields(&t.path().join("stat"))?;
             Some((f.get(41 - 3)?.parse().ok()?, f.get(19 - 3)?.parse().ok()?))
         })
         .collect()
 }
 
+/// The fields of a `/proc/.../stat` file after the command's closing parenthesis (the
+/// command may hold spaces): field 3, the state, first. `None` if it cannot be read.
+fn stat_fields(path: &std::path::Path) -> Option<Vec<String>> {
+    let stat = std::fs::read_to_string(path).ok()?;
+    Some(
+        stat.rsplit_once(") ")?
+            .1
+            .split_whitespace()
+            .map(str::to_string)
+            .collect(),
+    )
+}
+
 /// `pid` exists and is not a zombie.
 fn alive(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .ok()
-        .and_then(|s| {
-            let state = s.rsplit(") ").next()?.chars().next()?;
-            Some(state != 'Z')
-        })
+    stat_fields(std::path::Path::new(&format!("/proc/{pid}/stat")))
+        .and_then(|f| f.first().map(|state| state != "Z"))
         .unwrap_or(false)
 }
 
