@@ -27,8 +27,8 @@
 //!   duplicate, a refusal, a rewind, a new sender), and for in-order deliveries once half the
 //!   window is delivered since its last grant; otherwise its heartbeat carries the rest, every
 //!   [`HEARTBEAT_NS`] while the stream is busy and every [`QUIET_HEARTBEAT_NS`] once nothing
-//!   arrived for [`QUIET_AFTER_NS`] and no rewind is waiting (an idle bridge then wakes once a
-//!   second per stream, not ten times). Exact still: every grant carries the whole state.
+//!   arrived for [`QUIET_AFTER_NS`] and no rewind is waiting (an idle bridge then wakes once in
+//!   three seconds per stream, not thirty times). Exact still: every grant carries the whole state.
 //!   Half the window, not every message: a put per message was one more Zenoh message and
 //!   wake-up on both hosts per vector; the sender never waits on it below the window.
 //!
@@ -46,9 +46,13 @@ pub const REASK_NS: u64 = 200_000_000;
 pub const RTO_NS: u64 = 300_000_000;
 /// The receiver's heartbeat while its stream is busy (and while a rewind waits).
 pub const HEARTBEAT_NS: u64 = 100_000_000;
-/// Its heartbeat once the stream is quiet: a message lost after a quiet second is resent at
-/// the next one, within this plus [`RTO_NS`].
-pub const QUIET_HEARTBEAT_NS: u64 = 1_000_000_000;
+/// Its heartbeat once the stream is quiet: a message lost just before the pause (the only
+/// loss no later message's gap reveals) is resent at the next one, within this plus
+/// [`RTO_NS`]. Each beat wakes the receiving stream's thread and both hosts' Zenoh workers;
+/// at 1 s the quiet beats of a set's four streams were a seventh of its idle wake-ups
+/// (issue 31). A reconnect does not wait for it: the sender's returning token makes the
+/// receiver grant at once, and what was sent before a cut the lease noticed is overdue then.
+pub const QUIET_HEARTBEAT_NS: u64 = 3_000_000_000;
 /// Quiet: nothing arrived for this long.
 pub const QUIET_AFTER_NS: u64 = 1_000_000_000;
 

@@ -56,11 +56,13 @@ use crate::streams::{zerr, Ctx, Stats};
 const CLOCK_PERIOD: Duration = Duration::from_millis(200);
 const CLOCK_PERIOD_FAST: Duration = Duration::from_millis(20);
 /// How often each peer's clock is asked while no data stream crossed since the last query
-/// (an idle set): the estimate's uncertainty grows by `clock::DRIFT_PPM` of its age, 1 ms
-/// over 1 s, well inside `SYNC_UNCERTAINTY_NS`, and the first message after the pause brings
-/// the period back to `CLOCK_PERIOD` within a telemetry period. Clock traffic was most of an
-/// idle bridge's Zenoh wake-ups (issue 31).
-const CLOCK_PERIOD_IDLE: Duration = Duration::from_secs(1);
+/// (an idle set): the estimate's uncertainty grows by `clock::DRIFT_PPM` of its age, 2 ms
+/// over 2 s, inside `SYNC_UNCERTAINTY_NS` with room for a 5 ms round trip, and the first
+/// message after the pause brings the period back to `CLOCK_PERIOD` within a telemetry
+/// period (a step is caught by the message's own stamp, `clock::Fit`, whatever the period).
+/// Each query and its reply wake five threads on the two hosts; at 1 s the clock was about a
+/// quarter of an idle set's wake-ups (issue 31).
+const CLOCK_PERIOD_IDLE: Duration = Duration::from_secs(2);
 
 /// The longest the bridge's telemetry goes unpublished: while none of its counts moved (no
 /// data crossed, no peer came or went, nothing was lost, refused or resent) it is looked at

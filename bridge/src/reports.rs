@@ -206,10 +206,15 @@ pub fn send_feed(ctx: Arc<Ctx>, s: ReportStream) -> Result<()> {
                         .for_each(|b| put_report(&ctx, &publisher, b.clone()));
                     repeated = Instant::now();
                 }
-                let repeat_ns = REPEAT_UNCHANGED
-                    .saturating_sub(repeated.elapsed())
-                    .as_nanos() as u64;
-                let until = (x2c_shared::time::monotonic_ns() + repeat_ns).min(fallback());
+                // With nothing to repeat (no event yet), only a new one or the stop wakes it.
+                let until = if recent.is_empty() {
+                    fallback()
+                } else {
+                    let repeat_ns = REPEAT_UNCHANGED
+                        .saturating_sub(repeated.elapsed())
+                        .as_nanos() as u64;
+                    (x2c_shared::time::monotonic_ns() + repeat_ns).min(fallback())
+                };
                 rx.sleep_until(Some(&bell), Some(until));
             }
         }

@@ -132,6 +132,15 @@ fn rings(g: &mut Grants, grant: credit::Grant) -> bool {
     ring
 }
 
+/// While nothing may be taken (`credit::Sender::can_take` false): whether every grant must ring
+/// the thread. With the receiver ready, yes (an acknowledgement frees the window); without,
+/// only the grant that says it is ready again matters, and that one rings by itself
+/// (`credit::asks`), so the thread sleeps through the receiver's heartbeats (it woke at each
+/// of them, once a second per stream whose consumer was gone).
+fn blocked_wants_every_grant<T>(state: &credit::Sender<T>) -> bool {
+    state.ready()
+}
+
 /// Sends one local service to the host that consumes it (see `credit` for the protocol).
 ///
 /// Credited: the local consumer port is made only once the receiving bridge says its own
@@ -161,7 +170,7 @@ pub fn send_stream(ctx: Arc<Ctx>, s: DataStream) -> Result<()> {
             }
             if !state.can_take() {
                 // Nothing may be taken until a grant comes, and it rings.
-                if out.want_grant(true) {
+                if out.want_grant(blocked_wants_every_grant(&state)) {
                     source.sleep(&out.bell, None);
                     woke_ns = x2c_shared::time::monotonic_ns();
                 }
@@ -369,6 +378,37 @@ mod tests {
             rings(&mut g, grant(6, 1, true)),
             "the thread waits for a grant"
         );
+    }
+
+    #[test]
+    fn a_sender_whose_receiver_is_not_ready_sleeps_through_its_heartbeats() {
+        let (mut s, mut g) = (credit::Sender::<u8>::new(1), Grants::default());
+        let take = |s: &mut credit::Sender<u8>, g: &mut Grants, grant| {
+            g.wanted = !s.can_take() && blocked_wants_every_grant(s);
+            let rung = rings(g, grant);
+            s.on_grant(grant, 0);
+            rung
+        };
+        assert!(take(&mut s, &mut g, grant(0, 0, true)), "the first grant");
+        for m in 0..credit::WINDOW as u8 {
+            s.push(m, 0);
+        }
+        assert!(!s.can_take(), "the window is full");
+        assert!(
+            take(&mut s, &mut g, grant(0, 0, true)),
+            "a full window waits for every grant"
+        );
+        assert!(
+            take(&mut s, &mut g, grant(0, 0, false)),
+            "its consumer went"
+        );
+        for _ in 0..3 {
+            assert!(
+                !take(&mut s, &mut g, grant(0, 0, false)),
+                "a heartbeat of a receiver that is not ready"
+            );
+        }
+        assert!(take(&mut s, &mut g, grant(0, 0, true)), "ready again");
     }
 
     #[test]

@@ -104,7 +104,7 @@ const H: usize = 512;
 const BYTES: usize = W * H * 3;
 /// How long the bridges settle after connecting before the idle window opens: their clocks
 /// are asked at the fast, then the working period until one passes with no data crossing
-/// (then every second, `x2c-bridge`'s `CLOCK_PERIOD_IDLE`); that start is not idling.
+/// (then every 2 s, `x2c-bridge`'s `CLOCK_PERIOD_IDLE`); that start is not idling.
 const IDLE_SETTLE: Duration = Duration::from_secs(2);
 
 /// Longest wait for one message (a lost one fails the bench rather than hanging it).
