@@ -135,8 +135,8 @@ fn rings(g: &mut Grants, grant: credit::Grant) -> bool {
 /// While nothing may be taken (`credit::Sender::can_take` false): whether every grant must ring
 /// the thread. With the receiver ready, yes (an acknowledgement frees the window); without,
 /// only the grant that says it is ready again matters, and that one rings by itself
-/// (`credit::asks`), so the thread sleeps through the receiver's heartbeats (it woke at each
-/// of them, once a second per stream whose consumer was gone).
+/// (`credit::asks`), so the thread sleeps through the receiver's heartbeats (it used to wake
+/// at each one while its receiver's consumer was gone).
 fn blocked_wants_every_grant<T>(state: &credit::Sender<T>) -> bool {
     state.ready()
 }
